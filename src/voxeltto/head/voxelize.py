@@ -1,0 +1,189 @@
+"""Confidence-weighted voxel aggregation of lifted points.
+
+For every occupied voxel v (grid index floor(p / voxel_size)):
+
+* x_v = sum(w p) / sum(w)  (the weighted mean point, not the voxel centre),
+* a_v, f_v: the same weighted means of colour and feature,
+* k_v = min of w over its points (a voxel is as trustworthy as its worst pixel).
+
+This differs on purpose from VolSplat (unweighted mean) and AnySplat (softmax of a learned
+logit): the VFM's own confidence decides, and it stays differentiable in p, a, f and w (the
+assignment itself is piecewise constant).
+
+Determinism: voxels are ordered by their sorted integer key; reductions are sort + segment
+reductions (no atomics), accumulated in float64, so results are identical across runs, and
+across view-chunk sizes up to float64 rounding (invisible after the cast back to float32).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from voxeltto.core.cameras import Cameras
+
+from .lift import PointCloud, lift_points
+
+__all__ = ["Voxels", "VoxelAccumulator", "voxelize", "lift_and_voxelize", "voxel_keys", "decode_keys"]
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+@dataclass
+class Voxels:
+    """V occupied voxels.
+
+    coords: (V, 3) int64 grid index; centers: (V, 3) weighted mean point x_v; colors: (V, 3);
+    feats: (V, C); conf: (V,) min point weight k_v; weight_sum: (V,) sum of weights;
+    counts: (V,) int64 points per voxel; voxel_size: edge length in the same units as centers.
+    """
+
+    coords: Tensor
+    centers: Tensor
+    colors: Tensor
+    feats: Tensor
+    conf: Tensor
+    weight_sum: Tensor
+    counts: Tensor
+    voxel_size: float
+
+    def __len__(self) -> int:
+        return self.coords.shape[0]
+
+
+def voxel_keys(coords: Tensor) -> Tensor:
+    """(P, 3) int64 grid indices -> (P,) int64 keys whose order is lexicographic (x, y, z)."""
+    if coords.numel() and (int(coords.min()) < -_OFF or int(coords.max()) >= _OFF):
+        raise ValueError(
+            f"voxel grid index out of range [-{_OFF}, {_OFF}): the scene spans more than 2^21 voxels "
+            "per axis; use a larger voxel size or normalise the scene"
+        )
+    c = coords + _OFF
+    return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def decode_keys(keys: Tensor) -> Tensor:
+    """Inverse of :func:`voxel_keys`: (V,) -> (V, 3) int64."""
+    return torch.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], 1) - _OFF
+
+
+def _segments(keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unique sorted keys, the stable order that groups equal keys, and segment lengths."""
+    uniq, inv, counts = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
+    order = torch.argsort(inv, stable=True)
+    return uniq, order, counts
+
+
+class VoxelAccumulator:
+    """Streams point chunks into voxel sums so memory follows the voxel count.
+
+    acc = VoxelAccumulator(0.002); acc.add(cloud_a); acc.add(cloud_b); voxels = acc.result()
+    """
+
+    def __init__(self, voxel_size: float, *, accum_dtype: torch.dtype = torch.float64) -> None:
+        if not voxel_size > 0:
+            raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+        self.voxel_size = float(voxel_size)
+        self.accum_dtype = accum_dtype
+        self.keys: Tensor | None = None
+        self.sums: Tensor | None = None  # (V, 1 + 3 + 3 + C): sum w, sum w p, sum w a, sum w f
+        self.mins: Tensor | None = None
+        self.counts: Tensor | None = None
+        self.out_dtype: torch.dtype | None = None
+        self.feat_dim: int | None = None
+        self.device: torch.device | None = None
+
+    def add(self, cloud: PointCloud) -> None:
+        p, a, f, w = cloud.points, cloud.colors, cloud.feats, cloud.weights
+        if self.feat_dim is None:
+            self.feat_dim, self.out_dtype, self.device = f.shape[1], p.dtype, p.device
+        elif f.shape[1] != self.feat_dim:
+            raise ValueError(f"feature width changed between chunks: {self.feat_dim} -> {f.shape[1]}")
+        if len(cloud) == 0:
+            return
+        if bool((w <= 0).any()):
+            raise ValueError("point weights must be positive")
+        coords = torch.floor(p.detach().double() / self.voxel_size).long()
+        keys = voxel_keys(coords)
+        dt = self.accum_dtype
+        wd = w.to(dt)[:, None]
+        data = torch.cat([wd, wd * p.to(dt), wd * a.to(dt), wd * f.to(dt)], dim=1)
+        uniq, order, lengths = _segments(keys)
+        sums = torch.segment_reduce(data[order], "sum", lengths=lengths, axis=0, unsafe=True)
+        mins = torch.segment_reduce(w.to(dt)[order], "min", lengths=lengths, axis=0, unsafe=True)
+        self._merge(uniq, sums, mins, lengths)
+
+    def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor) -> None:
+        if self.keys is None:
+            self.keys, self.sums, self.mins, self.counts = keys, sums, mins, counts
+            return
+        allk = torch.cat([self.keys, keys])
+        uniq, order, lengths = _segments(allk)
+        self.sums = torch.segment_reduce(torch.cat([self.sums, sums])[order], "sum", lengths=lengths,
+                                         axis=0, unsafe=True)
+        self.mins = torch.segment_reduce(torch.cat([self.mins, mins])[order], "min", lengths=lengths,
+                                         axis=0, unsafe=True)
+        inv = torch.repeat_interleave(torch.arange(len(uniq), device=allk.device), lengths)
+        cnt = torch.zeros(len(uniq), dtype=torch.long, device=allk.device)
+        self.counts = cnt.index_add_(0, inv, torch.cat([self.counts, counts])[order])
+        self.keys = uniq
+
+    def result(self) -> Voxels:
+        if self.feat_dim is None:
+            raise ValueError("no points were added")
+        out = self.out_dtype
+        if self.keys is None:  # every chunk was empty
+            def z(*shape, dtype=out):
+                return torch.zeros(*shape, dtype=dtype, device=self.device)
+
+            return Voxels(z(0, 3, dtype=torch.long), z(0, 3), z(0, 3), z(0, self.feat_dim), z(0), z(0),
+                          z(0, dtype=torch.long), self.voxel_size)
+        s = self.sums
+        wsum = s[:, :1]
+        return Voxels(
+            coords=decode_keys(self.keys),
+            centers=(s[:, 1:4] / wsum).to(out),
+            colors=(s[:, 4:7] / wsum).to(out),
+            feats=(s[:, 7:] / wsum).to(out),
+            conf=self.mins.to(out),
+            weight_sum=wsum[:, 0].to(out),
+            counts=self.counts,
+            voxel_size=self.voxel_size,
+        )
+
+
+def voxelize(clouds: PointCloud | Iterable[PointCloud], voxel_size: float) -> Voxels:
+    """Aggregate one point cloud (or a sequence of chunks) into voxels; see the module doc."""
+    acc = VoxelAccumulator(voxel_size)
+    for c in [clouds] if isinstance(clouds, PointCloud) else clouds:
+        acc.add(c)
+    return acc.result()
+
+
+def lift_and_voxelize(
+    depth: Tensor,
+    conf: Tensor,
+    images: Tensor,
+    feats: Tensor,
+    cameras: Cameras,
+    voxel_size: float,
+    *,
+    chunk_views: int = 4,
+    conf_percentile: float | None = None,
+    mask: Tensor | None = None,
+) -> Voxels:
+    """Lift ``chunk_views`` views at a time and stream them into voxels (shapes as :func:`lift_points`)."""
+    if chunk_views < 1:
+        raise ValueError(f"chunk_views must be >= 1, got {chunk_views}")
+    acc = VoxelAccumulator(voxel_size)
+    n = depth.shape[0]
+    for s in range(0, n, chunk_views):
+        e = min(n, s + chunk_views)
+        acc.add(lift_points(depth[s:e], conf[s:e], images[s:e], feats[s:e], cameras[list(range(s, e))],
+                            conf_percentile=conf_percentile, mask=None if mask is None else mask[s:e]))
+    return acc.result()
