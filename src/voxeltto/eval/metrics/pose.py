@@ -1,0 +1,86 @@
+"""Pose metrics: per-view rotation geodesic angle (degrees) and camera-centre error, mean and max.
+
+Both trajectories are world-to-camera (M, 4, 4) OpenCV matrices (or :class:`Cameras`). Alignment:
+
+* ``"first_camera"`` (the paper's, for TTO): each trajectory is put in its first camera's frame
+  and scaled to unit mean camera-centre distance (:func:`core.geometry.normalize_to_first_camera`);
+  the prediction is then mapped into the ground-truth world by undoing the ground truth's
+  normalisation, so translation errors are in ground-truth units.
+* ``"umeyama"`` (methods without TTO): the Sim(3) that best maps predicted camera centres onto the
+  ground-truth ones (:func:`core.geometry.umeyama`, as evo's ``align=True, correct_scale=True``)
+  is applied to the whole predicted poses, rotations included. Needs >= 3 views.
+* ``"none"``: compared as given.
+
+Translation error = ||c_pred - c_gt|| of the aligned camera centres (ground-truth units).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ...core.cameras import Cameras
+from ...core.geometry import (
+    Sim3,
+    camera_centers,
+    check_finite,
+    check_shape,
+    normalize_to_first_camera,
+    rotation_angle_deg,
+    umeyama,
+)
+
+__all__ = ["align_poses", "pose_errors"]
+
+
+def _as_w2c(name: str, x: Tensor | Cameras) -> Tensor:
+    w2c = x.w2c if isinstance(x, Cameras) else x
+    check_shape(name, w2c, None, 4, 4)
+    if w2c.dim() != 3:
+        raise ValueError(f"{name} must be (M, 4, 4) world-to-camera matrices, got {tuple(w2c.shape)}")
+    check_finite(name, w2c)
+    return w2c.double()
+
+
+def align_poses(pred: Tensor | Cameras, gt: Tensor | Cameras, align: str = "umeyama") -> tuple[Tensor, Sim3]:
+    """Predicted w2c (M, 4, 4) expressed in the ground-truth world, and the Sim(3) used (float64)."""
+    p = _as_w2c("predicted poses", pred)
+    g = _as_w2c("ground-truth poses", gt).to(p.device)
+    if p.shape != g.shape:
+        raise ValueError(f"predicted ({p.shape[0]}) and ground-truth ({g.shape[0]}) view counts differ")
+    if p.shape[0] == 0:
+        raise ValueError("pose metrics need at least one view")
+    if align == "none":
+        sim = Sim3.identity(torch.float64, p.device)
+    elif align == "first_camera":
+        _, sim_p = normalize_to_first_camera(p)
+        _, sim_g = normalize_to_first_camera(g)
+        sim = sim_g.inverse().compose(sim_p)
+    elif align == "umeyama":
+        if p.shape[0] < 3:
+            raise ValueError(f"Umeyama Sim(3) alignment needs >= 3 views, got {p.shape[0]}; "
+                             "use align='first_camera'")
+        sim = umeyama(camera_centers(p), camera_centers(g), with_scale=True)
+    else:
+        raise ValueError(f"align must be 'first_camera', 'umeyama' or 'none', got {align!r}")
+    return sim.apply_w2c(p), sim
+
+
+def pose_errors(pred: Tensor | Cameras, gt: Tensor | Cameras, *, align: str = "umeyama") -> dict:
+    """Rotation and translation errors after ``align`` (see the module docstring).
+
+    Returns ``rot_err_deg`` and ``trans_err`` as ``{"mean", "max"}`` dicts of floats, the per-view
+    lists ``rot_err_deg_per_view`` / ``trans_err_per_view``, ``align`` and the alignment ``scale``.
+    """
+    aligned, sim = align_poses(pred, gt, align)
+    g = _as_w2c("ground-truth poses", gt).to(aligned.device)
+    rot = rotation_angle_deg(aligned[:, :3, :3], g[:, :3, :3])
+    trans = (camera_centers(aligned) - camera_centers(g)).norm(dim=-1)
+    return {
+        "rot_err_deg": {"mean": float(rot.mean()), "max": float(rot.max())},
+        "trans_err": {"mean": float(trans.mean()), "max": float(trans.max())},
+        "rot_err_deg_per_view": rot.tolist(),
+        "trans_err_per_view": trans.tolist(),
+        "align": align,
+        "scale": float(sim.s),
+    }
