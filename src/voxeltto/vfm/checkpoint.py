@@ -1,0 +1,169 @@
+"""Loading official DA3 checkpoints (safetensors only, never pickle).
+
+Accepted sources for :func:`load_da3`:
+
+* a ``model.safetensors`` / ``weights.safetensors`` file (keys with or without the hub prefix
+  ``model.``),
+* a folder with ``config.json`` + ``model.safetensors`` (the Hugging Face hub layout; the
+  config's ``model_name`` picks the preset) or a parity fixture folder (config.json with the
+  architecture fields + weights.safetensors),
+* a hub id such as ``depth-anything/DA3-BASE`` (needs ``huggingface_hub`` and network access,
+  or a warm local cache).
+
+Missing files raise :class:`CheckpointError` saying what to download and where to put it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .config import HUB_IDS, DA3Config
+
+__all__ = ["CheckpointError", "LoadReport", "load_state_dict_file", "load_da3", "read_safetensors",
+           "resolve_checkpoint"]
+
+HUB_PREFIX = "model."
+WEIGHT_NAMES = ("model.safetensors", "weights.safetensors")
+
+
+class CheckpointError(FileNotFoundError):
+    """A checkpoint that is missing or does not match the model."""
+
+
+@dataclass
+class LoadReport:
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def __str__(self) -> str:
+        def head(xs: list[str]) -> str:
+            return ", ".join(xs[:8]) + (f" ... (+{len(xs) - 8})" if len(xs) > 8 else "")
+
+        parts = []
+        if self.missing:
+            parts.append(f"{len(self.missing)} missing key(s): {head(self.missing)}")
+        if self.unexpected:
+            parts.append(f"{len(self.unexpected)} unexpected key(s): {head(self.unexpected)}")
+        if self.mismatched:
+            parts.append(f"{len(self.mismatched)} shape mismatch(es): {head(self.mismatched)}")
+        return "; ".join(parts) or "all keys matched"
+
+
+def _download_hint(variant: str | None = None) -> str:
+    hub = HUB_IDS.get(variant or "", "depth-anything/DA3-BASE")
+    name = hub.split("/")[-1].lower()
+    return (f"download it with `huggingface-cli download {hub} --local-dir checkpoints/{name}` "
+            f"(pip install huggingface_hub) and pass that folder (it holds config.json and "
+            f"model.safetensors), or pass the path of a model.safetensors file")
+
+
+def read_safetensors(path: str | Path, dtype: torch.dtype | None = torch.float32) -> dict[str, torch.Tensor]:
+    """State dict of a safetensors file with the hub prefix ``model.`` stripped, cast to dtype."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file not found: {path}; {_download_hint()}")
+    try:
+        sd = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
+    if sd and all(k.startswith(HUB_PREFIX) for k in sd):
+        sd = {k[len(HUB_PREFIX):]: v for k, v in sd.items()}
+    nested = [k for k in sd if k.startswith(("da3.", "da3_metric."))]
+    if nested:
+        raise CheckpointError(f"{path} is a DA3 *nested* checkpoint (keys 'da3.*'/'da3_metric.*'); "
+                              f"use an any-view checkpoint such as DA3-BASE or DA3-GIANT-1.1")
+    if dtype is not None:
+        sd = {k: v.to(dtype) if v.is_floating_point() else v for k, v in sd.items()}
+    return sd
+
+
+def load_state_dict_file(model: nn.Module, path: str | Path, *, strict: bool = True,
+                         dtype: torch.dtype | None = torch.float32) -> LoadReport:
+    """Load a safetensors state dict into ``model``; with ``strict`` any mismatch raises."""
+    sd = read_safetensors(path, dtype)
+    own = model.state_dict()
+    report = LoadReport(
+        missing=sorted(set(own) - set(sd)),
+        unexpected=sorted(set(sd) - set(own)),
+        mismatched=sorted(f"{k} {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
+                          for k in set(sd) & set(own) if sd[k].shape != own[k].shape),
+    )
+    if strict and not report.ok:
+        raise CheckpointError(f"{path} does not match the model: {report}")
+    if report.mismatched:
+        bad = {m.split(" ")[0] for m in report.mismatched}
+        sd = {k: v for k, v in sd.items() if k not in bad}
+    model.load_state_dict(sd, strict=False)
+    return report
+
+
+def _config_from_json(path: Path) -> DA3Config:
+    data = json.loads(path.read_text())
+    if "model_name" in data:  # hub config.json: {"model_name": "da3-base", ...}
+        name = data["model_name"]
+        if name not in DA3Config.presets():
+            raise CheckpointError(f"{path}: model_name {name!r} is not an any-view DA3 preset "
+                                  f"({DA3Config.presets()})")
+        return DA3Config.preset(name)
+    return DA3Config.from_dict(data)
+
+
+def resolve_checkpoint(source: str | Path,
+                       cache_dir: str | Path | None = None) -> tuple[Path, DA3Config | None]:
+    """(weights file, config or None) for a file, a folder or a hub id."""
+    p = Path(source)
+    if p.is_file():
+        cfg_path = p.parent / "config.json"
+        return p, (_config_from_json(cfg_path) if cfg_path.is_file() else None)
+    if p.is_dir():
+        for name in WEIGHT_NAMES:
+            if (p / name).is_file():
+                cfg_path = p / "config.json"
+                return p / name, (_config_from_json(cfg_path) if cfg_path.is_file() else None)
+        raise CheckpointError(f"{p} holds no model.safetensors; {_download_hint()}")
+    text = str(source)
+    if text.count("/") == 1 and not text.startswith((".", "/")):
+        try:
+            from huggingface_hub import hf_hub_download
+        except ImportError:
+            raise CheckpointError(f"{text!r} looks like a hub id but huggingface_hub is not installed "
+                                  f"(pip install huggingface_hub); or {_download_hint()}") from None
+        try:
+            w = hf_hub_download(text, "model.safetensors", cache_dir=cache_dir)
+            c = hf_hub_download(text, "config.json", cache_dir=cache_dir)
+        except Exception as e:  # offline, unknown repo, gated ...
+            raise CheckpointError(f"could not fetch {text} from the hub ({type(e).__name__}: {e}); "
+                                  f"{_download_hint()}") from None
+        return Path(w), _config_from_json(Path(c))
+    raise CheckpointError(f"checkpoint {source!r} not found; {_download_hint()}")
+
+
+def load_da3(source: str | Path, cfg: DA3Config | str | None = None, *, strict: bool = True,
+             dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu"):
+    """Build a :class:`~voxeltto.vfm.DA3Net` and load a checkpoint into it (eval mode, frozen)."""
+    from .net import DA3Net
+
+    weights, found_cfg = resolve_checkpoint(source)
+    if isinstance(cfg, str):
+        cfg = DA3Config.preset(cfg)
+    cfg = cfg or found_cfg
+    if cfg is None:
+        raise CheckpointError(f"{weights}: no config.json beside it; pass cfg='da3-small' (or another "
+                              f"preset: {DA3Config.presets()})")
+    net = DA3Net(cfg)
+    load_state_dict_file(net, weights, strict=strict, dtype=dtype)
+    net.requires_grad_(False)
+    return net.to(device).eval()
