@@ -1,0 +1,85 @@
+"""HTML report: self-contained (no external fetches), images decode back to the exact pixels,
+the TTO curve follows the losses, and the tables carry the numbers."""
+
+from __future__ import annotations
+
+import base64
+import io
+import re
+from html.parser import HTMLParser
+
+import numpy as np
+import torch
+from PIL import Image
+
+from voxeltto.cli.media import to_uint8
+from voxeltto.report import build_report, loss_curve_svg, write_report
+
+
+class _Collect(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.srcs, self.links, self.text = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.srcs.append(a.get("src", ""))
+        for k in ("href", "src"):
+            if k in a and tag != "img":
+                self.links.append(a[k])
+        if tag in ("script", "link", "iframe"):
+            self.links.append(tag)
+
+    def handle_data(self, data):
+        self.text.append(data)
+
+
+def _decode(src):
+    assert src.startswith("data:image/png;base64,")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(src.split(",", 1)[1]))).convert("RGB"))
+
+
+def test_report_is_self_contained_and_exact(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    inputs = torch.rand(2, 3, 8, 12, generator=g)
+    renders = torch.rand(2, 3, 8, 12, generator=g)
+    depth = torch.rand(2, 8, 12, generator=g) + 1.0
+    depth[0, 0, 0] = 0.0  # invalid pixel -> black
+    summary = {"timings_s": {"vfm": 0.25, "head": 0.125},
+               "counts": {"views": 2, "voxels": 77, "gaussians": 154},
+               "tto": {"steps": 4, "loss": [3.0, 2.0, 1.0, 0.5],
+                       "rot_err_deg": {"before": 9.5, "after": 1.25},
+                       "trans_err": {"before": 0.4, "after": 0.05}}}
+    metrics = {"input views": {"PSNR": 27.125, "SSIM": 0.875}, "test views": {"PSNR": 24.5, "SSIM": 0.8125}}
+    path = write_report(tmp_path / "report.html", summary, inputs=inputs, renders=renders, depths=depth,
+                        names=["a.png", "b.png"], metrics=metrics)
+    text = path.read_text()
+    p = _Collect()
+    p.feed(text)
+    assert p.links == [], f"report references external resources: {p.links}"
+    assert not re.search(r"(src|href)\s*=\s*[\"']?(https?:|//|file:)", text)
+    assert len(p.srcs) == 6  # inputs, renders, depth
+    for i in range(2):
+        np.testing.assert_array_equal(_decode(p.srcs[i]), to_uint8(inputs[i]))
+        np.testing.assert_array_equal(_decode(p.srcs[2 + i]), to_uint8(renders[i]))
+    d0 = _decode(p.srcs[4])
+    assert d0.shape == (8, 12, 3) and (d0[0, 0] == 0).all() and d0[1:].max() > 0
+    body = " ".join(p.text)
+    for needle in ("27.12", "0.875", "24.5", "9.5", "1.25", "154", "vfm", "0.125", "a.png"):
+        assert needle in body, needle
+
+
+def test_loss_curve_points_follow_values():
+    vals = [4.0, 1.0, 2.0, 0.0]
+    svg = loss_curve_svg(vals, width=200, height=100, pad=10)
+    pts = re.search(r'points="([^"]+)"', svg).group(1).split()
+    xy = np.array([[float(v) for v in q.split(",")] for q in pts])
+    np.testing.assert_allclose(xy[:, 0], [10, 70, 130, 190])
+    # y grows downwards: max loss at the top margin, min at the bottom margin, linear between
+    np.testing.assert_allclose(xy[:, 1], 90 - 80 * np.array(vals) / 4.0)
+
+
+def test_report_without_optional_parts():
+    text = build_report({"counts": {"views": 1}})
+    assert "<img" not in text and "Counts" in text and "Test-time" not in text
