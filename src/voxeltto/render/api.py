@@ -1,0 +1,132 @@
+"""``render``: the one entry point of both renderers, for one or many views."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..core.cameras import Cameras
+from ..core.gaussians import Gaussians
+from .project import prepare_view
+from .reference import ReferenceOptions, rasterize_r, rasterize_v
+
+__all__ = ["RenderOutput", "render", "triton_available"]
+
+
+@dataclass
+class RenderOutput:
+    """Rendered maps of N views.
+
+    rgb (N, 3, H, W) with background; alpha (N, H, W) = 1 - final transmittance of the compositing;
+    depth (N, H, W) camera z: R = normalised expected depth, V = median depth (0 where invalid);
+    depth_expected (N, H, W) un-normalised sum_i w_i z_i (R: z of the means, V: z of the per-pixel
+    peak points); depth_expected_norm = depth_expected / max(alpha, 1e-10);
+    n_contrib (N, H, W) long: Gaussians composited per pixel.
+    V only (None in R): median_t (ray distance), median_z (camera z), valid (bool: T(inf) < 1/2 and
+    T(t_near) > 1/2; median maps are 0 elsewhere).
+    """
+
+    rgb: Tensor
+    alpha: Tensor
+    depth: Tensor
+    depth_expected: Tensor
+    depth_expected_norm: Tensor
+    n_contrib: Tensor
+    mode: str
+    median_t: Tensor | None = None
+    median_z: Tensor | None = None
+    valid: Tensor | None = None
+
+
+def triton_available() -> bool:
+    """True when the Triton kernels can run (CUDA tensors, or TRITON_INTERPRET=1 on the CPU)."""
+    try:
+        from . import triton_r
+
+        return triton_r.HAS_TRITON
+    except Exception:  # pragma: no cover - import problems of an optional dependency
+        return False
+
+
+def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: float, far: float,
+           impl: str) -> None:
+    if not isinstance(gaussians, Gaussians):
+        raise ValueError(f"render expects a core.Gaussians, got {type(gaussians).__name__}")
+    if not isinstance(cameras, Cameras):
+        raise ValueError(f"render expects a core.Cameras, got {type(cameras).__name__}")
+    if mode not in ("V", "R"):
+        raise ValueError(f"mode must be 'V' or 'R', got {mode!r}")
+    if impl not in ("auto", "torch", "triton"):
+        raise ValueError(f"impl must be 'auto', 'torch' or 'triton', got {impl!r}")
+    if not (0 < near < far):
+        raise ValueError(f"need 0 < near < far, got near={near} far={far}")
+    if background is not None and tuple(torch.as_tensor(background).shape) != (3,):
+        raise ValueError(f"background must have shape (3,), got {tuple(torch.as_tensor(background).shape)}")
+
+
+def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", background: Tensor | None = None,
+           near: float = 0.01, far: float = 1e10, sh_degree: int | None = None, impl: str = "auto",
+           median_iters: int | None = None, median_newton: bool = True, median_min_slope: float = 1e-6,
+           chunk_elems: int = 1 << 20, checkpoint: bool = True) -> RenderOutput:
+    """Render ``gaussians`` from every camera in ``cameras``.
+
+    mode "R": classic 3DGS (EWA splats, 0.3 px^2 dilation, sorted by camera z of the mean).
+    mode "V": stochastic solid with exact ray evaluation, per-pixel t* order, median depth.
+    background: (3,) colour added as T_final * bg (default black). near/far cull on the camera z of
+    each mean (V also starts its median search at the ray point with z = near).
+    sh_degree: SH bands used (default: all stored). impl: "torch" (reference), "triton" (fused R
+    kernel: CUDA, or the CPU under TRITON_INTERPRET=1; V always uses the reference) or "auto" (Triton
+    for R on CUDA when available). median_iters: solver steps (default: one pass of 6 probes, then
+    8 Newton-bisection steps; or 40 bisection steps with ``median_newton=False``);
+    median_min_slope clamps |d log T/dt| in the implicit gradient. chunk_elems bounds the
+    (pixel, Gaussian) pairs held at once; checkpoint recomputes chunks in backward.
+    """
+    _check(gaussians, cameras, mode, background, near, far, impl)
+    dtype, dev = gaussians.dtype, gaussians.device
+    cams = cameras.to(device=dev, dtype=dtype)
+    H, W = cams.height, cams.width
+    bg = torch.zeros(3, dtype=dtype, device=dev) if background is None else \
+        torch.as_tensor(background, dtype=dtype, device=dev)
+    opts = ReferenceOptions(chunk_elems=int(chunk_elems), median_iters=median_iters,
+                            median_newton=median_newton, median_min_slope=median_min_slope,
+                            checkpoint=checkpoint)
+    use_triton = mode == "R" and (impl == "triton" or (impl == "auto" and dev.type == "cuda"
+                                                       and triton_available()))
+    if impl == "triton" and mode == "R" and not triton_available():
+        raise ValueError("impl='triton' needs the triton package (and CUDA or TRITON_INTERPRET=1)")
+    views = []
+    for i in range(len(cams)):
+        vg = prepare_view(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
+                          gaussians.sh, cams.w2c[i], near=near, far=far, sh_degree=sh_degree)
+        if mode == "R":
+            if use_triton:
+                from .triton_r import rasterize_r_triton
+
+                views.append(rasterize_r_triton(vg, cams.K[i], W, H))
+            else:
+                views.append(rasterize_r(vg, cams.K[i], W, H, opts))
+        else:
+            views.append(rasterize_v(vg, cams.K[i], W, H, near, opts))
+
+    def stack(key: str) -> Tensor:
+        return torch.stack([v[key] for v in views]).reshape(len(cams), H, W, *views[0][key].shape[1:])
+
+    log_t = stack("log_T")
+    t_final = torch.exp(log_t)
+    alpha = -torch.expm1(log_t)
+    rgb = stack("rgb") + t_final[..., None] * bg
+    depth_exp = stack("depth_expected")
+    depth_norm = depth_exp / alpha.clamp_min(1e-10)
+    n = stack("n_contrib").round().long()
+    out = RenderOutput(rgb=rgb.permute(0, 3, 1, 2), alpha=alpha, depth=depth_norm, depth_expected=depth_exp,
+                       depth_expected_norm=depth_norm, n_contrib=n, mode=mode)
+    if mode == "V":
+        med_t = stack("median_t")
+        valid = stack("valid")
+        # camera z of the median point: t times the z component of the unit ray direction
+        dirs = cams.camera_dirs()  # (N, H, W, 3)
+        med_z = med_t * dirs[..., 2]
+        out.median_t, out.median_z, out.valid, out.depth = med_t, med_z, valid, med_z
+    return out
