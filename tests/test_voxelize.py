@@ -144,7 +144,8 @@ def test_ten_million_points():
     v = voxelize(cloud, 0.02)  # 100^3 = 1e6 voxels, ~10 points each
     grid = torch.floor(p.double() / 0.02).long()
     flat = ((grid[:, 0] + 50) * 100 + grid[:, 1] + 50) * 100 + grid[:, 2] + 50
-    assert len(v) == int(torch.bincount(flat, minlength=100**3).gt(0).sum()) > 999_000  # Poisson: a few voxels stay empty
+    # Poisson: a few voxels stay empty
+    assert len(v) == int(torch.bincount(flat, minlength=100**3).gt(0).sum()) > 999_000
     assert int(v.counts.sum()) == P
     lo = v.coords.double() * 0.02
     assert bool(((v.centers.double() >= lo - 1e-6) & (v.centers.double() <= lo + 0.02 + 1e-6)).all())
