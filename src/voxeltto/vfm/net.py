@@ -123,13 +123,13 @@ class DA3Net(nn.Module):
         with self._autocast(dev):
             return self.vit.run_blocks(state, stop)
 
-    def finish(self, state: ViTState, image_hw: tuple[int, int]) -> VFMOutput:
+    def finish(self, state: ViTState) -> VFMOutput:
         """Remaining blocks, then heads and camera decoding."""
         if state.next_block < self.cfg.depth:
             state = self.run_blocks(state)
         with self._autocast(state.x.device):
             feats = self.vit.collect(state)
-        H, W = image_hw
+        H, W = state.image_hw
         with torch.autocast(device_type=state.x.device.type, enabled=False):
             feats = [(p.float(), c.float()) for p, c in feats]
             heads = self.head([p for p, _ in feats], H, W, chunk=self.cfg.dpt_chunk)
@@ -144,7 +144,7 @@ class DA3Net(nn.Module):
         (B, N, 3, 3) pixel intrinsics of the processed images (normalise them first with
         :func:`voxeltto.vfm.preprocess.normalize_extrinsics`, as DA3's API does)."""
         state = self.begin(images, extrinsics, intrinsics, ref_view_strategy)
-        return self.finish(state, tuple(images.shape[-2:]))
+        return self.finish(state)
 
     def set_gradient_checkpointing(self, on: bool = True) -> None:
         self.vit.gradient_checkpointing = on

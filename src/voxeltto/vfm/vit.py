@@ -42,11 +42,12 @@ class ViTState:
     cam_token: Tensor | None = None
     strategy: str = "saddle_balanced"
     outputs: dict[int, Tensor] = field(default_factory=dict)
+    image_hw: tuple[int, int] = (0, 0)
 
     def detach(self) -> ViTState:
         return ViTState(self.x.detach(), self.local_x.detach(), self.patch_hw, self.next_block,
                         self.ref, None if self.cam_token is None else self.cam_token.detach(),
-                        self.strategy, {k: v.detach() for k, v in self.outputs.items()})
+                        self.strategy, {k: v.detach() for k, v in self.outputs.items()}, self.image_hw)
 
 
 class DinoViT(nn.Module):
@@ -109,7 +110,8 @@ class DinoViT(nn.Module):
               strategy: str = "saddle_balanced") -> ViTState:
         B, S, _, H, W = images.shape
         x = self.embed(images)
-        return ViTState(x, x, (H // self.patch_size, W // self.patch_size), 0, None, cam_token, strategy)
+        return ViTState(x, x, (H // self.patch_size, W // self.patch_size), 0, None, cam_token, strategy,
+                        {}, (H, W))
 
     def run_blocks(self, state: ViTState, stop: int | None = None) -> ViTState:
         """Run blocks ``state.next_block`` .. ``stop - 1`` (default: to the end)."""
@@ -140,7 +142,8 @@ class DinoViT(nn.Module):
             if i in cfg.out_layers:
                 out = torch.cat([local_x, x], dim=-1) if cfg.cat_token else x
                 outputs[i] = restore_order(out, ref) if ref is not None else out
-        return ViTState(x, local_x, state.patch_hw, stop, ref, state.cam_token, state.strategy, outputs)
+        return ViTState(x, local_x, state.patch_hw, stop, ref, state.cam_token, state.strategy, outputs,
+                        state.image_hw)
 
     def collect(self, state: ViTState) -> list[tuple[Tensor, Tensor]]:
         """Per out layer: (patch features (B, S, h*w, 2C), camera token (B, S, 2C)).
