@@ -122,8 +122,8 @@ class Config:
             v = getattr(self, f.name)
             if isinstance(v, Config):
                 v = v.to_dict()
-            elif isinstance(v, tuple):
-                v = list(v)
+            elif isinstance(v, list | tuple):  # lists of nested configs too (e.g. dataset specs)
+                v = [x.to_dict() if isinstance(x, Config) else x for x in v]
             out[f.name] = v
         return out
 

@@ -1,0 +1,241 @@
+"""Checkpoints: trainable weights as safetensors + a training-state file, written atomically.
+
+Layout under ``<out_dir>/checkpoints/``::
+
+    step_00001000/
+        weights.safetensors   trainable module only (the head; the frozen VFM is not copied)
+        state.pt              optimizer, scheduler, step, RNG states of every rank, data position
+        meta.json             format, step, model spec, parameter shapes, world size, config
+    latest                    name of the newest complete checkpoint
+
+A checkpoint folder is built under a temporary name and renamed into place only when every file
+is written and fsynced, so a kill leaves either the previous checkpoints or the new one, never a
+half-written one. ``state.pt`` holds only tensors, numbers, strings and containers and is read
+with ``torch.load(weights_only=True)``; nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from voxeltto.io.atomic import atomic_write_text
+
+__all__ = [
+    "FORMAT", "Checkpoint", "CheckpointError", "capture_rng", "restore_rng", "save_checkpoint",
+    "load_checkpoint", "latest_checkpoint", "list_checkpoints", "prune_checkpoints", "check_compatible",
+    "param_shapes", "trainable_state",
+]
+
+FORMAT = 1
+WEIGHTS, STATE, META, LATEST = "weights.safetensors", "state.pt", "meta.json", "latest"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable or does not fit the model being trained."""
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    step: int
+    weights: dict[str, torch.Tensor]
+    state: dict[str, Any]
+    meta: dict[str, Any]
+
+
+def trainable_state(module: nn.Module) -> dict[str, torch.Tensor]:
+    """State dict of ``module`` (its parameters and buffers), detached, contiguous, on the CPU."""
+    return {k: v.detach().to("cpu").contiguous() for k, v in module.state_dict().items()}
+
+
+def param_shapes(state: dict[str, torch.Tensor]) -> dict[str, list[int]]:
+    return {k: list(v.shape) for k, v in state.items()}
+
+
+# -- RNG ----------------------------------------------------------------------------------------
+def capture_rng() -> dict[str, Any]:
+    """This process's RNG states (torch CPU/CUDA, numpy, python) in weights_only-loadable form."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002 (saving global state)
+    out: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": [str(kind), torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss),
+                  float(cached)],
+        "python": _py_state_to_lists(random.getstate()),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np_state = (kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached)
+    np.random.set_state(np_state)  # noqa: NPY002 (restoring global state)
+    random.setstate(_py_state_from_lists(state["python"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _py_state_to_lists(st):
+    version, internal, gauss = st
+    return [int(version), list(internal), gauss]
+
+
+def _py_state_from_lists(st):
+    version, internal, gauss = st
+    return (version, tuple(internal), gauss)
+
+
+# -- writing ------------------------------------------------------------------------------------
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(root: str | Path, step: int, weights: dict[str, torch.Tensor], state: dict[str, Any],
+                    meta: dict[str, Any], *, keep_last: int | None = None) -> Path:
+    """Write checkpoint ``root/step_<step>`` atomically, point ``latest`` at it, prune old ones."""
+    from safetensors.torch import save_file
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"step_{step:08d}"
+    final = root / name
+    tmp = root / f".{name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / WEIGHTS),
+                  metadata={"format": str(FORMAT), "step": str(step)})
+        torch.save({**state, "step": int(step), "format": FORMAT}, tmp / STATE)
+        full_meta = {**meta, "format": FORMAT, "step": int(step), "params": param_shapes(weights)}
+        (tmp / META).write_text(json.dumps(full_meta, indent=2, default=str))
+        for f in (WEIGHTS, STATE, META):
+            with open(tmp / f, "rb+") as fh:
+                os.fsync(fh.fileno())
+        _fsync_dir(tmp)
+        if final.exists():  # re-saving the same step (e.g. after a resume): swap the old one out
+            old = root / f".{name}.old-{os.getpid()}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        _fsync_dir(root)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    atomic_write_text(root / LATEST, name + "\n")
+    if keep_last is not None:
+        prune_checkpoints(root, keep_last)
+    return final
+
+
+def list_checkpoints(root: str | Path) -> list[Path]:
+    """Complete checkpoint folders under ``root``, oldest first."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    out = []
+    for p in root.iterdir():
+        if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit() and \
+                all((p / f).is_file() for f in (WEIGHTS, STATE, META)):
+            out.append(p)
+    return sorted(out, key=lambda p: int(p.name[5:]))
+
+
+def latest_checkpoint(root: str | Path) -> Path | None:
+    """The newest complete checkpoint under ``root`` (``latest`` if it is valid, else a scan)."""
+    root = Path(root)
+    ptr = root / LATEST
+    if ptr.is_file():
+        cand = root / ptr.read_text().strip()
+        if cand.is_dir() and all((cand / f).is_file() for f in (WEIGHTS, STATE, META)):
+            return cand
+    found = list_checkpoints(root)
+    return found[-1] if found else None
+
+
+def prune_checkpoints(root: str | Path, keep_last: int) -> list[Path]:
+    """Delete all but the newest ``keep_last`` checkpoints; returns the removed folders."""
+    if keep_last < 1:
+        raise ValueError(f"keep_last must be >= 1, got {keep_last}")
+    found = list_checkpoints(root)
+    gone = found[:-keep_last]
+    for p in gone:
+        shutil.rmtree(p, ignore_errors=True)
+    return gone
+
+
+# -- reading ------------------------------------------------------------------------------------
+def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read a checkpoint folder (or a run's ``checkpoints`` folder: then its latest)."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    if path.is_dir() and not (path / META).is_file():
+        found = latest_checkpoint(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no complete checkpoint in this folder")
+        path = found
+    missing = [f for f in (WEIGHTS, STATE, META) if not (path / f).is_file()]
+    if missing:
+        raise CheckpointError(f"{path}: incomplete checkpoint, missing {missing}")
+    try:
+        meta = json.loads((path / META).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path / META}: unreadable ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {meta.get('format')!r}, "
+                              f"this version reads {FORMAT}")
+    try:
+        weights = load_file(str(path / WEIGHTS), device=str(map_location))
+    except Exception as e:  # safetensors has its own error types
+        raise CheckpointError(f"{path / WEIGHTS}: unreadable safetensors ({type(e).__name__}: {e})") from None
+    try:
+        state = torch.load(path / STATE, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path / STATE}: unreadable training state "
+                              f"({type(e).__name__}: {e})") from None
+    return Checkpoint(path, int(meta["step"]), weights, state, meta)
+
+
+def check_compatible(weights: dict[str, torch.Tensor] | dict[str, list[int]], module: nn.Module,
+                     *, what: str = "checkpoint") -> None:
+    """Raise :class:`CheckpointError` listing missing, unexpected and mis-shaped entries."""
+    have = {k: list(v.shape) if isinstance(v, torch.Tensor) else list(v) for k, v in weights.items()}
+    want = param_shapes(module.state_dict())
+    missing = sorted(set(want) - set(have))
+    unexpected = sorted(set(have) - set(want))
+    shapes = sorted(k for k in set(want) & set(have) if want[k] != have[k])
+    if missing or unexpected or shapes:
+        lines = []
+        for label, keys in (("missing", missing), ("unexpected", unexpected)):
+            if keys:
+                lines.append(f"{label} {len(keys)}: {keys[:5]}{' ...' if len(keys) > 5 else ''}")
+        for k in shapes[:5]:
+            lines.append(f"{k}: {what} has {have[k]}, model has {want[k]}")
+        raise CheckpointError(f"{what} does not fit the model (different preset or architecture?): "
+                              + "; ".join(lines))

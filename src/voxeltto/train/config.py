@@ -1,0 +1,234 @@
+"""Training configs: one :class:`TrainConfig` tree with named presets.
+
+Presets (``TrainConfig.preset(name)``, also written to ``configs/<name>.yaml``):
+
+* ``paper``: the paper's head recipe. Adam, lr 3e-6, 2 K linear warm-up, cosine to 1e-8 over
+  30 K iterations, clips of 3-16 frames at 224x448 from the four training datasets mixed,
+  loss 0.25 depth-L1 + 0.25 VFM-depth alignment + 0.9 RGB-L1 + 1.0 SSIM, V renderer.
+* ``tiny-head``: the same recipe on procedural clips with the tiny VoxelTTO model, small
+  images and a higher learning rate, for CPU smoke runs and tests.
+* ``toy``: a few-thousand-parameter stand-in model (:mod:`voxeltto.train.toy`) that needs no
+  VFM, head or renderer; used by the distributed/resume tests.
+* ``vfm-tiny``: the separate VFM-from-scratch mode (:mod:`voxeltto.train.vfm_pretrain`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from voxeltto.core.config import Config, ConfigError, register_preset
+
+__all__ = [
+    "ConfigError", "LossConfig", "OptimConfig", "DatasetSpec", "DataConfig", "ModelSpec", "RunConfig",
+    "TrainConfig", "VFMLossConfig",
+]
+
+
+@dataclass
+class LossConfig(Config):
+    """Weights of the four head losses (see :func:`voxeltto.train.losses.head_loss`)."""
+
+    depth: float = 0.25          # rendered depth vs ground-truth depth, L1
+    align: float = 0.25          # rendered depth vs the frozen VFM's depth after per-view alignment, L1
+    rgb: float = 0.9             # rendered RGB vs the image, L1
+    ssim: float = 1.0            # 1 - SSIM(rendered RGB, image)
+    align_mode: Literal["scale", "scale_shift", "none"] = "scale"
+    render_mode: Literal["V", "R"] = "V"
+
+
+@dataclass
+class VFMLossConfig(Config):
+    """Weights of the VFM-from-scratch losses (see :mod:`voxeltto.train.vfm_pretrain`)."""
+
+    depth: float = 1.0           # scale-invariant log-depth L1 vs ground truth
+    depth_grad: float = 0.5      # L1 of the log-depth x/y gradients (sharp edges)
+    camera: float = 1.0          # L1 on the DA3 pose encoding (translation, quaternion, fov)
+    ray: float = 0.5             # L1 on per-pixel ray directions derived from predicted cameras
+
+
+@dataclass
+class OptimConfig(Config):
+    lr: float = 3e-6
+    min_lr: float = 1e-8
+    warmup_steps: int = 2000
+    steps: int = 30000                 # total optimizer steps (cosine reaches min_lr here)
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0             # max global grad norm; <= 0 disables clipping
+    accum_steps: int = 1               # micro-batches per optimizer step (per rank)
+
+
+@dataclass
+class DatasetSpec(Config):
+    """One training source. ``procedural``: generated scenes (no path); ``views``: a folder of
+    ``*.safetensors`` files written by :meth:`voxeltto.data.views.Views.save`, one scene each;
+    ``toy``: the toy task's images. Other kinds are read through ``voxeltto.data`` readers."""
+
+    kind: str = "procedural"
+    path: str | None = None
+    weight: float = 1.0
+
+
+@dataclass
+class DataConfig(Config):
+    datasets: list[DatasetSpec] = field(default_factory=lambda: [DatasetSpec()])
+    batch_size: int = 1                # clips per optimizer step, over all ranks and micro-batches
+    min_frames: int = 3
+    max_frames: int = 16
+    height: int = 224
+    width: int = 448
+    val_clips: int = 2                 # held-out clips (distinct seeds) for validation
+    val_frames: int = 4
+    seed: int = 0
+
+
+@dataclass
+class ModelSpec(Config):
+    """Which model is trained. ``kind``: ``voxeltto`` (frozen VFM + trainable head) or ``toy``.
+    ``preset`` names the model preset; ``init`` an optional safetensors file of head weights;
+    ``vfm_weights`` an optional safetensors file for the frozen VFM."""
+
+    kind: Literal["voxeltto", "toy", "vfm"] = "voxeltto"
+    preset: str = "tiny"
+    overrides: list[str] = field(default_factory=list)
+    init: str | None = None
+    vfm_weights: str | None = None
+
+
+@dataclass
+class RunConfig(Config):
+    out_dir: str = "runs/train"
+    seed: int = 0
+    device: str = "auto"               # auto | cpu | cuda
+    bf16: bool = True                  # bf16 autocast, only ever enabled on CUDA
+    grad_checkpointing: bool = False
+    log_every: int = 10
+    val_every: int = 1000              # validation renders (PNG) + PSNR; 0 disables
+    ckpt_every: int = 1000             # 0: only the final checkpoint
+    keep_last: int = 3
+    resume: str = "auto"               # auto (latest in out_dir if any) | none | path to a checkpoint dir
+    tensorboard: bool = False
+    progress: bool = True
+
+
+@dataclass
+class TrainConfig(Config):
+    mode: Literal["head", "vfm"] = "head"
+    model: ModelSpec = field(default_factory=ModelSpec)
+    loss: LossConfig = field(default_factory=LossConfig)
+    vfm_loss: VFMLossConfig = field(default_factory=VFMLossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def check(self, world_size: int = 1) -> TrainConfig:
+        """Raise :class:`ConfigError` naming every problem a config has (before anything runs)."""
+        errs: list[str] = []
+        o, d, r, lo = self.optim, self.data, self.run, self.loss
+        if not o.lr > 0:
+            errs.append(f"optim.lr must be > 0, got {o.lr}")
+        if not 0 <= o.min_lr <= o.lr:
+            errs.append(f"optim.min_lr must be in [0, optim.lr={o.lr}], got {o.min_lr}")
+        if o.steps <= 0:
+            errs.append(f"optim.steps must be > 0, got {o.steps}")
+        if not 0 <= o.warmup_steps <= o.steps:
+            errs.append(f"optim.warmup_steps must be in [0, optim.steps={o.steps}], got {o.warmup_steps}")
+        if o.accum_steps < 1:
+            errs.append(f"optim.accum_steps must be >= 1, got {o.accum_steps}")
+        if not all(0 <= b < 1 for b in o.betas):
+            errs.append(f"optim.betas must be in [0, 1), got {list(o.betas)}")
+        if o.weight_decay < 0:
+            errs.append(f"optim.weight_decay must be >= 0, got {o.weight_decay}")
+        if d.batch_size < 1:
+            errs.append(f"data.batch_size must be >= 1, got {d.batch_size}")
+        elif o.accum_steps >= 1 and d.batch_size % (world_size * o.accum_steps):
+            errs.append(
+                f"data.batch_size={d.batch_size} must be divisible by world_size x optim.accum_steps = "
+                f"{world_size} x {o.accum_steps} so every rank and micro-batch gets the same number of clips")
+        if not 1 <= d.min_frames <= d.max_frames:
+            errs.append(f"need 1 <= data.min_frames <= data.max_frames, got {d.min_frames}, {d.max_frames}")
+        if d.height < 16 or d.width < 16:
+            errs.append(f"data.height/width must be >= 16 pixels (SSIM window), got {d.height}x{d.width}")
+        if d.val_clips < 0 or d.val_frames < 1:
+            errs.append(f"data.val_clips must be >= 0 and data.val_frames >= 1, got {d.val_clips}, "
+                        f"{d.val_frames}")
+        if not d.datasets:
+            errs.append("data.datasets is empty: name at least one source")
+        for i, ds in enumerate(d.datasets):
+            if not ds.weight > 0:
+                errs.append(f"data.datasets[{i}].weight must be > 0, got {ds.weight}")
+            if ds.kind not in ("procedural", "toy") and not ds.path:
+                errs.append(f"data.datasets[{i}] (kind {ds.kind!r}) needs a path")
+        for name in ("depth", "align", "rgb", "ssim"):
+            if getattr(lo, name) < 0:
+                errs.append(f"loss.{name} weight must be >= 0, got {getattr(lo, name)}")
+        if self.mode == "head" and lo.depth + lo.align + lo.rgb + lo.ssim <= 0:
+            errs.append("all loss weights are 0: nothing to train")
+        if self.mode == "vfm" and self.model.kind != "vfm":
+            errs.append(f"mode 'vfm' trains model.kind 'vfm', got {self.model.kind!r}")
+        if self.mode == "head" and self.model.kind == "vfm":
+            errs.append("model.kind 'vfm' needs mode: vfm")
+        if r.device not in ("auto", "cpu", "cuda"):
+            errs.append(f"run.device must be auto, cpu or cuda, got {r.device!r}")
+        for name in ("log_every", "val_every", "ckpt_every"):
+            if getattr(r, name) < 0:
+                errs.append(f"run.{name} must be >= 0, got {getattr(r, name)}")
+        if r.log_every == 0:
+            errs.append("run.log_every must be >= 1")
+        if r.keep_last < 1:
+            errs.append(f"run.keep_last must be >= 1, got {r.keep_last}")
+        if not r.out_dir:
+            errs.append("run.out_dir is empty")
+        if errs:
+            raise ConfigError("invalid training config:\n  - " + "\n  - ".join(errs))
+        return self
+
+
+@register_preset("paper")
+def _paper() -> TrainConfig:
+    datasets = [DatasetSpec(kind=k, path=f"data/{k}", weight=1.0)
+                for k in ("re10k", "dl3dv", "scannetpp", "co3d")]
+    return TrainConfig(
+        model=ModelSpec(kind="voxeltto", preset="paper"),
+        optim=OptimConfig(lr=3e-6, min_lr=1e-8, warmup_steps=2000, steps=30000),
+        data=DataConfig(datasets=datasets, batch_size=8, min_frames=3, max_frames=16, height=224,
+                        width=448),
+        run=RunConfig(out_dir="runs/paper", log_every=20, val_every=1000, ckpt_every=1000, keep_last=3),
+    )
+
+
+@register_preset("tiny-head")
+def _tiny_head() -> TrainConfig:
+    return TrainConfig(
+        model=ModelSpec(kind="voxeltto", preset="tiny"),
+        optim=OptimConfig(lr=2e-3, min_lr=1e-5, warmup_steps=5, steps=60),
+        data=DataConfig(datasets=[DatasetSpec(kind="procedural")], batch_size=1, min_frames=2,
+                        max_frames=3, height=32, width=48, val_clips=2, val_frames=3),
+        run=RunConfig(out_dir="runs/tiny-head", log_every=5, val_every=30, ckpt_every=30, keep_last=2),
+    )
+
+
+@register_preset("toy")
+def _toy() -> TrainConfig:
+    return TrainConfig(
+        model=ModelSpec(kind="toy", preset="toy"),
+        optim=OptimConfig(lr=1e-2, min_lr=1e-4, warmup_steps=2, steps=10),
+        data=DataConfig(datasets=[DatasetSpec(kind="toy")], batch_size=4, min_frames=1, max_frames=3,
+                        height=16, width=16, val_clips=1, val_frames=2),
+        run=RunConfig(out_dir="runs/toy", log_every=1, val_every=5, ckpt_every=5, keep_last=2,
+                      progress=False),
+    )
+
+
+@register_preset("vfm-tiny")
+def _vfm_tiny() -> TrainConfig:
+    return TrainConfig(
+        mode="vfm",
+        model=ModelSpec(kind="vfm", preset="tiny"),
+        optim=OptimConfig(lr=1e-3, min_lr=1e-5, warmup_steps=20, steps=400),
+        data=DataConfig(datasets=[DatasetSpec(kind="procedural")], batch_size=2, min_frames=2,
+                        max_frames=4, height=56, width=56, val_clips=2, val_frames=3),
+        run=RunConfig(out_dir="runs/vfm-tiny", log_every=10, val_every=100, ckpt_every=100, keep_last=2),
+    )
