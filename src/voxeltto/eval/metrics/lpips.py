@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.utils import skip_init
 
 __all__ = ["LPIPSVGG", "LPIPSWeightsMissing", "load_lpips_vgg", "lpips_vgg", "VGG16_URL", "LPIPS_VGG_LIN_URL",
            "VGG_CHANNELS", "TV_CONV_INDICES"]
@@ -140,16 +141,18 @@ class LPIPSVGG(nn.Module):
     """LPIPS-VGG distance. Frozen parameters; differentiable with respect to the images."""
 
     def __init__(self) -> None:
+        """Uninitialised layers (skip_init: 15 M parameters are not worth a random init); build with
+        :meth:`from_files` or fill with :meth:`load_parts`."""
         super().__init__()
         convs = []
         cin = 3
         for v in _VGG_CFG:
             if v == "M":
                 continue
-            convs.append(nn.Conv2d(cin, v, 3, padding=1))
+            convs.append(skip_init(nn.Conv2d, cin, v, 3, padding=1))
             cin = v
         self.convs = nn.ModuleList(convs)
-        self.lins = nn.ModuleList(nn.Conv2d(c, 1, 1, bias=False) for c in VGG_CHANNELS)
+        self.lins = nn.ModuleList(skip_init(nn.Conv2d, c, 1, 1, bias=False) for c in VGG_CHANNELS)
         self.register_buffer("shift", torch.tensor(_SHIFT).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("scale", torch.tensor(_SCALE).view(1, 3, 1, 1), persistent=False)
         self.requires_grad_(False)
