@@ -1,0 +1,114 @@
+"""Configs of the voxel-aligned Gaussian head, with presets paired to the VFM presets.
+
+Widths at ``da3-giant`` are chosen so the trainable head has 75.3 M parameters (the paper's
+figure; we land at 75.09 M, checked in ``tests/test_model_params.py``): a 256-wide feature DPT
+like DA3's own head (36.0 M), a four-level sparse U-Net 64-128-256-408 with two residual blocks
+per level and side (38.9 M) and a 256-wide decoder (0.2 M).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from voxeltto.core.config import Config, ConfigError, register_preset
+
+__all__ = ["FeatureDPTConfig", "VoxelConfig", "UNetConfig", "DecoderConfig", "HeadConfig"]
+
+
+@dataclass
+class FeatureDPTConfig(Config):
+    """Trainable DPT on the VFM's four out layers -> dense per-pixel features at input resolution."""
+
+    dim_in: int = 768  # 2C of the VFM (patch tokens are concat(local, global))
+    features: int = 64
+    out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
+    feature_dim: int = 32  # C of the lifted per-pixel feature
+    image_channels: int = 16  # full-resolution RGB branch added before the output convs
+    patch_size: int = 14
+    chunk: int = 8  # views per chunk (memory)
+
+
+@dataclass
+class VoxelConfig(Config):
+    """Lifting and voxelisation; lengths are in the normalised scene units (see head.normalize)."""
+
+    voxel_size: float = 0.002
+    conf_percentile: float | None = None  # drop each view's least confident pixels first
+    chunk_views: int = 4
+
+
+@dataclass
+class UNetConfig(Config):
+    channels: list[int] = field(default_factory=lambda: [32, 64])
+    blocks: int = 1  # residual blocks (two SubM k3 convs each) per level and side
+    backend: str = "auto"  # "torch", "spconv" or "auto" (spconv on CUDA, torch elsewhere)
+
+
+@dataclass
+class DecoderConfig(Config):
+    """Self-splitting decoder: every voxel -> ``gaussians_per_voxel`` Gaussians."""
+
+    gaussians_per_voxel: int = 2
+    hidden: int = 64
+    sh_degree: int = 2
+    offset_voxels: float = 2.0  # |centre - x_v| <= this many voxel sizes per axis
+    scale_min_voxels: float = 0.05
+    scale_max_voxels: float = 4.0
+    scale_prior_voxels: float = 1.0  # the untrained head's scale
+    opacity_prior: float = 0.9  # the untrained head's opacity
+    split_spread_voxels: float = 0.25  # fixed offsets that tell the n children apart at init
+
+    def __post_init__(self) -> None:
+        if self.gaussians_per_voxel not in (1, 2, 4):
+            raise ConfigError(f"gaussians_per_voxel must be 1, 2 or 4, got {self.gaussians_per_voxel}")
+        if not 0 <= self.sh_degree <= 3:
+            raise ConfigError(f"sh_degree must be 0..3, got {self.sh_degree}")
+        if not self.scale_min_voxels < self.scale_prior_voxels < self.scale_max_voxels:
+            raise ConfigError("need scale_min_voxels < scale_prior_voxels < scale_max_voxels")
+        if not 0 < self.opacity_prior < 1:
+            raise ConfigError(f"opacity_prior must be in (0, 1), got {self.opacity_prior}")
+        if self.split_spread_voxels >= self.offset_voxels:
+            raise ConfigError("split_spread_voxels must be smaller than offset_voxels")
+
+
+@dataclass
+class HeadConfig(Config):
+    dpt: FeatureDPTConfig = field(default_factory=FeatureDPTConfig)
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+
+
+def _head(dim_in, features, out_channels, feature_dim, unet, blocks, hidden, image_channels=32) -> HeadConfig:
+    return HeadConfig(
+        dpt=FeatureDPTConfig(dim_in=dim_in, features=features, out_channels=list(out_channels),
+                             feature_dim=feature_dim, image_channels=image_channels),
+        unet=UNetConfig(channels=list(unet), blocks=blocks),
+        decoder=DecoderConfig(hidden=hidden),
+    )
+
+
+@register_preset("tiny")
+def _tiny() -> HeadConfig:
+    """For tests: pairs with a tiny VFM whose 2C is 64."""
+    return _head(64, 16, [8, 16, 32, 32], 8, [16, 32], 1, 32, image_channels=8)
+
+
+@register_preset("da3-small")
+def _small() -> HeadConfig:
+    return _head(768, 64, [48, 96, 192, 384], 32, [32, 64, 128], 1, 64)
+
+
+@register_preset("da3-base")
+def _base() -> HeadConfig:
+    return _head(1536, 128, [96, 192, 384, 768], 64, [64, 128, 256], 1, 128)
+
+
+@register_preset("da3-large")
+def _large() -> HeadConfig:
+    return _head(2048, 256, [256, 512, 1024, 1024], 64, [64, 128, 256, 408], 2, 256, image_channels=64)
+
+
+@register_preset("da3-giant")
+def _giant() -> HeadConfig:
+    return _head(3072, 256, [256, 512, 1024, 1024], 64, [64, 128, 256, 408], 2, 256, image_channels=64)

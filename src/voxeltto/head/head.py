@@ -1,0 +1,72 @@
+"""The voxel-aligned Gaussian head: feature DPT -> lift -> voxelize -> sparse U-Net -> decoder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from voxeltto.core.cameras import Cameras
+
+from .config import HeadConfig
+from .decoder import DecodedGaussians, SelfSplittingDecoder
+from .feature_dpt import FeatureDPT
+from .sparse import SparseTensor
+from .unet import SparseUNet
+from .voxelize import Voxels, lift_and_voxelize
+
+__all__ = ["VoxelHead", "HeadOutput", "voxel_inputs"]
+
+
+@dataclass
+class HeadOutput:
+    """voxels: the aggregated voxels (normalised units); decoded: Gaussians + their parent voxel;
+    pixel_feats: (N, C_f, H, W) feature-DPT output."""
+
+    voxels: Voxels
+    decoded: DecodedGaussians
+    pixel_feats: Tensor
+
+
+def voxel_inputs(v: Voxels) -> Tensor:
+    """(V, C_f + 7) U-Net input: feature, colour, x_v inside its voxel (in [-0.5, 0.5]), k_v."""
+    corner = v.coords.to(v.centers.dtype) * v.voxel_size
+    local = (v.centers - corner) / v.voxel_size - 0.5
+    return torch.cat([v.feats, v.colors, local, v.conf[:, None]], dim=1)
+
+
+class VoxelHead(nn.Module):
+    def __init__(self, cfg: HeadConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.feature_dpt = FeatureDPT(cfg.dpt)
+        self.unet = SparseUNet(cfg.dpt.feature_dim + 7, cfg.unet)
+        self.decoder = SelfSplittingDecoder(cfg.unet.channels[0], cfg.decoder)
+
+    def voxelize(self, pixel_feats: Tensor, images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
+                 voxel_size: float | None = None) -> Voxels:
+        c = self.cfg.voxel
+        return lift_and_voxelize(depth, conf, images, pixel_feats, cameras,
+                                 c.voxel_size if voxel_size is None else voxel_size,
+                                 chunk_views=c.chunk_views, conf_percentile=c.conf_percentile)
+
+    def refine(self, voxels: Voxels) -> Tensor:
+        """(V, channels[0]) U-Net features of the voxels, rows in the voxels' order."""
+        x = SparseTensor.from_coords(voxel_inputs(voxels), voxels.coords, backend=self.cfg.unet.backend,
+                                     levels=max(8, self.unet.levels))
+        return self.unet(x).feats
+
+    def decode(self, feats: Tensor, voxels: Voxels) -> DecodedGaussians:
+        return self.decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size)
+
+    def forward(self, feats: list[Tensor], images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
+                voxel_size: float | None = None) -> HeadOutput:
+        """feats: 4 x (N, h*w, 2C) VFM patch tokens; images: (N, 3, H, W) in [0, 1];
+        depth, conf: (N, H, W) (camera z in the normalised frame, DA3 confidence >= 1);
+        cameras: the N cameras in the normalised frame."""
+        pixel_feats = self.feature_dpt(feats, images)
+        voxels = self.voxelize(pixel_feats, images, depth, conf, cameras, voxel_size)
+        if len(voxels) == 0:
+            raise ValueError("no valid pixels to lift (all depths non-finite or non-positive)")
+        return HeadOutput(voxels, self.decode(self.refine(voxels), voxels), pixel_feats)

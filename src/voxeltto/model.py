@@ -1,0 +1,159 @@
+"""The assembled VoxelTTO model: a frozen DA3 backbone plus the trainable voxel-aligned head.
+
+``VoxelTTO(cfg).forward(images, cameras=None)`` -> :class:`VoxelTTOOutput`.
+
+Frames (see :mod:`voxeltto.head.normalize`): without cameras the head works in DA3's predicted
+frame (reference view 0 = identity, DA3's normalised scale; factor to the output 1). With
+cameras it works in the TTO frame of the given cameras (first camera = identity, unit mean
+camera-centre distance); the VFM is conditioned on the same cameras after DA3's own median
+normalisation and its depth is rescaled into the TTO frame. ``output.normalization`` maps user
+units to the head's frame; ``output.gaussians_user()`` reports the scene in user units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from voxeltto.core.cameras import Cameras
+from voxeltto.core.config import Config, register_preset
+from voxeltto.core.gaussians import Gaussians
+from voxeltto.core.geometry import Sim3
+from voxeltto.head.config import HeadConfig
+from voxeltto.head.decoder import DecodedGaussians
+from voxeltto.head.head import VoxelHead
+from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
+from voxeltto.head.voxelize import Voxels
+from voxeltto.vfm import DA3Config, DA3Net, VFMOutput
+from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
+
+__all__ = ["VoxelTTOConfig", "VoxelTTO", "VoxelTTOOutput"]
+
+
+@dataclass
+class VoxelTTOConfig(Config):
+    vfm: DA3Config = field(default_factory=DA3Config)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    ref_view_strategy: str = "first"  # the predicted world frame is input view 0
+
+
+def _vfm(name: str) -> DA3Config:
+    # DA3-GIANT's own GS head is not used (the voxel head replaces it): not built
+    return DA3Config.preset(name).replace(gs_head=False)
+
+
+for _name in ("da3-small", "da3-base", "da3-large", "da3-giant"):
+    def _factory(n=_name) -> VoxelTTOConfig:
+        return VoxelTTOConfig(vfm=_vfm(n), head=HeadConfig.preset(n))
+
+    _factory.__annotations__["return"] = VoxelTTOConfig
+    register_preset(_name)(_factory)
+
+
+@register_preset("tiny")
+def _tiny() -> VoxelTTOConfig:
+    """For tests: a 4-block 32-wide VFM and the tiny head (voxel size matched to ~32 px images)."""
+    vfm = DA3Config(name="vits", embed_dim=32, depth=4, num_heads=2, alt_start=2, qknorm_start=2,
+                    rope_start=2, out_layers=[0, 1, 2, 3], head_features=16,
+                    head_out_channels=[8, 16, 32, 32], cam_enc_heads=2, cam_enc_depth=1)
+    head = HeadConfig.preset("tiny")
+    head.voxel.voxel_size = 0.02
+    return VoxelTTOConfig(vfm=vfm, head=head)
+
+
+@dataclass
+class VoxelTTOOutput:
+    """One scene's prediction.
+
+    vfm: the backbone's predictions (batch of 1); cameras: the N cameras in the head's frame;
+    depth: (N, H, W) the depth that was lifted (head's frame); normalization: Sim3 user -> head
+    frame; voxels; gaussians: (V n) Gaussians in the head's frame; voxel / child: (V n,) the
+    parent voxel and child index of every Gaussian; pixel_feats: (N, C_f, H, W).
+    """
+
+    vfm: VFMOutput
+    cameras: Cameras
+    depth: Tensor
+    normalization: Sim3
+    voxels: Voxels
+    gaussians: Gaussians
+    voxel: Tensor
+    child: Tensor
+    pixel_feats: Tensor
+
+    def gaussians_user(self) -> Gaussians:
+        """The Gaussians in the user's units and frame."""
+        return gaussians_to_user(self.gaussians, self.normalization)
+
+    def cameras_user(self) -> Cameras:
+        inv = self.normalization.inverse()
+        c = self.cameras
+        return Cameras(inv.apply_w2c(c.w2c), c.K, c.height, c.width)
+
+    @property
+    def decoded(self) -> DecodedGaussians:
+        return DecodedGaussians(self.gaussians, self.voxel, self.child)
+
+
+class VoxelTTO(nn.Module):
+    """Frozen DA3 (``vfm``) + trainable :class:`VoxelHead` (``head``)."""
+
+    def __init__(self, cfg: VoxelTTOConfig) -> None:
+        super().__init__()
+        if cfg.head.dpt.dim_in != 2 * cfg.vfm.embed_dim:
+            raise ValueError(f"head.dpt.dim_in ({cfg.head.dpt.dim_in}) must be 2 x the VFM width "
+                             f"({2 * cfg.vfm.embed_dim})")
+        if cfg.head.dpt.patch_size != cfg.vfm.patch_size:
+            raise ValueError("head.dpt.patch_size must equal the VFM patch size")
+        self.cfg = cfg
+        self.vfm = DA3Net(cfg.vfm)
+        self.head = VoxelHead(cfg.head)
+        self.vfm.requires_grad_(False)
+        self.vfm.eval()
+
+    @classmethod
+    def from_preset(cls, name: str) -> VoxelTTO:
+        return cls(VoxelTTOConfig.preset(name))
+
+    def train(self, mode: bool = True) -> VoxelTTO:
+        super().train(mode)
+        self.vfm.eval()  # frozen: no dropout / stochastic depth, whatever the head does
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def run_vfm(self, images: Tensor, cameras: Cameras | None = None
+                ) -> tuple[VFMOutput, Cameras, Tensor, Sim3]:
+        """images (N, 3, H, W) in [0, 1] -> (VFM output, cameras, depth (N, H, W), user->head Sim3)."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (N, 3, H, W) in [0, 1], got {tuple(images.shape)}")
+        n, _, H, W = images.shape
+        x = imagenet_normalize(images)[None]
+        # gradients only flow into the VFM when something in it trains (LoRA during TTO)
+        grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.vfm.parameters())
+        with torch.set_grad_enabled(grad):
+            if cameras is None:
+                out = self.vfm(x, ref_view_strategy=self.cfg.ref_view_strategy)
+                cams = out.cameras(0)
+                sim = Sim3.identity(cams.dtype, cams.device)
+                depth = out.depth[0]
+            else:
+                if len(cameras) != n or (cameras.height, cameras.width) != (H, W):
+                    raise ValueError(f"cameras ({len(cameras)} of {cameras.height}x{cameras.width}) do not "
+                                     f"match images {n}x{H}x{W}")
+                cams, sim = normalize_cameras(cameras.to(device=images.device, dtype=torch.float32))
+                w2c_da3, med = normalize_extrinsics(cams.w2c[None])
+                out = self.vfm(x, w2c_da3, cams.K[None], ref_view_strategy=self.cfg.ref_view_strategy)
+                depth = out.depth[0] * med  # DA3's median-normalised units -> the TTO frame
+        return out, cams, depth, sim
+
+    def forward(self, images: Tensor, cameras: Cameras | None = None) -> VoxelTTOOutput:
+        """images (N, 3, H, W) in [0, 1], H and W multiples of 14; cameras: optional N user cameras."""
+        out, cams, depth, sim = self.run_vfm(images, cameras)
+        feats = [p[0] for p, _ in out.feats]
+        h = self.head(feats, images, depth, out.depth_conf[0], cams)
+        d = h.decoded
+        return VoxelTTOOutput(out, cams, depth, sim, h.voxels, d.gaussians, d.voxel, d.child, h.pixel_feats)
