@@ -115,7 +115,7 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
 
     log_t = stack("log_T")
     t_final = torch.exp(log_t)
-    alpha = -torch.expm1(log_t)
+    alpha = 0.0 - torch.expm1(log_t)  # (not -expm1: keeps +0.0 where nothing is hit)
     rgb = stack("rgb") + t_final[..., None] * bg
     depth_exp = stack("depth_expected")
     depth_norm = depth_exp / alpha.clamp_min(1e-10)
