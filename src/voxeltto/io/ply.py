@@ -1,0 +1,147 @@
+"""3DGS PLY files in the layout of the reference implementation (graphdeco-inria/gaussian-splatting).
+
+One ``vertex`` element, binary little-endian, all properties float32, in this order::
+
+    x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  f_rest_0 .. f_rest_{3(K-1)-1}  opacity
+    scale_0 scale_1 scale_2  rot_0 rot_1 rot_2 rot_3
+
+* ``nx ny nz`` are written as zeros (the reference does the same; viewers ignore them);
+* ``f_dc_c`` = SH coefficient 0 of channel c; ``f_rest`` holds the bands >= 1 **channel-major**:
+  all K-1 coefficients of R, then of G, then of B (``f_rest_{c (K-1) + k - 1}`` = sh[k, c]);
+* ``opacity`` is the logit of the activated opacity, ``scale_i`` the log of the linear scale;
+* ``rot_0..3`` is the quaternion (w, x, y, z), stored as given (viewers normalise).
+
+Our :class:`Gaussians` hold activated values, so the logit / log / sigmoid / exp happen here, in
+float64. Reading into float64 and writing again reproduces the file bit for bit; reading into
+float32 keeps means, quaternions and SH bit-exact, opacities and scales to float32 rounding.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from plyfile import PlyData, PlyElement
+
+from ..core.gaussians import Gaussians
+from ..core.sh import sh_degree_of
+from .atomic import atomic_path
+
+__all__ = ["ply_property_names", "write_ply", "read_ply", "read_ply_raw"]
+
+# Opacities are clamped this far from 0 and 1 before the logit so the file stays finite.
+_OPACITY_EPS = 1e-12
+# Scales below this are written as log(1e-30) instead of -inf.
+_SCALE_MIN = 1e-30
+
+
+def ply_property_names(sh_degree: int) -> list[str]:
+    """Property names, in file order, of a 3DGS PLY with SH up to ``sh_degree``."""
+    k = (sh_degree + 1) ** 2
+    sh_degree_of(k)
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(3 * (k - 1))]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    return names
+
+
+def _np64(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().to(torch.float64).numpy()
+
+
+def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> Path:
+    """Write ``gaussians`` as a reference-layout 3DGS PLY, atomically. Returns the path.
+
+    Opacities are clamped to [1e-12, 1 - 1e-12] before the logit and scales to >= 1e-30 before the
+    log (an exact 0 or 1 has no finite logit). ``text`` writes ASCII PLY (for debugging).
+    """
+    g = gaussians
+    for name in ("means", "quats", "scales", "opacities", "sh"):
+        t = getattr(g, name)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"cannot write {path}: Gaussians.{name} has non-finite values")
+    n = len(g)
+    k = g.sh.shape[1]
+    names = ply_property_names(g.sh_degree)
+    sh = _np64(g.sh)  # (N, K, 3)
+    op = np.clip(_np64(g.opacities), _OPACITY_EPS, 1.0 - _OPACITY_EPS)
+    cols = [
+        _np64(g.means),
+        np.zeros((n, 3)),
+        sh[:, 0, :],
+        sh[:, 1:, :].transpose(0, 2, 1).reshape(n, 3 * (k - 1)),  # channel-major, as the reference
+        (np.log(op) - np.log1p(-op))[:, None],
+        np.log(np.maximum(_np64(g.scales), _SCALE_MIN)),
+        _np64(g.quats),
+    ]
+    data = np.concatenate(cols, axis=1).astype("<f4")
+    assert data.shape[1] == len(names)
+    vertex = np.empty(n, dtype=[(nm, "<f4") for nm in names])
+    for i, nm in enumerate(names):
+        vertex[nm] = data[:, i]
+    ply = PlyData([PlyElement.describe(vertex, "vertex")], text=text, byte_order="<")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        ply.write(str(tmp))
+    return path
+
+
+def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:
+    """The vertex properties of a PLY file as float64 arrays keyed by name (no activation)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"PLY file {path} does not exist")
+    try:
+        ply = PlyData.read(str(path))
+    except Exception as e:
+        raise ValueError(f"{path} is not a readable PLY file: {e}") from e
+    if "vertex" not in ply:
+        raise ValueError(f"{path} has no 'vertex' element")
+    v = ply["vertex"].data
+    return {nm: np.asarray(v[nm], dtype=np.float64) for nm in v.dtype.names}
+
+
+def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=None) -> Gaussians:
+    """Read a reference-layout 3DGS PLY into activated :class:`Gaussians`.
+
+    The SH degree follows from the number of ``f_rest_*`` properties; the normals are optional.
+    Raises ``ValueError`` naming the file for missing properties, a wrong ``f_rest`` count or
+    non-finite values.
+    """
+    path = Path(path)
+    raw = read_ply_raw(path)
+    required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+                "rot_0", "rot_1", "rot_2", "rot_3"]
+    missing = [nm for nm in required if nm not in raw]
+    if missing:
+        raise ValueError(f"{path} is not a 3DGS PLY: missing properties {missing}")
+    n_rest = sum(1 for nm in raw if nm.startswith("f_rest_"))
+    if n_rest % 3 or (n_rest // 3 + 1) not in (1, 4, 9, 16):
+        raise ValueError(f"{path}: {n_rest} f_rest_* properties is not 3 * ((d+1)^2 - 1) for d in 0..3")
+    rest_names = [f"f_rest_{i}" for i in range(n_rest)]
+    if any(nm not in raw for nm in rest_names):
+        raise ValueError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1}")
+    k = n_rest // 3 + 1
+    n = len(raw["x"])
+
+    def stack(names):
+        return np.stack([raw[nm] for nm in names], axis=1) if names else np.zeros((n, 0))
+
+    means = stack(["x", "y", "z"])
+    dc = stack(["f_dc_0", "f_dc_1", "f_dc_2"])
+    rest = stack(rest_names).reshape(n, 3, k - 1).transpose(0, 2, 1)  # back to (N, K-1, 3)
+    sh = np.concatenate([dc[:, None, :], rest], axis=1)
+    logit = raw["opacity"]
+    log_scale = stack(["scale_0", "scale_1", "scale_2"])
+    quats = stack(["rot_0", "rot_1", "rot_2", "rot_3"])
+    for name, a in (("positions", means), ("SH", sh), ("opacity", logit), ("scales", log_scale),
+                    ("rotations", quats)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"{path}: {int((~np.isfinite(a)).sum())} non-finite {name} value(s)")
+    opac = 1.0 / (1.0 + np.exp(-logit))
+
+    def t(a):
+        return torch.from_numpy(np.ascontiguousarray(a)).to(dtype=dtype, device=device)
+
+    return Gaussians(t(means), t(quats), t(np.exp(log_scale)), t(opac), t(sh))
