@@ -51,7 +51,7 @@ def triton_available() -> bool:
 
 
 def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: float, far: float,
-           impl: str) -> None:
+           impl: str, median_iters: int | None, chunk_elems: int) -> None:
     if not isinstance(gaussians, Gaussians):
         raise ValueError(f"render expects a core.Gaussians, got {type(gaussians).__name__}")
     if not isinstance(cameras, Cameras):
@@ -62,6 +62,10 @@ def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: 
         raise ValueError(f"impl must be 'auto', 'torch' or 'triton', got {impl!r}")
     if not (0 < near < far):
         raise ValueError(f"need 0 < near < far, got near={near} far={far}")
+    if median_iters is not None and int(median_iters) < 0:
+        raise ValueError(f"median_iters must be >= 0, got {median_iters}")
+    if int(chunk_elems) < 1:
+        raise ValueError(f"chunk_elems must be positive, got {chunk_elems}")
     if background is not None and tuple(torch.as_tensor(background).shape) != (3,):
         raise ValueError(f"background must have shape (3,), got {tuple(torch.as_tensor(background).shape)}")
 
@@ -83,7 +87,7 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     median_min_slope clamps |d log T/dt| in the implicit gradient. chunk_elems bounds the
     (pixel, Gaussian) pairs held at once; checkpoint recomputes chunks in backward.
     """
-    _check(gaussians, cameras, mode, background, near, far, impl)
+    _check(gaussians, cameras, mode, background, near, far, impl, median_iters, chunk_elems)
     dtype, dev = gaussians.dtype, gaussians.device
     cams = cameras.to(device=dev, dtype=dtype)
     H, W = cams.height, cams.width
