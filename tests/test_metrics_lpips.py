@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -127,11 +129,13 @@ def test_lpips_missing_weights_message(tmp_path, monkeypatch):
     monkeypatch.delenv("VOXELTTO_LPIPS_LIN", raising=False)
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
     monkeypatch.setattr(Path, "home", staticmethod(lambda: tmp_path))
-    if importlib.util.find_spec("lpips") is None:
-        with pytest.raises(LPIPSWeightsMissing) as e:
-            LPIPSVGG.from_files()
-        msg = str(e.value)
-        assert "vgg16-397923af.pth" in msg and "download" in msg and str(tmp_path / "hub") in msg
+    # the trunk is never shipped by the lpips package, so this holds with or without it
+    with pytest.raises(LPIPSWeightsMissing) as e:
+        LPIPSVGG.from_files()
+    msg = str(e.value)
+    assert "https://download.pytorch.org/models/vgg16-397923af.pth" in msg
+    assert str(tmp_path / "hub" / "checkpoints") in msg and "VOXELTTO_LPIPS_VGG" in msg
+    assert "lpips/weights/v0.1/vgg.pth" in msg
     with pytest.raises(LPIPSWeightsMissing, match="does not exist"):
         LPIPSVGG.from_files(tmp_path / "nope.pth", tmp_path / "nope2.pth")
 
@@ -155,16 +159,60 @@ def test_lpips_env_and_bad_files(weight_files, tmp_path, monkeypatch):
         lpips_vgg(x[:, :2], y[:, :2])
 
 
-def test_lpips_parity_with_lpips_package():
-    """Only meaningful where the lpips package and the real torchvision VGG16 weights exist."""
-    if importlib.util.find_spec("lpips") is None or importlib.util.find_spec("torchvision") is None:
-        pytest.skip("lpips / torchvision not installed")
-    hub = Path(torch.hub.get_dir()) / "checkpoints" / "vgg16-397923af.pth"
-    if not hub.is_file():
-        pytest.skip(f"torchvision VGG16 weights not in {hub}")
+def _torchvision_stub(vgg_state: dict[str, torch.Tensor]) -> types.ModuleType:
+    """A stand-in for ``torchvision`` whose ``models.vgg16().features`` is torchvision's layer
+    list (Conv / ReLU(inplace) / MaxPool at the same indices) filled with ``vgg_state``."""
+    def vgg16(*args, **kwargs):
+        layers = []
+        cin = 3
+        convs = iter(_CHANNELS)
+        for i in range(31):
+            if i in _POOLS or i == 30:
+                layers.append(torch.nn.MaxPool2d(2, 2))
+            elif i in TV_CONV_INDICES:
+                c = next(convs)
+                conv = torch.nn.Conv2d(cin, c, 3, padding=1)
+                conv.weight.data.copy_(vgg_state[f"features.{i}.weight"])
+                conv.bias.data.copy_(vgg_state[f"features.{i}.bias"])
+                layers.append(conv)
+                cin = c
+            else:
+                layers.append(torch.nn.ReLU(inplace=True))
+        return types.SimpleNamespace(features=torch.nn.Sequential(*layers))
+
+    tv = types.ModuleType("torchvision")
+    tv.models = types.ModuleType("torchvision.models")
+    tv.models.vgg16 = vgg16
+    return tv
+
+
+def test_lpips_parity_with_lpips_package(weight_files, monkeypatch):
+    """Parity with the ``lpips`` package's own forward and its real v0.1 linear heads. Without
+    torchvision (or its ImageNet VGG16 file) the trunk is the generated one, given to both sides
+    through a torchvision stand-in; with both present the real trunk is used."""
+    spec = importlib.util.find_spec("lpips")
+    if spec is None:
+        pytest.skip("the lpips package is not installed")
+    lin_file = Path(spec.origin).parent / "weights" / "v0.1" / "vgg.pth"
+    d, vgg, _ = weight_files
+    hub_vgg = Path(torch.hub.get_dir()) / "checkpoints" / "vgg16-397923af.pth"
+    try:
+        import torchvision  # noqa: F401
+
+        real_trunk = hub_vgg.is_file()
+    except Exception:
+        real_trunk = False
+    if not real_trunk:
+        tv = _torchvision_stub(vgg)
+        monkeypatch.setitem(sys.modules, "torchvision", tv)
+        monkeypatch.setitem(sys.modules, "torchvision.models", tv.models)
+    for name in [m for m in sys.modules if m == "lpips" or m.startswith("lpips.")]:
+        monkeypatch.delitem(sys.modules, name)
     import lpips
 
-    ref = lpips.LPIPS(net="vgg", verbose=False)
-    net = LPIPSVGG.from_files()
-    x, y = _images(6, dtype=torch.float32, h=64, w=64), _images(7, dtype=torch.float32, h=64, w=64)
-    torch.testing.assert_close(net(x, y), ref(x, y, normalize=True).flatten(), rtol=1e-4, atol=1e-5)
+    ref = lpips.LPIPS(net="vgg", verbose=False).double()
+    ours = LPIPSVGG.from_files(hub_vgg if real_trunk else d / "vgg16-397923af.pth", lin_file).double()
+    x, y = _images(6), _images(7)
+    want = ref(x, y, normalize=True).flatten()
+    assert bool((want > 0).all())
+    torch.testing.assert_close(ours(x, y), want, rtol=1e-9, atol=1e-12)
