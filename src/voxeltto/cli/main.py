@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Sub-command modules, in the order ``--help`` lists them.
-COMMANDS = ["demo"]
+COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train"]
 
 
 class CLIError(Exception):
@@ -45,4 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the imported module's main so `python -m` raises and catches the same CLIError class
+    from voxeltto.cli.main import main as _main
+
+    sys.exit(_main())

@@ -1,0 +1,116 @@
+"""``voxeltto reconstruct``: photos (with or without cameras) -> a 3DGS scene and its by-products."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXAMPLES = """examples:
+  # unposed photos: cameras are predicted
+  voxeltto reconstruct --images photos/ --out out/
+  # posed: nerfstudio transforms.json, a COLMAP model folder, or our cameras.json (runs TTO)
+  voxeltto reconstruct --images photos/ --cameras photos/transforms.json --out out/
+  voxeltto reconstruct --images photos/ --cameras colmap/sparse/0 --tto-steps 50 --out out/
+  # explicit files, a DA3 checkpoint, the 3DGS rasterizer, GPU
+  voxeltto reconstruct --images a.jpg b.jpg c.jpg --weights checkpoints/da3-small --renderer R \\
+      --device cuda --out out/
+
+writes into --out: scene.ply (3DGS PLY), cameras.json, colmap/ (COLMAP text model), depth/ and
+conf/ (.npy + colourised .png per view), renders/ (input views re-rendered), summary.json
+(timings_s per stage, counts, TTO losses and pose errors before/after when cameras were given)
+and report.html (self-contained). Outputs appear only when the whole run succeeded.
+"""
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("reconstruct", help="photos (+ optional cameras) -> 3DGS scene",
+                       description="Reconstruct a 3D Gaussian Splatting scene from photos. With --cameras "
+                                   "the given cameras supervise a short test-time optimization (TTO) and "
+                                   "all outputs are in the cameras' frame and units.",
+                       epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--images", nargs="+", required=True, metavar="DIR_OR_FILES",
+                   help="a folder of images or the image files")
+    p.add_argument("--cameras", metavar="PATH",
+                   help="transforms.json (nerfstudio), a COLMAP model folder, or cameras.json")
+    p.add_argument("--weights", metavar="PATH_OR_HUB_ID",
+                   help="model weights (file, folder or hub id); default: the preset's bundled weights")
+    p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
+    p.add_argument("--tto-steps", type=int, default=20, help="TTO iterations when cameras are given "
+                                                             "(default 20; 0 = align only)")
+    p.add_argument("--renderer", choices=("V", "R"), default="V",
+                   help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
+    p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
+    p.add_argument("--skip-unmatched", action="store_true",
+                   help="ignore images without a camera (and cameras without an image) instead of failing")
+    p.add_argument("--no-report", action="store_true", help="do not write report.html")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    return p
+
+
+def _friendly(e: ValueError) -> str:
+    """Library messages speak Python (skip_unmatched=True); the CLI user needs the flag."""
+    msg = str(e).replace("pass skip_unmatched=True", "pass --skip-unmatched").replace(
+        "pass undistort=True", "undistort the images first")
+    if "not a readable image" in msg or "holds no image files" in msg:
+        msg += "; pass only image files (.png, .jpg, .tif, ...) with --images, or move the others away"
+    return msg
+
+
+def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
+    """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
+    from voxeltto.cli.main import CLIError
+    from voxeltto.data.inputs import load_input
+
+    if len(images) == 1 and Path(images[0]).is_dir():
+        d = Path(images[0])
+        entries = [p for p in d.iterdir() if not p.name.startswith(".")]
+        if not entries:
+            raise CLIError(f"{d}: the folder is empty; put the photos (.png, .jpg, ...) there or pass the "
+                           "files with --images a.jpg b.jpg ...")
+    for f in images:
+        if not Path(f).exists():
+            raise CLIError(f"{f}: no such file or folder (check the --images path)")
+    src = images[0] if len(images) == 1 else list(images)
+    if cameras is not None and not Path(cameras).exists():
+        raise CLIError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
+    try:
+        return load_input(src, cameras, skip_unmatched=skip_unmatched)
+    except ValueError as e:
+        raise CLIError(_friendly(e)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from voxeltto.pipeline import (
+        ReconstructOptions,
+        check_preset,
+        check_weights,
+        reconstruct,
+        write_reconstruction,
+    )
+
+    opt = ReconstructOptions(preset=args.preset, weights=args.weights, tto_steps=args.tto_steps,
+                             renderer=args.renderer, max_views=args.max_views, device=args.device,
+                             progress=not args.quiet).validate()
+    check_preset(opt.preset)  # before reading any image: fail fast on a typo
+    check_weights(opt.weights, opt.preset)
+    views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
+    rec = reconstruct(views, opt)
+    files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet)
+    s = rec.summary
+    c = s["counts"]
+    lines = [f"reconstructed {c['views']} views -> {c['gaussians']} Gaussians from {c['voxels']} voxels "
+             f"in {s['timings_s'].get('total', 0):.1f} s ({s['frame']} frame)"]
+    if "tto" in s:
+        t = s["tto"]
+        lines.append(f"TTO {t['steps']} steps: rotation error {t['rot_err_deg']['before']:.3f} -> "
+                     f"{t['rot_err_deg']['after']:.3f} deg, translation error "
+                     f"{t['trans_err']['before']:.4f} -> {t['trans_err']['after']:.4f}")
+    m = s["metrics"]["input views"]
+    lines.append("input-view re-render: " + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
+    lines.append(f"wrote {files['scene']} (and cameras.json, colmap/, depth/, conf/, renders/, summary.json"
+                 + (", report.html)" if "report" in files else ")"))
+    print("\n".join(lines), file=sys.stdout)
+    return 0

@@ -1,0 +1,83 @@
+"""Reading what ``reconstruct`` wrote (scene + cameras) and camera files of any supported format.
+
+The file formats themselves live in :mod:`voxeltto.io` (PLY, cameras.json, COLMAP, nerfstudio);
+this module only picks the right reader and says which command produces a missing file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from voxeltto.core import Cameras, Gaussians
+
+__all__ = ["load_cameras_file", "load_scene", "read_cameras_json", "read_ply", "save_cameras_json",
+           "write_ply"]
+
+
+def read_ply(path: str | Path) -> Gaussians:
+    from voxeltto.io.ply import read_ply as _read
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no scene file; run `voxeltto reconstruct --out {path.parent}` "
+                                "first")
+    return _read(path)
+
+
+def write_ply(path: str | Path, g: Gaussians) -> None:
+    from voxeltto.io.ply import write_ply as _write
+
+    _write(path, g)
+
+
+def read_cameras_json(path: str | Path) -> tuple[Cameras, list[str]]:
+    from voxeltto.io.cameras_json import read_cameras_json as _read
+
+    f = _read(path)
+    return f.cameras, list(f.file_paths)
+
+
+def save_cameras_json(path: str | Path, cameras: Cameras, names: list[str]) -> None:
+    from voxeltto.io.cameras_json import write_cameras_json
+
+    write_cameras_json(path, cameras, names)
+
+
+def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
+    """Cameras (and view names) from transforms.json, a COLMAP model (folder or file in it) or our
+    cameras.json; no images needed. Image sizes come from the file."""
+    from voxeltto.data.inputs import detect_cameras_format
+    from voxeltto.io import colmap as colmap_io
+    from voxeltto.io import nerfstudio as ns_io
+
+    p = Path(path)
+    fmt = detect_cameras_format(p)
+    if fmt == "colmap":
+        model = colmap_io.read_model(p if p.is_dir() else p.parent, points=False)
+        cams, names, dist = colmap_io.model_to_cameras(model)
+        if any(dist):
+            raise ValueError(f"{p}: distorted camera models; renders are pinhole, undistort the model first")
+        return cams, names
+    if fmt == "nerfstudio":
+        frames, _ = ns_io.read_transforms(p)
+        if not frames:
+            raise ValueError(f"{p}: no frames")
+        sizes = {(f.h, f.w) for f in frames}
+        if len(sizes) != 1 or None in next(iter(sizes)):
+            raise ValueError(f"{p}: every frame needs one common image size (w, h keys) to render without "
+                             "images")
+        h, w = sizes.pop()
+        return ns_io.frames_to_cameras(frames, int(h), int(w)), [f.file_path.name for f in frames]
+    return read_cameras_json(p)
+
+
+def load_scene(scene_dir: str | Path) -> tuple[Gaussians, Cameras | None, list[str]]:
+    """(Gaussians of scene.ply, cameras of cameras.json or None, their names)."""
+    d = Path(scene_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no such scene folder; pass the --out folder of `voxeltto reconstruct`")
+    g = read_ply(d / "scene.ply")
+    cams, names = (None, [])
+    if (d / "cameras.json").is_file():
+        cams, names = read_cameras_json(d / "cameras.json")
+    return g, cams, names

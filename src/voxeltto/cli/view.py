@@ -1,0 +1,68 @@
+"""``voxeltto view``: the scene in a browser (a static WebGL splat page served from localhost)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+EXAMPLES = """examples:
+  voxeltto view --scene out/                   # prints the URL and opens the default browser
+  voxeltto view --scene out/ --port 8080 --no-browser
+  voxeltto view --scene out/ --html out/viewer.html      # one offline file, no server
+  voxeltto view --scene out/ --screenshot still.png      # headless Chromium still (needs chromium)
+"""
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("view", help="view a scene in the browser (WebGL splats)",
+                       description="Serve a small WebGL splat viewer of the scene on localhost (drag to "
+                                   "orbit, shift-drag to pan, wheel to zoom, r to reset to the first "
+                                   "input camera).",
+                       epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", required=True, metavar="DIR", help="a reconstruct --out folder")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=0, help="port (default: any free one)")
+    p.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    p.add_argument("--html", metavar="FILE", help="write a self-contained viewer page instead of serving")
+    p.add_argument("--screenshot", metavar="PNG", help="save a headless-Chromium still and exit")
+    p.add_argument("--size", default="960x640", help="screenshot size WxH (default 960x640)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from voxeltto.cli.main import CLIError
+    from voxeltto.cli.scene_io import load_scene
+    from voxeltto.viewer import make_server, screenshot, serve_in_thread, write_static_viewer
+
+    g, cams, _ = load_scene(args.scene)
+    if args.html:
+        print(f"wrote {write_static_viewer(args.html, g, cams)}")
+        return 0
+    if args.screenshot:
+        try:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            raise CLIError(f"--size must look like 960x640, got {args.size!r}") from None
+        srv, url = serve_in_thread(g, cams, host=args.host, port=args.port)
+        try:
+            print(f"wrote {screenshot(url, args.screenshot, width=w, height=h)}")
+        finally:
+            srv.shutdown()
+            srv.server_close()
+        return 0
+    srv = make_server(g, cams, host=args.host, port=args.port)
+    host, port = srv.server_address[:2]
+    url = f"http://{host}:{port}/"
+    print(f"serving {len(g)} Gaussians at {url} (Ctrl-C to stop)", flush=True)
+    if not args.no_browser:
+        import threading
+        import webbrowser
+
+        threading.Timer(0.5, lambda: webbrowser.open(url)).start()
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        time.sleep(0)
+    finally:
+        srv.server_close()
+    return 0

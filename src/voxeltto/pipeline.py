@@ -1,0 +1,454 @@
+"""The reconstruct pipeline behind ``voxeltto reconstruct`` and ``voxeltto demo``.
+
+    views = load_input("photos/", "transforms.json")          # voxeltto.data
+    rec = reconstruct(views, ReconstructOptions(preset="tiny"))
+    write_reconstruction(rec, "out/")
+
+Stages: load the model (a :class:`Backend`), predict (VFM -> head -> Gaussians), TTO when
+cameras were given, render the input views, then write every output into a staging folder and
+move it into place, so a failed run leaves no half-written ``scene.ply``.
+
+Frames: without cameras everything is in the model's frame (first camera = identity, DA3's
+scale). With cameras the backend returns Gaussians and cameras in the user's frame and units
+(TTO undoes its normalisation), so test views given by the user render in place. Pose errors
+are those of :func:`voxeltto.eval.metrics.pose_errors` with ``align="first_camera"`` (each
+trajectory in its first camera's frame, unit mean camera-centre distance; errors in the given
+cameras' units), averaged over views.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from voxeltto.core import Cameras, Gaussians
+from voxeltto.data.views import Views
+
+__all__ = [
+    "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "available_presets",
+    "check_preset", "check_weights", "load_backend",
+    "reconstruct", "render_views", "select_views", "view_stem", "write_reconstruction",
+]
+
+
+@dataclass
+class ReconstructOptions:
+    """What ``voxeltto reconstruct`` exposes as flags (see its ``--help``)."""
+
+    preset: str | None = None  # None: the model's default preset (the bundled demo weights)
+    weights: str | None = None  # file, folder or hub id; None: the preset's bundled weights
+    tto_steps: int = 20
+    renderer: str = "V"
+    max_views: int | None = None
+    device: str = "cpu"
+    progress: bool = True
+
+    def validate(self) -> ReconstructOptions:
+        if self.renderer not in ("V", "R"):
+            raise ValueError(f"--renderer must be V or R, got {self.renderer!r}")
+        if self.tto_steps < 0:
+            raise ValueError(f"--tto-steps must be >= 0, got {self.tto_steps}")
+        if self.max_views is not None and self.max_views < 1:
+            raise ValueError(f"--max-views must be >= 1, got {self.max_views}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError("--device cuda was asked for but torch sees no CUDA device here; use "
+                             "--device cpu (or install a CUDA build of torch, see README.md)")
+        if self.device not in ("cpu",) and not self.device.startswith("cuda"):
+            raise ValueError(f"--device must be cpu or cuda[:N], got {self.device!r}")
+        return self
+
+
+@dataclass
+class Prediction:
+    """What a backend predicts for N views of size H x W.
+
+    gaussians: the scene; cameras: (N) predicted cameras in the same frame as ``gaussians``;
+    depth: (N, H, W) camera z; conf: (N, H, W) depth confidence (DA3: >= 1); voxels: occupied
+    voxel count; timings_s: optional finer per-stage times (added to the run's).
+    """
+
+    gaussians: Gaussians
+    cameras: Cameras
+    depth: Tensor
+    conf: Tensor
+    voxels: int
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+class Backend(Protocol):
+    """The model as the pipeline uses it; :func:`load_backend` returns the real one."""
+
+    name: str
+
+    def predict(self, images: Tensor) -> Prediction:
+        """Unposed: images (N, 3, H, W) in [0, 1] -> prediction in the model's frame."""
+        ...
+
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *,
+                 progress: bool = True) -> tuple[Prediction, list[float]]:
+        """TTO against ``cameras`` for ``steps`` steps (0: alignment only). Returns the
+        prediction in the cameras' frame and units, and the loss of every step."""
+        ...
+
+
+@dataclass
+class Reconstruction:
+    """A finished run: inputs as used, outputs in the output frame, and the summary."""
+
+    views: Views
+    posed: bool
+    gaussians: Gaussians
+    cameras: Cameras
+    depth: Tensor
+    conf: Tensor
+    renders: Tensor
+    render_depth: Tensor
+    render_alpha: Tensor
+    summary: dict[str, Any]
+
+
+class StageTimer:
+    """Wall time per named stage: ``with timer("vfm"): ...``; repeated names accumulate."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def select_views(views: Views, max_views: int | None) -> Views:
+    """At most ``max_views`` views, evenly spaced in input order (first and last kept)."""
+    if max_views is None or len(views) <= max_views:
+        return views
+    if max_views == 1:
+        return views.select([0])
+    idx = np.unique(np.round(np.linspace(0, len(views) - 1, max_views)).astype(int))
+    return views.select(idx.tolist())
+
+
+def view_stem(name: str) -> str:
+    """A file stem for a view name ("sub/dir/img 01.png" -> "sub__dir__img_01")."""
+    stem = Path(name).with_suffix("").as_posix() if Path(name).suffix else name
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in stem.replace("/", "__"))
+    return safe.strip(".") or "view"
+
+
+def render_views(gaussians: Gaussians, cameras: Cameras, mode: str = "V", *,
+                 progress: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """RGB (N, 3, H, W), depth (N, H, W) camera z (0 = invalid) and alpha (N, H, W), one view at a
+    time so memory stays bounded by one image."""
+    from tqdm import tqdm
+
+    from voxeltto.render import render
+
+    rgb, depth, alpha = [], [], []
+    with torch.no_grad():
+        for i in tqdm(range(len(cameras)), desc=f"render ({mode})", disable=not progress, leave=False):
+            out = render(gaussians, cameras[i], mode=mode)
+            rgb.append(out.rgb.clamp(0, 1).float().cpu())
+            d = out.depth
+            if out.valid is not None:
+                d = torch.where(out.valid, d, torch.zeros_like(d))
+            depth.append(d.float().cpu())
+            alpha.append(out.alpha.float().cpu())
+    return torch.cat(rgb), torch.cat(depth), torch.cat(alpha)
+
+
+def _mean_errors(pred: Cameras, gt: Cameras) -> tuple[float, float]:
+    from voxeltto.eval.metrics import pose_errors
+
+    e = pose_errors(pred, gt, align="first_camera")
+    return e["rot_err_deg"]["mean"], e["trans_err"]["mean"]
+
+
+def _check_views(views: Views) -> None:
+    if len(views) == 0:
+        raise ValueError("no input views")
+    if not torch.isfinite(views.images).all():
+        raise ValueError("input images contain NaN or infinite values")
+    if views.meta.get("has_cameras", True):
+        c = views.cameras
+        bad = [views.names[i] for i in range(len(views))
+               if not (torch.isfinite(c.w2c[i]).all() and torch.isfinite(c.K[i]).all())]
+        if bad:
+            raise ValueError(f"cameras of view(s) {bad[:5]} contain NaN or infinite values; "
+                             "fix the cameras file")
+
+
+def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
+                backend: Backend | None = None) -> Reconstruction:
+    """Run the pipeline on ``views``; cameras are used when ``views.meta["has_cameras"]`` is true
+    (as :func:`voxeltto.data.load_input` sets it)."""
+    opt = (options or ReconstructOptions()).validate()
+    _check_views(views)
+    timer = StageTimer()
+    t_all = time.perf_counter()
+    views = select_views(views, opt.max_views)
+    posed = bool(views.meta.get("has_cameras", False))
+    if backend is None:
+        _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
+        with timer("load_model"):
+            backend = load_backend(opt.preset, opt.weights, opt.device)
+    images = views.images.to(opt.device)
+    tto: dict[str, Any] | None = None
+    _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+    with timer("predict"):
+        pred = backend.predict(images)
+    _merge(timer, pred.timings_s, "predict")
+    if posed:
+        if len(views) < 2:
+            _say(opt.progress, "one view with a camera: TTO needs >= 2, skipped")
+            posed = False
+        else:
+            gt = views.cameras
+            rot0, tr0 = _mean_errors(pred.cameras, gt)
+            _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
+            with timer("tto"):
+                pred_after, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
+                                                      progress=opt.progress)
+            _merge(timer, pred_after.timings_s, "tto")
+            rot1, tr1 = _mean_errors(pred_after.cameras, gt)
+            tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
+                   "rot_err_deg": {"before": rot0, "after": rot1},
+                   "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+            pred = pred_after
+    g = pred.gaussians.detach().to("cpu", torch.float32)
+    cams = pred.cameras.to("cpu", torch.float32)
+    _say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
+    with timer("render"):
+        renders, rdepth, ralpha = render_views(g, cams, opt.renderer, progress=opt.progress)
+    metrics = _input_metrics(renders, views.images.float().cpu())
+    from voxeltto import __version__
+
+    summary: dict[str, Any] = {
+        "voxeltto": __version__,
+        "backend": getattr(backend, "name", type(backend).__name__),
+        "options": {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"},
+        "frame": "user" if posed else "model",
+        "posed": posed,
+        "views": list(views.names),
+        "size": [views.height, views.width],
+        "counts": {"views": len(views), "voxels": int(pred.voxels), "gaussians": len(g)},
+        "metrics": {"input views": metrics},
+        "timings_s": {},
+    }
+    if tto is not None:
+        summary["tto"] = tto
+    summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
+                            "total": round(time.perf_counter() - t_all, 4)}
+    return Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
+                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary)
+
+
+def _merge(timer: StageTimer, sub: dict[str, float], parent: str) -> None:
+    for k, v in (sub or {}).items():
+        timer.times[f"{parent}.{k}"] = timer.times.get(f"{parent}.{k}", 0.0) + float(v)
+
+
+def _input_metrics(renders: Tensor, images: Tensor) -> dict[str, float]:
+    from voxeltto.eval.metrics import psnr, ssim
+
+    out = {"PSNR": float(psnr(renders, images, reduction="mean"))}
+    if min(images.shape[-2:]) >= 11:
+        out["SSIM"] = float(ssim(renders, images, reduction="mean"))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# writing
+# ------------------------------------------------------------------------------------------------
+def _json_default(o):
+    if isinstance(o, Tensor):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no NaN/inf: write them as null (and say so by their absence)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bool = True,
+                         progress: bool = True) -> dict[str, str]:
+    """Write every output of ``rec`` into ``out_dir`` (see ``voxeltto reconstruct --help``).
+
+    Everything is written into a hidden staging folder inside ``out_dir`` first and moved into
+    place only when all of it succeeded, ``scene.ply`` last; on failure the staging folder is
+    removed and any previous outputs stay as they were. Returns {what: path}.
+    """
+    from tqdm import tqdm
+
+    from voxeltto.cli.media import colorize_depth, save_png
+    from voxeltto.io import colmap as colmap_io
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+    t0 = time.perf_counter()
+    try:
+        stems = _unique_stems(rec.views.names)
+        _write_scene_ply(stage / "scene.ply", rec.gaussians)
+        _write_cameras_json(stage / "cameras.json", rec.cameras, list(rec.views.names))
+        model = colmap_io.cameras_to_model(rec.cameras.to(dtype=torch.float64), list(rec.views.names))
+        colmap_io.write_model(model, stage / "colmap", binary=False)
+        for sub in ("depth", "conf", "renders"):
+            (stage / sub).mkdir()
+        for i in tqdm(range(len(rec.views)), desc="write", disable=not progress, leave=False):
+            s = stems[i]
+            np.save(stage / "depth" / f"{s}.npy", rec.depth[i].numpy().astype(np.float32))
+            save_png(stage / "depth" / f"{s}.png", colorize_depth(rec.depth[i]))
+            np.save(stage / "conf" / f"{s}.npy", rec.conf[i].numpy().astype(np.float32))
+            c = rec.conf[i]
+            save_png(stage / "conf" / f"{s}.png", colorize_depth(1.0 / c.clamp_min(1e-6), lo=0.0, hi=1.0))
+            save_png(stage / "renders" / f"{s}.png", rec.renders[i])
+            np.save(stage / "renders" / f"{s}_depth.npy", rec.render_depth[i].numpy().astype(np.float32))
+        files = {"scene": "scene.ply", "cameras": "cameras.json", "colmap": "colmap", "depth": "depth",
+                 "conf": "conf", "renders": "renders", "summary": "summary.json"}
+        if report:
+            from voxeltto.report import write_report
+
+            write_report(stage / "report.html", rec.summary, inputs=rec.views.images, renders=rec.renders,
+                         depths=rec.depth, names=list(rec.views.names))
+            files["report"] = "report.html"
+        rec.summary["timings_s"]["write"] = round(time.perf_counter() - t0, 4)
+        rec.summary["files"] = files
+        (stage / "summary.json").write_text(json.dumps(_finite(rec.summary), indent=2, default=_json_default))
+        # move into place: folders and small files first, the scene last
+        order = [p for p in sorted(stage.iterdir()) if p.name != "scene.ply"] + [stage / "scene.ply"]
+        for p in order:
+            dst = out / p.name
+            if dst.is_dir() and not dst.is_symlink():
+                shutil.rmtree(dst)
+            os.replace(p, dst)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return {k: str(out / v) for k, v in files.items()}
+
+
+def _unique_stems(names: list[str]) -> list[str]:
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        s = view_stem(n)
+        k = seen.get(s, 0)
+        seen[s] = k + 1
+        out.append(s if k == 0 else f"{s}_{k}")
+    return out
+
+
+def _write_scene_ply(path: Path, g: Gaussians) -> None:
+    from voxeltto.cli.scene_io import write_ply
+
+    write_ply(path, g)
+
+
+def _write_cameras_json(path: Path, cameras: Cameras, names: list[str]) -> None:
+    from voxeltto.cli.scene_io import save_cameras_json
+
+    save_cameras_json(path, cameras, names)
+
+
+# ------------------------------------------------------------------------------------------------
+# the model
+# ------------------------------------------------------------------------------------------------
+def available_presets() -> dict[str, str]:
+    """{preset: "model" | "vfm"}: the assembled-model presets and the bare VFM presets."""
+    out: dict[str, str] = {}
+    try:
+        from voxeltto.vfm import DA3Config
+
+        out.update({n: "vfm" for n in DA3Config.presets()})
+    except ImportError:
+        pass
+    try:
+        from voxeltto.model import VoxelTTOConfig  # type: ignore[attr-defined]
+
+        out.update({n: "model" for n in VoxelTTOConfig.presets()})
+    except ImportError:
+        pass
+    return out
+
+
+def check_preset(preset: str | None) -> None:
+    if preset is None:
+        return
+    presets = available_presets()
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; available: {', '.join(sorted(presets)) or '(none)'} "
+                         "(see `voxeltto info --preset NAME`)")
+
+
+def check_weights(weights: str | None, preset: str | None) -> None:
+    """A --weights value must be an existing file/folder or look like a hub id (owner/name)."""
+    if weights is None:
+        return
+    p = Path(weights).expanduser()
+    text = str(weights)
+    looks_like_hub = text.count("/") == 1 and not text.startswith((".", "/", "~")) and not p.suffix
+    if not p.exists() and not looks_like_hub:
+        raise FileNotFoundError(f"weights not found: {weights}. {_weights_hint(preset)}")
+
+
+def load_backend(preset: str | None, weights: str | None, device: str = "cpu") -> Backend:
+    """The VoxelTTO model for ``preset`` with ``weights`` (or the preset's bundled weights).
+
+    Unknown presets and missing weights raise ``ValueError`` / ``FileNotFoundError`` whose text
+    says what to pass or download.
+    """
+    check_preset(preset)
+    check_weights(weights, preset)
+    try:
+        from voxeltto import model as model_mod
+    except ImportError as e:
+        raise ValueError("this build of voxeltto has no assembled model yet (voxeltto.model is missing); "
+                         f"reconstruct cannot run ({e})") from None
+    factory = getattr(model_mod, "load_backend", None)
+    if factory is None:
+        raise ValueError("voxeltto.model has no load_backend(preset, weights, device) yet; "
+                         "reconstruct cannot run in this build")
+    return factory(preset, weights, device)
+
+
+def _weights_hint(preset: str | None) -> str:
+    try:
+        from voxeltto.vfm.checkpoint import _download_hint
+
+        hint = _download_hint(preset if preset and preset.startswith("da3-") else None)
+    except Exception:
+        hint = ("download a Depth Anything 3 checkpoint (config.json + model.safetensors) and pass its "
+                "folder")
+    return f"Pass --weights FILE_OR_FOLDER or a hub id; {hint}; or omit --weights to use the bundled weights."
