@@ -7,8 +7,9 @@ a checkpoint moves between backends unchanged. Dense equivalents (checked in the
 * k2/s2 down: ``F.conv3d(..., stride=2)`` at the parents ``floor(c / 2)``,
 * k2 inverse: ``F.conv_transpose3d(..., W.permute(4, 0, 1, 2, 3), stride=2)`` at the children.
 
-Every output row receives at most one term per kernel offset, so the ``index_add_`` scatters
-never collide: results are deterministic on CPU and GPU.
+Rulebooks are gather tables (row of the neighbour / child at each kernel tap, a zero row where
+absent), so each conv is one gather and one GEMM per chunk of rows: no scatter in the forward
+pass, and results are deterministic on CPU and GPU.
 """
 
 from __future__ import annotations
@@ -31,8 +32,11 @@ def coord_keys(coords: Tensor, lo: Tensor, ext: Tensor) -> Tensor:
     return ((c[:, 0] * ext[1] + c[:, 1]) * ext[2] + c[:, 2]) * ext[3] + c[:, 3]
 
 
-def _neighbour_maps(x: SparseTensor, k: int) -> list[tuple[Tensor, Tensor]]:
-    """Per kernel offset (x, y, z order): (out rows, in rows) with in = out + offset."""
+_CHUNK_ELEMS = 1 << 24  # gathered (rows x taps x C_in) elements per matmul
+
+
+def _neighbour_table(x: SparseTensor, k: int) -> Tensor:
+    """(V, k^3) row of the neighbour at each kernel offset (x, y, z order), V where absent."""
     key = ("subm", x.stride, k)
     if key in x.cache:
         return x.cache[key]
@@ -40,35 +44,40 @@ def _neighbour_maps(x: SparseTensor, k: int) -> list[tuple[Tensor, Tensor]]:
     r = k // 2
     lo = c.min(0).values - torch.tensor([0, r, r, r], device=c.device)
     ext = c.max(0).values + torch.tensor([1, r + 1, r + 1, r + 1], device=c.device) - lo
-    keys = coord_keys(c, lo, ext)
-    skeys, perm = torch.sort(keys)
-    rows = torch.arange(len(c), device=c.device)
-    maps = []
+    skeys, perm = torch.sort(coord_keys(c, lo, ext))
+    cols = []
     for d in itertools.product(range(-r, r + 1), repeat=3):
-        off = torch.tensor([0, *d], device=c.device)
-        q = coord_keys(c + off, lo, ext)
+        q = coord_keys(c + torch.tensor([0, *d], device=c.device), lo, ext)
         pos = torch.searchsorted(skeys, q).clamp_max(len(skeys) - 1)
-        hit = skeys[pos] == q
-        maps.append((rows[hit], perm[pos[hit]]))
-    x.cache[key] = maps
-    return maps
+        cols.append(torch.where(skeys[pos] == q, perm[pos], torch.full_like(pos, len(c))))
+    table = torch.stack(cols, 1)
+    x.cache[key] = table
+    return table
+
+
+def _gather_matmul(feats: Tensor, table: Tensor, w: Tensor) -> Tensor:
+    """sum_t feats[table[:, t]] @ w[t] with row len(feats) meaning zero. w: (T, C_in, C_out)."""
+    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])])
+    T, cin, cout = w.shape
+    wf = w.reshape(T * cin, cout)
+    step = max(1, _CHUNK_ELEMS // max(1, T * cin))
+    parts = [padded[table[a:a + step]].reshape(-1, T * cin) @ wf for a in range(0, len(table), step)]
+    return torch.cat(parts) if parts else feats.new_zeros(0, cout)
 
 
 def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None) -> SparseTensor:
     """Submanifold conv (output sites = input sites). weight: (C_out, k, k, k, C_in)."""
     k = weight.shape[1]
-    w = weight.reshape(weight.shape[0], k**3, weight.shape[-1])
-    out = x.feats.new_zeros(len(x), weight.shape[0])
-    for i, (o, n) in enumerate(_neighbour_maps(x, k)):
-        if len(o):
-            out = out.index_add(0, o, x.feats[n] @ w[:, i].t())
+    w = weight.reshape(weight.shape[0], k**3, weight.shape[-1]).permute(1, 2, 0)  # (T, C_in, C_out)
+    out = _gather_matmul(x.feats, _neighbour_table(x, k), w)
     if bias is not None:
         out = out + bias
     return x.replace(out)
 
 
-def _parent_map(x: SparseTensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Coarse coords (sorted), each fine voxel's parent row and its child offset id (0..7)."""
+def _parent_map(x: SparseTensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Coarse coords (sorted), each fine voxel's parent row and child offset id (0..7), and the
+    (V_coarse, 8) child table (V_fine where a child is absent)."""
     key = ("down", x.stride)
     if key in x.cache:
         return x.cache[key]
@@ -81,19 +90,17 @@ def _parent_map(x: SparseTensor) -> tuple[Tensor, Tensor, Tensor]:
     uniq, inv = torch.unique(coord_keys(parent, lo, ext), sorted=True, return_inverse=True)
     coarse = torch.zeros(len(uniq), 4, dtype=c.dtype, device=c.device)
     coarse[inv] = parent
-    x.cache[key] = (coarse, inv, offset)
-    return coarse, inv, offset
+    children = torch.full((len(uniq), 8), len(c), dtype=torch.long, device=c.device)
+    children[inv, offset] = torch.arange(len(c), device=c.device)
+    x.cache[key] = (coarse, inv, offset, children)
+    return x.cache[key]
 
 
 def down_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None) -> SparseTensor:
     """k2/s2 conv onto the parent set unique(floor(c / 2)). weight: (C_out, 2, 2, 2, C_in)."""
-    coarse, inv, offset = _parent_map(x)
-    w = weight.reshape(weight.shape[0], 8, weight.shape[-1])
-    out = x.feats.new_zeros(len(coarse), weight.shape[0])
-    for i in range(8):
-        sel = (offset == i).nonzero().squeeze(1)
-        if len(sel):
-            out = out.index_add(0, inv[sel], x.feats[sel] @ w[:, i].t())
+    coarse, _, _, children = _parent_map(x)
+    w = weight.reshape(weight.shape[0], 8, weight.shape[-1]).permute(1, 2, 0)
+    out = _gather_matmul(x.feats, children, w)
     if bias is not None:
         out = out + bias
     return SparseTensor(out, coarse, x.stride * 2, x.backend, x.cache)
@@ -106,15 +113,12 @@ def inverse_conv3d(
 
     weight: (C_out, 2, 2, 2, C_in); out[c] = W[:, offset(c)] @ x[parent(c)].
     """
-    coarse, inv, offset = _parent_map(target)
+    coarse, inv, offset, _ = _parent_map(target)
     if len(coarse) != len(x):
         raise ValueError("inverse_conv3d: input is not the downsampled set of target")
-    w = weight.reshape(weight.shape[0], 8, weight.shape[-1])
-    out = x.feats.new_zeros(len(target), weight.shape[0])
-    for i in range(8):
-        sel = (offset == i).nonzero().squeeze(1)
-        if len(sel):
-            out = out.index_add(0, sel, x.feats[inv[sel]] @ w[:, i].t())
+    cout = weight.shape[0]
+    w = weight.reshape(cout, 8, weight.shape[-1]).permute(2, 1, 0).reshape(weight.shape[-1], 8 * cout)
+    out = (x.feats @ w).view(len(x), 8, cout)[inv, offset]  # all 8 children per parent, then pick
     if bias is not None:
         out = out + bias
     return target.replace(out)
