@@ -18,7 +18,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "Multi-GPU: torchrun --nproc_per_node=N -m voxeltto.cli.main train CONFIG ...",
     )
     p.add_argument("config", help="YAML/JSON config file, or a preset name (paper, tiny-head, toy, vfm-tiny)")
-    p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. optim.lr=1e-5 run.out_dir=runs/x")
+    p.add_argument("overrides", nargs="*",
+                   help="dotted overrides, e.g. optim.lr=1e-5 run.out_dir=runs/x (options go before CONFIG)")
     p.add_argument("--check", action="store_true",
                    help="validate config, data paths and checkpoint compatibility, then exit")
     return p

@@ -17,6 +17,7 @@ the device, dataset paths, TensorBoard, the output folder and checkpoint compati
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -150,14 +151,12 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
                                   f"({type(e).__name__}: {e})") from None
         check_compatible(w, task.trainable, what=f"model.init {p}")
         task.trainable.load_state_dict(w)
-    if info.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / ".write_probe"
-        try:
-            probe.write_text("ok")
-            probe.unlink()
-        except OSError as e:
-            raise ConfigError(f"run.out_dir {out_dir} is not writable ({e})") from None
+    if info.is_main:  # writable without creating anything yet (the first existing ancestor)
+        anc = out_dir.resolve()
+        while not anc.exists():
+            anc = anc.parent
+        if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+            raise ConfigError(f"run.out_dir {out_dir} cannot be written ({anc} is not a writable folder)")
     return _Prepared(info, cfg, task, sources, resume, out_dir)
 
 
@@ -307,6 +306,7 @@ class Trainer:
         res = TrainResult(self.p.out_dir, start, cfg.optim.steps)
         log = None
         if info.is_main:
+            self.p.out_dir.mkdir(parents=True, exist_ok=True)
             cfg.save(self.p.out_dir / "config.yaml")
             tb = self.p.out_dir / "tensorboard" if cfg.run.tensorboard else None
             log = MetricsLog(self.p.out_dir / "metrics.jsonl",
