@@ -138,6 +138,22 @@ class DA3Net(nn.Module):
         return VFMOutput(heads["depth"], heads["depth_conf"], w2c, K, pose_enc, heads["ray"],
                          heads["ray_conf"], feats, state.patch_hw)
 
+    def predict_pose(self, state: ViTState) -> tuple[Tensor, Tensor, Tensor]:
+        """Only the camera branch: remaining blocks + camera decoder, no DPT head (TTO steps).
+
+        -> (pose_enc (B, N, 9), extrinsics (B, N, 3, 4) w2c, intrinsics (B, N, 3, 3)).
+        """
+        if state.next_block < self.cfg.depth:
+            state = self.run_blocks(state)
+        last = self.cfg.out_layers[-1]
+        if last not in state.outputs:
+            raise ValueError(f"out layer {last} was not computed")
+        cam = state.outputs[last][:, :, 0]
+        with torch.autocast(device_type=state.x.device.type, enabled=False):
+            pose_enc = self.cam_dec(cam.float())
+            w2c, K = decode_pose_encoding(pose_enc, state.image_hw)
+        return pose_enc, w2c, K
+
     def forward(self, images: Tensor, extrinsics: Tensor | None = None, intrinsics: Tensor | None = None,
                 ref_view_strategy: str = "saddle_balanced") -> VFMOutput:
         """images (B, N, 3, H, W) ImageNet-normalised; optional cameras (B, N, 4, 4) w2c and

@@ -1,0 +1,198 @@
+"""The TTO loop: LoRA adapters of the frozen DA3 fitted to the given cameras, then the adapted
+prediction mapped into the user's frame and units.
+
+    res = run_tto(net, images, cameras)                 # cameras: Cameras of the given views
+    res.cameras_user, res.depth_user                    # all N views, user frame and units
+    g = gaussians_after_tto(model, images, res)         # voxel head on the adapted prediction
+
+The VFM runs unposed (DA3 cannot be conditioned on a subset of cameras); views with cameras
+supervise the predicted poses, views without are predicted. Per step only the adapted blocks
+and the camera decoder run (the DPT head does not enter the loss); the blocks before the first
+adapted one are computed once.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from voxeltto.core.cameras import Cameras
+from voxeltto.core.geometry import Sim3
+from voxeltto.vfm.lora import LoRAAdapters, add_lora, forward_from_prefix, frozen_prefix
+from voxeltto.vfm.net import DA3Net, VFMOutput
+from voxeltto.vfm.preprocess import imagenet_normalize
+
+from .align import first_camera_frame, pose_errors, to_homogeneous
+from .config import TTOConfig
+from .losses import tto_loss
+
+__all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user"]
+
+log = logging.getLogger("voxeltto.tto")
+
+
+@dataclass
+class TTOResult:
+    """output: the (adapted) VFM prediction, batch of 1, DA3's predicted frame;
+    cameras_user / depth_user (N, H, W) / conf: all N views in the user's frame and units;
+    pred_to_user: Sim3 predicted world -> user world; user_to_head: Sim3 user -> TTO frame
+    (first given camera = identity, unit mean centre distance), the voxel head's frame;
+    history: per step {loss, rot, trans, K, rot_err_deg, trans_err} (errors before that step's
+    update); final_errors: per-view (rot_err_deg, trans_err) of the given views after TTO;
+    skipped: why TTO did not run (None when it ran)."""
+
+    output: VFMOutput
+    cameras_user: Cameras
+    depth_user: Tensor
+    conf: Tensor
+    pred_to_user: Sim3
+    user_to_head: Sim3
+    view_ids: list[int]
+    history: list[dict] = field(default_factory=list)
+    final_errors: tuple[Tensor, Tensor] | None = None
+    adapters: LoRAAdapters | None = None
+    skipped: str | None = None
+
+
+def pred_to_user_sim(pred_w2c: Tensor, gt_w2c: Tensor) -> tuple[Sim3, Sim3, Sim3]:
+    """(pred -> user, pred -> TTO frame, user -> TTO frame) from matching camera sets (M, 3|4, 4)."""
+    _, _, sim_p = first_camera_frame(pred_w2c.detach().double())
+    _, _, sim_g = first_camera_frame(gt_w2c.detach().double().to(pred_w2c.device))
+    return sim_g.inverse().compose(sim_p), sim_p, sim_g
+
+
+def _to(sim: Sim3, dtype) -> Sim3:
+    return Sim3(sim.s.to(dtype), sim.R.to(dtype), sim.t.to(dtype))
+
+
+def align_to_user(out: VFMOutput, ids: list[int], gt: Cameras | None, history=None, adapters=None,
+                  skipped: str | None = None) -> TTOResult:
+    """Express a VFM prediction (batch of 1) in the frame and units of the given cameras ``gt``
+    of views ``ids`` (the documented first-camera + mean-distance alignment of both sets)."""
+    history = [] if history is None else history
+    cams = out.cameras(0)
+    dtype = cams.w2c.dtype
+    if gt is None:
+        ident = Sim3.identity(dtype, cams.device)
+        return TTOResult(out, cams, out.depth[0].detach(), out.depth_conf[0].detach(), ident, ident, ids,
+                         history, None, adapters, skipped)
+    p2u, _, sim_g = pred_to_user_sim(cams.w2c[ids], gt.w2c)
+    p2u, sim_g = _to(p2u, dtype), _to(sim_g, dtype)
+    cams_user = Cameras(p2u.apply_w2c(cams.w2c), cams.K, cams.height, cams.width)
+    depth_user = out.depth[0].detach() * p2u.s
+    errs = pose_errors(cams.w2c[ids], gt.w2c)
+    return TTOResult(out, cams_user, depth_user, out.depth_conf[0].detach(), p2u, sim_g, ids, history,
+                     errs, adapters, skipped)
+
+
+def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list[int] | None = None,
+            cfg: TTOConfig | None = None) -> TTOResult:
+    """Fit fresh LoRA adapters of ``net`` to ``cameras`` and return the adapted prediction.
+
+    images: (N, 3, H, W) in [0, 1] (sides multiples of 14); cameras: the given cameras (user
+    frame, any units) of the views ``view_ids`` (default: all N, in order). Fewer than 2 views
+    or given cameras: TTO is skipped with a logged message and the frozen prediction returned
+    (in the user frame when 2+ cameras allow the alignment, else in DA3's).
+    """
+    cfg = cfg or TTOConfig()
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be (N, 3, H, W) in [0, 1], got {tuple(images.shape)}")
+    n, _, H, W = images.shape
+    if cameras is not None:
+        ids = list(range(n)) if view_ids is None else [int(i) for i in view_ids]
+        if len(ids) != len(cameras):
+            raise ValueError(f"{len(cameras)} cameras given for {len(ids)} view ids")
+        if len(set(ids)) != len(ids) or any(not 0 <= i < n for i in ids):
+            raise ValueError(f"view ids {ids} must be distinct indices into {n} views")
+        if (cameras.height, cameras.width) != (H, W):
+            raise ValueError(f"cameras are for {cameras.height}x{cameras.width} images, the images are "
+                             f"{H}x{W} "
+                             f"(resize the cameras with Cameras.resize)")
+        cameras = cameras.to(device=images.device, dtype=torch.float32)
+    else:
+        ids = []
+    net.eval()
+    x = imagenet_normalize(images)[None]
+    reason = None
+    if n < 2:
+        reason = "TTO skipped: a single view has no relative pose to supervise"
+    elif cameras is None or len(cameras) < 2:
+        reason = "TTO skipped: it needs cameras for at least 2 views"
+    elif cfg.steps <= 0:
+        reason = "TTO skipped: 0 steps requested (alignment only)"
+    if reason is not None:
+        log.warning(reason)
+        if net.__dict__.get("_lora_adapters") is not None:
+            from voxeltto.vfm.lora import disable_lora
+
+            disable_lora(net)  # a previous scene's adapters must not leak into this one
+        with torch.no_grad():
+            out = net(x, ref_view_strategy=cfg.ref_view_strategy)
+        usable = cameras if cameras is not None and len(cameras) >= 2 else None
+        return align_to_user(out, ids if usable is not None else [], usable, [], None, reason)
+
+    adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
+    opt = torch.optim.Adam(adapters.parameters(), lr=cfg.lr)
+    prefix = frozen_prefix(net, x, ref_view_strategy=cfg.ref_view_strategy)
+    gt_w2c, gt_K = cameras.w2c, cameras.K
+    history: list[dict] = []
+    best, stale = math.inf, 0
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.steps, desc="TTO", leave=False)
+    for step in range(cfg.steps):
+        _, w2c, K = net.predict_pose(prefix)
+        loss, parts = tto_loss(to_homogeneous(w2c[0, ids]), K[0, ids], gt_w2c, gt_K, (H, W), cfg)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"TTO loss became {float(loss)} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        rot_e, tr_e = pose_errors(w2c[0, ids], gt_w2c)
+        rec = dict(parts, step=step, rot_err_deg=float(rot_e.mean()), trans_err=float(tr_e.mean()))
+        history.append(rec)
+        log.info("TTO step %d: loss %.5f rot %.3f deg trans %.4f", step, rec["loss"], rec["rot_err_deg"],
+                 rec["trans_err"])
+        if bar is not None:
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", rot=f"{rec['rot_err_deg']:.2f}",
+                            trans=f"{rec['trans_err']:.3f}")
+            bar.update(1)
+        if cfg.early_stop_loss > 0 and rec["loss"] < cfg.early_stop_loss:
+            break
+        if cfg.early_stop_patience > 0:
+            if rec["loss"] < 0.99 * best:
+                best, stale = rec["loss"], 0
+            else:
+                stale += 1
+                if stale >= cfg.early_stop_patience:
+                    break
+    if bar is not None:
+        bar.close()
+    with torch.no_grad():
+        out = forward_from_prefix(net, prefix)
+    return align_to_user(out, ids, cameras, history, adapters, None)
+
+
+def gaussians_after_tto(model, images: Tensor, res: TTOResult):
+    """Run the voxel head of ``model`` (a :class:`voxeltto.model.VoxelTTO`) on the adapted
+    prediction and return (Gaussians in the user frame, the N cameras in the user frame).
+
+    The head works in the TTO frame (``res.user_to_head``): the aligned predicted cameras and
+    depth are mapped there, and the Gaussians are mapped back to the user's units.
+    """
+    from voxeltto.head.normalize import gaussians_to_user
+
+    out = res.output
+    u2h = res.user_to_head
+    cams_u = res.cameras_user
+    cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
+    depth_h = res.depth_user * u2h.s
+    feats = [p[0] for p, _ in out.feats]
+    h = model.head(feats, images, depth_h, res.conf, cams_h)
+    return gaussians_to_user(h.decoded.gaussians, u2h), cams_u

@@ -1,0 +1,66 @@
+"""TTO losses on the aligned cameras (see :mod:`voxeltto.tto.align`).
+
+* L_rot = 1/(2M) sum_i [3 - tr(R_pred,i^T R_gt,i)] (= mean of 1 - cos(angle_i)), rotations
+  relative to the first camera;
+* L_trans = SmoothL1(c_pred, c_gt; beta_t), mean over views and axes, on the first-camera-frame,
+  unit-mean-distance camera centres;
+* L_K = SmoothL1 on (fx / W, fy / H, cx / W, cy / H) (intrinsics normalised by the image size so
+  the term does not depend on the resolution; beta_K), mean over views and the four values;
+* L_TTO = lambda_pose (L_rot + w_t L_trans) + lambda_K L_K.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .align import first_camera_frame
+
+__all__ = ["rotation_loss", "translation_loss", "intrinsics_loss", "tto_loss"]
+
+
+def rotation_loss(R_pred: Tensor, R_gt: Tensor) -> Tensor:
+    """(M, 3, 3) x 2 -> () 1/(2M) sum [3 - tr(R_pred^T R_gt)]."""
+    tr = (R_pred * R_gt).sum(dim=(-1, -2))  # tr(A^T B) = sum A * B
+    return (3.0 - tr).sum() / (2 * R_pred.shape[0])
+
+
+def translation_loss(c_pred: Tensor, c_gt: Tensor, beta: float = 0.1) -> Tensor:
+    return F.smooth_l1_loss(c_pred, c_gt, beta=beta)
+
+
+def _k_vec(K: Tensor, hw: tuple[int, int]) -> Tensor:
+    H, W = hw
+    return torch.stack([K[:, 0, 0] / W, K[:, 1, 1] / H, K[:, 0, 2] / W, K[:, 1, 2] / H], dim=-1)
+
+
+def intrinsics_loss(K_pred: Tensor, K_gt: Tensor, hw: tuple[int, int], beta: float = 0.01) -> Tensor:
+    return F.smooth_l1_loss(_k_vec(K_pred, hw), _k_vec(K_gt.to(K_pred), hw), beta=beta)
+
+
+def tto_loss(pred_w2c: Tensor, pred_K: Tensor, gt_w2c: Tensor, gt_K: Tensor | None, hw: tuple[int, int],
+             cfg=None) -> tuple[Tensor, dict[str, float]]:
+    """pred_w2c (M, 3|4, 4), pred_K (M, 3, 3), gt_w2c (M, 4, 4), gt_K (M, 3, 3) or None.
+
+    Returns (L_TTO, {"loss", "rot", "trans", "K"} as floats). ``cfg``: a TTOConfig (defaults if None).
+    """
+    from .config import TTOConfig
+
+    cfg = cfg or TTOConfig()
+    if pred_w2c.shape[0] != gt_w2c.shape[0]:
+        raise ValueError(f"{pred_w2c.shape[0]} predicted cameras but {gt_w2c.shape[0]} given")
+    if pred_w2c.shape[0] < 2:
+        raise ValueError("the TTO loss needs at least 2 cameras (1 has no relative pose)")
+    Rp, cp, _ = first_camera_frame(pred_w2c)
+    Rg, cg, _ = first_camera_frame(gt_w2c.to(pred_w2c))
+    l_rot = rotation_loss(Rp, Rg)
+    l_t = translation_loss(cp, cg, cfg.beta_t)
+    loss = cfg.lambda_pose * (l_rot + cfg.w_t * l_t)
+    l_k = torch.zeros((), dtype=loss.dtype, device=loss.device)
+    if gt_K is not None and cfg.lambda_K > 0:
+        l_k = intrinsics_loss(pred_K, gt_K, hw, cfg.beta_K)
+        loss = loss + cfg.lambda_K * l_k
+    parts = {"loss": float(loss.detach()), "rot": float(l_rot.detach()), "trans": float(l_t.detach()),
+             "K": float(l_k.detach())}
+    return loss, parts
