@@ -597,10 +597,55 @@ def _shade(scene: Scene, albedo: Tensor, n: Tensor, p: Tensor) -> Tensor:
     return (albedo * light).clamp(0.0, 1.0)
 
 
-def _render_rays(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
-    """Colour (M, 3) and hit distance (M,) (inf = sky) of world rays with unit directions."""
+def _bounding_radius(prim: Primitive) -> float:
+    sz = prim.size
+    if prim.kind == "room":
+        return math.inf
+    if prim.kind == "sphere":
+        return float(sz[0])
+    if prim.kind == "cylinder":
+        return float(math.hypot(sz[0], sz[1]))
+    if prim.kind == "plane":
+        return float(math.hypot(sz[0], sz[2]))
+    return float(math.sqrt(sz[0] ** 2 + sz[1] ** 2 + sz[2] ** 2))
+
+
+def _visible_primitives(scene: Scene, cam: Cameras) -> list[Primitive]:
+    """Primitives whose bounding sphere meets the view frustum (the rest cannot be hit)."""
+    H, W = cam.height, cam.width
+    corners = torch.tensor([[0.0, 0.0], [W, 0.0], [W, H], [0.0, H]], dtype=torch.float64)
+    K = cam.K[0].double()
+    d = torch.stack(
+        [
+            (corners[:, 0] - K[0, 2]) / K[0, 0],
+            (corners[:, 1] - K[1, 2]) / K[1, 1],
+            torch.ones(4, dtype=torch.float64),
+        ],
+        -1,
+    )
+    normals = torch.linalg.cross(d, d.roll(-1, 0), dim=-1)
+    normals = normals / normals.norm(dim=-1, keepdim=True)
+    normals = torch.where((normals[:, 2:] < 0), -normals, normals)  # inward: the axis is inside
+    w2c = cam.w2c[0].double()
+    out = []
+    for prim in scene.primitives:
+        r = _bounding_radius(prim)
+        if math.isinf(r):
+            out.append(prim)
+            continue
+        c = w2c[:3, :3] @ torch.tensor(prim.center, dtype=torch.float64) + w2c[:3, 3]
+        if float(c[2]) < -r or bool(((normals @ c) < -r).any()):
+            continue
+        out.append(prim)
+    return out
+
+
+def render_rays(
+    scene: Scene, o: Tensor, d: Tensor, prims: list[Primitive] | None = None
+) -> tuple[Tensor, Tensor]:
+    """Colour (M, 3) and hit distance (M,) (inf = sky) of world rays o, d (M, 3), d unit length."""
     dev = o.device
-    prims = scene.primitives
+    prims = scene.primitives if prims is None else prims
     locals_ = []
     t_best = torch.full_like(o[:, 0], math.inf)
     idx = torch.full_like(o[:, 0], -1, dtype=torch.int64)
@@ -664,7 +709,7 @@ def render_views(
         c2w = cam.c2w[0]
         d = d_cam @ c2w[:3, :3].T
         o = c2w[:3, 3].expand_as(d)
-        rgb, t = _render_rays(scene, o, d)
+        rgb, t = render_rays(scene, o, d, _visible_primitives(scene, cam))
         z = torch.where(torch.isfinite(t), t * d_cam[:, 2], torch.zeros_like(t))
         images[i] = rgb.T.reshape(3, H, W)
         depths[i] = z.reshape(H, W)

@@ -128,6 +128,6 @@ def _detail(spec: dict[str, Any], uv: Tensor, col: Tensor) -> Tensor:
     # fine multiplicative noise everywhere: flat regions still carry photometric signal
     d = float(spec.get("detail", 0.0))
     if d > 0:
-        n = value_noise(uv * (8.0 / max(float(spec["scale"]), 1e-3)), spec["seed"] + 101, octaves=2)
+        n = value_noise(uv * (4.0 / max(float(spec["scale"]), 1e-3)), spec["seed"] + 101, octaves=2)
         col = col * (1.0 - d + 2.0 * d * n[:, None])
     return col.clamp(0.0, 1.0)

@@ -219,22 +219,31 @@ def load_images(
             errors.append(str(e))
     if not imgs:
         raise ValueError("none of the images could be read: " + "; ".join(errors[:3]))
+    out, tfs = fit_to_size(imgs, [str(p) for p in ok_paths], size_policy=size_policy, size=size)
+    return out, tfs, ok_paths, errors
+
+
+def fit_to_size(
+    imgs: list[Tensor], names: list[str], *, size_policy: str = "auto", size: tuple[int, int] | None = None
+) -> tuple[Tensor, list[ImageTransform]]:
+    """Bring (C, H, W) images of possibly different sizes to one size by ``size_policy``
+    (module docstring); returns the stacked images and each one's :class:`ImageTransform`."""
+    if size_policy not in SIZE_POLICIES:
+        raise ValueError(f"size_policy must be one of {SIZE_POLICIES}, got {size_policy!r}")
     sizes = [tuple(im.shape[-2:]) for im in imgs]
     common = tuple(size) if size is not None else Counter(sizes).most_common(1)[0][0]
     H, W = int(common[0]), int(common[1])
-    odd = [(str(p), s) for p, s in zip(ok_paths, sizes) if s != (H, W)]
+    odd = [(p, s) for p, s in zip(names, sizes) if s != (H, W)]
     policy = size_policy
+    listing = lambda items: ", ".join(f"{p} ({s[0]}x{s[1]})" for p, s in items[:5])  # noqa: E731
     if odd and policy == "error":
-        raise ValueError(
-            f"images differ in size from {H}x{W}: " + ", ".join(f"{p} ({s[0]}x{s[1]})" for p, s in odd[:5])
-        )
+        raise ValueError(f"images differ in size from {H}x{W}: {listing(odd)}")
     if odd and policy == "auto":
         bad = [(p, s) for p, s in odd if abs((s[1] / s[0]) / (W / H) - 1.0) > 0.01]
         if bad:
             raise ValueError(
-                f"images have different aspect ratios than {H}x{W}: "
-                + ", ".join(f"{p} ({s[0]}x{s[1]})" for p, s in bad[:5])
-                + "; pass size_policy='center_crop' (or 'resize') to accept that"
+                f"images have different aspect ratios than {H}x{W}: {listing(bad)}; "
+                "pass size_policy='center_crop' (or 'resize') to accept that"
             )
         policy = "resize"
     out, tfs = [], []
@@ -247,10 +256,28 @@ def load_images(
             else:
                 cw = max(1, round(h * W / H))
             top, left = (h - ch) // 2, (w - cw) // 2
-            im = im[:, top : top + ch, left : left + cw]
+            im = im[..., top : top + ch, left : left + cw]
         out.append(_resize(im, H, W))
         tfs.append(ImageTransform(h, w, top, left, ch, cw, H, W))
-    return torch.stack(out), tfs, ok_paths, errors
+    return torch.stack(out), tfs
+
+
+def transform_K(K: Tensor, tf: ImageTransform) -> Tensor:
+    """Intrinsics (3, 3) of the original image mapped through ``tf`` (crop, then resize), as
+    :meth:`Cameras.crop` and :meth:`Cameras.resize` do."""
+    K = K.clone()
+    K[0, 2] -= tf.left
+    K[1, 2] -= tf.top
+    S = torch.diag(torch.tensor([tf.width / tf.crop_w, tf.height / tf.crop_h, 1.0], dtype=K.dtype))
+    return S @ K
+
+
+def transform_map(x: Tensor, tf: ImageTransform) -> Tensor:
+    """A per-pixel map (H, W) (depth, mask) through ``tf`` with nearest pixel centres."""
+    from voxeltto.data.views import resize_depth_nearest
+
+    x = x[tf.top : tf.top + tf.crop_h, tf.left : tf.left + tf.crop_w]
+    return resize_depth_nearest(x[None], tf.height, tf.width)[0]
 
 
 def _to_uint(img: Tensor, bits: int) -> np.ndarray:

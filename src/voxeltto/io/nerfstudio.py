@@ -50,6 +50,7 @@ class NerfstudioFrame:
     depth_path: Path | None = None
     mask_path: Path | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    rel_path: str = ""  # file_path as written in the JSON
 
 
 def _finite_number(v: Any, key: str, where: str) -> float:
@@ -157,6 +158,7 @@ def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, 
                 root / fp_depth if isinstance(fp_depth, str) else None,
                 root / fp_mask if isinstance(fp_mask, str) else None,
                 {k: v for k, v in fr.items() if k not in ("file_path", "transform_matrix")},
+                fp,
             )
         )
     return out, {k: v for k, v in data.items() if k != "frames"}

@@ -1,0 +1,435 @@
+"""Generic inputs: a folder (or list) of images, with cameras from COLMAP, nerfstudio or none.
+
+:func:`load_input` is what the CLI calls. Matching images to cameras is by file name (the path
+relative to the image folder, else the base name). Nothing is dropped silently: images without
+a camera, or cameras whose image is missing, raise unless ``skip_unmatched=True`` (then the
+skipped names are listed in ``views.meta["skipped"]``).
+
+Without cameras, views get placeholder cameras (identity poses, 60 degree horizontal FoV,
+centred principal point) and ``meta["has_cameras"] = False``; the model predicts real ones.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from voxeltto.core import Cameras, make_w2c, quat_to_rotmat
+from voxeltto.io import colmap as colmap_io
+from voxeltto.io import nerfstudio as ns_io
+from voxeltto.io.images import (
+    fit_to_size,
+    list_images,
+    load_depth_png,
+    load_image,
+    natural_key,
+    transform_K,
+    transform_map,
+)
+
+from .views import Views
+
+__all__ = [
+    "load_input",
+    "load_colmap_views",
+    "load_nerfstudio_views",
+    "load_image_folder",
+    "assemble_views",
+    "placeholder_cameras",
+    "detect_cameras_format",
+]
+
+
+def placeholder_cameras(n: int, height: int, width: int, hfov_deg: float = 60.0) -> Cameras:
+    f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    K = torch.tensor([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]]).expand(n, 3, 3).clone()
+    return Cameras(torch.eye(4).expand(n, 4, 4).clone(), K, height, width)
+
+
+def _resolve_images(images: str | Path | list) -> tuple[list[Path], Path | None, bool]:
+    """(files, their common folder or None, whether the user named a folder)."""
+    if isinstance(images, str | Path):
+        p = Path(images)
+        if p.is_dir():
+            files = list_images(p)
+            if not files:
+                raise ValueError(f"{p}: folder holds no image files")
+            return files, p, True
+        if p.is_file():
+            return [p], p.parent, False
+        raise ValueError(f"{p}: no such file or folder")
+    files = [Path(x) for x in images]
+    if not files:
+        raise ValueError("no image files given")
+    for f in files:
+        if not f.is_file():
+            raise ValueError(f"{f}: image file does not exist")
+    return files, None, False
+
+
+def assemble_views(
+    imgs: list[Tensor],
+    Ks: list[Tensor],
+    w2cs: list[Tensor],
+    names: list[str],
+    *,
+    depths: list[Tensor | None] | None = None,
+    masks: list[Tensor | None] | None = None,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    meta: dict | None = None,
+) -> Views:
+    """Views from per-view images (3, h_i, w_i) with intrinsics K_i for *their own* size;
+    the common size comes from the image size policy and K, depth, masks follow the transform."""
+    out, tfs = fit_to_size(imgs, names, size_policy=size_policy, size=size)
+    H, W = out.shape[-2:]
+    K = torch.stack([transform_K(k.double(), tf) for k, tf in zip(Ks, tfs)])
+    cams = Cameras(torch.stack([w.double() for w in w2cs]).float(), K.float(), H, W)
+
+    def maps(xs):
+        if xs is None or any(x is None for x in xs):
+            return None
+        return torch.stack([transform_map(x, tf) for x, tf in zip(xs, tfs)])
+
+    return Views(out, cams, maps(depths), names, dict(meta or {}), maps(masks))
+
+
+def _scaled_K(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int], what: str) -> Tensor:
+    (h0, w0), (h, w) = from_hw, to_hw
+    if (h0, w0) != (h, w):
+        if abs((w / h) / (w0 / h0) - 1.0) > 0.01:
+            raise ValueError(f"{what}: image is {h}x{w} but its camera is {h0}x{w0} (different aspect ratio)")
+    S = np.diag([w / w0, h / h0, 1.0])
+    return torch.from_numpy(S @ K)
+
+
+def _match(
+    files: list[Path], folder: Path | None, names: list[str], skip: bool, folder_given: bool, what: str
+) -> tuple[list[tuple[str, Path]], list[str]]:
+    by_rel, by_base = {}, {}
+    for f in files:
+        if folder is not None:
+            try:
+                by_rel[f.relative_to(folder).as_posix()] = f
+            except ValueError:
+                pass
+        by_base.setdefault(f.name, []).append(f)
+    pairs, skipped, used = [], [], set()
+    for n in names:
+        f = by_rel.get(n)
+        if f is None:
+            cands = by_base.get(Path(n).name, [])
+            f = cands[0] if len(cands) == 1 else None
+        if f is None:
+            if folder_given and not skip:
+                raise ValueError(
+                    f"{what}: camera for {n!r} has no image in {folder} "
+                    "(pass skip_unmatched=True to ignore it)"
+                )
+            skipped.append(n)
+            continue
+        pairs.append((n, f))
+        used.add(f)
+    extra = [f for f in files if f not in used]
+    if extra and not skip:
+        raise ValueError(
+            f"{what}: no camera for image(s) {[str(f) for f in extra[:5]]} "
+            "(pass skip_unmatched=True to ignore them)"
+        )
+    skipped += [str(f) for f in extra]
+    if not pairs:
+        raise ValueError(f"{what}: no image matches any camera")
+    return pairs, skipped
+
+
+def load_colmap_views(
+    images: str | Path | list,
+    model_dir: str | Path,
+    *,
+    undistort: bool = True,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    skip_unmatched: bool = False,
+    background: float = 1.0,
+) -> Views:
+    """Views of the images registered in a COLMAP model (distorted models undistorted or refused)."""
+    model = colmap_io.read_model(model_dir, points=False)
+    files, folder, given = _resolve_images(images)
+    names = sorted((im.name for im in model.images.values()), key=natural_key)
+    pairs, skipped = _match(files, folder, names, skip_unmatched, given, f"COLMAP model {model_dir}")
+    by_name = {im.name: im for im in model.images.values()}
+    imgs, Ks, w2cs = [], [], []
+    for name, f in pairs:
+        im = by_name[name]
+        cam = model.cameras[im.camera_id]
+        K0 = colmap_io.colmap_K(cam)  # refuses unsupported models
+        img = load_image(f, background=background)
+        h, w = img.shape[-2:]
+        K = _scaled_K(K0, (cam.height, cam.width), (h, w), str(f))
+        if cam.model not in colmap_io.PINHOLE_MODELS:
+            if not undistort:
+                raise ValueError(
+                    f"{f}: camera {cam.id} uses distorted model {cam.model}; pass undistort=True"
+                )
+            img, _ = colmap_io.undistort_image(img, K.numpy(), colmap_io._dist_coeffs(cam))
+        imgs.append(img)
+        Ks.append(K)
+        R = quat_to_rotmat(torch.from_numpy(im.qvec))
+        w2cs.append(make_w2c(R, torch.from_numpy(im.tvec)))
+    meta = {
+        "source": "colmap",
+        "model_dir": str(model_dir),
+        "has_cameras": True,
+        "skipped": skipped,
+        "paths": [str(f) for _, f in pairs],
+    }
+    return assemble_views(
+        imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=size_policy, size=size, meta=meta
+    )
+
+
+def _load_depth_file(path: Path, depth_scale: float) -> Tensor:
+    if path.suffix.lower() == ".npy":
+        try:
+            d = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise ValueError(f"{path}: unreadable depth .npy ({e})") from e
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim == 3 and d.shape[-1] == 1:
+            d = d[..., 0]
+        if d.ndim != 2:
+            raise ValueError(f"{path}: depth must be (H, W), got {d.shape}")
+        return torch.from_numpy(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).clip(min=0))
+    return load_depth_png(path, depth_scale)
+
+
+def load_nerfstudio_views(
+    transforms: str | Path,
+    images: str | Path | list | None = None,
+    *,
+    image_folder: str | None = None,
+    undistort: bool = True,
+    load_depth: bool = True,
+    depth_scale: float = 1000.0,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    skip_unmatched: bool = False,
+    background: float = 1.0,
+) -> Views:
+    """Views of a transforms.json. ``image_folder`` swaps the first path component of every
+    ``file_path`` (DL3DV: "images" -> "images_4"); intrinsics are rescaled to the images found.
+    16-bit depth PNGs are divided by ``depth_scale`` (nerfstudio's default unit is mm); .npy
+    depth is metres."""
+    frames, top = ns_io.read_transforms(transforms)
+    if image_folder is not None:
+        root = Path(transforms) if Path(transforms).is_dir() else Path(transforms).parent
+        for fr in frames:
+            parts = Path(fr.rel_path).parts
+            fr.file_path = root / Path(image_folder, *(parts[1:] if len(parts) > 1 else parts))
+    if images is not None:
+        files, folder, given = _resolve_images(images)
+        names = [fr.file_path.name if folder is None else fr.file_path.name for fr in frames]
+        pairs, skipped = _match(files, folder, names, skip_unmatched, given, f"{transforms}")
+        by = {fr.file_path.name: fr for fr in frames}
+        sel = [(by[n], f) for n, f in pairs]
+    else:
+        sel, skipped = [], []
+        for fr in frames:
+            if not fr.file_path.is_file():
+                if not skip_unmatched:
+                    raise ValueError(f"{transforms}: image {fr.file_path} listed in the file does not exist")
+                skipped.append(str(fr.file_path))
+                continue
+            sel.append((fr, fr.file_path))
+        if not sel:
+            raise ValueError(f"{transforms}: none of the listed images exist")
+    imgs, Ks, w2cs, depths, names = [], [], [], [], []
+    for fr, f in sel:
+        img = load_image(f, background=background)
+        h, w = img.shape[-2:]
+        cam = ns_io.frames_to_cameras([fr], h, w)
+        K = cam.K[0].double()
+        if fr.dist:
+            if not undistort:
+                raise ValueError(f"{f}: transforms give distortion {fr.dist}; pass undistort=True")
+            img, _ = colmap_io.undistort_image(img, K.numpy(), fr.dist)
+        imgs.append(img)
+        Ks.append(K)
+        w2cs.append(cam.w2c[0].double())
+        d = None
+        if load_depth and fr.depth_path is not None:
+            d = _load_depth_file(fr.depth_path, depth_scale)
+            if tuple(d.shape) != (h, w):
+                raise ValueError(f"{fr.depth_path}: depth is {tuple(d.shape)} but its image is {(h, w)}")
+        depths.append(d)
+        names.append(f.name)
+    meta = {
+        "source": "nerfstudio",
+        "transforms": str(transforms),
+        "has_cameras": True,
+        "skipped": skipped,
+        "paths": [str(f) for _, f in sel],
+        "top": {k: v for k, v in top.items() if isinstance(v, str | int | float)},
+    }
+    has_d = any(d is not None for d in depths)
+    return assemble_views(
+        imgs, Ks, w2cs, names, depths=depths if has_d else None, size_policy=size_policy, size=size, meta=meta
+    )
+
+
+def load_image_folder(
+    images: str | Path | list,
+    *,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    skip_unreadable: bool = False,
+    background: float = 1.0,
+) -> Views:
+    """Images only: placeholder cameras (see module docstring), ``meta["has_cameras"] = False``."""
+    files, folder, _ = _resolve_images(images)
+    imgs, names, errors, ok = [], [], [], []
+    for f in files:
+        try:
+            imgs.append(load_image(f, background=background))
+        except ValueError as e:
+            if not skip_unreadable:
+                raise
+            errors.append(str(e))
+            continue
+        ok.append(f)
+        names.append(f.relative_to(folder).as_posix() if folder is not None else f.name)
+    if not imgs:
+        raise ValueError("none of the images could be read: " + "; ".join(errors[:3]))
+    out, tfs = fit_to_size(imgs, [str(f) for f in ok], size_policy=size_policy, size=size)
+    cams = placeholder_cameras(len(out), out.shape[-2], out.shape[-1])
+    return Views(
+        out,
+        cams,
+        None,
+        names,
+        {"source": "images", "has_cameras": False, "skipped": errors, "paths": [str(f) for f in ok]},
+    )
+
+
+def detect_cameras_format(path: str | Path) -> str:
+    """ "colmap", "nerfstudio" or "cameras_json" for a --cameras argument."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"{p}: cameras file or folder does not exist")
+    if p.is_dir():
+        if (p / "transforms.json").is_file():
+            return "nerfstudio"
+        try:
+            colmap_io.find_model_dir(p)
+            return "colmap"
+        except ValueError:
+            pass
+        raise ValueError(f"{p}: folder holds neither a COLMAP model nor a transforms.json")
+    if p.suffix.lower() != ".json":
+        if p.name.startswith(("cameras.", "images.")) and p.suffix in (".bin", ".txt"):
+            return "colmap"
+        raise ValueError(
+            f"{p}: unknown cameras format (expected transforms.json, a COLMAP folder or cameras.json)"
+        )
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    if isinstance(data, dict) and "frames" in data:
+        return "nerfstudio"
+    return "cameras_json"
+
+
+def load_input(
+    images: str | Path | list,
+    cameras: str | Path | None = None,
+    *,
+    undistort: bool = True,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    skip_unmatched: bool = False,
+    skip_unreadable: bool = False,
+    background: float = 1.0,
+) -> Views:
+    """The CLI's input: images (folder, file or list) and optional cameras (transforms.json, a
+    COLMAP model folder, or our cameras.json)."""
+    if cameras is None:
+        return load_image_folder(
+            images, size_policy=size_policy, size=size, skip_unreadable=skip_unreadable, background=background
+        )
+    fmt = detect_cameras_format(cameras)
+    if fmt == "colmap":
+        p = Path(cameras)
+        return load_colmap_views(
+            images,
+            p if p.is_dir() else p.parent,
+            undistort=undistort,
+            size_policy=size_policy,
+            size=size,
+            skip_unmatched=skip_unmatched,
+            background=background,
+        )
+    if fmt == "nerfstudio":
+        return load_nerfstudio_views(
+            cameras,
+            images,
+            undistort=undistort,
+            size_policy=size_policy,
+            size=size,
+            skip_unmatched=skip_unmatched,
+            background=background,
+        )
+    return _load_cameras_json(
+        images,
+        Path(cameras),
+        size_policy=size_policy,
+        size=size,
+        skip_unmatched=skip_unmatched,
+        background=background,
+    )
+
+
+def _load_cameras_json(images, path: Path, **kw) -> Views:
+    # cameras.json belongs to the io area; use its reader when it exists
+    try:
+        from voxeltto.io import cameras_json  # type: ignore[attr-defined]
+    except ImportError as e:
+        raise ValueError(
+            f"{path}: cameras.json support is not available in this build "
+            "(use transforms.json or a COLMAP model)"
+        ) from e
+    reader = getattr(cameras_json, "read_cameras_json", None) or getattr(cameras_json, "load_cameras", None)
+    if reader is None:
+        raise ValueError(f"{path}: this build's cameras.json module has no reader")
+    result = reader(path)
+    cams, names = (result if isinstance(result, tuple) else (result, None))[:2]
+    files, folder, given = _resolve_images(images)
+    if names is None:
+        if len(files) != len(cams):
+            raise ValueError(f"{path}: {len(cams)} cameras but {len(files)} images")
+        names = [f.name for f in files]
+    pairs, skipped = _match(files, folder, list(names), kw.pop("skip_unmatched"), given, str(path))
+    index = {n: i for i, n in enumerate(names)}
+    imgs, Ks, w2cs = [], [], []
+    for n, f in pairs:
+        img = load_image(f, background=kw["background"])
+        i = index[n]
+        imgs.append(img)
+        Ks.append(
+            _scaled_K(cams.K[i].double().numpy(), (cams.height, cams.width), tuple(img.shape[-2:]), str(f))
+        )
+        w2cs.append(cams.w2c[i].double())
+    meta = {
+        "source": "cameras_json",
+        "has_cameras": True,
+        "skipped": skipped,
+        "paths": [str(f) for _, f in pairs],
+    }
+    return assemble_views(
+        imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=kw["size_policy"], size=kw["size"], meta=meta
+    )
