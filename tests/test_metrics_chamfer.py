@@ -66,6 +66,20 @@ def test_radius_downsample_spacing_and_cover():
     np.testing.assert_array_equal(kept, radius_downsample(pts, 0.2, seed=0))  # seeded = reproducible
 
 
+def test_radius_downsample_is_the_official_greedy_loop():
+    # DTUeval-python: shuffle, then for each point still alive drop all its radius neighbours
+    pts = np.random.default_rng(1).uniform(0, 1.5, size=(600, 3))
+    p = pts.copy()
+    np.random.default_rng(7).shuffle(p, axis=0)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    mask = np.ones(len(p), dtype=bool)
+    for curr in range(len(p)):
+        if mask[curr]:
+            mask[np.flatnonzero(d[curr] <= 0.2)] = False
+            mask[curr] = True
+    np.testing.assert_array_equal(radius_downsample(pts, 0.2, seed=7), p[mask])
+
+
 def _constructed_scan():
     """A DTU-like scan in mm: GT object = sphere r=20 at (0, 0, 30) plus a table at z = 0; the
     ground plane z = 5 keeps the object only. ObsMask observes the x < 10 half-space, 1 mm cells."""

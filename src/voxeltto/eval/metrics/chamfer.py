@@ -79,13 +79,17 @@ def radius_downsample(points, radius: float, *, seed: int | None = 0) -> np.ndar
     if radius <= 0 or len(p) == 0:
         return p
     np.random.default_rng(seed).shuffle(p, axis=0)
-    tree = cKDTree(p)
-    keep = np.ones(len(p), dtype=bool)
-    neighbours = tree.query_ball_point(p, r=radius, workers=-1)
-    for i, idx in enumerate(neighbours):
+    n = len(p)
+    # A point survives iff no earlier survivor lies within the radius, so only the "later"
+    # neighbour j > i of each pair matters: CSR of those, walked once in order.
+    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
+    pairs = pairs[np.argsort(pairs[:, 0], kind="stable")]
+    later = pairs[:, 1]
+    off = np.searchsorted(pairs[:, 0], np.arange(n + 1))
+    keep = np.ones(n, dtype=bool)
+    for i in np.flatnonzero(off[1:] > off[:-1]).tolist():
         if keep[i]:
-            keep[idx] = False
-            keep[i] = True
+            keep[later[off[i]:off[i + 1]]] = False
     return p[keep]
 
 
