@@ -237,3 +237,20 @@ def test_cameras_json_file_level_errors(tmp_path):
     with pytest.raises(ValueError, match="file paths"):
         write_cameras_json(tmp_path / "w.json", _cameras(), ["a.png"])
     assert not (tmp_path / "w.json").exists()
+
+
+def test_glb_loads_with_pygltflib(tmp_path):
+    pygltflib = pytest.importorskip("pygltflib")
+    pts = np.random.default_rng(5).normal(size=(11, 3)).astype(np.float32)
+    path = write_glb_points(tmp_path / "p.glb", pts, opencv_to_gltf=False)
+    gl = pygltflib.GLTF2().load_binary(str(path))
+    assert gl.asset.version == "2.0"
+    prim = gl.meshes[0].primitives[0]
+    assert prim.mode == pygltflib.POINTS
+    acc = gl.accessors[prim.attributes.POSITION]
+    assert acc.count == 11 and acc.type == pygltflib.VEC3 and acc.componentType == pygltflib.FLOAT
+    view = gl.bufferViews[acc.bufferView]
+    blob = gl.binary_blob()
+    got = np.frombuffer(blob[view.byteOffset: view.byteOffset + view.byteLength], "<f4").reshape(11, 3)
+    np.testing.assert_array_equal(got, pts)
+    assert gl.accessors[prim.attributes.COLOR_0].normalized is True
