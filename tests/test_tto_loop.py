@@ -157,3 +157,48 @@ def test_user_frame_mapping_puts_points_on_the_right_pixels():
     true0 = user.apply_points(pts[0][hit[0]])
     torch.testing.assert_close(X0, true0, atol=1e-3 * 4, rtol=1e-4)
     assert math.isclose(float(res.pred_to_user.s), 4.0 / 0.3, rel_tol=1e-5)
+
+
+def test_held_back_camera_renders_the_scene_in_place():
+    """Same known scene through the real voxel head (tiny VoxelTTO preset, random head) and the
+    renderer: the held-back user camera sees the sphere where it truly is."""
+    from dataclasses import replace
+
+    from voxeltto.model import VoxelTTO
+    from voxeltto.render import render
+    from voxeltto.tto import gaussians_after_tto
+    from voxeltto.vfm.preprocess import imagenet_normalize
+
+    torch.manual_seed(0)
+    n = 4
+    gt = orbit(n, arc=1.0)
+    R_user = quat_to_rotmat(torch.tensor([0.7, -0.1, 0.4, 0.2]))
+    user = Sim3(torch.tensor(4.0), R_user, torch.tensor([1.0, 2, -3]))
+    gt_user = Cameras(user.apply_w2c(gt.w2c), gt.K, H, W)
+    o, d = gt.rays()
+    b = (o * d).sum(-1)
+    disc = b * b - ((o * o).sum(-1) - 1.0)
+    pts = o + (-b - torch.sqrt(disc.clamp_min(0)))[..., None] * d
+    z = gt.world_to_camera(pts.reshape(n, -1, 3))[..., 2].reshape(n, H, W)
+    hit = disc > 0
+    depth = torch.where(hit, z, torch.zeros_like(z))  # misses are not lifted
+    model = VoxelTTO.from_preset("tiny").eval()
+    imgs = torch.rand(n, 3, H, W, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        out = model.vfm(imagenet_normalize(imgs)[None], ref_view_strategy="first")
+    to_da3 = Sim3(torch.tensor(0.3), gt.w2c[0, :3, :3], 0.3 * gt.w2c[0, :3, 3])
+    out = replace(out, depth=(0.3 * depth)[None], extrinsics=to_da3.apply_w2c(gt.w2c)[None, :, :3],
+                  intrinsics=gt.K[None])
+    res = align_to_user(out, [0, 1, 2], gt_user[[0, 1, 2]])
+    with torch.no_grad():
+        g, _ = gaussians_after_tto(model, imgs, res)
+        r = render(g, gt_user[[3]], mode="R")
+        wrong = render(g, Cameras(gt.w2c[[3]], gt.K[[3]], H, W), mode="R")  # base frame, not user's
+    seen = r.alpha[0] > 0.5
+    iou = float((seen & hit[3]).sum() / (seen | hit[3]).sum())
+    iou_wrong = float(((wrong.alpha[0] > 0.5) & hit[3]).sum() / ((wrong.alpha[0] > 0.5) | hit[3]).sum())
+    rel = ((r.depth[0] - 4.0 * z[3]).abs() / (4.0 * z[3]))[hit[3] & seen]
+    print(f"held-back view: IoU {iou:.3f} (wrong frame {iou_wrong:.3f}), "
+          f"median depth error {float(rel.median()):.3%}")
+    assert iou > 0.75 and iou_wrong < 0.3
+    assert float(rel.median()) < 0.05
