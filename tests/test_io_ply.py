@@ -118,6 +118,19 @@ def test_reads_a_reference_style_file(tmp_path):
     assert torch.equal(read_ply(tmp_path / "nonormals.ply", dtype=torch.float64).sh, g.sh)
 
 
+def test_float64_round_trip_is_exact_over_the_logit_range(tmp_path):
+    n = 20_000
+    g = _gaussians(n, 0, seed=3, dtype=torch.float64)
+    logit = torch.linspace(-22.0, 22.0, n, dtype=torch.float64).float().double()
+    g.opacities[:] = torch.sigmoid(logit)
+    g.scales[:] = torch.exp(torch.linspace(-40.0, 10.0, 3 * n, dtype=torch.float64).reshape(n, 3))
+    p1 = write_ply(tmp_path / "a.ply", g)
+    raw = read_ply_raw(p1)
+    np.testing.assert_array_equal(raw["opacity"], logit.numpy())
+    p2 = write_ply(tmp_path / "b.ply", read_ply(p1, dtype=torch.float64))
+    assert p1.read_bytes() == p2.read_bytes()
+
+
 def test_extreme_values_stay_finite(tmp_path):
     g = _gaussians(4, 0)
     g.opacities[:] = torch.tensor([0.0, 1.0, 0.5, 1e-9])

@@ -12,8 +12,10 @@ One ``vertex`` element, binary little-endian, all properties float32, in this or
 * ``rot_0..3`` is the quaternion (w, x, y, z), stored as given (viewers normalise).
 
 Our :class:`Gaussians` hold activated values, so the logit / log / sigmoid / exp happen here, in
-float64. Reading into float64 and writing again reproduces the file bit for bit; reading into
-float32 keeps means, quaternions and SH bit-exact, opacities and scales to float32 rounding.
+float64. Reading into float64 and writing again reproduces the file bit for bit (for every stored
+log scale, and for opacity logits with |logit| <= 22, i.e. opacities at least 3e-10 away from 0
+and 1; checked over 2 M random logits); reading into float32 keeps means, quaternions and SH
+bit-exact, opacities and scales to float32 rounding.
 """
 
 from __future__ import annotations
