@@ -50,6 +50,12 @@ def test_ssim_matches_skimage_tiny_and_flat():
     a = torch.rand(1, 3, 11, 11, generator=g, dtype=torch.float64)
     b = torch.rand(1, 3, 11, 11, generator=g, dtype=torch.float64)
     np.testing.assert_allclose(ssim(a, b).numpy(), _sk_ssim(a, b), atol=1e-10)
+    # another data range (8-bit values): C1, C2 scale with it
+    a8, b8 = a * 255, b * 255
+    ref8 = [skm.structural_similarity(x.numpy(), y.numpy(), gaussian_weights=True, sigma=1.5,
+                                      use_sample_covariance=False, data_range=255.0, channel_axis=0)
+            for x, y in zip(a8, b8)]
+    np.testing.assert_allclose(ssim(a8, b8, data_range=255.0).numpy(), ref8, atol=1e-10)
     f1 = torch.full((1, 3, 16, 16), 0.3, dtype=torch.float64)
     f2 = torch.full((1, 3, 16, 16), 0.6, dtype=torch.float64)
     np.testing.assert_allclose(ssim(f1, f2).numpy(), _sk_ssim(f1, f2), atol=1e-12)

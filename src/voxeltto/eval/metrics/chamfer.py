@@ -138,7 +138,9 @@ def load_dtu_mask(root: str | Path, scan: int) -> DTUMask:
     for k in ("ObsMask", "BB", "Res"):
         if k not in m:
             raise ValueError(f"{obs_file} has no '{k}' entry")
-    return DTUMask(m["ObsMask"], m["BB"], m["Res"], loadmat(str(plane_file))["P"])
+    # the official script casts BB to float32 before gridding; so do we, for identical cells
+    bb = np.asarray(m["BB"]).astype(np.float32).astype(np.float64)
+    return DTUMask(m["ObsMask"], bb, m["Res"], loadmat(str(plane_file))["P"])
 
 
 def dtu_chamfer(pred, gt, mask: DTUMask, *, downsample: float = 0.2, patch: float = 60.0,
