@@ -79,7 +79,9 @@ class Prediction:
 
     gaussians: the scene; cameras: (N) predicted cameras in the same frame as ``gaussians``;
     depth: (N, H, W) camera z; conf: (N, H, W) depth confidence (DA3: >= 1); voxels: occupied
-    voxel count; timings_s: optional finer per-stage times (added to the run's).
+    voxel count; timings_s: optional finer per-stage times (added to the run's); pose_cameras:
+    the cameras the model itself predicts, compared with given cameras for the pose errors (with
+    given cameras the outputs use those, so ``cameras`` would show no error).
     """
 
     gaussians: Gaussians
@@ -88,6 +90,7 @@ class Prediction:
     conf: Tensor
     voxels: int
     timings_s: dict[str, float] = field(default_factory=dict)
+    pose_cameras: Cameras | None = None  # the cameras the model predicts (pose errors); None: cameras
 
 
 class Backend(Protocol):
@@ -180,6 +183,10 @@ def render_views(gaussians: Gaussians, cameras: Cameras, mode: str = "V", *,
     return torch.cat(rgb), torch.cat(depth), torch.cat(alpha)
 
 
+def _pose_cams(p: Prediction) -> Cameras:
+    return p.pose_cameras if p.pose_cameras is not None else p.cameras
+
+
 def _mean_errors(pred: Cameras, gt: Cameras) -> tuple[float, float]:
     from voxeltto.eval.metrics import pose_errors
 
@@ -215,29 +222,38 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
         with timer("load_model"):
             backend = load_backend(opt.preset, opt.weights, opt.device)
+    size = getattr(backend, "process_size", None)
+    if size is not None and size(views.height, views.width) != (views.height, views.width):
+        h, w = size(views.height, views.width)
+        _say(opt.progress, f"resizing {views.height}x{views.width} -> {h}x{w} (the model's input size)")
+        views = views.resize(h, w)
     images = views.images.to(opt.device)
     tto: dict[str, Any] | None = None
+    if posed and len(views) < 2:
+        _say(opt.progress, "one view with a camera: TTO needs >= 2, skipped")
+        posed = False
     _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+    pred = None
     with timer("predict"):
-        pred = backend.predict(images)
-    _merge(timer, pred.timings_s, "predict")
-    if posed:
-        if len(views) < 2:
-            _say(opt.progress, "one view with a camera: TTO needs >= 2, skipped")
-            posed = False
+        if posed and hasattr(backend, "predict_cameras"):
+            before = backend.predict_cameras(images)  # the head's output is replaced after TTO
         else:
-            gt = views.cameras
-            rot0, tr0 = _mean_errors(pred.cameras, gt)
-            _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
-            with timer("tto"):
-                pred_after, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
-                                                      progress=opt.progress)
-            _merge(timer, pred_after.timings_s, "tto")
-            rot1, tr1 = _mean_errors(pred_after.cameras, gt)
-            tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
-                   "rot_err_deg": {"before": rot0, "after": rot1},
-                   "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
-            pred = pred_after
+            pred = backend.predict(images)
+            before = _pose_cams(pred)
+    if pred is not None:
+        _merge(timer, pred.timings_s, "predict")
+    if posed:
+        gt = views.cameras
+        rot0, tr0 = _mean_errors(before, gt)
+        _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
+        with timer("tto"):
+            pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps, progress=opt.progress)
+        _merge(timer, pred.timings_s, "tto")
+        rot1, tr1 = _mean_errors(_pose_cams(pred), gt)
+        tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
+               "rot_err_deg": {"before": rot0, "after": rot1},
+               "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+    assert pred is not None
     g = pred.gaussians.detach().to("cpu", torch.float32)
     cams = pred.cameras.to("cpu", torch.float32)
     _say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
@@ -414,7 +430,7 @@ def check_preset(preset: str | None) -> None:
 
 def check_weights(weights: str | None, preset: str | None) -> None:
     """A --weights value must be an existing file/folder or look like a hub id (owner/name)."""
-    if weights is None:
+    if weights is None or weights == "random":
         return
     p = Path(weights).expanduser()
     text = str(weights)
@@ -423,24 +439,146 @@ def check_weights(weights: str | None, preset: str | None) -> None:
         raise FileNotFoundError(f"weights not found: {weights}. {_weights_hint(preset)}")
 
 
-def load_backend(preset: str | None, weights: str | None, device: str = "cpu") -> Backend:
-    """The VoxelTTO model for ``preset`` with ``weights`` (or the preset's bundled weights).
+BUNDLED_WEIGHTS = Path(__file__).resolve().parent / "assets" / "weights"
+DEFAULT_PRESET = "tiny"
 
-    Unknown presets and missing weights raise ``ValueError`` / ``FileNotFoundError`` whose text
-    says what to pass or download.
+
+def bundled_weights(preset: str) -> Path:
+    """Where the weights shipped with the package for ``preset`` live (``<preset>.safetensors``)."""
+    return BUNDLED_WEIGHTS / f"{preset}.safetensors"
+
+
+def load_backend(preset: str | None, weights: str | None, device: str = "cpu") -> Backend:
+    """The VoxelTTO model for ``preset`` (default ``tiny``) with ``weights``.
+
+    weights: None = the bundled weights of the preset; ``"random"`` = untrained (seeded; for smoke
+    tests only); a ``.safetensors`` file holding the whole model (keys ``vfm.*``/``head.*``), the
+    head only (a training checkpoint's ``weights.safetensors``) or a DA3 checkpoint (VFM only); a
+    training checkpoint folder; a DA3 folder (config.json + model.safetensors) or hub id. Parts
+    not covered by the weights stay untrained and a warning says so. Unknown presets and missing
+    weights raise ``ValueError`` / ``FileNotFoundError`` saying what to pass or download.
     """
+    preset = preset or DEFAULT_PRESET
     check_preset(preset)
     check_weights(weights, preset)
-    try:
-        from voxeltto import model as model_mod
-    except ImportError as e:
-        raise ValueError("this build of voxeltto has no assembled model yet (voxeltto.model is missing); "
-                         f"reconstruct cannot run ({e})") from None
-    factory = getattr(model_mod, "load_backend", None)
-    if factory is None:
-        raise ValueError("voxeltto.model has no load_backend(preset, weights, device) yet; "
-                         "reconstruct cannot run in this build")
-    return factory(preset, weights, device)
+    from voxeltto.model import VoxelTTO, VoxelTTOConfig
+
+    if preset not in VoxelTTOConfig.presets():
+        raise ValueError(f"preset {preset!r} is a bare VFM; reconstruct needs a model preset: "
+                         f"{', '.join(VoxelTTOConfig.presets())}")
+    torch.manual_seed(0)  # untrained parts are deterministic
+    model = VoxelTTO(VoxelTTOConfig.preset(preset))
+    if weights is None:
+        path = bundled_weights(preset)
+        if not path.is_file():
+            raise FileNotFoundError(f"no bundled weights for preset {preset!r} (expected {path}). "
+                                    f"{_weights_hint(preset)} Or pass --weights random for an untrained "
+                                    "model (smoke tests only).")
+        weights = str(path)
+    if weights == "random":
+        print("warning: --weights random: the model is untrained; outputs are meaningless", file=sys.stderr)
+    else:
+        for part in load_model_weights(model, weights):
+            print(f"warning: {weights} has no weights for the {part}; it stays untrained", file=sys.stderr)
+    return VoxelTTOBackend(model.to(device).eval(), device)
+
+
+def load_model_weights(model, weights: str) -> list[str]:
+    """Load ``weights`` into a VoxelTTO; returns the parts ("VFM", "head") left untrained."""
+    from safetensors.torch import load_file
+
+    from voxeltto.vfm.checkpoint import load_state_dict_file, resolve_checkpoint
+
+    p = Path(weights).expanduser()
+    if p.is_dir() and (p / "weights.safetensors").is_file():  # a training checkpoint folder
+        p = p / "weights.safetensors"
+    if p.is_file() and p.suffix == ".safetensors":
+        try:
+            sd = load_file(str(p))
+        except Exception as e:
+            raise ValueError(f"{p}: not a readable safetensors file ({e})") from None
+        keys = set(sd)
+        if keys and all(k.startswith(("vfm.", "head.")) for k in keys):
+            _strict_load(model, sd, p, allow_missing=("vfm.", "head."))
+            have = {k.split(".", 1)[0] for k in keys}
+            return [name for pre, name in (("vfm", "VFM"), ("head", "head")) if pre not in have]
+        if keys <= set(model.head.state_dict()):
+            _strict_load(model.head, sd, p)
+            return ["VFM"]
+    w, _ = resolve_checkpoint(p if p.exists() else weights)
+    load_state_dict_file(model.vfm, w, strict=True)
+    return ["head"]
+
+
+def _strict_load(module, sd: dict, path: Path, allow_missing: tuple[str, ...] = ()) -> None:
+    own = module.state_dict()
+    unexpected = sorted(set(sd) - set(own))
+    shapes = sorted(k for k in set(sd) & set(own) if sd[k].shape != own[k].shape)
+    present = {k.split(".", 1)[0] + "." for k in sd}
+    missing = sorted(k for k in set(own) - set(sd) if not (k.startswith(allow_missing)
+                                                          and k.split(".", 1)[0] + "." not in present))
+    if unexpected or shapes or missing:
+        raise ValueError(f"{path} does not match this preset: {len(missing)} missing, {len(unexpected)} "
+                         f"unexpected, {len(shapes)} wrong-shape tensors (e.g. "
+                         f"{(missing + unexpected + shapes)[:3]}); pass --preset matching the weights")
+    module.load_state_dict(sd, strict=False)
+
+
+class VoxelTTOBackend:
+    """:class:`Backend` of the real model (:class:`voxeltto.model.VoxelTTO`) and TTO."""
+
+    name = "voxeltto"
+
+    def __init__(self, model, device: str = "cpu", process_res: int = 504) -> None:
+        self.model = model
+        self.device = device
+        self.process_res = process_res
+
+    def process_size(self, height: int, width: int) -> tuple[int, int]:
+        """The model's input size for ``height`` x ``width`` images (DA3: long side <= 504, x14)."""
+        from voxeltto.vfm.preprocess import target_size
+
+        p = self.model.cfg.vfm.patch_size
+        if height % p == 0 and width % p == 0 and max(height, width) <= self.process_res:
+            return height, width
+        _, (w2, h2) = target_size(width, height, self.process_res, "upper_bound_resize", p)
+        return h2, w2
+
+    def _prediction(self, out, pose_cams: Cameras | None = None) -> Prediction:
+        s = float(out.normalization.s)
+        return Prediction(out.gaussians_user().detach(), out.cameras_user(), (out.depth / s).detach(),
+                          out.vfm.depth_conf[0].detach(), voxels=len(out.voxels),
+                          pose_cameras=pose_cams if pose_cams is not None else out.vfm.cameras(0))
+
+    def predict(self, images: Tensor) -> Prediction:
+        with torch.no_grad():
+            out = self.model(images.to(self.device))
+        return self._prediction(out)
+
+    def predict_cameras(self, images: Tensor) -> Cameras:
+        """The frozen VFM's cameras alone (the "before TTO" poses), without the head."""
+        with torch.no_grad():
+            out, _, _, _ = self.model.run_vfm(images.to(self.device))
+        return out.cameras(0)
+
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *,
+                 progress: bool = True) -> tuple[Prediction, list[float]]:
+        """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
+        head on the adapted prediction; everything in the cameras' frame and units."""
+        from voxeltto.head.normalize import gaussians_to_user
+        from voxeltto.tto import TTOConfig, run_tto
+
+        images = images.to(self.device)
+        cfg = TTOConfig(steps=int(steps), progress=progress)
+        res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
+        u2h, cams_u = res.user_to_head, res.cameras_user
+        cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
+        with torch.no_grad():
+            feats = [p[0] for p, _ in res.output.feats]
+            h = self.model.head(feats, images, res.depth_user * u2h.s, res.conf, cams_h)
+        g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
+        pred = Prediction(g, cams_u, res.depth_user.detach(), res.conf.detach(), voxels=len(h.voxels))
+        return pred, [float(r["loss"]) for r in res.history]
 
 
 def _weights_hint(preset: str | None) -> str:

@@ -25,7 +25,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument("--html", metavar="FILE", help="write a self-contained viewer page instead of serving")
     p.add_argument("--screenshot", metavar="PNG", help="save a headless-Chromium still and exit")
-    p.add_argument("--size", default="960x640", help="screenshot size WxH (default 960x640)")
+    p.add_argument("--size", default="960x640",
+                   help="screenshot size WxH, at least 320x200 (default 960x640)")
     return p
 
 
@@ -43,6 +44,9 @@ def run(args: argparse.Namespace) -> int:
             w, h = (int(v) for v in args.size.lower().split("x"))
         except ValueError:
             raise CLIError(f"--size must look like 960x640, got {args.size!r}") from None
+        if w < 320 or h < 200:
+            # headless Chromium clamps smaller windows and the still comes out empty
+            raise CLIError(f"--size {args.size} is too small for a headless still; use at least 320x200")
         srv, url = serve_in_thread(g, cams, host=args.host, port=args.port)
         try:
             print(f"wrote {screenshot(url, args.screenshot, width=w, height=h)}")
