@@ -148,19 +148,26 @@ def rasterize_r(vg: ViewGaussians, K: Tensor, width: int, height: int,
 # V
 # ------------------------------------------------------------------------------------------
 def ray_peaks(dirs: Tensor, whiten: Tensor, m0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact ray/Gaussian evaluation. dirs (..., P, 3) unit; whiten (..., L, 3, 3); m0 (..., L, 3).
+    """Exact ray/Gaussian evaluation. dirs (T, P, 3) (any length, e.g. z = 1); whiten (T, L, 3, 3);
+    m0 (T, L, 3).
 
-    Returns q* (Mahalanobis^2 of the closest approach), t* (peak distance) and prec = d^T A d,
-    each (..., P, L). q* = |M d x M mu|^2 / |M d|^2 avoids the cancellation of
-    mu^T A mu - (d^T A mu)^2 / d^T A d for thin Gaussians.
+    Returns q* (Mahalanobis^2 of the closest approach), t* (peak distance along the *unit* ray)
+    and prec = d^T A d for the unit ray, each (T, P, L). q* = |M d x M mu|^2 / |M d|^2 avoids the
+    cancellation of mu^T A mu - (d^T A mu)^2 / d^T A d for thin Gaussians. M d and M d x M mu
+    are linear in d, so both come from one batched matmul each.
     """
-    g = torch.einsum("...ljk,...pk->...plj", whiten, dirs)  # M d
-    m = m0.unsqueeze(-3).expand_as(g)
+    T, P, _ = dirs.shape
+    L = whiten.shape[1]
+    cols = whiten.transpose(-1, -2)  # (T, L, j, k) = M[:, k, j]: column j of M
+    g = torch.bmm(dirs, cols.permute(0, 2, 1, 3).reshape(T, 3, L * 3)).view(T, P, L, 3)
+    cm = torch.linalg.cross(cols, m0[:, :, None, :].expand_as(cols), dim=-1)  # (T, L, j, 3)
+    cr = torch.bmm(dirs, cm.permute(0, 2, 1, 3).reshape(T, 3, L * 3)).view(T, P, L, 3)
+    gm = torch.bmm(dirs, (cols @ m0[..., None])[..., 0].transpose(1, 2))  # (T, P, L)
     prec = (g * g).sum(-1)
-    tstar = (g * m).sum(-1) / prec
-    cr = torch.linalg.cross(g, m, dim=-1)
     q = (cr * cr).sum(-1) / prec
-    return q, tstar, prec
+    n2 = (dirs * dirs).sum(-1, keepdim=True)
+    tstar = gm / prec * n2.sqrt()
+    return q, tstar, prec / n2
 
 
 def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Tensor, color: Tensor,
@@ -173,7 +180,11 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
     kept = valid[:, None, :] & (alpha >= ALPHA_MIN)
     nk = int(kept.sum(-1).max()) if kept.numel() else 0
     key = torch.where(kept, tstar.detach(), torch.full_like(tstar, math.inf))
-    srt = torch.sort(key, dim=-1, stable=True).indices[..., :nk]
+    if 4 * nk < key.shape[-1]:
+        # only the nk nearest matter (non-kept keys are inf); a partial sort is much cheaper
+        srt = torch.topk(key, nk, dim=-1, largest=False, sorted=True).indices
+    else:
+        srt = torch.sort(key, dim=-1, stable=True).indices[..., :nk]
     kept = torch.take_along_dim(kept, srt, -1)
     zero = torch.zeros((), dtype=alpha.dtype, device=alpha.device)
     alpha = torch.where(kept, torch.take_along_dim(alpha, srt, -1), zero)
@@ -183,7 +194,7 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
 
     w, log_tf, used = composite(alpha)
     rgb = (w[..., None] * color[gs]).sum(-2)
-    dz = dirs[..., 2]
+    dz = dirs[..., 2] / dirs.norm(dim=-1)
     depth = (w * tstar).sum(-1) * dz
     n = used.sum(-1).to(w.dtype)
 
@@ -232,8 +243,7 @@ def rasterize_v(vg: ViewGaussians, K: Tensor, width: int, height: int, near: flo
         gidx = _gather_lists(lists, tiles)
         dx = (x.to(Kd.dtype) + 0.5 - Kd[0, 2]) / Kd[0, 0]
         dy = (y.to(Kd.dtype) + 0.5 - Kd[1, 2]) / Kd[1, 1]
-        d = torch.stack([dx, dy, torch.ones_like(dx)], -1)
-        d = d / d.norm(dim=-1, keepdim=True)
+        d = torch.stack([dx, dy, torch.ones_like(dx)], -1)  # z = 1 rays; ray_peaks normalises
         args = (d, gidx, vg.whiten, vg.m0, vg.opacity, vg.color, float(near), opts.iters, opts.median_newton,
                 opts.median_min_slope)
         parts.append(_run(_chunk_v, args, opts.checkpoint))
