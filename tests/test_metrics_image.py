@@ -120,3 +120,22 @@ def test_psnr_hand_values_and_skimage():
     assert torch.isinf(psnr(torch.full_like(t, 2.0), torch.ones_like(t))).all()
     with pytest.raises(ValueError, match="empty mask"):
         psnr(p, t, mask=torch.zeros(2, 8, 8, dtype=torch.bool))
+
+
+def test_rgb_metrics_bundle():
+    from voxeltto.eval.metrics import rgb_metrics
+
+    a, b = _pair(4)
+    calls = []
+
+    def fake_lpips(x, y):  # any callable (N,3,H,W) x2 -> (N,) works as the LPIPS net
+        calls.append(x.shape)
+        return (x - y).abs().flatten(1).mean(1)
+
+    out = rgb_metrics(a, b, lpips_net=fake_lpips)
+    np.testing.assert_allclose(out["ssim"], _sk_ssim(a, b), atol=1e-10)
+    ref_psnr = [skm.peak_signal_noise_ratio(y.numpy(), x.numpy(), data_range=1.0) for x, y in zip(a, b)]
+    np.testing.assert_allclose(out["psnr"], ref_psnr, atol=1e-9)
+    assert out["mean"]["ssim"] == pytest.approx(sum(out["ssim"]) / 2)
+    assert len(out["lpips"]) == 2 and calls == [a.shape]
+    assert "lpips" not in rgb_metrics(a, b)

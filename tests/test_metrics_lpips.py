@@ -216,3 +216,8 @@ def test_lpips_parity_with_lpips_package(weight_files, monkeypatch):
     want = ref(x, y, normalize=True).flatten()
     assert bool((want > 0).all())
     torch.testing.assert_close(ours(x, y), want, rtol=1e-9, atol=1e-12)
+
+
+def test_lpips_save_safetensors_round_trip(net64, tmp_path):
+    p = net64.save_safetensors(tmp_path / "lpips_vgg.safetensors")
+    assert _same_weights(LPIPSVGG.from_files(weights=p), net64)

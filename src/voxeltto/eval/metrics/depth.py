@@ -5,7 +5,9 @@ Scale policy (say which one a table used):
 * ``scale="none"``: compare as is. Use after TTO, whose cameras already carry the given scale.
 * ``scale="median"``: one factor for the whole set, ``s = median(gt) / median(pred)`` over all valid
   pixels of all views (per-sequence median scaling, as MonST3R's ``depth_evaluation``).
-* ``scale=<float or 0-d tensor>``: a given factor, e.g. the Umeyama Sim(3) scale of the cameras.
+* ``scale=<float or 0-d tensor>``: a given factor, e.g. the Umeyama Sim(3) scale of the cameras,
+  ``pose_errors(pred_w2c, gt_w2c, align="umeyama")["scale"]`` (it maps predicted to ground-truth
+  units, so it multiplies predicted depth).
 
 The prediction is multiplied by ``s`` before every metric. Valid pixels: ``mask`` (if given), finite
 ground truth, ``gt > min_depth`` and ``gt < max_depth`` (if given). Metrics are computed per view on

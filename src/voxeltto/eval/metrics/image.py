@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["psnr", "ssim", "ssim_loss", "gaussian_window_1d"]
+__all__ = ["psnr", "ssim", "ssim_loss", "gaussian_window_1d", "rgb_metrics"]
 
 
 def _check_pair(name: str, x: Tensor, y: Tensor) -> None:
@@ -117,3 +117,17 @@ def ssim_loss(pred: Tensor, target: Tensor, **kwargs) -> Tensor:
     """1 - mean SSIM over the batch (a scalar training loss); kwargs as :func:`ssim`."""
     return 1.0 - ssim(pred, target, reduction="mean", **kwargs)
 
+
+
+def rgb_metrics(pred: Tensor, target: Tensor, *, lpips_net=None, mask: Tensor | None = None) -> dict:
+    """Per-image ``psnr``, ``ssim`` and (when ``lpips_net`` is given, e.g. a loaded
+    :class:`~voxeltto.eval.metrics.lpips.LPIPSVGG`) ``lpips`` as lists of floats, plus their means
+    under ``mean``. ``mask`` (N, H, W) applies to PSNR only (SSIM and LPIPS see whole images, as
+    in the papers). No gradients are kept."""
+    with torch.no_grad():
+        out = {"psnr": psnr(pred, target, mask=mask).tolist(),
+               "ssim": ssim(pred.clamp(0, 1), target).tolist()}
+        if lpips_net is not None:
+            out["lpips"] = lpips_net(pred.clamp(0, 1), target).tolist()
+    out["mean"] = {k: sum(v) / len(v) for k, v in out.items()}
+    return out

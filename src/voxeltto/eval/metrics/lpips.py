@@ -197,6 +197,18 @@ class LPIPSVGG(nn.Module):
                 raise ValueError(f"{p} holds no LPIPS 'lin0..lin4' entries")
         return LPIPSVGG().load_parts(vgg, lins)
 
+    def save_safetensors(self, path: str | Path) -> Path:
+        """Write trunk and heads as one safetensors file (loadable with ``from_files(weights=...)``),
+        atomically."""
+        from safetensors.torch import save_file
+
+        from ...io.atomic import atomic_path
+
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(tmp))
+        return path
+
     def features(self, x: Tensor) -> list[Tensor]:
         """The five unit-normalised VGG taps of images already mapped by the scaling layer."""
         taps = []
