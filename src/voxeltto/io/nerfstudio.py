@@ -25,7 +25,7 @@ from voxeltto.core.cameras import OPENGL_TO_OPENCV
 
 from .atomic import atomic_write_text
 
-__all__ = ["NerfstudioFrame", "read_transforms", "write_transforms", "frames_to_cameras"]
+__all__ = ["NerfstudioFrame", "read_transforms", "parse_transforms", "write_transforms", "frames_to_cameras"]
 
 _DIST_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 _MODELS = ("PINHOLE", "OPENCV", "SIMPLE_PINHOLE")
@@ -91,15 +91,21 @@ def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, 
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+    return parse_transforms(data, path.parent, str(path))
+
+
+def parse_transforms(
+    data: Any, root: Path, path: str = "transforms.json", key: str = "frames"
+) -> tuple[list[NerfstudioFrame], dict[str, Any]]:
+    """:func:`read_transforms` on an already parsed JSON object; frames from ``data[key]``."""
     if not isinstance(data, dict):
         raise ValueError(f"{path}: top level must be a JSON object")
-    frames = data.get("frames")
+    frames = data.get(key)
     if not isinstance(frames, list) or not frames:
-        raise ValueError(f"{path}: needs a non-empty 'frames' list")
-    root = path.parent
+        raise ValueError(f"{path}: needs a non-empty '{key}' list")
     out = []
     for i, fr in enumerate(frames):
-        where = f"{path}: frames[{i}]"
+        where = f"{path}: {key}[{i}]"
         if not isinstance(fr, dict):
             raise ValueError(f"{where}: must be an object")
         get = lambda k, fr=fr: fr.get(k, data.get(k))  # noqa: E731 (per-frame value wins)
@@ -161,7 +167,7 @@ def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, 
                 fp,
             )
         )
-    return out, {k: v for k, v in data.items() if k != "frames"}
+    return out, {k: v for k, v in data.items() if k not in ("frames", "test_frames")}
 
 
 def frames_to_cameras(frames: list[NerfstudioFrame], height: int, width: int) -> Cameras:
