@@ -162,6 +162,10 @@ def test_atomic_write_keeps_old_file(tmp_path, monkeypatch):
         bad.means[0, 0] = float("nan")
         write_ply(tmp_path / "nan.ply", bad)
     assert not (tmp_path / "nan.ply").exists()
+    neg = _gaussians(3, 0)
+    neg.scales[1, 2] = -0.1
+    with pytest.raises(ValueError, match="cannot write .*non-negative"):
+        write_ply(tmp_path / "neg.ply", neg)
 
 
 def test_read_errors(tmp_path):

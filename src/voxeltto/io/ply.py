@@ -59,10 +59,10 @@ def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> 
     log (an exact 0 or 1 has no finite logit). ``text`` writes ASCII PLY (for debugging).
     """
     g = gaussians
-    for name in ("means", "quats", "scales", "opacities", "sh"):
-        t = getattr(g, name)
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"cannot write {path}: Gaussians.{name} has non-finite values")
+    try:
+        g.validate()  # finite, non-degenerate quaternions, scales >= 0, opacities in [0, 1]
+    except ValueError as e:
+        raise ValueError(f"cannot write {path}: {e}") from e
     n = len(g)
     k = g.sh.shape[1]
     names = ply_property_names(g.sh_degree)

@@ -39,7 +39,7 @@ def _u8(x: np.ndarray) -> np.ndarray:
 def gaussians_to_splat_bytes(gaussians: Gaussians, *, sort: bool = True) -> bytes:
     """The ``.splat`` bytes of ``gaussians`` (32 per Gaussian)."""
     g = gaussians.detach().to(device="cpu", dtype=torch.float64)
-    g.validate()
+    g.validate()  # finite, non-degenerate quaternions, scales >= 0, opacities in [0, 1]
     means = g.means.numpy()
     scales = g.scales.numpy()
     opac = g.opacities.numpy()
