@@ -1,6 +1,38 @@
 """Data: posed views, procedural scenes, dataset readers, generic inputs and clip sampling."""
 
-from .procedural import make_scene, make_trajectory, procedural_views, render_views
+from .inputs import load_colmap_views, load_image_folder, load_input, load_nerfstudio_views
+from .procedural import Scene, make_scene, make_trajectory, procedural_views, render_views
+from .sampling import (
+    Clip,
+    ClipDataset,
+    ClipIterableDataset,
+    ClipSampler,
+    ClipSource,
+    ProceduralDataset,
+    collate_clips,
+    sample_frame_indices,
+    split_context_target,
+)
 from .views import Views
 
-__all__ = ["Views", "make_scene", "make_trajectory", "procedural_views", "render_views"]
+__all__ = [
+    "Clip",
+    "ClipDataset",
+    "ClipIterableDataset",
+    "ClipSampler",
+    "ClipSource",
+    "ProceduralDataset",
+    "Scene",
+    "Views",
+    "collate_clips",
+    "load_colmap_views",
+    "load_image_folder",
+    "load_input",
+    "load_nerfstudio_views",
+    "make_scene",
+    "make_trajectory",
+    "procedural_views",
+    "render_views",
+    "sample_frame_indices",
+    "split_context_target",
+]
