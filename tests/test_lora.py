@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from test_vfm_units import random_net
+from test_vfm_units import _one_thread, random_net  # noqa: F401
 from voxeltto.vfm.attention import Attention
 from voxeltto.vfm.lora import (
     LoRAQKV,
@@ -160,3 +160,21 @@ def test_bad_lora_args():
         add_lora(net, rank=0)
     with pytest.raises(ValueError, match="add_lora"):
         disable_lora(net)
+
+
+def test_gradient_checkpointing_gives_the_same_adapter_gradients():
+    net = random_net()
+    x = _inputs(5)
+    adapters = add_lora(net)
+    with torch.no_grad():
+        for p in adapters.parameters():
+            p.normal_(0, 0.05)
+    grads = []
+    for ckpt in (False, True):
+        net.set_gradient_checkpointing(ckpt)
+        adapters.zero_grad()
+        _loss(net(x)).backward()
+        grads.append([p.grad.clone() for p in adapters.parameters()])
+    net.set_gradient_checkpointing(False)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)

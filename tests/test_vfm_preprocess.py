@@ -60,3 +60,21 @@ def test_normalize_extrinsics_invariant_to_similarity():
     b, scale_b = normalize_extrinsics(sim.apply_w2c(w2c)[None])
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(scale_b, 3 * scale)
+
+
+def test_load_image_from_path_and_errors(tmp_path):
+    from PIL import Image
+
+    from voxeltto.vfm.preprocess import load_image
+
+    arr = (np.arange(20 * 30 * 3) % 256).astype(np.uint8).reshape(20, 30, 3)
+    Image.fromarray(arr).save(tmp_path / "a.png")
+    rgb, _, K = preprocess_images([str(tmp_path / "a.png")], process_res=30)
+    assert K is None and rgb.shape == (1, 3, 14, 28)  # 20 -> 14 (nearer than 28), 30 -> 28
+    assert np.array_equal(np.asarray(load_image(tmp_path / "a.png")), arr)
+    with pytest.raises(FileNotFoundError):
+        load_image(tmp_path / "missing.png")
+    with pytest.raises(ValueError, match="unsupported"):
+        load_image(42)
+    with pytest.raises(ValueError, match="intrinsics"):
+        preprocess_images([arr], torch.eye(3).repeat(2, 1, 1))
