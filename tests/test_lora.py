@@ -150,6 +150,10 @@ def test_fp32_adapter_over_bf16_base():
     y.float().square().mean().backward()
     assert lora.B_v.grad.dtype == torch.float32 and torch.isfinite(lora.B_v.grad).all()
     assert attn.qkv.weight.grad is not None  # base not frozen here; adapters do not block it
+    # under bf16 autocast (as the CUDA path runs the backbone) the adapter still computes in fp32
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert attn.qkv(x.float()).dtype == torch.bfloat16
+        assert lora(x.float()).dtype == torch.float32
 
 
 def test_bad_lora_args():

@@ -53,9 +53,11 @@ class LoRAQKV(nn.Module):
                 B.zero_()
 
     def forward(self, x: Tensor) -> Tensor:
-        h = x.float() @ self.A.t()
-        B = torch.cat([self.B_q, self.B_k, self.B_v], dim=0)
-        return (h @ B.t()) * self.scale
+        # float32 even inside the frozen base's bf16 autocast region
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            h = x.float() @ self.A.t()
+            B = torch.cat([self.B_q, self.B_k, self.B_v], dim=0)
+            return (h @ B.t()) * self.scale
 
 
 class LoRAAdapters(nn.Module):
