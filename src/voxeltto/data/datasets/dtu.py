@@ -23,6 +23,7 @@ Evaluation data (``SampleSet.zip`` + ``Points.zip`` from the DTU site), for Cham
 from __future__ import annotations
 
 import re
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +90,7 @@ class DTU(SceneDataset):
                 try:
                     with np.load(p, allow_pickle=False) as z:
                         return p, {k: np.asarray(z[k]) for k in z.files}
-                except (ValueError, OSError, EOFError) as e:
+                except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
                     raise ValueError(f"{p}: unreadable cameras file ({e})") from e
         raise ValueError(f"dtu: {d} has no cameras.npz / cameras_sphere.npz")
 

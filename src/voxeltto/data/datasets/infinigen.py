@@ -15,6 +15,7 @@ Older releases name files ``Image_0048_00_00.png``; any suffix after the type pr
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +68,7 @@ class Infinigen(SceneDataset):
             try:
                 with np.load(cv, allow_pickle=False) as z:
                     K, T = np.asarray(z["K"], np.float64), z["T"]
-            except (KeyError, ValueError, OSError, EOFError) as e:
+            except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
                 raise ValueError(f"{cv}: unreadable camview (needs K and T): {e}") from e
             if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
                 raise ValueError(f"{cv}: K must be a valid 3x3 intrinsics matrix")
