@@ -249,6 +249,22 @@ def test_posed_colmap(scene, oracle, tmp_path, capsys):
     assert not (out / "report.html").exists()
 
 
+def test_posed_our_cameras_json(scene, oracle, tmp_path, capsys):
+    from voxeltto.io.cameras_json import write_cameras_json
+
+    cams_path = write_cameras_json(tmp_path / "cameras.json", scene["views"].cameras, scene["names"])
+    out = tmp_path / "out"
+    rc, stdout, err = run_cli(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
+                               "--tto-steps", "3", "--renderer", "R", "--no-report", "--quiet",
+                               "--out", str(out)], capsys)
+    assert rc == 0, err
+    check_posed_outputs(out, scene, oracle.calls, stdout)
+    # one camera fewer than images: the message names the image and the flag
+    write_cameras_json(cams_path, scene["views"].cameras[:3], scene["names"][:3])
+    fails_with(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
+                "--out", str(tmp_path / "o")], capsys, "frame_03.png", "--skip-unmatched")
+
+
 def test_scene_ply_reference_layout(posed_run):
     """Decode scene.ply with plyfile alone, by the reference 3DGS layout and activations."""
     from plyfile import PlyData

@@ -77,9 +77,61 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
     if cameras is not None and not Path(cameras).exists():
         raise CLIError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
     try:
+        if cameras is not None and _is_our_cameras_json(Path(cameras)):
+            return _load_with_cameras_json(src, Path(cameras), skip_unmatched)
         return load_input(src, cameras, skip_unmatched=skip_unmatched)
     except ValueError as e:
         raise CLIError(_friendly(e)) from None
+
+
+def _is_our_cameras_json(p: Path) -> bool:
+    import json
+
+    from voxeltto.io.cameras_json import FORMAT_NAME
+
+    if not p.is_file() or p.suffix.lower() != ".json":
+        return False
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("format") == FORMAT_NAME
+
+
+def _load_with_cameras_json(images, path: Path, skip_unmatched: bool):
+    """Images + our cameras.json, matched by file name (cameras rescaled to the images' size)."""
+    from voxeltto.core import Cameras
+    from voxeltto.data.inputs import load_image_folder
+    from voxeltto.data.views import Views
+    from voxeltto.io.cameras_json import read_cameras_json
+
+    cf = read_cameras_json(path)
+    cams = cf.cameras
+    views = load_image_folder(images)
+    by_name = {Path(n).name: i for i, n in enumerate(cf.file_paths)}
+    sel, idx, missing = [], [], []
+    for j, n in enumerate(views.names):
+        i = by_name.get(Path(n).name)
+        if i is None:
+            missing.append(n)
+        else:
+            sel.append(j)
+            idx.append(i)
+    unused = sorted(set(cf.file_paths) - {cf.file_paths[i] for i in idx})
+    if (missing or unused) and not skip_unmatched:
+        what = f"no camera for image(s) {missing[:5]}" if missing else f"no image for camera(s) {unused[:5]}"
+        raise ValueError(f"{path}: {what}; pass --skip-unmatched to ignore them")
+    if not sel:
+        raise ValueError(f"{path}: no image matches any camera")
+    h, w = views.height, views.width
+    if (cams.height, cams.width) != (h, w):
+        if abs((w / h) / (cams.width / cams.height) - 1) > 0.01:
+            raise ValueError(f"{path}: cameras are {cams.height}x{cams.width} but the images are {h}x{w} "
+                             "(different aspect ratio)")
+        cams = cams.resize(h, w)
+    c = Cameras(cams.w2c[idx], cams.K[idx], h, w)
+    meta = dict(views.meta, source="cameras_json", has_cameras=True, skipped=missing + unused)
+    return Views(views.images[sel], c, None, [views.names[j] for j in sel], meta)
 
 
 def run(args: argparse.Namespace) -> int:
