@@ -208,9 +208,14 @@ def test_lpips_parity_with_lpips_package(weight_files, monkeypatch):
         monkeypatch.setitem(sys.modules, "torchvision.models", tv.models)
     for name in [m for m in sys.modules if m == "lpips" or m.startswith("lpips.")]:
         monkeypatch.delitem(sys.modules, name)
-    import lpips
+    try:
+        import lpips
 
-    ref = lpips.LPIPS(net="vgg", verbose=False).double()
+        ref = lpips.LPIPS(net="vgg", verbose=False).double()
+    finally:
+        # do not leave an lpips bound to the stand-in behind for other tests
+        for name in [m for m in sys.modules if m == "lpips" or m.startswith("lpips.")]:
+            del sys.modules[name]
     ours = LPIPSVGG.from_files(hub_vgg if real_trunk else d / "vgg16-397923af.pth", lin_file).double()
     x, y = _images(6), _images(7)
     want = ref(x, y, normalize=True).flatten()
