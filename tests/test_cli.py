@@ -405,14 +405,15 @@ def test_help_has_examples(capsys):
 def test_render_same_cameras_reproduces_renders(posed_run, tmp_path, capsys):
     out = posed_run["out"]
     # default cameras (the scene's cameras.json) and the user's transforms.json give the same frames
-    for argv, sub in ((["--scene", str(out)], "a"), (["--scene", str(out), "--cameras",
-                                                      str(posed_run["transforms"])], "b")):
+    for argv, sub in ((["--scene", str(out)], "a"),
+                      (["--scene", str(out), "--cameras", str(posed_run["transforms"])], "b"),
+                      (["--scene", str(out), "--cameras", str(out / "cameras.json")], "c")):
         rc, _, err = run_cli(["render", *argv, "--renderer", "R", "--quiet", "--out", str(tmp_path / sub)],
                              capsys)
         assert rc == 0, err
     for n in ("frame_00", "frame_03"):
         ref = np.asarray(Image.open(out / "renders" / f"{n}.png"))
-        for sub in ("a", "b"):
+        for sub in ("a", "b", "c"):
             np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / sub / f"{n}.png")), ref)
         np.testing.assert_allclose(np.load(tmp_path / "a" / f"{n}_depth.npy"),
                                    np.load(out / "renders" / f"{n}_depth.npy"), rtol=1e-6)

@@ -62,6 +62,7 @@ def _friendly(e: ValueError) -> str:
 def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
     """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
     from voxeltto.cli.main import CLIError
+    from voxeltto.cli.scene_io import is_our_cameras_json
     from voxeltto.data.inputs import load_input
 
     if len(images) == 1 and Path(images[0]).is_dir():
@@ -77,25 +78,11 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
     if cameras is not None and not Path(cameras).exists():
         raise CLIError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
     try:
-        if cameras is not None and _is_our_cameras_json(Path(cameras)):
+        if cameras is not None and is_our_cameras_json(Path(cameras)):
             return _load_with_cameras_json(src, Path(cameras), skip_unmatched)
         return load_input(src, cameras, skip_unmatched=skip_unmatched)
     except ValueError as e:
         raise CLIError(_friendly(e)) from None
-
-
-def _is_our_cameras_json(p: Path) -> bool:
-    import json
-
-    from voxeltto.io.cameras_json import FORMAT_NAME
-
-    if not p.is_file() or p.suffix.lower() != ".json":
-        return False
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError):
-        return False
-    return isinstance(data, dict) and data.get("format") == FORMAT_NAME
 
 
 def _load_with_cameras_json(images, path: Path, skip_unmatched: bool):

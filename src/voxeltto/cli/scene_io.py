@@ -10,8 +10,8 @@ from pathlib import Path
 
 from voxeltto.core import Cameras, Gaussians
 
-__all__ = ["load_cameras_file", "load_scene", "read_cameras_json", "read_ply", "save_cameras_json",
-           "write_ply"]
+__all__ = ["is_our_cameras_json", "load_cameras_file", "load_scene", "read_cameras_json", "read_ply",
+           "save_cameras_json", "write_ply"]
 
 
 def read_ply(path: str | Path) -> Gaussians:
@@ -43,6 +43,22 @@ def save_cameras_json(path: str | Path, cameras: Cameras, names: list[str]) -> N
     write_cameras_json(path, cameras, names)
 
 
+def is_our_cameras_json(p: Path) -> bool:
+    """True for a cameras.json of :mod:`voxeltto.io.cameras_json` (it has ``frames`` like a
+    transforms.json, so it is told apart by its ``format`` key)."""
+    import json
+
+    from voxeltto.io.cameras_json import FORMAT_NAME
+
+    if not p.is_file() or p.suffix.lower() != ".json":
+        return False
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("format") == FORMAT_NAME
+
+
 def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
     """Cameras (and view names) from transforms.json, a COLMAP model (folder or file in it) or our
     cameras.json; no images needed. Image sizes come from the file."""
@@ -51,7 +67,7 @@ def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
     from voxeltto.io import nerfstudio as ns_io
 
     p = Path(path)
-    fmt = detect_cameras_format(p)
+    fmt = "cameras_json" if is_our_cameras_json(p) else detect_cameras_format(p)
     if fmt == "colmap":
         model = colmap_io.read_model(p if p.is_dir() else p.parent, points=False)
         cams, names, dist = colmap_io.model_to_cameras(model)
