@@ -1,10 +1,10 @@
 mode: head
 model:
   kind: voxeltto
-  preset: paper
+  preset: da3-giant
   overrides: []
   init: null
-  vfm_weights: null
+  vfm_weights: checkpoints/da3-giant-1.1/model.safetensors
 loss:
   depth: 0.25
   align: 0.25

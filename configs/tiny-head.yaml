@@ -18,10 +18,10 @@ vfm_loss:
   camera: 1.0
   ray: 0.5
 optim:
-  lr: 0.002
+  lr: 0.01
   min_lr: 1.0e-05
-  warmup_steps: 5
-  steps: 60
+  warmup_steps: 2
+  steps: 10
   betas:
   - 0.9
   - 0.999
@@ -36,11 +36,11 @@ data:
     weight: 1.0
   batch_size: 1
   min_frames: 2
-  max_frames: 3
-  height: 32
-  width: 48
+  max_frames: 2
+  height: 28
+  width: 28
   val_clips: 2
-  val_frames: 3
+  val_frames: 2
   seed: 0
 run:
   out_dir: runs/tiny-head
@@ -48,9 +48,9 @@ run:
   device: auto
   bf16: true
   grad_checkpointing: false
-  log_every: 5
-  val_every: 30
-  ckpt_every: 30
+  log_every: 1
+  val_every: 10
+  ckpt_every: 10
   keep_last: 2
   resume: auto
   tensorboard: false

@@ -5,8 +5,9 @@ Presets (``TrainConfig.preset(name)``, also written to ``configs/<name>.yaml``):
 * ``paper``: the paper's head recipe. Adam, lr 3e-6, 2 K linear warm-up, cosine to 1e-8 over
   30 K iterations, clips of 3-16 frames at 224x448 from the four training datasets mixed,
   loss 0.25 depth-L1 + 0.25 VFM-depth alignment + 0.9 RGB-L1 + 1.0 SSIM, V renderer.
-* ``tiny-head``: the same recipe on procedural clips with the tiny VoxelTTO model, small
-  images and a higher learning rate, for CPU smoke runs and tests.
+* ``tiny-head``: the same loss on procedural clips with the tiny VoxelTTO model (random, untrained
+  VFM unless ``model.vfm_weights`` is set), 28x28 images, 10 steps at lr 1e-2, for CPU smoke
+  runs and the convergence test.
 * ``toy``: a few-thousand-parameter stand-in model (:mod:`voxeltto.train.toy`) that needs no
   VFM, head or renderer; used by the distributed/resume tests.
 * ``vfm-tiny``: the separate VFM-from-scratch mode (:mod:`voxeltto.train.vfm_pretrain`).
@@ -191,7 +192,8 @@ def _paper() -> TrainConfig:
     datasets = [DatasetSpec(kind=k, path=f"data/{k}", weight=1.0)
                 for k in ("re10k", "dl3dv", "scannetpp", "co3d")]
     return TrainConfig(
-        model=ModelSpec(kind="voxeltto", preset="paper"),
+        model=ModelSpec(kind="voxeltto", preset="da3-giant",
+                        vfm_weights="checkpoints/da3-giant-1.1/model.safetensors"),
         optim=OptimConfig(lr=3e-6, min_lr=1e-8, warmup_steps=2000, steps=30000),
         data=DataConfig(datasets=datasets, batch_size=8, min_frames=3, max_frames=16, height=224,
                         width=448),
@@ -203,10 +205,10 @@ def _paper() -> TrainConfig:
 def _tiny_head() -> TrainConfig:
     return TrainConfig(
         model=ModelSpec(kind="voxeltto", preset="tiny"),
-        optim=OptimConfig(lr=2e-3, min_lr=1e-5, warmup_steps=5, steps=60),
+        optim=OptimConfig(lr=1e-2, min_lr=1e-5, warmup_steps=2, steps=10),
         data=DataConfig(datasets=[DatasetSpec(kind="procedural")], batch_size=1, min_frames=2,
-                        max_frames=3, height=32, width=48, val_clips=2, val_frames=3),
-        run=RunConfig(out_dir="runs/tiny-head", log_every=5, val_every=30, ckpt_every=30, keep_last=2),
+                        max_frames=2, height=28, width=28, val_clips=2, val_frames=2),
+        run=RunConfig(out_dir="runs/tiny-head", log_every=1, val_every=10, ckpt_every=10, keep_last=2),
     )
 
 

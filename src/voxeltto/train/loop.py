@@ -241,16 +241,20 @@ class Trainer:
             self.task.eval()
             rng = torch.get_rng_state()
             losses, psnrs, grids = [], [], []
+            part_sums: dict[str, float] = {}
             for ref in val_plan(self.cfg.data):
-                loss, _, pred, views = self._clip_loss(self.task, ref, -1)
+                loss, parts, pred, views = self._clip_loss(self.task, ref, -1)
                 losses.append(float(loss))
+                for k, v in parts.items():
+                    part_sums[k] = part_sums.get(k, 0.0) + float(v)
                 if isinstance(pred, TrainPrediction):
                     psnrs.append(float(psnr(pred.rgb.float(), views.images, reduction="mean")))
                     dep = depth_to_rgb(pred.depth.float(), pred.valid_mask())
                     grids += [views.images, pred.rgb.float(), dep]
             torch.set_rng_state(rng)
             self.task.train(was)
-            row = {"split": "val", "step": self.step, "loss": sum(losses) / len(losses)}
+            row = {"split": "val", "step": self.step, "loss": sum(losses) / len(losses),
+                   **{k: v / len(losses) for k, v in sorted(part_sums.items())}}
             if psnrs:
                 row["psnr"] = sum(psnrs) / len(psnrs)
                 save_image_grid(self.p.out_dir / "val" / f"step_{self.step:08d}.png", grids)
