@@ -83,3 +83,62 @@ def test_loss_curve_points_follow_values():
 def test_report_without_optional_parts():
     text = build_report({"counts": {"views": 1}})
     assert "<img" not in text and "Counts" in text and "Test-time" not in text
+
+
+def _tiny_reconstruction(n=2, h=12, w=16, n_gauss=10):
+    from voxeltto.core import Cameras, Gaussians, intrinsics_matrix
+    from voxeltto.data.views import Views
+    from voxeltto.pipeline import Reconstruction
+
+    g = torch.Generator().manual_seed(1)
+    K = intrinsics_matrix(*(torch.full((n,), v) for v in (20.0, 20.0, w / 2, h / 2)))
+    cams = Cameras(torch.eye(4).expand(n, 4, 4).clone(), K, h, w)
+    imgs = torch.rand(n, 3, h, w, generator=g)
+    depth = 1 + torch.rand(n, h, w, generator=g)
+    gs = Gaussians(torch.randn(n_gauss, 3, generator=g), torch.randn(n_gauss, 4, generator=g),
+                   torch.rand(n_gauss, 3, generator=g) * 0.1, torch.rand(n_gauss, generator=g),
+                   torch.randn(n_gauss, 1, 3, generator=g))
+    views = Views(imgs, cams, None, [f"sub/v{i}.png" for i in range(n)])
+    return Reconstruction(views, False, gs, cams, depth, depth + 1, imgs, depth, torch.ones_like(depth),
+                          {"timings_s": {}, "counts": {"views": n, "voxels": 5, "gaussians": n_gauss}})
+
+
+def test_write_reconstruction_layout_and_report_extra(tmp_path):
+    from voxeltto.pipeline import write_reconstruction
+
+    rec = _tiny_reconstruction()
+    test_gt = torch.rand(1, 3, 12, 16)
+    extra = {"test_gt": test_gt, "test_renders": test_gt, "test_names": ["held-out"],
+             "metrics": {"test": {"PSNR": 31.5}}}
+    files = write_reconstruction(rec, tmp_path, progress=False, report_extra=extra)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["cameras.json", "colmap", "conf", "depth", "renders", "report.html", "scene.ply",
+                     "summary.json"]
+    assert sorted(p.name for p in (tmp_path / "depth").iterdir()) == ["sub__v0.npy", "sub__v0.png",
+                                                                      "sub__v1.npy", "sub__v1.png"]
+    np.testing.assert_array_equal(np.load(tmp_path / "depth" / "sub__v1.npy"), rec.depth[1].numpy())
+    text = (tmp_path / "report.html").read_text()
+    assert "Test views (rendered)" in text and "held-out" in text and "31.5" in text
+    p = _Collect()
+    p.feed(text)
+    assert len(p.srcs) == 3 * 2 + 2
+    assert files["scene"] == str(tmp_path / "scene.ply")
+
+
+def test_write_reconstruction_failure_leaves_previous_outputs(tmp_path):
+    from voxeltto.pipeline import write_reconstruction
+
+    rec = _tiny_reconstruction()
+    write_reconstruction(rec, tmp_path, report=False, progress=False)
+    before = {p.relative_to(tmp_path): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    bad = _tiny_reconstruction()
+    bad.gaussians.means[3, 1] = float("nan")  # the PLY writer refuses non-finite values
+    bad.depth += 5.0
+    try:
+        write_reconstruction(bad, tmp_path, progress=False)
+    except ValueError as e:
+        assert "non-finite" in str(e)
+    else:
+        raise AssertionError("writing NaN Gaussians should fail")
+    after = {p.relative_to(tmp_path): p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before  # nothing half-written, nothing replaced, no staging folder left

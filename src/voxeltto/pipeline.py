@@ -319,8 +319,11 @@ def _finite(x: Any) -> Any:
 
 
 def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bool = True,
-                         progress: bool = True) -> dict[str, str]:
+                         progress: bool = True, report_extra: dict[str, Any] | None = None) -> dict[str, str]:
     """Write every output of ``rec`` into ``out_dir`` (see ``voxeltto reconstruct --help``).
+
+    report_extra: more keyword arguments of :func:`voxeltto.report.build_report` (e.g. the demo's
+    ``test_gt``, ``test_renders``, ``test_names``, ``metrics``, ``title``).
 
     Everything is written into a hidden staging folder inside ``out_dir`` first and moved into
     place only when all of it succeeded, ``scene.ply`` last; on failure the staging folder is
@@ -357,8 +360,9 @@ def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bo
         if report:
             from voxeltto.report import write_report
 
-            write_report(stage / "report.html", rec.summary, inputs=rec.views.images, renders=rec.renders,
-                         depths=rec.depth, names=list(rec.views.names))
+            kw = {"inputs": rec.views.images, "renders": rec.renders, "depths": rec.depth,
+                  "names": list(rec.views.names), **(report_extra or {})}
+            write_report(stage / "report.html", rec.summary, **kw)
             files["report"] = "report.html"
         rec.summary["timings_s"]["write"] = round(time.perf_counter() - t0, 4)
         rec.summary["files"] = files
