@@ -491,7 +491,7 @@ def make_trajectory(
 # --------------------------------------------------------------------------------------------
 def _intersect(kind: str, size: Tensor, o: Tensor, d: Tensor) -> Tensor:
     """Distances (M,) along unit rays (local frame) to the primitive; inf where missed."""
-    inf = torch.full_like(o[:, 0], math.inf)
+    inf = torch.full_like(d[:, 0], math.inf)
     if kind in ("box", "room"):
         dd = torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
         t1, t2 = (-size - o) / dd, (size - o) / dd
@@ -643,34 +643,38 @@ def _visible_primitives(scene: Scene, cam: Cameras) -> list[Primitive]:
 def render_rays(
     scene: Scene, o: Tensor, d: Tensor, prims: list[Primitive] | None = None
 ) -> tuple[Tensor, Tensor]:
-    """Colour (M, 3) and hit distance (M,) (inf = sky) of world rays o, d (M, 3), d unit length."""
-    dev = o.device
+    """Colour (M, 3) and hit distance (M,) (inf = sky) of world rays with origins o (M, 3) -- or
+    one shared origin (1, 3), as for a pinhole camera -- and unit directions d (M, 3)."""
+    dev = d.device
     prims = scene.primitives if prims is None else prims
+    shared = o.shape[0] == 1
     locals_ = []
-    t_best = torch.full_like(o[:, 0], math.inf)
-    idx = torch.full_like(o[:, 0], -1, dtype=torch.int64)
+    t_best = torch.full_like(d[:, 0], math.inf)
+    idx = torch.full_like(d[:, 0], -1, dtype=torch.int64)
     for k, prim in enumerate(prims):
         R = torch.tensor(prim.rot, dtype=torch.float32, device=dev)
         c = torch.tensor(prim.center, dtype=torch.float32, device=dev)
         size = torch.tensor(prim.size, dtype=torch.float32, device=dev)
-        ol, dl = (o - c) @ R, d @ R  # world -> local: R^T x, as row vectors
+        ol, dl = (o - c) @ R, d @ R  # world -> local: R^T x, as row vectors (ol is (1, 3) if shared)
         t = _intersect(prim.kind, size, ol, dl)
         closer = t < t_best
         t_best = torch.where(closer, t, t_best)
         idx = torch.where(closer, torch.full_like(idx, k), idx)
         locals_.append((R, c, size))
-    rgb = torch.zeros_like(o)
+    rgb = torch.zeros_like(d)
     for k, prim in enumerate(prims):
         m = idx == k
         if not bool(m.any()):
             continue
         R, c, size = locals_[k]
-        dl = d[m] @ R
-        pl = (o[m] - c) @ R + t_best[m, None] * dl
+        dm, tm = d[m], t_best[m, None]
+        om = o if shared else o[m]
+        dl = dm @ R
+        pl = (om - c) @ R + tm * dl
         nl, uv, face = _surface(prim, size, pl, dl)
         nw = nl @ R.T
         albedo = _texture_for(prim, face, uv)
-        rgb[m] = _shade(scene, albedo, nw, o[m] + t_best[m, None] * d[m])
+        rgb[m] = _shade(scene, albedo, nw, om + tm * dm)
     sky = ~torch.isfinite(t_best)
     if bool(sky.any()):
         if scene.sky is None:
@@ -708,7 +712,7 @@ def render_views(
         d_cam = cam.camera_dirs()[0].reshape(-1, 3)  # unit
         c2w = cam.c2w[0]
         d = d_cam @ c2w[:3, :3].T
-        o = c2w[:3, 3].expand_as(d)
+        o = c2w[:3, 3][None]  # one origin for every ray of the view
         rgb, t = render_rays(scene, o, d, _visible_primitives(scene, cam))
         z = torch.where(torch.isfinite(t), t * d_cam[:, 2], torch.zeros_like(t))
         images[i] = rgb.T.reshape(3, H, W)
