@@ -114,9 +114,10 @@ def test_resolve_backend():
 
 
 @needs_spconv
-def test_spconv_matches_torch_forward_and_backward():
-    torch.manual_seed(4)
-    c = _coords(n=400, extent=10, seed=4, batch=2)
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_spconv_matches_torch_forward_and_backward(seed):
+    torch.manual_seed(seed)
+    c = _coords(n=400, extent=10, seed=seed, batch=2)
     f0 = torch.randn(len(c), 4)
     sub, down, sub2, up = SubMConv3d(4, 8), DownConv3d(8, 16), SubMConv3d(16, 16), UpConv3d(16, 8)
     outs = {}
@@ -133,7 +134,8 @@ def test_spconv_matches_torch_forward_and_backward():
                               + z.coords[:, 3])
         ramp = torch.linspace(-1, 1, u.feats.numel()).view_as(u.feats)
         loss = (u.feats * ramp).sum() + z.feats.pow(2).sum()
-        loss.backward()
+        with spconv_backend.single_thread():  # spconv's CPU kernels race with more threads
+            loss.backward()
         outs[backend] = dict(y=y.feats.detach(), z=z.feats[order].detach(), zc=z.coords[order],
                              u=u.feats.detach(),
                              gf=f.grad.clone(), gw=[m.weight.grad.clone() for m in (sub, down, sub2, up)],

@@ -5,16 +5,23 @@ spconv's regular stride-2 k3 conv dilates the active set, so downsampling uses k
 note E.6). On machines without an NVIDIA driver spconv's backward calls
 ``torch.cuda.current_stream()`` before looking at the device; :func:`_patch_cpu_stream` makes that
 lookup return stream 0 (the verified workaround), and only ``ConvAlgo.Native`` runs on CPU.
+
+spconv's CPU kernels race when torch runs more than one intra-op thread: on a 2-core machine
+5-20 of 80 repeated k2/s2 + SubM passes gave wrong rows at 2 threads, 0 of 80 at 1 thread. CPU
+calls therefore run single-threaded here; run a CPU *backward* through spconv inside
+:func:`single_thread` as well (autograd calls the kernels outside this module).
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import torch
 from torch import Tensor
 
 from .tensor import SparseTensor
 
-__all__ = ["available", "to_spconv", "subm_conv3d", "down_conv3d", "inverse_conv3d"]
+__all__ = ["available", "single_thread", "to_spconv", "subm_conv3d", "down_conv3d", "inverse_conv3d"]
 
 _PATCHED = False
 
@@ -37,6 +44,17 @@ def _sp():
         _patch_cpu_stream()
         _PATCHED = True
     return spconv
+
+
+@contextlib.contextmanager
+def single_thread():
+    """Run the enclosed torch work with one intra-op thread (see the module note)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def _patch_cpu_stream() -> None:
@@ -71,42 +89,32 @@ def _algo(spconv, device: torch.device):
     return spconv.ConvAlgo.Native if device.type != "cuda" else None
 
 
-class _Impl:
-    """A cached spconv module per (op, shape, device) whose weights are swapped in on each call."""
-
-    _cache: dict = {}
-
-    @classmethod
-    def get(cls, kind: str, weight: Tensor, key: str, has_bias: bool):
-        spconv = _sp()
-        cout, k, cin = weight.shape[0], weight.shape[1], weight.shape[-1]
-        ck = (kind, cout, k, cin, key, has_bias, weight.device.type)
-        mod = cls._cache.get(ck)
-        if mod is None:
-            kw = dict(bias=has_bias, indice_key=key)
-            algo = _algo(spconv, weight.device)
-            if algo is not None:
-                kw["algo"] = algo
-            if kind == "subm":
-                mod = spconv.SubMConv3d(cin, cout, k, **kw)
-            elif kind == "down":
-                mod = spconv.SparseConv3d(cin, cout, 2, stride=2, **kw)
-            else:
-                mod = spconv.SparseInverseConv3d(cin, cout, 2, **kw)
-            cls._cache[ck] = mod
-        return mod
+def _make(kind: str, weight: Tensor, key: str, has_bias: bool):
+    """A fresh spconv module for one call (reusing modules across calls gave wrong results on
+    CPU); built on the meta device so nothing is allocated, then the caller's weights go in."""
+    spconv = _sp()
+    cout, k, cin = weight.shape[0], weight.shape[1], weight.shape[-1]
+    kw = dict(bias=has_bias, indice_key=key)
+    algo = _algo(spconv, weight.device)
+    if algo is not None:
+        kw["algo"] = algo
+    with torch.device("meta"):
+        if kind == "subm":
+            return spconv.SubMConv3d(cin, cout, k, **kw)
+        if kind == "down":
+            return spconv.SparseConv3d(cin, cout, 2, stride=2, **kw)
+        return spconv.SparseInverseConv3d(cin, cout, 2, **kw)
 
 
 def _run(kind: str, sp_in, weight: Tensor, bias: Tensor | None, key: str):
-    mod = _Impl.get(kind, weight, key, bias is not None)
-    # plain attributes, so the caller's Parameters keep their gradients and no copy is made
+    mod = _make(kind, weight, key, bias is not None)
+    # the caller's tensors themselves, so gradients reach its Parameters and nothing is copied
     mod._parameters["weight"] = weight
     mod._parameters["bias"] = bias
-    try:
+    if weight.device.type == "cuda":
         return mod(sp_in)
-    finally:
-        mod._parameters["weight"] = None
-        mod._parameters["bias"] = None
+    with single_thread():
+        return mod(sp_in)
 
 
 def _coords_of(sp, stride: int) -> Tensor:

@@ -44,10 +44,12 @@ def _neighbour_table(x: SparseTensor, k: int) -> Tensor:
     r = k // 2
     lo = c.min(0).values - torch.tensor([0, r, r, r], device=c.device)
     ext = c.max(0).values + torch.tensor([1, r + 1, r + 1, r + 1], device=c.device) - lo
-    skeys, perm = torch.sort(coord_keys(c, lo, ext))
+    keys = coord_keys(c, lo, ext)
+    skeys, perm = torch.sort(keys)
     cols = []
-    for d in itertools.product(range(-r, r + 1), repeat=3):
-        q = coord_keys(c + torch.tensor([0, *d], device=c.device), lo, ext)
+    for dx, dy, dz in itertools.product(range(-r, r + 1), repeat=3):
+        # the box is padded by r on every side, so a shifted key never wraps into another row
+        q = keys + int((dx * ext[2] + dy) * ext[3] + dz)
         pos = torch.searchsorted(skeys, q).clamp_max(len(skeys) - 1)
         cols.append(torch.where(skeys[pos] == q, perm[pos], torch.full_like(pos, len(c))))
     table = torch.stack(cols, 1)

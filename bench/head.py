@@ -1,0 +1,176 @@
+"""Stage timing of the voxel head beside the frozen VFM forward.
+
+    .venv/bin/python bench/head.py                                  # CUDA: the full grid
+    .venv/bin/python bench/head.py --presets da3-small --views 2    # a CPU-sized subset
+
+For every (preset, views) it times, in one process and one run (median of ``--repeat`` after a
+warm-up): the VFM forward (camera-conditioned), the feature DPT, lift + voxelize, the sparse U-Net
+and the decoder, and reports the head's share of the total and its ratio to the VFM, voxel and
+Gaussian counts, and the peak memory of each stage (CUDA: allocator peak; CPU: resident-set peak
+above the stage's start, sampled every 2 ms).
+
+Weights are random, so the VFM's depth is meaningless; to get realistic voxel counts the head
+lifts a ray-cast depth instead: a sphere of radius 0.4 R seen by cameras on a circular orbit of
+radius R, 60 degree field of view, in the TTO frame (unit mean camera distance), voxel 0.002.
+The VFM still runs on the same images so its cost is real.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import threading
+import time
+
+import torch
+
+from voxeltto.core.cameras import Cameras, intrinsics_matrix
+from voxeltto.core.geometry import make_w2c
+from voxeltto.head.normalize import normalize_cameras
+from voxeltto.model import VoxelTTO, VoxelTTOConfig
+from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
+
+
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class PeakMem:
+    def __init__(self, device: torch.device) -> None:
+        self.device, self.peak = device, 0
+
+    def __enter__(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            self.base = torch.cuda.memory_allocated()
+        else:
+            self.base, self.stop = _rss(), False
+            self.thread = threading.Thread(target=self._poll, daemon=True)
+            self.thread.start()
+        return self
+
+    def _poll(self) -> None:
+        while not self.stop:
+            self.peak = max(self.peak, _rss() - self.base)
+            time.sleep(0.002)
+
+    def __exit__(self, *exc) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+            self.peak = torch.cuda.max_memory_allocated() - self.base
+        else:
+            self.stop = True
+            self.thread.join()
+            self.peak = max(self.peak, _rss() - self.base)
+
+
+def orbit_scene(n: int, size: int, device) -> tuple[Cameras, torch.Tensor, torch.Tensor]:
+    """n cameras on an orbit looking at a sphere; returns (cameras, depth, images)."""
+    R0, rad = 1.0, 0.4
+    f = (size / 2) / math.tan(math.radians(30))
+    w2cs = []
+    for i in range(n):
+        a = 2 * math.pi * i / max(n, 1) * (0.5 if n <= 4 else 1.0)
+        c = torch.tensor([R0 * math.sin(a), 0.1, -R0 * math.cos(a)])
+        z = -c / c.norm()
+        x = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0]), z)
+        x = x / x.norm()
+        y = torch.linalg.cross(z, x)
+        Rm = torch.stack([x, y, z])  # rows: camera axes in world
+        w2cs.append(make_w2c(Rm, -Rm @ c))
+    K = intrinsics_matrix(torch.full((n,), f), torch.full((n,), f), torch.full((n,), size / 2),
+                          torch.full((n,), size / 2))
+    cams = Cameras(torch.stack(w2cs), K, size, size)
+    o, d = cams.rays()
+    b = (o * d).sum(-1)
+    disc = b * b - ((o * o).sum(-1) - rad * rad)
+    t = -b - disc.clamp_min(0).sqrt()
+    hit = disc > 0
+    zc = cams.camera_dirs()[..., 2]  # cos of the ray to the axis
+    depth = torch.where(hit, t * zc, torch.full_like(t, float("nan")))
+    pts = o + t[..., None] * d
+    img = (0.5 + 0.4 * torch.sin(8 * pts)).permute(0, 3, 1, 2).clamp(0, 1)
+    img = torch.where(hit[:, None], img, torch.full_like(img, 0.8))
+    return cams.to(device), depth.to(device), img.to(device)
+
+
+def _timed(fn, device, repeat):
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    out = fn()  # warm-up
+    ts = []
+    for _ in range(repeat):
+        sync()
+        t0 = time.perf_counter()
+        out = fn()
+        sync()
+        ts.append(time.perf_counter() - t0)
+    with PeakMem(device) as pm:
+        fn()
+    return out, statistics.median(ts), pm.peak
+
+
+def bench_one(preset: str, n: int, size: int, device, repeat: int, backend: str) -> dict:
+    cfg = VoxelTTOConfig.preset(preset)
+    cfg.head.unet.backend = backend
+    torch.manual_seed(0)
+    model = VoxelTTO(cfg).to(device).eval()
+    cams, depth, images = orbit_scene(n, size, device)
+    ncams, sim = normalize_cameras(cams)
+    depth = depth * sim.s
+    x = imagenet_normalize(images)[None]
+    w2c_da3, _ = normalize_extrinsics(ncams.w2c[None])
+    head = model.head
+    r = {"preset": preset, "views": n, "size": size}
+    with torch.no_grad():
+        vfm_out, r["vfm_s"], r["vfm_mem"] = _timed(
+            lambda: model.vfm(x, w2c_da3, ncams.K[None], ref_view_strategy="first"), device, repeat)
+        feats = [p[0] for p, _ in vfm_out.feats]
+        conf = vfm_out.depth_conf[0]
+        pf, r["dpt_s"], r["dpt_mem"] = _timed(lambda: head.feature_dpt(feats, images), device, repeat)
+        vox, r["voxelize_s"], r["voxelize_mem"] = _timed(
+            lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat)
+        uf, r["unet_s"], r["unet_mem"] = _timed(lambda: head.refine(vox), device, repeat)
+        dec, r["decode_s"], r["decode_mem"] = _timed(lambda: head.decode(uf, vox), device, repeat)
+    r["voxels"], r["gaussians"] = len(vox), len(dec.gaussians)
+    r["head_s"] = r["dpt_s"] + r["voxelize_s"] + r["unet_s"] + r["decode_s"]
+    r["head_share"] = r["head_s"] / (r["head_s"] + r["vfm_s"])
+    r["head_over_vfm"] = r["head_s"] / r["vfm_s"]
+    r["peak_mem"] = max(r[k] for k in r if k.endswith("_mem"))
+    return r
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", nargs="+", default=["da3-small", "da3-base"])
+    ap.add_argument("--views", nargs="+", type=int, default=[2, 10, 32])
+    ap.add_argument("--size", type=int, default=518)
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--backend", default="auto", help="sparse backend: auto / torch / spconv")
+    args = ap.parse_args()
+    device = torch.device(args.device)
+    print(f"device {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'CPU'}), "
+          f"threads {torch.get_num_threads()}, torch {torch.__version__}")
+    mb = 2**20
+    print("| preset | views | VFM s | feat DPT s | lift+vox s | U-Net s | decode s | head / VFM | head share "
+          "| voxels | Gaussians | peak MiB (VFM / head stages) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for p in args.presets:
+        for n in args.views:
+            r = bench_one(p, n, args.size, device, args.repeat, args.backend)
+            head_mem = max(r["dpt_mem"], r["voxelize_mem"], r["unet_mem"], r["decode_mem"])
+            print(f"| {p} | {n} | {r['vfm_s']:.3f} | {r['dpt_s']:.3f} | {r['voxelize_s']:.3f} | "
+                  f"{r['unet_s']:.3f} | {r['decode_s']:.3f} | {r['head_over_vfm']:.1%} | "
+                  f"{r['head_share']:.1%} | {r['voxels']} | {r['gaussians']} | "
+                  f"{r['vfm_mem'] / mb:.0f} / {head_mem / mb:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
