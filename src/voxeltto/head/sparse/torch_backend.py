@@ -47,9 +47,10 @@ def _neighbour_table(x: SparseTensor, k: int) -> Tensor:
     keys = coord_keys(c, lo, ext)
     skeys, perm = torch.sort(keys)
     cols = []
+    e2, e3 = (int(v) for v in ext[2:].tolist())  # one host sync, not one per tap
     for dx, dy, dz in itertools.product(range(-r, r + 1), repeat=3):
         # the box is padded by r on every side, so a shifted key never wraps into another row
-        q = keys + int((dx * ext[2] + dy) * ext[3] + dz)
+        q = keys + ((dx * e2 + dy) * e3 + dz)
         pos = torch.searchsorted(skeys, q).clamp_max(len(skeys) - 1)
         cols.append(torch.where(skeys[pos] == q, perm[pos], torch.full_like(pos, len(c))))
     table = torch.stack(cols, 1)
