@@ -258,7 +258,9 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     cams = pred.cameras.to("cpu", torch.float32)
     _say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
     with timer("render"):
-        renders, rdepth, ralpha = render_views(g, cams, opt.renderer, progress=opt.progress)
+        # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
+        renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
+                                               progress=opt.progress)
     metrics = _input_metrics(renders, views.images.float().cpu())
     from voxeltto import __version__
 

@@ -104,4 +104,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'module':<{w}}  {'trainable':>14}  {'total':>14}")
     for k, r in rows.items():
         print(f"{k:<{w}}  {r['trainable']:>14,}  {r['total']:>14,}   ({_human(r['total'])})")
+    print("trainable: the head trains (voxeltto train), the VFM stays frozen, the LoRA adapters train "
+          "only during TTO")
     return 0
