@@ -150,3 +150,22 @@ def test_config_checks():
     cfg.head.dpt.dim_in = 10
     with pytest.raises(ValueError, match="dim_in"):
         VoxelTTO(cfg)
+
+
+def test_load_vfm_weights_skips_da3_gs_head(tmp_path):
+    from safetensors.torch import save_file
+
+    torch.manual_seed(5)
+    src = VoxelTTO.from_preset("tiny")
+    sd = {k: v + 0.01 * torch.randn_like(v) if v.is_floating_point() else v
+          for k, v in src.vfm.state_dict().items()}
+    save_file({**sd, "gs_head.extra.weight": torch.zeros(2)}, str(tmp_path / "model.safetensors"))
+    dst = VoxelTTO.from_preset("tiny")
+    dst.load_vfm(tmp_path / "model.safetensors")
+    for k, v in dst.vfm.state_dict().items():
+        assert torch.equal(v, sd[k]), k
+    assert all(not p.requires_grad for p in dst.vfm.parameters())
+    del sd[next(iter(sd))]
+    save_file(sd, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(FileNotFoundError, match="does not match"):
+        dst.load_vfm(tmp_path / "bad.safetensors")

@@ -13,6 +13,7 @@ units to the head's frame; ``output.gaussians_user()`` reports the scene in user
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -116,6 +117,27 @@ class VoxelTTO(nn.Module):
     @classmethod
     def from_preset(cls, name: str) -> VoxelTTO:
         return cls(VoxelTTOConfig.preset(name))
+
+    def load_vfm(self, source: str | Path) -> None:
+        """Load DA3 weights (file, folder or hub id) into the frozen VFM, strictly.
+
+        DA3-GIANT checkpoints carry DA3's own GS head, which VoxelTTO replaces and does not build:
+        those ``gs_head.*`` tensors are skipped; any other mismatch raises.
+        """
+        from voxeltto.vfm.checkpoint import CheckpointError, read_safetensors, resolve_checkpoint
+
+        weights, _ = resolve_checkpoint(source)
+        sd = read_safetensors(weights)
+        own = self.vfm.state_dict()
+        if not any(k.startswith("gs_head.") for k in own):
+            sd = {k: v for k, v in sd.items() if not k.startswith("gs_head.")}
+        missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
+        shapes = [k for k in set(sd) & set(own) if sd[k].shape != own[k].shape]
+        if missing or unexpected or shapes:
+            raise CheckpointError(f"{weights} does not match the VFM: missing {missing[:5]}, unexpected "
+                                  f"{unexpected[:5]}, shape mismatches {sorted(shapes)[:5]}")
+        self.vfm.load_state_dict(sd)
+        self.vfm.requires_grad_(False)
 
     def train(self, mode: bool = True) -> VoxelTTO:
         super().train(mode)
