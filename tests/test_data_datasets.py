@@ -228,3 +228,23 @@ def test_missing_scene_and_bad_indices(tmp_path, views):
         ds.load("room0", [7])
     with pytest.raises(ValueError, match="not a folder"):
         Replica(tmp_path / "nope")
+
+
+def test_scannetpp_iphone_rgb_larger_than_depth(tmp_path, views):
+    # real iPhone RGB is 1920x1440 with intrinsics for it, depth 256x192: views come at depth size
+    import json
+
+    from voxeltto.io.images import save_image
+
+    write_scannetpp_copy(views, tmp_path, "s", stream="iphone")
+    base = tmp_path / "data" / "s" / "iphone"
+    meta = json.loads((base / "pose_intrinsic_imu.json").read_text())
+    for i, (name, rec) in enumerate(sorted(meta.items())):
+        big = torch.nn.functional.interpolate(views.images[i : i + 1], scale_factor=2, mode="bilinear")[0]
+        save_image(base / "rgb" / f"{name}.jpg", big)
+        K = np.array(rec["intrinsic"])
+        rec["intrinsic"] = (np.diag([2.0, 2.0, 1.0]) @ K).tolist()
+    (base / "pose_intrinsic_imu.json").write_text(json.dumps(meta))
+    got = ScanNetPP(tmp_path, stream="iphone").load("s")
+    assert got.images.shape[-2:] == (24, 32)
+    _check_cameras(got, views)
