@@ -31,17 +31,17 @@ optim:
   accum_steps: 1
 data:
   datasets:
-  - kind: re10k
-    path: data/re10k
-    weight: 1.0
   - kind: dl3dv
     path: data/dl3dv
     weight: 1.0
   - kind: scannetpp
     path: data/scannetpp
     weight: 1.0
-  - kind: co3d
-    path: data/co3d
+  - kind: arkitscenes
+    path: data/arkitscenes
+    weight: 1.0
+  - kind: infinigen
+    path: data/infinigen
     weight: 1.0
   batch_size: 8
   min_frames: 3

@@ -129,8 +129,15 @@ def test_preflight_rejects_bad_paths_and_checkpoints_before_anything_is_written(
     empty.mkdir()
     with pytest.raises(ConfigError, match="no \\*.safetensors"):
         preflight(cfg.override({"data.datasets": [{"kind": "views", "path": str(empty)}]}), _info())
-    with pytest.raises(ConfigError, match="no reader for dataset kind 're10k'|re10k"):
+    with pytest.raises(ConfigError, match="unknown dataset kind 're10k'"):
         preflight(cfg.override({"data.datasets": [{"kind": "re10k", "path": str(empty)}]}), _info())
+    with pytest.raises(ConfigError, match=r"datasets\[0\] \(dl3dv"):
+        preflight(cfg.override({"data.datasets": [{"kind": "dl3dv", "path": str(empty)}]}), _info())
+    from voxeltto.train.logging import tensorboard_available
+
+    if not tensorboard_available():  # an optional extra: without it the config must fail early
+        with pytest.raises(ConfigError, match="tensorboard package is not installed"):
+            preflight(cfg.override({"run.tensorboard": True}), _info())
     with pytest.raises(ConfigError, match="unknown toy model preset"):
         preflight(cfg.override({"model.preset": "huge"}), _info())
     with pytest.raises(ck.CheckpointError, match="not found"):
@@ -144,3 +151,25 @@ def test_preflight_rejects_bad_paths_and_checkpoints_before_anything_is_written(
     with pytest.raises(ck.CheckpointError, match="does not fit the model"):
         preflight(cfg.override({"model.preset": "toy-wide", "run.resume": str(root)}), _info())
     assert not out.exists()
+
+
+def test_registered_dataset_reader_feeds_training_clips(tmp_path):
+    """A dataset reader from voxeltto.data (a tiny DL3DV-layout copy) mixed with procedural clips."""
+    from voxeltto.data import procedural_views
+    from voxeltto.data.datasets import write_dl3dv_copy
+    from voxeltto.train.data import build_sources, clip_plan
+
+    write_dl3dv_copy(procedural_views(1, 6, 28, 42), tmp_path / "dl3dv", downscale=2)
+    cfg = TrainConfig.preset("toy").override({
+        "data.datasets": [{"kind": "dl3dv", "path": str(tmp_path / "dl3dv"), "weight": 3.0},
+                          {"kind": "toy"}],
+        "data.min_frames": 2, "data.max_frames": 3, "data.height": 14, "data.width": 28})
+    sources = build_sources(cfg.data)
+    plan = clip_plan(cfg.data, 0) + clip_plan(cfg.data, 1) + clip_plan(cfg.data, 2)
+    assert {r.source for r in plan} == {0, 1}  # both sources are drawn
+    ref = next(r for r in plan if r.source == 0)
+    v = sources[0].clip(ref.seed, ref.n_frames, 14, 28)
+    assert (len(v), v.height, v.width) == (ref.n_frames, 14, 28)
+    assert torch.equal(v.images, sources[0].clip(ref.seed, ref.n_frames, 14, 28).images)  # deterministic
+    assert clip_plan(cfg.data, 5) == clip_plan(cfg.data, 5)
+    assert clip_plan(cfg.data, 5) != clip_plan(cfg.data, 6)

@@ -3,7 +3,8 @@
 Presets (``TrainConfig.preset(name)``, also written to ``configs/<name>.yaml``):
 
 * ``paper``: the paper's head recipe. Adam, lr 3e-6, 2 K linear warm-up, cosine to 1e-8 over
-  30 K iterations, clips of 3-16 frames at 224x448 from the four training datasets mixed,
+  30 K iterations, clips of 3-16 frames at 224x448 from four training datasets mixed with equal
+  weights (DL3DV, ScanNet++, ARKitScenes, Infinigen: the training readers in ``voxeltto.data``),
   loss 0.25 depth-L1 + 0.25 VFM-depth alignment + 0.9 RGB-L1 + 1.0 SSIM, V renderer.
 * ``tiny-head``: the same loss on procedural clips with the tiny VoxelTTO model (random, untrained
   VFM unless ``model.vfm_weights`` is set), 28x28 images, 10 steps at lr 1e-2, for CPU smoke
@@ -190,7 +191,7 @@ class TrainConfig(Config):
 @register_preset("paper")
 def _paper() -> TrainConfig:
     datasets = [DatasetSpec(kind=k, path=f"data/{k}", weight=1.0)
-                for k in ("re10k", "dl3dv", "scannetpp", "co3d")]
+                for k in ("dl3dv", "scannetpp", "arkitscenes", "infinigen")]
     return TrainConfig(
         model=ModelSpec(kind="voxeltto", preset="da3-giant",
                         vfm_weights="checkpoints/da3-giant-1.1/model.safetensors"),

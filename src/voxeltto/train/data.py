@@ -11,9 +11,12 @@ Validation clips come from a separate seed stream (:data:`VAL_SEED_OFFSET`), nev
 training.
 
 Sources: ``toy`` (:mod:`voxeltto.train.toy`), ``procedural`` (:func:`voxeltto.data.procedural_views`,
-scene kind and trajectory picked by the clip seed) and ``views``: a folder of ``*.safetensors``
-files written by :meth:`Views.save`, one scene each, from which a clip takes an ordered random
-subset of frames, centre-cropped and resized to the training size.
+scene kind picked by the clip seed), ``views``: a folder of ``*.safetensors`` files written by
+:meth:`Views.save`, one scene each, from which a clip takes an ordered random subset of frames,
+centre-cropped and resized to the training size; and any dataset registered in
+:mod:`voxeltto.data.datasets` (``dl3dv``, ``scannetpp``, ``arkitscenes``, ``infinigen``, ...),
+whose clips come from :class:`voxeltto.data.sampling.ClipSampler` with that dataset's frame-gap
+rule.
 """
 
 from __future__ import annotations
@@ -125,31 +128,42 @@ def build_sources(cfg: DataConfig) -> list[ClipSource]:
 
 
 def _dataset_reader_source(spec: DatasetSpec, i: int) -> ClipSource:
-    """A named dataset (re10k, dl3dv, ...) read through ``voxeltto.data.datasets``, if this build has it.
+    """A dataset registered in :mod:`voxeltto.data.datasets` (dl3dv, scannetpp, arkitscenes, ...),
+    sampled with :class:`voxeltto.data.sampling.ClipSampler` (its per-dataset frame-gap rules, a
+    centred crop to the training size)."""
+    from voxeltto.data.datasets import DATASETS, get_dataset
 
-    Until those readers exist, preprocess a dataset into a ``views`` folder instead.
-    """
+    if spec.kind not in DATASETS:
+        raise ConfigError(f"data.datasets[{i}]: unknown dataset kind {spec.kind!r}; readers: "
+                          f"{sorted(DATASETS)}, or procedural / views / toy")
     try:
-        from voxeltto.data import datasets as readers  # type: ignore[attr-defined]
-        open_dataset = readers.open_dataset
-    except (ImportError, AttributeError):
-        raise ConfigError(
-            f"data.datasets[{i}]: no reader for dataset kind {spec.kind!r} in this build; convert it to a "
-            f"folder of Views files and use kind: views") from None
+        ds = get_dataset(spec.kind, spec.path)
+        n_scenes = len(ds.scenes())
+    except (ValueError, OSError) as e:
+        raise ConfigError(f"data.datasets[{i}] ({spec.kind} at {spec.path}): {e}") from None
+    if n_scenes == 0:
+        raise ConfigError(f"data.datasets[{i}] ({spec.kind} at {spec.path}): no scenes found")
+    return ReaderSource(ds)
 
-    ds = open_dataset(spec.kind, spec.path)
 
-    class _Reader(ClipSource):
-        name = spec.kind
+class ReaderSource(ClipSource):
+    """Clip ``seed`` of ``n_frames`` frames = sample ``seed`` of a ClipSampler fixed to that length."""
 
-        def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
-            g = torch.Generator().manual_seed(seed)
-            scene = ds[int(torch.randint(len(ds), (1,), generator=g))]
-            k = min(n_frames, len(scene))
-            idx = torch.randperm(len(scene), generator=g)[:k].sort().values
-            return scene.select(idx).center_crop_resize(height, width)
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self.name = dataset.name
+        self._samplers: dict[tuple[int, int, int], object] = {}
 
-    return _Reader()
+    def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
+        from voxeltto.data.sampling import ClipSampler
+        from voxeltto.data.sampling import ClipSource as DataSource
+
+        key = (n_frames, height, width)
+        if key not in self._samplers:
+            self._samplers[key] = ClipSampler(DataSource(self.dataset), min_frames=n_frames,
+                                              max_frames=n_frames, size=(height, width), seed=0,
+                                              on_error="resample")
+        return self._samplers[key].sample(int(seed)).views
 
 
 def _step_generator(seed: int, step: int) -> torch.Generator:
