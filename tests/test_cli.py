@@ -499,3 +499,32 @@ def test_info_json(capsys):
     head = sum(p.numel() for p in m.head.parameters())
     assert sum(r["total"] for k, r in rows.items() if k not in ("VFM", "total") and "LoRA" not in k) == head
     assert rows["total"]["trainable"] == head + rows["LoRA adapters (rank 8)"]["total"]
+
+
+def test_evaluate_views_places_test_cameras(scene):
+    """Held-out-style evaluation: posed output in the user frame, unposed output mapped into it."""
+    gt = scene["views"]
+    be = OracleBackend(gt)
+    images = gt.images
+    dummy = torch.zeros(N, H, W)
+
+    def rec_of(pred, posed):
+        v = gt.select(list(range(N)))
+        return pipeline.Reconstruction(v, posed, pred.gaussians, pred.cameras, pred.depth, pred.conf,
+                                       gt.images, dummy, dummy, {})
+
+    rec_p = rec_of(be.optimize(images, gt.cameras, 0)[0], True)
+    rec_u = rec_of(be.predict(images), False)  # model frame, cameras 1..3 rotated by 6 degrees
+    test = gt.select([1, 3])
+    m_p, r_p, d_p = pipeline.evaluate_views(rec_p, test, renderer="R")
+    m_u, r_u, d_u = pipeline.evaluate_views(rec_u, test, input_cameras=gt.cameras, renderer="R")
+    assert m_p["PSNR"] > 17 and m_p["AbsRel"] < 0.05 and m_p["delta_1.25"] > 0.9
+    # the first-camera alignment is exact for the stand-in (camera 0 and the centres are exact)
+    assert abs(m_u["PSNR"] - m_p["PSNR"]) < 0.05 and abs(m_u["AbsRel"] - m_p["AbsRel"]) < 1e-3
+    np.testing.assert_allclose(d_u.numpy(), d_p.numpy(), rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="input_cameras"):
+        pipeline.evaluate_views(rec_u, test, renderer="R")
+    # and the mapping matters: the model-frame scene seen from raw user cameras is far off
+    rec_u.posed = True
+    m_wrong, _, _ = pipeline.evaluate_views(rec_u, test, renderer="R")
+    assert m_wrong["PSNR"] < m_p["PSNR"] - 3

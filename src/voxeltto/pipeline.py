@@ -41,6 +41,7 @@ from voxeltto.data.views import Views
 
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "available_presets",
+    "evaluate_views",
     "check_preset", "check_weights", "load_backend",
     "reconstruct", "render_views", "select_views", "view_stem", "write_reconstruction",
 ]
@@ -296,6 +297,36 @@ def _input_metrics(renders: Tensor, images: Tensor) -> dict[str, float]:
     if min(images.shape[-2:]) >= 11:
         out["SSIM"] = float(ssim(renders, images, reduction="mean"))
     return out
+
+
+def evaluate_views(rec: Reconstruction, test: Views, *, input_cameras: Cameras | None = None,
+                   renderer: str = "V", progress: bool = False) -> tuple[dict[str, float], Tensor, Tensor]:
+    """Render ``test`` views (cameras in the user's frame) from ``rec`` and score them.
+
+    Posed runs are already in the user's frame. An unposed run is in the model's frame: give the
+    user-frame cameras of its input views as ``input_cameras`` and the test cameras are mapped
+    into the model's frame with the first-camera alignment of the input trajectories (the TTO
+    convention), rendered depth mapped back to user units. Returns ({"PSNR", "SSIM", and with
+    ground-truth depth "AbsRel", "delta_1.25"}, renders (T, 3, H, W), depth (T, H, W) user units).
+    """
+    from voxeltto.eval.metrics import align_poses, depth_metrics, rgb_metrics
+
+    cams, s = test.cameras, 1.0
+    if not rec.posed:
+        if input_cameras is None:
+            raise ValueError("an unposed reconstruction is in the model's frame: pass input_cameras "
+                             "(the user-frame cameras of its input views) to place the test views")
+        _, sim = align_poses(rec.cameras, input_cameras, "first_camera")  # model -> user
+        cams = Cameras(sim.inverse().apply_w2c(cams.w2c.double()).float(), cams.K, cams.height, cams.width)
+        s = float(sim.s)
+    renders, depth, _ = render_views(rec.gaussians, cams, renderer, progress=progress)
+    depth = depth * s
+    m = rgb_metrics(renders, test.images.float().cpu())["mean"]
+    out = {"PSNR": float(m["psnr"]), "SSIM": float(m["ssim"])}
+    if test.depths is not None:
+        d = depth_metrics(depth, test.depths.float().cpu())
+        out.update({"AbsRel": float(d["abs_rel"]), "delta_1.25": float(d["delta_1.25"])})
+    return out, renders, depth
 
 
 # ------------------------------------------------------------------------------------------------
