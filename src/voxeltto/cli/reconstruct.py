@@ -12,9 +12,11 @@ EXAMPLES = """examples:
   # posed: nerfstudio transforms.json, a COLMAP model folder, or our cameras.json (runs TTO)
   voxeltto reconstruct --images photos/ --cameras photos/transforms.json --out out/
   voxeltto reconstruct --images photos/ --cameras colmap/sparse/0 --tto-steps 50 --out out/
-  # explicit files, a DA3 checkpoint, the 3DGS rasterizer, GPU
-  voxeltto reconstruct --images a.jpg b.jpg c.jpg --weights checkpoints/da3-small --renderer R \\
-      --device cuda --out out/
+  # explicit files, trained weights of another preset, the 3DGS rasterizer, GPU
+  voxeltto reconstruct --images a.jpg b.jpg c.jpg --preset da3-small --weights runs/small/model.safetensors \\
+      --renderer R --device cuda --out out/
+  # plumbing check without any weights (an untrained model: the outputs are meaningless)
+  voxeltto reconstruct --images photos/ --weights random --out /tmp/smoke
 
 writes into --out: scene.ply (3DGS PLY), cameras.json, colmap/ (COLMAP text model), depth/ and
 conf/ (.npy + colourised .png per view), renders/ (input views re-rendered), summary.json
@@ -34,7 +36,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--cameras", metavar="PATH",
                    help="transforms.json (nerfstudio), a COLMAP model folder, or cameras.json")
     p.add_argument("--weights", metavar="PATH_OR_HUB_ID",
-                   help="model weights (file, folder or hub id); default: the preset's bundled weights")
+                   help="model weights: a .safetensors of the whole model (vfm.* + head.*) or of the "
+                        "head (a training checkpoint), a DA3 checkpoint folder or hub id (VFM only), or "
+                        "'random' (untrained); default: the preset's bundled weights")
     p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
     p.add_argument("--tto-steps", type=int, default=20, help="TTO iterations when cameras are given "
                                                              "(default 20; 0 = align only)")
