@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .rope import apply_rope
+
 __all__ = ["Attention"]
 
 
@@ -42,8 +44,6 @@ class Attention(nn.Module):
         return out
 
     def forward(self, x: Tensor, rope: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        from .rope import apply_rope
-
         B, T, C = x.shape
         qkv = self.qkv_proj(x).reshape(B, T, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
