@@ -122,3 +122,14 @@ def test_bad_cameras_argument(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="neither a COLMAP model nor"):
         load_input(tmp_path, tmp_path / "empty")
+
+
+def test_our_cameras_json(tmp_path, views):
+    from voxeltto.io.cameras_json import write_cameras_json
+
+    names = _write_images(views, tmp_path / "images")
+    write_cameras_json(tmp_path / "cameras.json", views.cameras, names)
+    assert detect_cameras_format(tmp_path / "cameras.json") == "cameras_json"
+    v = load_input(tmp_path / "images", tmp_path / "cameras.json")
+    _same(v, views)
+    assert v.names == names and v.meta["has_cameras"]

@@ -340,6 +340,8 @@ def detect_cameras_format(path: str | Path) -> str:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{p}: not valid JSON ({e})") from e
+    if isinstance(data, dict) and data.get("format") == "voxeltto-cameras":
+        return "cameras_json"
     if isinstance(data, dict) and "frames" in data:
         return "nerfstudio"
     return "cameras_json"
@@ -407,7 +409,12 @@ def _load_cameras_json(images, path: Path, **kw) -> Views:
     if reader is None:
         raise ValueError(f"{path}: this build's cameras.json module has no reader")
     result = reader(path)
-    cams, names = (result if isinstance(result, tuple) else (result, None))[:2]
+    if hasattr(result, "cameras"):  # io.cameras_json.CamerasFile
+        cams, names = result.cameras, list(getattr(result, "file_paths", None) or []) or None
+    else:
+        cams, names = (result if isinstance(result, tuple) else (result, None))[:2]
+    if names is not None:
+        names = [Path(n).name for n in names]
     files, folder, given = _resolve_images(images)
     if names is None:
         if len(files) != len(cams):
