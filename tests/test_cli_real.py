@@ -54,6 +54,13 @@ def test_weights_files(tmp_path, capsys):
     assert "no weights for the VFM" in capsys.readouterr().err
     for k, v in be.model.head.state_dict().items():
         torch.testing.assert_close(v, head[k], rtol=0, atol=0)
+    # a training run folder: the latest checkpoint's head weights
+    from voxeltto.train.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "run" / "checkpoints", 7, head, {"step": 7}, {"step": 7})
+    be = pipeline.load_backend("tiny", str(tmp_path / "run"))
+    for k, v in be.model.head.state_dict().items():
+        torch.testing.assert_close(v, head[k], rtol=0, atol=0)
     with pytest.raises(ValueError, match="does not match this preset"):
         pipeline.load_backend("da3-small", str(tmp_path / "full.safetensors"))
     with pytest.raises(FileNotFoundError, match="bundled weights"):

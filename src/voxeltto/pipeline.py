@@ -527,7 +527,15 @@ def load_model_weights(model, weights: str) -> list[str]:
     from voxeltto.vfm.checkpoint import load_state_dict_file, resolve_checkpoint
 
     p = Path(weights).expanduser()
-    if p.is_dir() and (p / "weights.safetensors").is_file():  # a training checkpoint folder
+    if p.is_dir() and not (p / "weights.safetensors").is_file():  # a run or checkpoints folder
+        from voxeltto.train.checkpoint import latest_checkpoint
+
+        for root in (p, p / "checkpoints"):
+            found = latest_checkpoint(root)
+            if found is not None:
+                p = found
+                break
+    if p.is_dir() and (p / "weights.safetensors").is_file():  # one training checkpoint
         p = p / "weights.safetensors"
     if p.is_file() and p.suffix == ".safetensors":
         try:
