@@ -11,9 +11,20 @@ val PSNR 15.52 -> 17.62 dB, val loss 2.28 -> 2.05, photometric part 1.01 -> 0.79
 from __future__ import annotations
 
 import pytest
+import torch
 
 from voxeltto.train import TrainConfig, load_checkpoint, train
 from voxeltto.train.logging import read_metrics
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One torch thread: on a shared, oversubscribed CPU OpenMP spinning makes these runs several
+    times slower; restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def _photometric(row):
