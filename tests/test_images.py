@@ -158,3 +158,31 @@ def test_save_round_trips(tmp_path):
     assert torch.allclose(load_depth_png(tmp_path / "d.png", 1000.0), (d * 1000).round() / 1000, atol=1e-6)
     with pytest.raises(ValueError, match="16 bits"):
         save_depth_png(tmp_path / "e.png", d * 1000, 1000.0)
+
+
+def _png16(path, a):
+    """A minimal 16-bit PNG encoder (filter 0), since Pillow cannot write 48/64-bit colour."""
+    import struct
+    import zlib
+
+    h, w, c = a.shape
+    raw = b"".join(b"\x00" + a[y].astype(">u2").tobytes() for y in range(h))
+
+    def chunk(t, d):
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, {3: 2, 4: 6}[c], 0, 0, 0)
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+    )
+
+
+def test_16bit_colour_png_at_8bit_precision(tmp_path):
+    # documented: Pillow decodes 16-bit colour at 8-bit precision; values must still be right
+    a = np.random.default_rng(3).integers(0, 65536, size=(5, 6, 3)).astype(np.uint16)
+    _png16(tmp_path / "c.png", a)
+    img = load_image(tmp_path / "c.png")
+    assert np.abs(img.permute(1, 2, 0).double().numpy() - a / 65535.0).max() <= 1 / 255 + 1e-6
+    a4 = np.concatenate([a, np.full((5, 6, 1), 65535, np.uint16)], -1)
+    _png16(tmp_path / "c4.png", a4)  # opaque RGBA16
+    assert torch.allclose(load_image(tmp_path / "c4.png"), img, atol=1e-6)
