@@ -129,3 +129,28 @@ def test_cli_check_and_bad_override(tmp_path):
                           f"run.out_dir={tmp_path / 'r'}"], **kw)
     assert bad.returncode == 2 and "optim.lr must be > 0" in bad.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_grad_checkpointing_and_cpu_autocast_do_not_change_training(tmp_path):
+    """Recomputing activations must give the same steps; bf16 autocast stays off on the CPU."""
+    from voxeltto.train.distributed import DistInfo
+    from voxeltto.train.loop import Trainer, preflight
+
+    base = _overrides(tmp_path / "a", steps=3, **{"data.batch_size": 2})
+    plain = train(TrainConfig.preset("toy").override(base))
+    ck = train(TrainConfig.preset("toy").override({**base, "run.out_dir": str(tmp_path / "b"),
+                                                   "run.grad_checkpointing": True}))
+    assert ck.losses == pytest.approx(plain.losses, rel=1e-6)
+    cfg = TrainConfig.preset("toy").override({**base, "run.out_dir": str(tmp_path / "c"), "run.bf16": True})
+    trainer = Trainer(preflight(cfg, DistInfo()))
+    assert trainer.autocast is False and trainer.task.trainable.grad_checkpointing is False
+
+
+def test_non_finite_loss_stops_with_the_step(tmp_path):
+    from voxeltto.train.toy import ToyTask
+
+    task = ToyTask()
+    with torch.no_grad():
+        task.trainable.out.bias.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match="non-finite training loss at step 0"):
+        train(TrainConfig.preset("toy").override(_overrides(tmp_path, steps=2)), task=task)
