@@ -182,3 +182,15 @@ def test_resample_on_error_is_explicit():
     with pytest.warns(UserWarning, match="corrupt"):
         clips = [s.sample(i) for i in range(20)]
     assert {c.scene for c in clips} == {"good"} and s.failures
+
+
+def test_sampling_config_round_trip_and_build(tmp_path):
+    from voxeltto.data.sampling import SamplingConfig
+
+    cfg = SamplingConfig.preset("train").override(["min_frames=4", "max_frames=5", "size=[12,24]"])
+    cfg.save(tmp_path / "s.yaml")
+    assert SamplingConfig.load(tmp_path / "s.yaml") == cfg
+    s = cfg.build(_Fake({"a": 40}))
+    c = s.sample(0)
+    assert 4 <= len(c.views) <= 5 and c.views.images.shape[-2:] == (12, 24)
+    assert SamplingConfig.preset("eval").size == [336, 504]

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
+from voxeltto.core.config import Config, register_preset
 
 from .datasets.base import SceneDataset
 from .procedural import SCENE_KINDS, TRAJECTORY_KINDS, make_scene, make_trajectory, render_views
@@ -263,6 +265,46 @@ class ClipSampler:
         ch, cw = max(1, round(ch * s)), max(1, round(cw * s))
         top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
         return v.crop(top, left, ch, cw).resize(H, W)
+
+
+@dataclass
+class SamplingConfig(Config):
+    """The :class:`ClipSampler` settings as a config. Presets: "train" (224x448, random crops) and
+    "eval" (8 frames, 336x504: DA3's 504 long side, both sides multiples of 14, centred crop)."""
+
+    min_frames: int = 3
+    max_frames: int = 16
+    n_context: int | None = None
+    targets_include_context: bool = False
+    size: list[int] | None = field(default_factory=lambda: [224, 448])
+    crop: str = "center"
+    seed: int = 0
+    on_error: str = "raise"
+    load_depth: bool = True
+
+    def build(self, sources: list[ClipSource] | ClipSource | SceneDataset) -> ClipSampler:
+        return ClipSampler(
+            sources,
+            min_frames=self.min_frames,
+            max_frames=self.max_frames,
+            n_context=self.n_context,
+            targets_include_context=self.targets_include_context,
+            size=None if self.size is None else (int(self.size[0]), int(self.size[1])),
+            crop=self.crop,
+            seed=self.seed,
+            on_error=self.on_error,
+            load_depth=self.load_depth,
+        )
+
+
+@register_preset("train")
+def _train_preset() -> SamplingConfig:
+    return SamplingConfig(crop="random")
+
+
+@register_preset("eval")
+def _eval_preset() -> SamplingConfig:
+    return SamplingConfig(min_frames=8, max_frames=8, size=[336, 504], crop="center", on_error="raise")
 
 
 def _rank_world(rank: int | None, world: int | None) -> tuple[int, int]:
