@@ -47,7 +47,7 @@ def percentile_mask(conf: Tensor, percentile: float) -> Tensor:
     k = int(percentile / 100.0 * flat.shape[1])
     if k == 0:
         return torch.ones_like(conf, dtype=torch.bool)
-    thr = flat.detach().kthvalue(k, dim=1).values  # k-th smallest: drop the k lowest (ties kept)
+    thr = flat.detach().kthvalue(k, dim=1).values  # k-th smallest; values tied with it go too
     return conf > thr.view(n, 1, 1)
 
 
