@@ -49,3 +49,26 @@ def test_short_run_on_procedural_clips_improves_heldout_psnr(tmp_path):
     assert ck.weights and not any(k.startswith("vfm.") for k in ck.weights)
     assert len(read_metrics(tmp_path / "metrics.jsonl", "val")) == 2
     assert (tmp_path / "val" / f"step_{cfg.optim.steps:08d}.png").is_file()
+
+
+@pytest.mark.slow
+def test_two_rank_gloo_real_model_matches_one_rank(tmp_path):
+    """DDP over the real task (find_unused_parameters, dataclass inputs/outputs, frozen VFM)."""
+    import os
+    import subprocess
+    import sys
+
+    over = ["optim.steps=2", "optim.warmup_steps=1", "data.batch_size=2", "run.val_every=0",
+            "run.progress=false", "run.log_every=1"]
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    env["OMP_NUM_THREADS"] = "1"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "voxeltto.train", "tiny-head", f"run.out_dir={tmp_path / 'two'}", *over]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    one = train(TrainConfig.preset("tiny-head").override([f"run.out_dir={tmp_path / 'one'}", *over]))
+    two = [r["loss"] for r in read_metrics(tmp_path / "two" / "metrics.jsonl", "train")]
+    assert two == pytest.approx(one.losses, rel=1e-5)
+    w1 = load_checkpoint(tmp_path / "one" / "checkpoints").weights
+    w2 = load_checkpoint(tmp_path / "two" / "checkpoints").weights
+    assert max(float((w1[k] - w2[k]).abs().max()) for k in w1) < 1e-5
