@@ -73,3 +73,28 @@ def test_triton_terminates_like_the_reference():
     assert (a.n_contrib[solid] < k).any()  # termination happened somewhere
     assert torch.equal(a.n_contrib, b.n_contrib)
     assert torch.allclose(a.rgb, b.rgb, atol=2e-5)
+
+
+@needs_backend
+def test_triton_v_median_matches_reference():
+    # small on purpose: the interpreter walks every tile list once per bisection step
+    gs = random_scene(10, seed=3, spread=0.5)
+    gs = Gaussians(gs.means, gs.quats, gs.scales * 2.0, gs.opacities.clamp_min(0.5), gs.sh)
+    cam = camera(h=20, w=22)
+    wts = torch.randn(1, 20, 22, generator=torch.Generator().manual_seed(2))
+    res = {}
+    for impl in ("torch", "triton"):
+        params = [p.clone().requires_grad_(True) for p in (gs.means, gs.quats, gs.scales, gs.opacities)]
+        out = render(Gaussians(*params, gs.sh), cam, mode="V", impl=impl, near=0.1, median_iters=24)
+        loss = (out.median_t * wts).sum()
+        res[impl] = (out, torch.autograd.grad(loss, params))
+    (a, ga), (b, gb) = res["torch"], res["triton"]
+    assert a.valid.sum() >= 20
+    assert torch.equal(a.valid, b.valid)
+    assert torch.allclose(a.median_t, b.median_t, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(a.rgb, b.rgb)
+    for name, x, y in zip(["means", "quats", "scales", "opacities"], ga, gb):
+        scale = x.abs().max()
+        assert scale > 0, name
+        diff = (x - y).abs().max()
+        assert diff <= 2e-3 * scale + 1e-6, f"{name}: {diff:.3e} of {scale:.3e}"

@@ -80,9 +80,10 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     mode "V": stochastic solid with exact ray evaluation, per-pixel t* order, median depth.
     background: (3,) colour added as T_final * bg (default black). near/far cull on the camera z of
     each mean (V also starts its median search at the ray point with z = near).
-    sh_degree: SH bands used (default: all stored). impl: "torch" (reference), "triton" (fused R
-    kernel: CUDA, or the CPU under TRITON_INTERPRET=1; V always uses the reference) or "auto" (Triton
-    for R on CUDA when available). median_iters: solver steps (default: one pass of 6 probes, then
+    sh_degree: SH bands used (default: all stored). impl: "torch" (reference), "triton" (fused
+    kernels: CUDA, or the CPU under TRITON_INTERPRET=1; R fully, V for the median depth, by
+    bisection with ``median_iters`` (default 40) steps, its colour from the reference) or "auto"
+    (Triton on CUDA when available). median_iters: solver steps (default: one pass of 6 probes, then
     8 Newton-bisection steps; or 40 bisection steps with ``median_newton=False``);
     median_min_slope clamps |d log T/dt| in the implicit gradient. chunk_elems bounds the
     (pixel, Gaussian) pairs held at once; checkpoint recomputes chunks in backward.
@@ -96,9 +97,8 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     opts = ReferenceOptions(chunk_elems=int(chunk_elems), median_iters=median_iters,
                             median_newton=median_newton, median_min_slope=median_min_slope,
                             checkpoint=checkpoint)
-    use_triton = mode == "R" and (impl == "triton" or (impl == "auto" and dev.type == "cuda"
-                                                       and triton_available()))
-    if impl == "triton" and mode == "R" and not triton_available():
+    use_triton = impl == "triton" or (impl == "auto" and dev.type == "cuda" and triton_available())
+    if impl == "triton" and not triton_available():
         raise ValueError("impl='triton' needs the triton package (and CUDA or TRITON_INTERPRET=1)")
     views = []
     for i in range(len(cams)):
@@ -111,6 +111,14 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
                 views.append(rasterize_r_triton(vg, cams.K[i], W, H))
             else:
                 views.append(rasterize_r(vg, cams.K[i], W, H, opts))
+        elif use_triton:
+            from .triton_v import median_v_triton
+
+            maps = rasterize_v(vg, cams.K[i], W, H, near, opts, with_median=False)
+            maps["median_t"], maps["valid"] = median_v_triton(
+                vg, cams.K[i], W, H, near, iters=40 if median_iters is None else median_iters,
+                min_slope=median_min_slope)
+            views.append(maps)
         else:
             views.append(rasterize_v(vg, cams.K[i], W, H, near, opts))
 

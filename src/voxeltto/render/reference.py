@@ -171,7 +171,7 @@ def ray_peaks(dirs: Tensor, whiten: Tensor, m0: Tensor) -> tuple[Tensor, Tensor,
 
 
 def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Tensor, color: Tensor,
-             near: float, iters: int, newton: bool, min_slope: float) -> Tensor:
+             near: float, iters: int, newton: bool, min_slope: float, with_median: bool = True) -> Tensor:
     T, P = dirs.shape[:2]
     valid = gidx >= 0
     g = gidx.clamp_min(0)
@@ -209,7 +209,7 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
     ok = (f_inf < 0) & (f_near > 0)
     med = torch.zeros(R, dtype=alpha.dtype, device=alpha.device)
     rows = ok.nonzero()[:, 0]
-    if len(rows):
+    if len(rows) and with_median:
         a_v, t_v, p_v = a2[rows], t2[rows], p2[rows]
         with torch.no_grad():
             k_v = kept.reshape(R, nk)[rows]
@@ -229,9 +229,10 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
 
 
 def rasterize_v(vg: ViewGaussians, K: Tensor, width: int, height: int, near: float,
-                opts: ReferenceOptions) -> dict[str, Tensor]:
+                opts: ReferenceOptions, with_median: bool = True) -> dict[str, Tensor]:
     """Flat (H*W, ...) maps of one view in V mode: rgb (no background), log_T, depth_expected (z of
-    the composited peaks), n, median_t (ray distance, 0 where invalid), valid."""
+    the composited peaks), n, median_t (ray distance, 0 where invalid; all 0 without
+    ``with_median``), valid."""
     boxes = box_v(vg.mean_c, vg.cov_c, vg.opacity, vg.keep, K, width, height)
     order = torch.arange(len(vg.keep), device=vg.keep.device)
     lists = tile_lists(boxes, order, width, height)
@@ -245,7 +246,7 @@ def rasterize_v(vg: ViewGaussians, K: Tensor, width: int, height: int, near: flo
         dy = (y.to(Kd.dtype) + 0.5 - Kd[1, 2]) / Kd[1, 1]
         d = torch.stack([dx, dy, torch.ones_like(dx)], -1)  # z = 1 rays; ray_peaks normalises
         args = (d, gidx, vg.whiten, vg.m0, vg.opacity, vg.color, float(near), opts.iters, opts.median_newton,
-                opts.median_min_slope)
+                opts.median_min_slope, with_median)
         parts.append(_run(_chunk_v, args, opts.checkpoint))
         flats.append(flat.reshape(-1))
     out = _assemble(parts, flats, width * height)
