@@ -87,6 +87,7 @@ def test_real_model_unposed_and_posed(photos, tmp_path, capsys):
     s = json.loads((tmp_path / "p" / "summary.json").read_text())
     t = s["tto"]
     assert s["frame"] == "user" and t["steps"] == 2 and len(t["loss"]) == 2
+    assert [r["step"] for r in t["log"]] == [0, 1] and [r["loss"] for r in t["log"]] == t["loss"]
     assert all(np.isfinite([t["rot_err_deg"]["before"], t["rot_err_deg"]["after"], t["trans_err"]["after"]]))
     # the output frame is the user's: the first-camera alignment puts predicted view 0 on given view 0
     from voxeltto.io.cameras_json import read_cameras_json

@@ -92,6 +92,7 @@ class Prediction:
     voxels: int
     timings_s: dict[str, float] = field(default_factory=dict)
     pose_cameras: Cameras | None = None  # the cameras the model predicts (pose errors); None: cameras
+    tto_log: list[dict] | None = None  # per TTO step: loss, rot_err_deg, trans_err (the TTO's own log)
 
 
 class Backend(Protocol):
@@ -254,6 +255,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
                "rot_err_deg": {"before": rot0, "after": rot1},
                "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+        if pred.tto_log:
+            tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
     assert pred is not None
     g = pred.gaussians.detach().to("cpu", torch.float32)
     cams = pred.cameras.to("cpu", torch.float32)
@@ -622,7 +625,8 @@ class VoxelTTOBackend:
             feats = [p[0] for p, _ in res.output.feats]
             h = self.model.head(feats, images, res.depth_user * u2h.s, res.conf, cams_h)
         g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
-        pred = Prediction(g, cams_u, res.depth_user.detach(), res.conf.detach(), voxels=len(h.voxels))
+        pred = Prediction(g, cams_u, res.depth_user.detach(), res.conf.detach(), voxels=len(h.voxels),
+                          tto_log=list(res.history))
         return pred, [float(r["loss"]) for r in res.history]
 
 
