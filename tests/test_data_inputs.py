@@ -133,3 +133,14 @@ def test_our_cameras_json(tmp_path, views):
     v = load_input(tmp_path / "images", tmp_path / "cameras.json")
     _same(v, views)
     assert v.names == names and v.meta["has_cameras"]
+
+
+def test_scene_writers_round_trip(tmp_path, views):
+    from voxeltto.data.inputs import write_colmap_scene, write_nerfstudio_scene
+
+    root = write_colmap_scene(views, tmp_path / "c", binary=False)
+    _same(load_input(root / "images", root), views)
+    tf = write_nerfstudio_scene(views, tmp_path / "n")
+    v = load_input(tf.parent / "images", tf)
+    _same(v, views)
+    assert torch.allclose(v.depths.double(), (views.depths.double() * 1000).round() / 1000, atol=1e-6)

@@ -42,6 +42,8 @@ __all__ = [
     "assemble_views",
     "placeholder_cameras",
     "detect_cameras_format",
+    "write_colmap_scene",
+    "write_nerfstudio_scene",
 ]
 
 
@@ -440,3 +442,37 @@ def _load_cameras_json(images, path: Path, **kw) -> Views:
     return assemble_views(
         imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=kw["size_policy"], size=kw["size"], meta=meta
     )
+
+
+def write_colmap_scene(views: Views, root: str | Path, *, binary: bool = True, ext: str = "png") -> Path:
+    """Write ``views`` as ``root/images/*`` + ``root/sparse/0`` (PINHOLE), the layout COLMAP and
+    3DGS use; returns ``root``. For tests and demos."""
+    from voxeltto.io.images import save_image
+
+    root = Path(root)
+    names = [f"{i:05d}.{ext}" for i in range(len(views))]
+    for i, n in enumerate(names):
+        save_image(root / "images" / n, views.images[i])
+    colmap_io.write_model(
+        colmap_io.cameras_to_model(views.cameras, names), root / "sparse" / "0", binary=binary
+    )
+    return root
+
+
+def write_nerfstudio_scene(views: Views, root: str | Path, *, depth: bool = True) -> Path:
+    """Write ``views`` as ``root/images/*.png`` + ``root/transforms.json`` (depth as 16-bit mm
+    PNGs in ``root/depth`` when present); returns the transforms.json path."""
+    from voxeltto.io.images import save_depth_png, save_image
+
+    root = Path(root)
+    names = [f"images/frame_{i:05d}.png" for i in range(len(views))]
+    extra = None
+    for i, n in enumerate(names):
+        save_image(root / n, views.images[i])
+    if depth and views.depths is not None:
+        extra = []
+        for i in range(len(views)):
+            save_depth_png(root / "depth" / f"frame_{i:05d}.png", views.depths[i], 1000.0)
+            extra.append({"depth_file_path": f"depth/frame_{i:05d}.png"})
+    ns_io.write_transforms(root / "transforms.json", views.cameras, names, frame_extra=extra)
+    return root / "transforms.json"
