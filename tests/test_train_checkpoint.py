@@ -173,3 +173,47 @@ def test_registered_dataset_reader_feeds_training_clips(tmp_path):
     assert torch.equal(v.images, sources[0].clip(ref.seed, ref.n_frames, 14, 28).images)  # deterministic
     assert clip_plan(cfg.data, 5) == clip_plan(cfg.data, 5)
     assert clip_plan(cfg.data, 5) != clip_plan(cfg.data, 6)
+
+
+def test_model_init_and_vfm_weights(tmp_path):
+    """model.init loads head weights (shapes checked); VFM-mode weights load as model.vfm_weights."""
+    from safetensors.torch import save_file
+
+    from voxeltto.train.config import LossConfig, ModelSpec, VFMLossConfig
+    from voxeltto.train.task import VoxelTTOTask
+    from voxeltto.train.toy import ToyTask
+    from voxeltto.train.vfm_pretrain import VFMTask
+
+    src = ToyTask(8)
+    with torch.no_grad():
+        for p in src.trainable.parameters():
+            p.add_(1.0)
+    save_file(ck.trainable_state(src.trainable), str(tmp_path / "head.safetensors"))
+    cfg = TrainConfig.preset("toy").override({"run.out_dir": str(tmp_path / "r"),
+                                              "model.init": str(tmp_path / "head.safetensors")})
+    prep = preflight(cfg, _info())
+    for k, v in ck.trainable_state(prep.task.trainable).items():
+        assert torch.equal(v, src.trainable.state_dict()[k])
+    with pytest.raises(ck.CheckpointError, match="does not fit the model"):
+        preflight(cfg.override({"model.preset": "toy-wide"}), _info())
+    with pytest.raises(ConfigError, match="model.init: no weights file"):
+        preflight(cfg.override({"model.init": str(tmp_path / "none.safetensors")}), _info())
+    # the VFM mode's checkpoint weights are what head training loads as its frozen VFM
+    torch.manual_seed(1)
+    vfm = VFMTask.from_spec(ModelSpec(kind="vfm", preset="tiny"), VFMLossConfig())
+    save_file(ck.trainable_state(vfm.trainable), str(tmp_path / "vfm.safetensors"))
+    torch.manual_seed(2)
+    task = VoxelTTOTask.from_spec(ModelSpec(kind="voxeltto", preset="tiny",
+                                            vfm_weights=str(tmp_path / "vfm.safetensors")), LossConfig())
+    sd = task.model.vfm.state_dict()
+    assert all(torch.equal(sd[k], v) for k, v in vfm.trainable.state_dict().items())
+    assert not any(p.requires_grad for p in task.model.vfm.parameters())
+
+
+def test_resume_with_changed_config_warns(tmp_path):
+    from voxeltto.train import train
+
+    over = {"run.out_dir": str(tmp_path), "optim.steps": 2, "run.val_every": 0, "run.progress": False}
+    train(TrainConfig.preset("toy").override(over))
+    with pytest.warns(UserWarning, match=r"changed config \(loss.rgb\)"):
+        preflight(TrainConfig.preset("toy").override({**over, "loss.rgb": 0.5}), _info())

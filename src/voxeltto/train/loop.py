@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,6 +115,10 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"run.out_dir {out_dir} exists and is not a folder")
     sources = build_sources(cfg.data)
+    for key in ("vfm_weights", "init"):  # before building a possibly large model
+        f = getattr(cfg.model, key)
+        if f and not Path(f).is_file():
+            raise ConfigError(f"model.{key}: no weights file at {f}")
     torch.manual_seed(cfg.run.seed)  # identical initial weights on every rank
     task = task if task is not None else build_task(cfg)
     if not hasattr(task, "trainable") or not isinstance(task.trainable, nn.Module):
@@ -138,6 +143,10 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
         if resume.step > cfg.optim.steps:
             raise CheckpointError(f"checkpoint {resume.path} is at step {resume.step}, past optim.steps="
                                   f"{cfg.optim.steps}")
+        changed = _config_changes(resume.meta.get("config", {}), cfg.to_dict())
+        if changed and info.is_main:
+            warnings.warn(f"resuming {resume.path} with a changed config ({', '.join(changed[:8])}); the "
+                          f"run will not match an uninterrupted one", stacklevel=2)
     elif cfg.model.init:
         from safetensors.torch import load_file
 
@@ -158,6 +167,21 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
         if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
             raise ConfigError(f"run.out_dir {out_dir} cannot be written ({anc} is not a writable folder)")
     return _Prepared(info, cfg, task, sources, resume, out_dir)
+
+
+def _config_changes(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ (``run.*`` bookkeeping such as out_dir/resume ignored)."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        key = f"{prefix}{k}"
+        if key in ("run.out_dir", "run.resume", "run.progress", "run.tensorboard"):
+            continue
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_changes(a, b, key + ".")
+        elif a != b:
+            out.append(key)
+    return out
 
 
 class Trainer:
