@@ -87,6 +87,8 @@ def _open(path: Path):
         return im
     except UnidentifiedImageError as e:
         raise ValueError(f"{path}: not a readable image (unknown or corrupt format)") from e
+    except PermissionError as e:
+        raise ValueError(f"{path}: cannot read the image file (permission denied)") from e
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
         raise ValueError(f"{path}: image too large to decode safely ({e})") from e
     except (OSError, SyntaxError, ValueError, EOFError, IndexError, TypeError) as e:
