@@ -72,10 +72,11 @@ def test_weights_files(tmp_path, capsys):
 def test_real_model_unposed_and_posed(photos, tmp_path, capsys):
     d, views = photos
     rc = main(["reconstruct", "--images", str(d), "--preset", "tiny", "--weights", "random",
-               "--renderer", "R", "--quiet", "--no-report", "--out", str(tmp_path / "u")])
+               "--quiet", "--no-report", "--out", str(tmp_path / "u")])  # the default V renderer
     assert rc == 0, capsys.readouterr().err
     s = json.loads((tmp_path / "u" / "summary.json").read_text())
     assert s["frame"] == "model" and s["backend"] == "voxeltto" and s["counts"]["views"] == N
+    assert s["options"]["renderer"] == "V" and np.isfinite(s["metrics"]["input views"]["PSNR"])
     assert s["counts"]["gaussians"] == 2 * s["counts"]["voxels"] > 0
     from voxeltto.io.ply import read_ply
 
