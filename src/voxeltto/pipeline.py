@@ -410,6 +410,8 @@ def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bo
             if dst.is_dir() and not dst.is_symlink():
                 shutil.rmtree(dst)
             os.replace(p, dst)
+        if not report and (out / "report.html").is_file():
+            (out / "report.html").unlink()  # a previous run's report would describe another scene
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return {k: str(out / v) for k, v in files.items()}
