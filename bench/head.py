@@ -3,11 +3,11 @@
     .venv/bin/python bench/head.py                                  # CUDA: the full grid
     .venv/bin/python bench/head.py --presets da3-small --views 2    # a CPU-sized subset
 
-For every (preset, views) it times, in one process and one run (median of ``--repeat`` after a
-warm-up): the VFM forward (camera-conditioned), the feature DPT, lift + voxelize, the sparse U-Net
-and the decoder, and reports the head's share of the total and its ratio to the VFM, voxel and
-Gaussian counts, and the peak memory of each stage (CUDA: allocator peak; CPU: resident-set peak
-above the stage's start, sampled every 2 ms).
+For every (preset, views) it times, in one process and one run (median of ``--repeat`` after
+``--warmup`` runs; peak memory of the last): the VFM forward (camera-conditioned), the feature
+DPT, lift + voxelize, the sparse U-Net and the decoder, and reports the head's share of the
+total and its ratio to the VFM, voxel and Gaussian counts, and the peak memory of each stage
+(CUDA: allocator peak; CPU: resident-set peak above the stage's start, sampled every 2 ms).
 
 Weights are random, so the VFM's depth is meaningless; to get realistic voxel counts the head
 lifts a ray-cast depth instead: a sphere of radius 0.4 R seen by cameras on a circular orbit of
@@ -98,25 +98,27 @@ def orbit_scene(n: int, size: int, device) -> tuple[Cameras, torch.Tensor, torch
     return cams.to(device), depth.to(device), img.to(device)
 
 
-def _timed(fn, device, repeat):
+def _timed(fn, device, repeat, warmup):
+    """(last output, median seconds, peak bytes above the start of the last run)."""
     def sync():
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    out = fn()  # warm-up
+    out = None
+    for _ in range(warmup):
+        out = fn()
     ts = []
     for _ in range(repeat):
         sync()
-        t0 = time.perf_counter()
-        out = fn()
-        sync()
-        ts.append(time.perf_counter() - t0)
-    with PeakMem(device) as pm:
-        fn()
+        with PeakMem(device) as pm:
+            t0 = time.perf_counter()
+            out = fn()
+            sync()
+            ts.append(time.perf_counter() - t0)
     return out, statistics.median(ts), pm.peak
 
 
-def bench_one(preset: str, n: int, size: int, device, repeat: int, backend: str) -> dict:
+def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, backend: str) -> dict:
     cfg = VoxelTTOConfig.preset(preset)
     cfg.head.unet.backend = backend
     torch.manual_seed(0)
@@ -130,14 +132,14 @@ def bench_one(preset: str, n: int, size: int, device, repeat: int, backend: str)
     r = {"preset": preset, "views": n, "size": size}
     with torch.no_grad():
         vfm_out, r["vfm_s"], r["vfm_mem"] = _timed(
-            lambda: model.vfm(x, w2c_da3, ncams.K[None], ref_view_strategy="first"), device, repeat)
+            lambda: model.vfm(x, w2c_da3, ncams.K[None], ref_view_strategy="first"), device, repeat, warmup)
         feats = [p[0] for p, _ in vfm_out.feats]
         conf = vfm_out.depth_conf[0]
-        pf, r["dpt_s"], r["dpt_mem"] = _timed(lambda: head.feature_dpt(feats, images), device, repeat)
+        pf, r["dpt_s"], r["dpt_mem"] = _timed(lambda: head.feature_dpt(feats, images), device, repeat, warmup)
         vox, r["voxelize_s"], r["voxelize_mem"] = _timed(
-            lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat)
-        uf, r["unet_s"], r["unet_mem"] = _timed(lambda: head.refine(vox), device, repeat)
-        dec, r["decode_s"], r["decode_mem"] = _timed(lambda: head.decode(uf, vox), device, repeat)
+            lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat, warmup)
+        uf, r["unet_s"], r["unet_mem"] = _timed(lambda: head.refine(vox), device, repeat, warmup)
+        dec, r["decode_s"], r["decode_mem"] = _timed(lambda: head.decode(uf, vox), device, repeat, warmup)
     r["voxels"], r["gaussians"] = len(vox), len(dec.gaussians)
     r["head_s"] = r["dpt_s"] + r["voxelize_s"] + r["unet_s"] + r["decode_s"]
     r["head_share"] = r["head_s"] / (r["head_s"] + r["vfm_s"])
@@ -152,6 +154,7 @@ def main() -> None:
     ap.add_argument("--views", nargs="+", type=int, default=[2, 10, 32])
     ap.add_argument("--size", type=int, default=518)
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--backend", default="auto", help="sparse backend: auto / torch / spconv")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
@@ -167,7 +170,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for p in args.presets:
         for n in args.views:
-            r = bench_one(p, n, args.size, device, args.repeat, args.backend)
+            r = bench_one(p, n, args.size, device, args.repeat, args.warmup, args.backend)
             head_mem = max(r["dpt_mem"], r["voxelize_mem"], r["unet_mem"], r["decode_mem"])
             print(f"| {p} | {n} | {r['vfm_s']:.3f} | {r['dpt_s']:.3f} | {r['voxelize_s']:.3f} | "
                   f"{r['unet_s']:.3f} | {r['decode_s']:.3f} | {r['head_over_vfm']:.1%} | "
