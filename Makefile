@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 PY := $(BIN)/python
 
-.PHONY: demo test venv install install-dev lint bench clean
+.PHONY: demo test venv install install-dev lint browser bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -28,7 +28,14 @@ demo: install
 lint: install-dev
 	$(BIN)/ruff check src tests bench
 
-test: lint
+# The viewer test drives headless Chromium. Under CI (CI=true, Debian, root) Debian's package is
+# installed when missing; elsewhere the viewer tests are skipped, naming the install command.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$CI" = "true" ] && command -v apt-get >/dev/null 2>&1 && \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "note: chromium not installed; viewer tests will be skipped (apt-get install -y chromium)"
+
+test: lint browser
 	$(BIN)/pytest -q
 
 bench: install-dev
