@@ -114,12 +114,29 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="JSON file for the results (written atomically)")
+    ap.add_argument("--ratio", default=None, metavar="N,RES",
+                    help="only the V/R goal: R and V alternately --repeat times at N Gaussians, RES px")
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.one:
         mode, impl, n, res, bwd = args.one.split(",")
         print(json.dumps(run_one(mode, impl, int(n), int(res), args.device, bwd == "1")))
+        return
+    if args.ratio:
+        n, res = (int(v) for v in args.ratio.split(","))
+        ratios = []
+        for _ in range(args.repeat):
+            t = {}
+            for mode in "RV":
+                cmd = [sys.executable, __file__, "--one", f"{mode},torch,{n},{res},0",
+                       "--device", args.device, "--threads", str(args.threads)]
+                p = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                t[mode] = json.loads(p.stdout.strip().splitlines()[-1])["cpu_s"]
+            ratios.append(t["V"] / t["R"])
+            print(f"N={n} {res}px  R {t['R']:.2f}s  V {t['V']:.2f}s  V/R {ratios[-1]:.2f}", flush=True)
+        print(f"median V/R over {len(ratios)} pairs: {sorted(ratios)[len(ratios) // 2]:.2f}")
         return
     if args.quick:
         grid = [(2000, 64), (10000, 64), (10000, 128)]

@@ -1,11 +1,16 @@
-"""The fused Triton R kernel (forward and backward) against the PyTorch reference, on the CPU
-under TRITON_INTERPRET=1 (set here, before the kernels are defined)."""
+"""The fused Triton kernels (R: forward and backward; V: median depth forward and backward)
+against the PyTorch reference, on the CPU under TRITON_INTERPRET=1."""
 
 from __future__ import annotations
 
 import importlib
 import os
+import sys
 
+# Triton reads the flag when triton.language is imported, when a kernel is defined and when it
+# runs, so it is set before the first import of triton in this process (nothing else in the
+# project uses triton; on a CUDA machine set TRITON_INTERPRET=0 to test the compiled kernels).
+_TRITON_WAS_IMPORTED = "triton" in sys.modules
 os.environ.setdefault("TRITON_INTERPRET", "1")
 
 import pytest  # noqa: E402
@@ -17,9 +22,11 @@ from test_render_robust import camera, random_scene  # noqa: E402
 from voxeltto.core import Gaussians  # noqa: E402
 from voxeltto.render import render  # noqa: E402
 from voxeltto.render import triton_r as _tr  # noqa: E402
+from voxeltto.render import triton_v as _tv  # noqa: E402
 
-if not _tr.INTERPRET and os.environ.get("TRITON_INTERPRET") == "1":
-    _tr = importlib.reload(_tr)  # imported earlier without the interpreter flag
+if os.environ["TRITON_INTERPRET"] == "1" and not _tr.INTERPRET and not _TRITON_WAS_IMPORTED:
+    _tr = importlib.reload(_tr)
+    _tv = importlib.reload(_tv)
 
 needs_backend = pytest.mark.skipif(not (_tr.INTERPRET or torch.cuda.is_available()),
                                    reason="needs CUDA or TRITON_INTERPRET=1")
