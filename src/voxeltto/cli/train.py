@@ -15,7 +15,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "train", help="train the Gaussian head (VFM frozen) or a small VFM",
         description="Train from a config file or preset, with dotted key=value overrides. "
-                    "Multi-GPU: torchrun --nproc_per_node=N -m voxeltto.cli.main train CONFIG ...",
+                    "Multi-GPU: torchrun --nproc_per_node=N -m voxeltto.train CONFIG ... "
+                    "(see docs/training.md)",
     )
     p.add_argument("config", help="YAML/JSON config file, or a preset name (paper, tiny-head, toy, vfm-tiny)")
     p.add_argument("overrides", nargs="*",

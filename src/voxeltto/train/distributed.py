@@ -9,11 +9,11 @@ Commands (see also ``docs/training.md``)::
     # 1 GPU (or CPU)
     voxeltto train configs/paper.yaml run.out_dir=runs/p1
     # 2 GPUs on one machine
-    torchrun --standalone --nproc_per_node=2 -m voxeltto.cli.main train configs/paper.yaml
+    torchrun --standalone --nproc_per_node=2 -m voxeltto.train configs/paper.yaml
     # several nodes (run on every node; NODE_RANK = 0..N-1, HOST = node 0's address)
     torchrun --nnodes=N --nproc_per_node=8 --node_rank=$NODE_RANK \\
         --rdzv_backend=c10d --rdzv_endpoint=$HOST:29500 --rdzv_id=voxeltto \\
-        -m voxeltto.cli.main train configs/paper.yaml
+        -m voxeltto.train configs/paper.yaml
 """
 
 from __future__ import annotations
