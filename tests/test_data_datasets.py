@@ -184,11 +184,12 @@ def test_dtu(tmp_path, views):
     assert torch.equal(got.masks, masks)
     # normalised: the same cameras seen from the scale_mat frame (x_world = S x_norm)
     n = DTU(tmp_path, normalized=True).load("dtu_scan24")
-    pts_n = torch.randn(20, 3, dtype=torch.float64)
+    pts_n = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 0.05
     pts_w = pts_n * 50.0 + torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
-    uv_n, _ = n.cameras.to(dtype=torch.float64).project(pts_n)
+    uv_n, z = n.cameras.to(dtype=torch.float64).project(pts_n)
     uv_w, _ = views.cameras.to(dtype=torch.float64).project(pts_w)
-    assert torch.allclose(uv_n, uv_w, atol=1e-3)
+    front = z > 0.01  # normalised units: 0.5 m in front (near z = 0 projections blow up)
+    assert bool(front.any()) and torch.allclose(uv_n[front], uv_w[front], rtol=1e-5, atol=1e-3)
 
 
 def test_decompose_projection_inverts_composition():

@@ -107,9 +107,12 @@ def test_cameras_round_trip_to_1e6(tmp_path):
         back, bnames, dist = model_to_cameras(read_model(tmp_path / str(binary)))
         assert bnames == names and all(d == {} for d in dist)
         assert torch.allclose(back.w2c, cams.w2c, atol=1e-6) and torch.allclose(back.K, cams.K, atol=1e-6)
-        # projections agree too
-        pts = torch.randn(10, 3, dtype=torch.float64)
-        assert torch.allclose(back.project(pts)[0], cams.project(pts)[0], atol=1e-6)
+        # projections agree too, for points well in front of every camera (near z = 0 they blow up)
+        pts = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        uv_a, z = back.project(pts)
+        uv_b, _ = cams.project(pts)
+        front = z > 0.5
+        assert bool(front.any()) and torch.allclose(uv_a[front], uv_b[front], rtol=1e-6, atol=1e-5)
 
 
 def test_text_reader_skips_comments_and_names_with_spaces(tmp_path):
@@ -129,7 +132,7 @@ def test_fisheye_refused_with_clear_error():
 
 def test_undistort_normalized_inverts_distortion():
     dist = {"k1": -0.2, "k2": 0.05, "p1": 1e-3, "p2": -1e-3}
-    xy = torch.rand(100, 2, dtype=torch.float64) - 0.5
+    xy = torch.rand(100, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) - 0.5
     assert torch.allclose(undistort_normalized(distort_normalized(xy, dist), dist), xy, atol=1e-9)
 
 
