@@ -150,12 +150,14 @@ def test_skip_unreadable_is_explicit_and_reported(tmp_path):
 
 
 def test_save_round_trips(tmp_path):
-    img = torch.rand(3, 5, 6)
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(3, 5, 6, generator=g)
     save_image(tmp_path / "x.png", img)
     assert torch.allclose(load_image(tmp_path / "x.png"), img, atol=0.5 / 255 + 1e-6)
-    d = torch.rand(5, 6) * 10
+    d = torch.rand(5, 6, generator=g) * 10
     save_depth_png(tmp_path / "d.png", d, 1000.0)
-    assert torch.allclose(load_depth_png(tmp_path / "d.png", 1000.0), (d * 1000).round() / 1000, atol=1e-6)
+    ref = ((d.double() * 1000).round() / 1000).float()  # the writer rounds in float64
+    assert torch.allclose(load_depth_png(tmp_path / "d.png", 1000.0), ref, atol=1e-6)
     with pytest.raises(ValueError, match="16 bits"):
         save_depth_png(tmp_path / "e.png", d * 1000, 1000.0)
 
