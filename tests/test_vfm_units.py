@@ -153,3 +153,21 @@ def test_bad_inputs():
         net(torch.randn(1, 3, 3, 28, 42), ref_view_strategy="nope")
     with pytest.raises(ValueError, match=r"\(B, N, 3, H, W\)"):
         net(torch.randn(2, 3, 28, 42))
+
+
+def test_batch_items_are_independent():
+    # B = 2 with per-item reference views (saddle) and cameras equals two B = 1 runs
+    net = random_net()
+    x = torch.randn(2, 3, 3, H := 28, W := 42, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        both = net(x, ref_view_strategy="saddle_balanced")
+        for b in range(2):
+            one = net(x[b:b + 1], ref_view_strategy="saddle_balanced")
+            torch.testing.assert_close(both.depth[b:b + 1], one.depth, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(both.extrinsics[b:b + 1], one.extrinsics, rtol=1e-5, atol=1e-6)
+        cams = [random_cams(3, H, W, seed=s) for s in (2, 3)]
+        ext = torch.stack([c.w2c for c in cams])
+        K = torch.stack([c.K for c in cams])
+        posed = net(x, ext, K)
+        one = net(x[1:], ext[1:], K[1:])
+    torch.testing.assert_close(posed.depth[1:], one.depth, rtol=1e-5, atol=1e-6)
