@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import zlib
 
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def _read_and_convert(d):
 
 @pytest.mark.parametrize("fname", ["cameras.bin", "images.bin", "points3D.bin"])
 def test_corrupted_colmap_binary(tmp_path, colmap_dirs, fname):
-    rng = np.random.default_rng(hash(fname) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(fname.encode()))  # stable across processes, unlike hash()
     good = (colmap_dirs / "bin" / fname).read_bytes()
     outcomes = []
     for case in range(N_CASES):
