@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Sub-command modules, in the order ``--help`` lists them.
-COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train"]
+COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
 
 
 class CLIError(Exception):

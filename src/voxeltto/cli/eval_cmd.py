@@ -1,0 +1,143 @@
+"""``voxeltto eval``: the input-view / test-view RGB-D protocols on a dataset, with and without TTO."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXAMPLES = """examples:
+  # Replica (NICE-SLAM layout), the bundled tiny model, no-TTO and 20-step TTO
+  voxeltto eval --dataset replica --root data/Replica --out out/eval-replica
+  # chosen scenes, a checkpoint, 50 TTO steps, the TTO-iteration sweep figure
+  voxeltto eval --dataset scannetpp --root data/scannetpp --scenes 0a5c013435 \\
+      --weights runs/paper/checkpoints/step_00030000 --preset da3-giant --tto-steps 50 \\
+      --sweep 0,5,10,20,50 --out out/eval-scannetpp
+
+writes into --out: scenes/<scene>.json (split, per-view metrics, poses, timings), per_scene.csv,
+aggregate.csv, aggregate.json, tables.md (paper-style tables, depth scale policy stated),
+runtime.json + figures/runtime.png, and with --sweep sweep.json/.csv + figures/tto_sweep.png.
+LPIPS-VGG is reported when its weights load (see --lpips-weights), else marked unavailable.
+Frame selection per dataset: docs/evaluation.md.
+"""
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    from voxeltto.data.datasets import DATASETS
+
+    p = sub.add_parser(
+        "eval",
+        help="evaluate on a dataset (RGB-D input/test-view protocols)",
+        description="Evaluate VoxelTTO on a dataset: input-view and test-view RGB-D "
+        "novel-view synthesis, with and without TTO; writes JSON, CSV, "
+        "Markdown tables and figures.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--dataset", required=True, choices=sorted(DATASETS), help="dataset reader")
+    p.add_argument("--root", required=True, metavar="PATH", help="dataset root, as distributed")
+    p.add_argument("--scenes", nargs="+", metavar="SCENE", help="scenes to evaluate (default: all)")
+    p.add_argument(
+        "--weights",
+        metavar="PATH_OR_HUB_ID",
+        help="model weights (as reconstruct --weights; 'random' = untrained, smoke tests only)",
+    )
+    p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
+    p.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model config override, e.g. head.decoder.gaussians_per_voxel=1 (repeatable)",
+    )
+    p.add_argument(
+        "--tto-steps", type=int, default=20, help="TTO iterations of the 'tto' setting (default 20)"
+    )
+    p.add_argument(
+        "--settings", default="no-tto,tto", help="comma-separated: no-tto, tto, tto@N (default no-tto,tto)"
+    )
+    p.add_argument("--renderer", choices=("V", "R"), default="V", help="renderer at evaluation (default V)")
+    p.add_argument(
+        "--depth-scale",
+        choices=("umeyama", "median"),
+        default="umeyama",
+        help="no-TTO depth scale policy (after TTO depth is compared unscaled)",
+    )
+    p.add_argument(
+        "--context-views", type=int, metavar="N", help="context views per scene (default: dataset's)"
+    )
+    p.add_argument("--test-views", type=int, metavar="N", help="test views per scene (default: dataset's)")
+    p.add_argument(
+        "--window", type=int, metavar="FRAMES", help="frame window of the context (video datasets)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="frame-selection seed (default 0)")
+    p.add_argument("--max-depth", type=float, help="ignore ground-truth depth beyond this")
+    p.add_argument(
+        "--lpips-weights",
+        metavar="FILE",
+        help="LPIPS-VGG weights (one file: VGG16 trunk + v0.1 heads); default: the usual lookup",
+    )
+    p.add_argument("--no-lpips", action="store_true", help="do not compute LPIPS")
+    p.add_argument(
+        "--sweep",
+        type=_ints,
+        metavar="K1,K2,...",
+        help="also sweep TTO iterations (test-view LPIPS and AbsRel vs iterations)",
+    )
+    p.add_argument("--no-figures", action="store_true", help="write no PNG figures (no matplotlib needed)")
+    p.add_argument("--method", default="VoxelTTO", help="row label in the tables")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from voxeltto.cli.main import CLIError
+    from voxeltto.eval.figures import PlotDependencyMissing
+    from voxeltto.eval.runner import EvalOptions, run_eval
+    from voxeltto.pipeline import check_preset, check_weights
+
+    opts = EvalOptions(
+        dataset=args.dataset,
+        root=args.root,
+        scenes=args.scenes,
+        preset=args.preset,
+        weights=args.weights,
+        model_overrides=list(args.override),
+        settings=args.settings,
+        tto_steps=args.tto_steps,
+        renderer=args.renderer,
+        depth_scale=args.depth_scale,
+        n_context=args.context_views,
+        n_test=args.test_views,
+        window=args.window,
+        seed=args.seed,
+        max_depth=args.max_depth,
+        device=args.device,
+        lpips=not args.no_lpips,
+        lpips_weights=args.lpips_weights,
+        sweep=args.sweep,
+        figures=not args.no_figures,
+        method=args.method,
+        progress=not args.quiet,
+    )
+    check_preset(opts.preset)
+    check_weights(opts.weights, opts.preset)
+    try:
+        summary = run_eval(opts, args.out)
+    except PlotDependencyMissing as e:
+        raise CLIError(str(e)) from None
+    lp = summary["lpips"]
+    print(
+        f"evaluated {len(summary['scenes'])} scene(s) of {args.dataset} -> {args.out}/tables.md"
+        + ("" if lp["available"] else " (LPIPS unavailable: see tables.md)"),
+        file=sys.stdout,
+    )
+    return 0

@@ -1,0 +1,492 @@
+"""The evaluation runner behind ``voxeltto eval``: dataset -> scenes -> settings x protocols -> files.
+
+    opts = EvalOptions(dataset="replica", root="data/Replica", preset="tiny", weights="random")
+    summary = run_eval(opts, "out/eval")
+
+For every scene: frames are split (:func:`protocols.select_frames`, seeded), context and test
+views loaded at the model's input size (ground-truth depth resized by nearest pixel), every
+setting evaluated (:func:`protocols.evaluate_scene`). Written into ``out_dir`` (each file atomic):
+
+* ``scenes/<scene>.json``: split, per-view metrics, pose errors, timings, per setting;
+* ``per_scene.csv`` / ``aggregate.csv`` / ``aggregate.json``: the rows of :mod:`eval.tables`;
+* ``tables.md``: the paper-style Markdown tables;
+* ``runtime.json`` + ``figures/runtime.png``: seconds per module and setting (mean per scene);
+* with ``sweep`` iterations: ``sweep.json`` / ``sweep.csv`` + ``figures/tto_sweep.png``;
+* ``eval.json``: options, LPIPS status, frame selection and the list of files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from voxeltto.data.views import Views
+
+from . import tables
+from .protocols import (
+    DEPTH_UNITS,
+    FrameSelection,
+    ProtocolConfig,
+    Setting,
+    evaluate_scene,
+    frame_selection_for,
+    parse_settings,
+    select_frames,
+)
+
+__all__ = [
+    "EvalOptions",
+    "ModuleTimer",
+    "run_eval",
+    "make_backend",
+    "load_lpips",
+    "load_scene",
+    "tto_sweep",
+    "runtime_breakdown",
+]
+
+
+@dataclass
+class EvalOptions:
+    """What ``voxeltto eval`` exposes (see its ``--help``)."""
+
+    dataset: str
+    root: str
+    scenes: list[str] | None = None  # None: every scene of the dataset
+    preset: str | None = None
+    weights: str | None = None  # as ``voxeltto reconstruct --weights`` ("random": untrained)
+    model_overrides: list[str] = field(default_factory=list)  # dotted VoxelTTOConfig overrides
+    settings: str = "no-tto,tto"
+    tto_steps: int = 20
+    renderer: str = "V"
+    depth_scale: str = "umeyama"
+    n_context: int | None = None  # None: the dataset's FRAME_SELECTION
+    n_test: int | None = None
+    window: int | None = None
+    seed: int = 0
+    max_depth: float | None = None
+    device: str = "cpu"
+    lpips: bool = True
+    lpips_weights: str | None = None  # one file with trunk + heads; None: the default lookup
+    sweep: list[int] | None = None  # TTO iterations of the sweep figure
+    figures: bool = True
+    method: str = "VoxelTTO"
+    progress: bool = True
+    dataset_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> EvalOptions:
+        parse_settings(self.settings, self.tto_steps)
+        ProtocolConfig(renderer=self.renderer, depth_scale=self.depth_scale)
+        if self.tto_steps < 0:
+            raise ValueError(f"--tto-steps must be >= 0, got {self.tto_steps}")
+        if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
+            raise ValueError(f"--sweep needs TTO iteration counts >= 0, got {self.sweep}")
+        if not Path(self.root).is_dir():
+            raise FileNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
+        return self
+
+
+# ------------------------------------------------------------------------------------------------
+# model, LPIPS, timing
+# ------------------------------------------------------------------------------------------------
+def make_backend(
+    preset: str | None, weights: str | None, device: str = "cpu", overrides: list[str] | None = None
+):
+    """:func:`voxeltto.pipeline.load_backend`, or with ``overrides`` (e.g.
+    ``head.decoder.gaussians_per_voxel=1``) the same model built from the overridden config."""
+    from voxeltto import pipeline
+
+    if not overrides:
+        return pipeline.load_backend(preset, weights, device)
+    from voxeltto.model import VoxelTTO, VoxelTTOConfig
+
+    preset = preset or pipeline.DEFAULT_PRESET
+    pipeline.check_preset(preset)
+    pipeline.check_weights(weights, preset)
+    torch.manual_seed(0)
+    model = VoxelTTO(VoxelTTOConfig.preset(preset).override(list(overrides)))
+    if weights is None:
+        weights = str(pipeline.bundled_weights(preset))
+        if not Path(weights).is_file():
+            raise FileNotFoundError(f"no bundled weights for preset {preset!r}; pass --weights")
+    if weights != "random":
+        for part in pipeline.load_model_weights(model, weights):
+            print(f"warning: {weights} has no weights for the {part}; it stays untrained", file=sys.stderr)
+    return pipeline.VoxelTTOBackend(model.to(device).eval(), device)
+
+
+def load_lpips(enabled: bool = True, weights: str | None = None, device: str = "cpu"):
+    """(LPIPS-VGG network or None, reason it is unavailable or None)."""
+    if not enabled:
+        return None, "disabled with --no-lpips"
+    from .metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
+
+    try:
+        return load_lpips_vgg(weights=weights, device=device), None
+    except LPIPSWeightsMissing as e:
+        return None, str(e)
+
+
+class ModuleTimer:
+    """Inclusive wall time of groups of sub-modules, from forward pre/post hooks.
+
+    ``with timer.active(): ...`` records; :meth:`take` returns {group: seconds} and resets.
+    Hooks stay installed only while active.
+    """
+
+    def __init__(self, groups: dict[str, list[nn.Module]], cuda: bool = False) -> None:
+        self.groups = groups
+        self.cuda = cuda
+        self.times: dict[str, float] = {}
+        self._starts: dict[int, list[float]] = {}
+
+    @staticmethod
+    def for_model(model) -> ModuleTimer:
+        """Groups of a :class:`voxeltto.model.VoxelTTO` (absent parts are skipped)."""
+        g: dict[str, list[nn.Module]] = {}
+        vfm = getattr(model, "vfm", None)
+        if vfm is not None:
+            blocks = getattr(getattr(getattr(vfm, "backbone", None), "pretrained", None), "blocks", None)
+            if blocks is not None:
+                g["VFM ViT blocks"] = list(blocks)
+            g["VFM depth head"] = [m for m in [getattr(vfm, "head", None)] if m is not None]
+            g["VFM camera enc/dec"] = [
+                m for m in [getattr(vfm, "cam_enc", None), getattr(vfm, "cam_dec", None)] if m is not None
+            ]
+        head = getattr(model, "head", None)
+        if head is not None:
+            for name, attr in (
+                ("feature DPT", "feature_dpt"),
+                ("sparse U-Net", "unet"),
+                ("decoder", "decoder"),
+            ):
+                if getattr(head, attr, None) is not None:
+                    g[name] = [getattr(head, attr)]
+            g["_head"] = [head]
+        dev = next(iter(model.parameters())).device if any(True for _ in model.parameters()) else None
+        return ModuleTimer({k: v for k, v in g.items() if v}, cuda=dev is not None and dev.type == "cuda")
+
+    def _now(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    def _pre(self, mod, args) -> None:
+        self._starts.setdefault(id(mod), []).append(self._now())
+
+    def _post_for(self, name: str):
+        def post(mod, args, out) -> None:
+            st = self._starts.get(id(mod))
+            if st:
+                self.times[name] = self.times.get(name, 0.0) + self._now() - st.pop()
+
+        return post
+
+    @contextmanager
+    def active(self) -> Iterator[ModuleTimer]:
+        handles = []
+        for name, mods in self.groups.items():
+            post = self._post_for(name)
+            for m in mods:
+                handles.append(m.register_forward_pre_hook(self._pre))
+                handles.append(m.register_forward_hook(post))
+        try:
+            yield self
+        finally:
+            for h in handles:
+                h.remove()
+            self._starts.clear()
+
+    def take(self) -> dict[str, float]:
+        t, self.times = self.times, {}
+        return t
+
+
+def runtime_breakdown(
+    modules: dict[str, float], reconstruct_s: float, render_s: float, uses_tto: bool
+) -> dict[str, float]:
+    """Chart entries from the module timer, the reconstruction and the render times: the head's
+    own time minus its sub-modules is "lift + voxelize"; what the modules do not cover of the
+    reconstruction is "TTO (LoRA steps, alignment)" with TTO, "other" without."""
+    m = dict(modules)
+    head = m.pop("_head", None)
+    out = {k: v for k, v in m.items()}
+    if head is not None:
+        out["lift + voxelize"] = max(
+            head - sum(m.get(k, 0.0) for k in ("feature DPT", "sparse U-Net", "decoder")), 0.0
+        )
+    covered = sum(m.values()) + (
+        head - sum(m.get(k, 0.0) for k in ("feature DPT", "sparse U-Net", "decoder"))
+        if head is not None
+        else 0.0
+    )
+    out["TTO (LoRA steps, alignment)" if uses_tto else "other"] = max(reconstruct_s - covered, 0.0)
+    out["render"] = render_s
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# scenes
+# ------------------------------------------------------------------------------------------------
+def load_scene(
+    reader, dataset: str, scene: str, sel: FrameSelection, seed: int, backend=None
+) -> tuple[Views, Views | None, dict]:
+    """(context views, test views or None, split record) at the backend's input size."""
+    n = reader.num_frames(scene)
+    split = select_frames(n, sel, dataset=dataset, scene=scene, seed=seed)
+    idx = split.context + split.test
+    views = reader.load(scene, idx, load_depth=bool(getattr(reader, "has_depth", False)))
+    size = getattr(backend, "process_size", None)
+    if size is not None:
+        h, w = size(views.height, views.width)
+        if (h, w) != (views.height, views.width):
+            views = views.resize(h, w)
+    k = len(split.context)
+    ctx = views.select(list(range(k)))
+    test = views.select(list(range(k, len(idx)))) if split.test else None
+    names = list(views.names)
+    record = {
+        "frames": n,
+        "context": split.context,
+        "test": split.test,
+        "context_names": names[:k],
+        "test_names": names[k:],
+        "size": [views.height, views.width],
+    }
+    return ctx, test, record
+
+
+def _strip(res: dict) -> dict:
+    """A setting's result without tensors (renders are kept in memory only)."""
+    out = dict(res)
+    for proto in ("input", "test"):
+        if out.get(proto) is not None:
+            out[proto] = {k: v for k, v in out[proto].items() if k != "renders"}
+    return out
+
+
+def tto_sweep(
+    backend,
+    scenes: list[tuple[str, Views, Views | None]],
+    iterations: list[int],
+    cfg: ProtocolConfig,
+    *,
+    lpips_net=None,
+    lpips_reason: str | None = None,
+    progress: bool = False,
+) -> dict:
+    """Test-view LPIPS and AbsRel (mean over scenes) after 0..K TTO iterations.
+
+    Each count is a fresh TTO run (seeded LoRA initialisation, deterministic Adam), i.e. the
+    state after that many steps of one run. Scenes without test views use their input views
+    (``protocol`` says which was used).
+    """
+    its = sorted({int(k) for k in iterations})
+    proto = "test" if all(t is not None and len(t) for _, _, t in scenes) else "input"
+    per_scene: dict[str, dict[str, list]] = {}
+    for name, ctx, test in scenes:
+        rows: dict[str, list] = {"lpips": [], "abs_rel": [], "psnr": []}
+        for k in its:
+            r = evaluate_scene(
+                backend,
+                ctx,
+                test if proto == "test" else None,
+                Setting(f"tto@{k}", k),
+                cfg,
+                lpips_net=lpips_net,
+                progress=progress,
+            )
+            m = r[proto]
+            for key in rows:
+                rows[key].append(m.get(key))
+        per_scene[name] = rows
+
+    def mean(key: str) -> list[float | None]:
+        out = []
+        for j in range(len(its)):
+            vals = [per_scene[s][key][j] for s in per_scene if isinstance(per_scene[s][key][j], int | float)]
+            out.append(sum(vals) / len(vals) if vals else None)
+        return out
+
+    return {
+        "iterations": its,
+        "protocol": proto,
+        "lpips": mean("lpips"),
+        "abs_rel": mean("abs_rel"),
+        "psnr": mean("psnr"),
+        "lpips_unavailable": lpips_reason,
+        "per_scene": per_scene,
+    }
+
+
+def _sweep_csv(sweep: dict) -> str:
+    lines = ["iterations,protocol,lpips,abs_rel,psnr"]
+    for j, k in enumerate(sweep["iterations"]):
+        cells = [
+            ("" if sweep[key][j] is None else repr(float(sweep[key][j])))
+            for key in ("lpips", "abs_rel", "psnr")
+        ]
+        lines.append(f"{k},{sweep['protocol']}," + ",".join(cells))
+    return "\n".join(lines) + "\n"
+
+
+def _depth_note(settings: list[Setting], depth_scale: str, unit: str) -> str:
+    parts = []
+    if any(s.uses_tto for s in settings):
+        parts.append("TTO settings: none (TTO puts the scene in the given cameras' units)")
+    if any(not s.uses_tto for s in settings):
+        parts.append(
+            "no-tto: "
+            + (
+                "Umeyama Sim(3) scale of the predicted to the given context camera centres"
+                if depth_scale == "umeyama"
+                else "median scaling, median(gt) / median(pred) over all views of the protocol"
+            )
+        )
+    return "; ".join(parts) + f". Depth metrics on valid ground-truth pixels; RMSE in {unit}."
+
+
+def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
+    """Evaluate ``opts.dataset`` and write every output into ``out_dir`` (see the module docstring).
+    Returns the ``eval.json`` summary."""
+    from tqdm import tqdm
+
+    from voxeltto.data.datasets import get_dataset
+    from voxeltto.pipeline import view_stem
+
+    opts.validate()
+    if opts.figures:
+        from .figures import require_matplotlib
+
+        require_matplotlib()  # fail before hours of evaluation, not after
+    settings = parse_settings(opts.settings, opts.tto_steps)
+    rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
+    cfg = ProtocolConfig(
+        renderer=opts.renderer,
+        depth_scale=opts.depth_scale,
+        max_depth=opts.max_depth,
+        rmse_factor=rmse_factor,
+        depth_unit=unit,
+    )
+    reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
+    all_scenes = reader.scenes()
+    if not all_scenes:
+        raise ValueError(f"{opts.dataset}: no scenes under {opts.root}")
+    scenes = list(opts.scenes) if opts.scenes else all_scenes
+    unknown = [s for s in scenes if s not in all_scenes]
+    if unknown:
+        raise ValueError(f"{opts.dataset}: unknown scene(s) {unknown[:5]}; available: {all_scenes[:10]}")
+    sel = frame_selection_for(opts.dataset, n_context=opts.n_context, n_test=opts.n_test, window=opts.window)
+    out = Path(out_dir)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    if backend is None:
+        backend = make_backend(opts.preset, opts.weights, opts.device, opts.model_overrides)
+    lpips_net, lpips_reason = load_lpips(
+        opts.lpips, opts.lpips_weights, opts.device if opts.device else "cpu"
+    )
+    model = getattr(backend, "model", None)
+    timer = ModuleTimer.for_model(model) if model is not None else ModuleTimer({})
+
+    t_all = time.perf_counter()
+    scene_results, rows, loaded = [], [], []
+    runtime_acc: dict[str, dict[str, float]] = {}
+    warmed = False
+    for scene in tqdm(scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
+        ctx, test, record = load_scene(reader, opts.dataset, scene, sel, opts.seed, backend)
+        loaded.append((scene, ctx, test))
+        if not warmed:  # one-time costs (allocator, lazy init) must not land in the first timing
+            backend.predict(ctx.images.to(getattr(backend, "device", "cpu")))
+            warmed = True
+        res = {"scene": scene, "split": record, "settings": []}
+        for st in settings:
+            with timer.active():
+                r = evaluate_scene(backend, ctx, test, st, cfg, lpips_net=lpips_net, progress=False)
+            mods = timer.take()
+            render_s = sum(v for k, v in r["timings_s"].items() if k.startswith("render_"))
+            br = runtime_breakdown(mods, r["timings_s"]["reconstruct"], render_s, st.uses_tto)
+            r["timings_s"]["modules"] = br
+            acc = runtime_acc.setdefault(st.name, {})
+            for k, v in br.items():
+                acc[k] = acc.get(k, 0.0) + v / len(scenes)
+            res["settings"].append(_strip(r))
+        tables.write_json(out / "scenes" / f"{view_stem(scene)}.json", res)
+        scene_results.append(res)
+        rows += tables.scene_rows(res, opts.method)
+
+    agg = tables.aggregate_rows(rows)
+    files = {
+        "per_scene_csv": "per_scene.csv",
+        "aggregate_csv": "aggregate.csv",
+        "aggregate_json": "aggregate.json",
+        "tables": "tables.md",
+        "runtime": "runtime.json",
+        "scenes": "scenes",
+    }
+    tables.write_csv(out / "per_scene.csv", rows)
+    tables.write_csv(out / "aggregate.csv", agg)
+    tables.write_json(out / "aggregate.json", {"rows": agg, "depth_unit": unit})
+    tables.write_json(
+        out / "runtime.json", {"seconds_per_scene": runtime_acc, "device": opts.device, "scenes": len(scenes)}
+    )
+    sweep = None
+    if opts.sweep:
+        sweep = tto_sweep(
+            backend, loaded, list(opts.sweep), cfg, lpips_net=lpips_net, lpips_reason=lpips_reason
+        )
+        tables.write_json(out / "sweep.json", sweep)
+        from voxeltto.io.atomic import atomic_write_text
+
+        atomic_write_text(out / "sweep.csv", _sweep_csv(sweep))
+        files.update(sweep_json="sweep.json", sweep_csv="sweep.csv")
+    if opts.figures:
+        from .figures import plot_runtime, plot_tto_sweep
+
+        plot_runtime(
+            runtime_acc,
+            out / "figures" / "runtime.png",
+            title=f"{opts.method} on {opts.dataset}: seconds per module ({opts.device})",
+        )
+        files["runtime_figure"] = "figures/runtime.png"
+        if sweep is not None:
+            plot_tto_sweep(sweep, out / "figures" / "tto_sweep.png", title=f"{opts.method} on {opts.dataset}")
+            files["sweep_figure"] = "figures/tto_sweep.png"
+    short_reason = None if lpips_reason is None else lpips_reason.splitlines()[0]
+    notes = [
+        f"Frame selection: {sel.strategy}, {sel.n_context} context / "
+        f"{'all listed' if sel.n_test <= 0 else sel.n_test} test views"
+        + (f" in a {sel.window}-frame window" if sel.strategy == "window" else "")
+        + f", seed {opts.seed}. Renderer: {opts.renderer}."
+    ]
+    md = tables.markdown_tables(
+        agg,
+        title=f"{opts.method} on {opts.dataset}",
+        depth_unit=unit,
+        depth_scale_note=_depth_note(settings, opts.depth_scale, unit),
+        lpips_note=short_reason,
+        per_scene=rows,
+        notes=notes,
+    )
+    from voxeltto.io.atomic import atomic_write_text
+
+    atomic_write_text(out / "tables.md", md)
+    summary = {
+        "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "progress"},
+        "settings": [dataclasses.asdict(s) for s in settings],
+        "frame_selection": sel.to_dict(),
+        "protocol": cfg.to_dict(),
+        "lpips": {"available": lpips_net is not None, "reason": lpips_reason},
+        "scenes": [r["scene"] for r in scene_results],
+        "files": files,
+        "seconds": time.perf_counter() - t_all,
+    }
+    tables.write_json(out / "eval.json", summary)
+    return summary

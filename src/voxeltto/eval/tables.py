@@ -1,0 +1,251 @@
+"""Result tables: per-scene and aggregate rows, written as JSON, CSV and paper-style Markdown.
+
+A *row* is one (method, setting, protocol) with one column per metric; scenes are averaged with
+equal weight (a metric missing in a scene, e.g. depth on a dataset without depth, is averaged
+over the scenes that have it, and the row says how many in ``scenes``). Markdown tables follow
+the papers' layout: methods/settings as rows, PSNR / SSIM / LPIPS / depth metrics as columns,
+one table per protocol, with the depth scale policy and LPIPS availability stated under them.
+Numbers are rounded only in Markdown (:data:`MD_DECIMALS`); JSON and CSV hold full precision.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from voxeltto.io.atomic import atomic_write_text
+
+__all__ = [
+    "METRICS",
+    "MD_DECIMALS",
+    "Metric",
+    "scene_rows",
+    "aggregate_rows",
+    "rows_to_csv",
+    "markdown_tables",
+    "write_json",
+    "write_csv",
+    "format_value",
+    "to_jsonable",
+]
+
+
+@dataclass(frozen=True)
+class Metric:
+    key: str
+    header: str
+    higher_is_better: bool
+    decimals: int
+
+
+METRICS: tuple[Metric, ...] = (
+    Metric("psnr", "PSNR", True, 2),
+    Metric("ssim", "SSIM", True, 4),
+    Metric("lpips", "LPIPS", False, 4),
+    Metric("rmse", "RMSE", False, 3),
+    Metric("abs_rel", "AbsRel", False, 4),
+    Metric("delta_1.05", "δ<1.05", True, 4),
+    Metric("delta_1.10", "δ<1.10", True, 4),
+    Metric("delta_1.25", "δ<1.25", True, 4),
+    Metric("coverage", "cover", True, 4),
+)
+MD_DECIMALS = {m.key: m.decimals for m in METRICS}
+POSE_METRICS = ("rot_err_deg_mean", "rot_err_deg_max", "trans_err_mean", "trans_err_max")
+PROTOCOL_TITLES = {"input": "Input views (context re-rendered)", "test": "Test views (novel-view synthesis)"}
+
+
+def to_jsonable(x: Any) -> Any:
+    """Floats NaN/inf -> None (JSON has neither); tensors and numpy scalars -> Python."""
+    if hasattr(x, "tolist") and not isinstance(x, list | tuple | dict | str):
+        x = x.tolist()
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [to_jsonable(v) for v in x]
+    return x
+
+
+def write_json(path: str | Path, data: Any) -> Path:
+    path = Path(path)
+    atomic_write_text(path, json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def scene_rows(scene_result: dict, method: str) -> list[dict]:
+    """Flat rows (one per setting x protocol) of one scene's result (see ``runner.evaluate``)."""
+    rows = []
+    for st in scene_result["settings"]:
+        pose = st.get("pose") or {}
+        for proto in ("input", "test"):
+            m = st.get(proto)
+            if m is None:
+                continue
+            row = {
+                "scene": scene_result["scene"],
+                "method": method,
+                "setting": st["setting"],
+                "protocol": proto,
+                "views": m["views"],
+                "depth_scale": st["depth_scale"],
+            }
+            for met in METRICS:
+                row[met.key] = m.get(met.key)
+            if pose:
+                row["rot_err_deg_mean"] = pose["rot_err_deg"]["mean"]
+                row["rot_err_deg_max"] = pose["rot_err_deg"]["max"]
+                row["trans_err_mean"] = pose["trans_err"]["mean"]
+                row["trans_err_max"] = pose["trans_err"]["max"]
+            rows.append(row)
+    return rows
+
+
+def _num(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def aggregate_rows(rows: list[dict]) -> list[dict]:
+    """Mean over scenes of every (method, setting, protocol); keeps first-seen order."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["method"], r["setting"], r["protocol"]), []).append(r)
+    out = []
+    for (method, setting, proto), rs in groups.items():
+        agg: dict[str, Any] = {
+            "scene": "mean",
+            "method": method,
+            "setting": setting,
+            "protocol": proto,
+            "scenes": len(rs),
+            "views": sum(int(r["views"]) for r in rs),
+            "depth_scale": rs[0]["depth_scale"],
+        }
+        for key in [m.key for m in METRICS] + list(POSE_METRICS):
+            vals = [_num(r.get(key)) for r in rs]
+            vals = [v for v in vals if v is not None]
+            agg[key] = sum(vals) / len(vals) if vals else None
+        out.append(agg)
+    return out
+
+
+CSV_FIELDS = (
+    ["scene", "method", "setting", "protocol", "scenes", "views", "depth_scale"]
+    + [m.key for m in METRICS]
+    + list(POSE_METRICS)
+)
+
+
+def rows_to_csv(rows: list[dict]) -> str:
+    """CSV text; a missing/unavailable value is an empty cell (never 0)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    numeric = set(CSV_FIELDS[7:])
+    for r in rows:
+        row = {}
+        for k in CSV_FIELDS:
+            if k in numeric:
+                n = _num(r.get(k))
+                row[k] = "" if n is None else repr(n)
+            else:
+                row[k] = r.get(k, "")
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def write_csv(path: str | Path, rows: list[dict]) -> Path:
+    path = Path(path)
+    atomic_write_text(path, rows_to_csv(rows))
+    return path
+
+
+def format_value(v: Any, decimals: int) -> str:
+    n = _num(v)
+    return "n/a" if n is None else f"{n:.{decimals}f}"
+
+
+def markdown_tables(
+    agg: list[dict],
+    *,
+    title: str,
+    depth_unit: str,
+    depth_scale_note: str,
+    lpips_note: str | None,
+    per_scene: list[dict] | None = None,
+    notes: list[str] = (),
+) -> str:
+    """Paper-style Markdown: one table per protocol (rows: method / setting), a pose table, and
+    optionally a per-scene table. ``lpips_note``: why LPIPS is unavailable (None: it is)."""
+    arrows = {True: "↑", False: "↓"}
+
+    def header(m: Metric) -> str:
+        h = f"{m.header} ({depth_unit})" if m.key == "rmse" else m.header
+        return f"{h} {arrows[m.higher_is_better]}"
+
+    lines = [f"# {title}", ""]
+    for proto in ("input", "test"):
+        rs = [r for r in agg if r["protocol"] == proto]
+        if not rs:
+            continue
+        cols = [m for m in METRICS if any(_num(r.get(m.key)) is not None for r in rs) or m.key == "lpips"]
+        lines += [
+            f"## {PROTOCOL_TITLES[proto]}",
+            "",
+            "| Method | Setting | Scenes | " + " | ".join(header(m) for m in cols) + " |",
+            "|---|---|---:|" + "---:|" * len(cols),
+        ]
+        for r in rs:
+            cells = [format_value(r.get(m.key), m.decimals) for m in cols]
+            lines.append(f"| {r['method']} | {r['setting']} | {r['scenes']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    pose, seen = [], set()  # the context poses are the same for both protocols: one row per setting
+    for r in agg:
+        if _num(r.get("rot_err_deg_mean")) is not None and (r["method"], r["setting"]) not in seen:
+            seen.add((r["method"], r["setting"]))
+            pose.append(r)
+    if pose:
+        lines += [
+            "## Context camera poses",
+            "",
+            "| Method | Setting | Rot. err. mean (°) ↓ | Rot. err. max (°) ↓ | Trans. err. mean ↓ | "
+            "Trans. err. max ↓ |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
+        for r in pose:
+            lines.append(
+                f"| {r['method']} | {r['setting']} | "
+                + " | ".join(format_value(r.get(k), 3 if k.startswith("rot") else 4) for k in POSE_METRICS)
+                + " |"
+            )
+        lines.append("")
+    lines.append(f"Depth scale policy: {depth_scale_note}")
+    lines.append("")
+    lines.append(
+        "LPIPS: VGG (v0.1)."
+        if lpips_note is None
+        else f"LPIPS: unavailable ({lpips_note}); shown as n/a, never as 0."
+    )
+    for n in notes:
+        lines += ["", n]
+    lines.append("")
+    if per_scene:
+        lines += [
+            "## Per scene",
+            "",
+            "| Scene | Setting | Protocol | " + " | ".join(header(m) for m in METRICS) + " |",
+            "|---|---|---|" + "---:|" * len(METRICS),
+        ]
+        for r in per_scene:
+            lines.append(
+                f"| {r['scene']} | {r['setting']} | {r['protocol']} | "
+                + " | ".join(format_value(r.get(m.key), m.decimals) for m in METRICS)
+                + " |"
+            )
+        lines.append("")
+    return "\n".join(lines)
