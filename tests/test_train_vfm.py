@@ -87,3 +87,19 @@ def test_vfm_task_step_reaches_weights():
     grads = [p.grad for p in task.trainable.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+@pytest.mark.slow
+def test_short_vfm_mode_run_lowers_heldout_loss(tmp_path):
+    """8 steps of the vfm-tiny recipe (28x28 clips) on procedural scenes lower the held-out loss.
+    Observed: 3.30 -> 2.75 (camera 2.20 -> 1.84, ray 1.31 -> 0.91)."""
+    from voxeltto.train import train
+
+    cfg = TrainConfig.preset("vfm-tiny").override({
+        "run.out_dir": str(tmp_path), "optim.steps": 8, "optim.warmup_steps": 1, "data.height": 28,
+        "data.width": 28, "run.val_every": 8, "data.val_clips": 2, "run.progress": False,
+        "data.batch_size": 1})
+    res = train(cfg)
+    v0, v1 = res.val[0], res.val[-1]
+    assert v1["loss"] <= 0.9 * v0["loss"], (v0, v1)
+    assert v1["camera"] < v0["camera"] and v1["ray"] < v0["ray"], (v0, v1)
