@@ -145,3 +145,11 @@ def test_bad_arguments_raise():
         make_trajectory(s, 3, "teleport")
     with pytest.raises(ValueError, match="at least one"):
         make_trajectory(s, 0)
+
+
+def test_batched_views_render_identically():
+    scene = make_scene(2, "outdoor")
+    cams = make_trajectory(scene, 3, "video", 12, 20, seed=2)
+    a = render_views(scene, cams)
+    b = render_views(scene, cams, views_per_batch=2)
+    assert torch.equal(a.images, b.images) and torch.equal(a.depths, b.depths)

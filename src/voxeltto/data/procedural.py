@@ -688,42 +688,60 @@ def render_rays(
 
 
 def render_views(
-    scene: Scene, cameras: Cameras, *, device: str | torch.device | None = None, progress: bool = False
+    scene: Scene,
+    cameras: Cameras,
+    *,
+    device: str | torch.device | None = None,
+    progress: bool = False,
+    views_per_batch: int | None = None,
 ) -> Views:
     """Ray-cast every view of ``cameras``: RGB in [0, 1] and exact camera-z depth (0 on sky).
 
     One ray per pixel centre (no anti-aliasing, so the image is exactly the shaded surface
-    point whose depth is stored). Views are rendered one at a time to bound memory.
+    point whose depth is stored). ``views_per_batch`` views are cast together (default: 1 on
+    CPU, where one view already fills the cores, and all on other devices); a batch tests the
+    union of its views' visible primitives, so the result does not depend on the batching.
     """
     if not isinstance(cameras, Cameras):
         raise ValueError(f"cameras must be a Cameras, got {type(cameras).__name__}")
     dev = torch.device(device) if device is not None else cameras.device
     cams = cameras.to(device=dev, dtype=torch.float32)
     H, W = cams.height, cams.width
-    images = torch.empty(len(cams), 3, H, W, dtype=torch.float32, device=dev)
-    depths = torch.empty(len(cams), H, W, dtype=torch.float32, device=dev)
-    it = range(len(cams))
+    n = len(cams)
+    vb = views_per_batch or (1 if dev.type == "cpu" else n)
+    if vb < 1:
+        raise ValueError(f"views_per_batch must be positive, got {views_per_batch}")
+    images = torch.empty(n, 3, H, W, dtype=torch.float32, device=dev)
+    depths = torch.empty(n, H, W, dtype=torch.float32, device=dev)
+    it = range(0, n, vb)
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc="rendering procedural views", unit="view")
-    for i in it:
-        cam = cams[i]
-        d_cam = cam.camera_dirs()[0].reshape(-1, 3)  # unit
-        c2w = cam.c2w[0]
-        d = d_cam @ c2w[:3, :3].T
-        o = c2w[:3, 3][None]  # one origin for every ray of the view
-        rgb, t = render_rays(scene, o, d, _visible_primitives(scene, cam))
-        z = torch.where(torch.isfinite(t), t * d_cam[:, 2], torch.zeros_like(t))
-        images[i] = rgb.T.reshape(3, H, W)
-        depths[i] = z.reshape(H, W)
+        it = tqdm(it, desc="rendering procedural views", unit=f"{vb} view(s)")
+    for i0 in it:
+        sel = list(range(i0, min(i0 + vb, n)))
+        cam = cams[sel]
+        d_cam = cam.camera_dirs().reshape(len(sel), -1, 3)  # unit
+        c2w = cam.c2w
+        d = torch.einsum("vij,vpj->vpi", c2w[:, :3, :3], d_cam).reshape(-1, 3)
+        if len(sel) == 1:
+            o = c2w[:, :3, 3]  # (1, 3): one origin for every ray of the view
+            prims = _visible_primitives(scene, cam)
+        else:
+            o = c2w[:, None, :3, 3].expand(-1, H * W, -1).reshape(-1, 3)
+            seen = [{id(p) for p in _visible_primitives(scene, cam[[k]])} for k in range(len(sel))]
+            prims = [p for p in scene.primitives if any(id(p) in s_ for s_ in seen)]
+        rgb, t = render_rays(scene, o, d, prims)
+        z = torch.where(torch.isfinite(t), t * d_cam.reshape(-1, 3)[:, 2], torch.zeros_like(t))
+        images[sel] = rgb.reshape(len(sel), H, W, 3).permute(0, 3, 1, 2)
+        depths[sel] = z.reshape(len(sel), H, W)
     meta = {
         "dataset": "procedural",
         "scene_kind": scene.kind,
         "seed": scene.seed,
         "generator_version": GENERATOR_VERSION,
     }
-    return Views(images, cameras.to(device=dev), depths, [f"frame_{i:05d}" for i in range(len(cams))], meta)
+    return Views(images, cameras.to(device=dev), depths, [f"frame_{i:05d}" for i in range(n)], meta)
 
 
 def procedural_views(
