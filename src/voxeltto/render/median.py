@@ -62,9 +62,12 @@ def _grads_at(t: Tensor, alpha: Tensor, prec: Tensor, tstar: Tensor):
 
 @torch.no_grad()
 def _solve(alpha: Tensor, prec: Tensor, tstar: Tensor, lo: Tensor, hi: Tensor, t0: Tensor | None,
-           iters: int, newton: bool, probe_width: Tensor | None = None) -> Tensor:
-    f_lo = log_transmittance(lo, alpha, prec, tstar) - LOG_HALF
-    f_hi = log_transmittance(hi, alpha, prec, tstar) - LOG_HALF
+           iters: int, newton: bool, probe_width: Tensor | None = None, f_lo: Tensor | None = None,
+           f_hi: Tensor | None = None) -> Tensor:
+    if f_lo is None:
+        f_lo = log_transmittance(lo, alpha, prec, tstar) - LOG_HALF
+    if f_hi is None:
+        f_hi = log_transmittance(hi, alpha, prec, tstar) - LOG_HALF
     if not newton:
         for _ in range(iters):
             mid = 0.5 * (lo + hi)
@@ -110,8 +113,10 @@ class MedianDepth(torch.autograd.Function):
     """t (R,) with log T(t) = log 1/2; implicit-function gradients to alpha, prec, tstar."""
 
     @staticmethod
-    def forward(ctx, alpha, prec, tstar, lo, hi, t0, probe_width, iters: int, newton: bool, min_slope: float):
-        t = _solve(alpha.detach(), prec.detach(), tstar.detach(), lo, hi, t0, iters, newton, probe_width)
+    def forward(ctx, alpha, prec, tstar, lo, hi, t0, probe_width, f_lo, f_hi, iters: int, newton: bool,
+                min_slope: float):
+        t = _solve(alpha.detach(), prec.detach(), tstar.detach(), lo, hi, t0, iters, newton, probe_width,
+                   f_lo, f_hi)
         ctx.save_for_backward(alpha, prec, tstar, t)
         ctx.min_slope = min_slope
         return t
@@ -123,21 +128,24 @@ class MedianDepth(torch.autograd.Function):
         # dF/dt < 0; the clamp keeps plateaus (flat T between Gaussians) from exploding.
         k = grad_t / (-d_t.clamp_max(-ctx.min_slope))
         k = k[:, None]
-        return k * d_alpha, k * d_prec, k * d_tstar, None, None, None, None, None, None, None
+        return k * d_alpha, k * d_prec, k * d_tstar, None, None, None, None, None, None, None, None, None
 
 
 def median_depth(alpha: Tensor, prec: Tensor, tstar: Tensor, lo: Tensor, hi: Tensor, *,
-                 t0: Tensor | None = None, probe_width: Tensor | None = None, iters: int = 12,
-                 newton: bool = True, min_slope: float = 1e-6) -> Tensor:
+                 t0: Tensor | None = None, probe_width: Tensor | None = None, iters: int = 8,
+                 newton: bool = True, min_slope: float = 1e-6, f_lo: Tensor | None = None,
+                 f_hi: Tensor | None = None) -> Tensor:
     """Ray distance (R,) where T = 1/2, for rows whose bracket satisfies T(lo) > 1/2 > T(hi).
 
     alpha, prec, tstar: (R, L) (alpha = 0 marks padding); lo, hi: (R,); t0, probe_width: optional
     (R,) start and length scale of the probes that tighten the bracket (Newton-bisection only).
     ``newton=False`` is plain bisection (``iters`` halvings, then one linear interpolation).
+    f_lo, f_hi: optional known log T - log 1/2 at lo and hi (saves two evaluations).
     """
     if iters < 0:
         raise ValueError(f"median_iters must be >= 0, got {iters}")
     return MedianDepth.apply(alpha, prec, tstar, lo.detach(), hi.detach(),
                              None if t0 is None else t0.detach(),
-                             None if probe_width is None else probe_width.detach(), int(iters), bool(newton),
-                             float(min_slope))
+                             None if probe_width is None else probe_width.detach(),
+                             None if f_lo is None else f_lo.detach(), None if f_hi is None else f_hi.detach(),
+                             int(iters), bool(newton), float(min_slope))

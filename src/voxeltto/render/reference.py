@@ -220,8 +220,9 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
             first = (torch.cumsum(la[rows], -1) >= LOG_HALF).sum(-1).clamp_max(nk - 1)
             t0 = t_v.gather(1, first[:, None])[:, 0]
             width = p_v.gather(1, first[:, None])[:, 0].rsqrt()
+        # T(hi) equals T(inf) up to exp(-72) by construction of hi
         t_med = median_depth(a_v, p_v, t_v, lo, hi, t0=t0, probe_width=width, iters=iters, newton=newton,
-                             min_slope=min_slope)
+                             min_slope=min_slope, f_lo=f_near[rows], f_hi=f_inf[rows])
         med = med.index_copy(0, rows, t_med)
     out = torch.cat([rgb.reshape(R, 3), log_tf.reshape(R, 1), depth.reshape(R, 1), n.reshape(R, 1),
                      med[:, None], ok.to(med.dtype)[:, None]], dim=-1)
