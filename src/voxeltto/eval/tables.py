@@ -78,6 +78,14 @@ def write_json(path: str | Path, data: Any) -> Path:
     return path
 
 
+def load_aggregate(path: str | Path) -> list[dict]:
+    """The rows of an ``aggregate.json`` written by :func:`voxeltto.eval.runner.run_eval`."""
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
+        raise ValueError(f"{path}: not an aggregate.json (no 'rows' list)")
+    return data["rows"]
+
+
 def scene_rows(scene_result: dict, method: str) -> list[dict]:
     """Flat rows (one per setting x protocol) of one scene's result (see ``runner.evaluate``)."""
     rows = []

@@ -1,0 +1,249 @@
+"""The paper's ablations as training overrides + evaluation settings, run with the existing trainer.
+
+    base = TrainConfig.preset("paper")
+    opts = EvalOptions(dataset="scannetpp", root="data/scannetpp", settings="tto")
+    run_ablation("voxel_size", base, opts, "runs/ablations")
+
+Studies (:func:`ablation_variants`):
+
+* ``gaussians_per_voxel``: ``head.decoder.gaussians_per_voxel`` = 1, 2, 4 (model overrides, used
+  for training and for building the evaluated model);
+* ``renderer``: the training renderer (``loss.render_mode`` V / R) x the evaluation renderer
+  (V / R): four variants, two trainings;
+* ``voxel_size``: ``head.voxel.voxel_size`` = 0.0015, 0.002, 0.003, 0.005 (the paper's values, in
+  the head's normalised units; pass others for small test models);
+* ``depth_loss``: the full loss vs ``loss.depth=0`` (the rendered-depth L1 term off; the VFM depth
+  alignment term stays, so only ground-truth depth supervision is removed).
+
+Each distinct training (model overrides + training overrides) runs once under
+``<out>/train/<name>`` (resumable: an existing final checkpoint is reused by the trainer's
+``run.resume=auto``); each variant is evaluated with :func:`voxeltto.eval.runner.run_eval` into
+``<out>/eval/<variant>``. ``ablation.json`` / ``ablation.csv`` / ``ablation.md`` hold one row per
+variant x setting x protocol.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from voxeltto.io.atomic import atomic_write_text
+
+from . import tables
+
+__all__ = [
+    "STUDIES",
+    "PAPER_VOXEL_SIZES",
+    "Variant",
+    "ablation_variants",
+    "plan_trainings",
+    "train_config_for",
+    "backend_from_checkpoint",
+    "run_ablation",
+]
+
+STUDIES = ("gaussians_per_voxel", "renderer", "voxel_size", "depth_loss")
+PAPER_VOXEL_SIZES = (0.0015, 0.002, 0.003, 0.005)
+
+
+@dataclass
+class Variant:
+    """One ablation row: ``model_overrides`` (VoxelTTOConfig, e.g. ``head.voxel.voxel_size=0.003``)
+    apply to training and evaluation alike; ``train_overrides`` (TrainConfig, e.g. ``loss.depth=0``)
+    to training only; ``eval_renderer`` is the renderer at evaluation."""
+
+    name: str
+    model_overrides: list[str] = field(default_factory=list)
+    train_overrides: list[str] = field(default_factory=list)
+    eval_renderer: str = "V"
+
+    def training_key(self) -> str:
+        """Variants with equal keys share one training."""
+        text = "\n".join(sorted(self.model_overrides)) + "\n--\n" + "\n".join(sorted(self.train_overrides))
+        return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
+def ablation_variants(
+    study: str,
+    *,
+    voxel_sizes: tuple[float, ...] | list[float] = PAPER_VOXEL_SIZES,
+    gaussians_per_voxel: tuple[int, ...] = (1, 2, 4),
+) -> list[Variant]:
+    """The variants of ``study`` (see the module docstring)."""
+    if study == "gaussians_per_voxel":
+        return [
+            Variant(
+                f"{n} Gaussian{'s' if n > 1 else ''}/voxel", [f"head.decoder.gaussians_per_voxel={int(n)}"]
+            )
+            for n in gaussians_per_voxel
+        ]
+    if study == "renderer":
+        return [
+            Variant(f"train {t} / infer {i}", [], [f"loss.render_mode={t}"], i) for t in "VR" for i in "VR"
+        ]
+    if study == "voxel_size":
+        return [Variant(f"voxel {float(s):g}", [f"head.voxel.voxel_size={float(s)!r}"]) for s in voxel_sizes]
+    if study == "depth_loss":
+        return [Variant("full loss"), Variant("no depth loss", [], ["loss.depth=0.0"])]
+    raise ValueError(f"unknown ablation study {study!r}; known: {', '.join(STUDIES)}")
+
+
+def plan_trainings(variants: list[Variant]) -> dict[str, list[Variant]]:
+    """{training key: variants evaluated from that training}, in first-seen order."""
+    out: dict[str, list[Variant]] = {}
+    for v in variants:
+        out.setdefault(v.training_key(), []).append(v)
+    return out
+
+
+def train_config_for(base, variant: Variant, out_dir: str | Path):
+    """``base`` (a :class:`voxeltto.train.TrainConfig`) with the variant's overrides, its model
+    overrides appended to ``model.overrides`` and ``run.out_dir`` = ``out_dir``."""
+    cfg = base.override(list(variant.train_overrides)) if variant.train_overrides else base.replace()
+    model = cfg.model.replace(overrides=list(cfg.model.overrides) + list(variant.model_overrides))
+    return cfg.replace(model=model, run=cfg.run.replace(out_dir=str(out_dir)))
+
+
+def backend_from_checkpoint(cfg, checkpoint: str | Path, device: str = "cpu"):
+    """The evaluated model of a head training: the config's model (preset + overrides), the frozen
+    VFM as training had it (``model.vfm_weights``, or the same seeded random initialisation), the
+    head from ``checkpoint`` (a checkpoint folder or its ``weights.safetensors``)."""
+    from voxeltto.model import VoxelTTO, VoxelTTOConfig
+    from voxeltto.pipeline import VoxelTTOBackend, load_model_weights
+
+    torch.manual_seed(cfg.run.seed)  # the trainer seeds the same way before building the model
+    mcfg = VoxelTTOConfig.preset(cfg.model.preset)
+    if cfg.model.overrides:
+        mcfg = mcfg.override(list(cfg.model.overrides))
+    model = VoxelTTO(mcfg)
+    if cfg.model.vfm_weights:
+        from voxeltto.vfm.checkpoint import load_state_dict_file
+
+        load_state_dict_file(model.vfm, Path(cfg.model.vfm_weights), strict=True)
+    left = load_model_weights(model, str(checkpoint))
+    if "head" in left:
+        raise ValueError(f"{checkpoint} holds no head weights")
+    return VoxelTTOBackend(model.to(device).eval(), device)
+
+
+def _final_checkpoint(out_dir: Path) -> Path:
+    from voxeltto.train import latest_checkpoint
+
+    ck = latest_checkpoint(out_dir / "checkpoints")
+    if ck is None:
+        raise ValueError(f"training in {out_dir} left no checkpoint")
+    return Path(ck)
+
+
+def run_ablation(
+    study: str,
+    base,
+    eval_options,
+    out_dir: str | Path,
+    *,
+    variants: list[Variant] | None = None,
+    train_fn: Callable | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train and evaluate every variant of ``study`` (or the given ``variants``).
+
+    base: the :class:`~voxeltto.train.TrainConfig` every variant starts from; eval_options: an
+    :class:`~voxeltto.eval.runner.EvalOptions` (its preset/weights/renderer/method are set per
+    variant; figures and the sweep are off per variant). ``train_fn`` defaults to
+    :func:`voxeltto.train.train`. Returns the ``ablation.json`` content.
+    """
+    from .protocols import parse_settings
+    from .runner import _depth_note, run_eval
+
+    if train_fn is None:
+        from voxeltto.train import train as train_fn
+    variants = variants if variants is not None else ablation_variants(study)
+    if not variants:
+        raise ValueError("no ablation variants")
+    if len({v.name for v in variants}) != len(variants):
+        raise ValueError("ablation variant names must be distinct")
+    eval_options.validate()
+    out = Path(out_dir)
+    plan = plan_trainings(variants)
+    rows: list[dict] = []
+    trainings: dict[str, Any] = {}
+    evals: dict[str, str] = {}
+    for key, group in plan.items():
+        tdir = out / "train" / key
+        cfg = train_config_for(base, group[0], tdir)
+        if progress:
+            print(f"ablation {study}: training {key} for {[v.name for v in group]}", file=sys.stderr)
+        train_fn(cfg)
+        ckpt = _final_checkpoint(tdir)
+        trainings[key] = {
+            "variants": [v.name for v in group],
+            "checkpoint": str(ckpt),
+            "model_overrides": list(cfg.model.overrides),
+            "train_overrides": list(group[0].train_overrides),
+        }
+        for v in group:
+            backend = backend_from_checkpoint(cfg, ckpt, eval_options.device)
+            opts = dataclasses.replace(
+                eval_options,
+                preset=cfg.model.preset,
+                weights=str(ckpt),
+                model_overrides=list(cfg.model.overrides),
+                renderer=v.eval_renderer,
+                method=v.name,
+                figures=False,
+                sweep=None,
+                progress=progress,
+            )
+            edir = out / "eval" / _safe(v.name)
+            run_eval(opts, edir, backend=backend)
+            evals[v.name] = str(edir)
+            agg = tables.load_aggregate(edir / "aggregate.json")
+            for r in agg:
+                rows.append(dict(r, variant=v.name, training=key, eval_renderer=v.eval_renderer))
+    result = {
+        "study": study,
+        "variants": [dataclasses.asdict(v) for v in variants],
+        "trainings": trainings,
+        "evals": evals,
+        "rows": rows,
+    }
+    tables.write_json(out / "ablation.json", result)
+    tables.write_csv(out / "ablation.csv", rows)
+    md = tables.markdown_tables(
+        rows,
+        title=f"Ablation: {study}",
+        depth_unit=_unit(eval_options.dataset),
+        depth_scale_note=_depth_note(
+            parse_settings(eval_options.settings, eval_options.tto_steps),
+            eval_options.depth_scale,
+            _unit(eval_options.dataset),
+        ),
+        lpips_note=_lpips_note(out, variants),
+    )
+    atomic_write_text(out / "ablation.md", md)
+    return result
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+
+
+def _unit(dataset: str) -> str:
+    from .protocols import DEPTH_UNITS
+
+    return DEPTH_UNITS.get(dataset, (1.0, "gt units"))[1]
+
+
+def _lpips_note(out: Path, variants: list[Variant]) -> str | None:
+    import json
+
+    p = out / "eval" / _safe(variants[0].name) / "eval.json"
+    lp = json.loads(p.read_text())["lpips"]
+    return None if lp["available"] else (lp["reason"] or "").splitlines()[0]
