@@ -54,7 +54,9 @@ def run(args: argparse.Namespace) -> int:
               f"{cfg.optim.steps} steps, out_dir {cfg.run.out_dir}")
         return 0
     res = train(cfg)
-    if res.losses:
+    if not res.losses:
+        print(f"nothing to do: {res.out_dir} is already at step {res.start_step} of {cfg.optim.steps}")
+    else:
         print(f"trained steps {res.start_step}..{res.start_step + len(res.losses)}: "
               f"loss {res.losses[0]:.4f} -> {res.losses[-1]:.4f}; checkpoint {res.last_checkpoint}")
     return 0
