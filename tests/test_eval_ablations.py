@@ -119,3 +119,65 @@ def test_run_ablation_trains_and_evaluates(tmp_path):
         assert "| 4 Gaussians/voxel | tto@1 |" in md and "LPIPS: unavailable" in md
     finally:
         torch.set_num_threads(n)
+
+
+def test_cli_ablation_depth_loss(tmp_path, capsys):
+    import yaml
+
+    from voxeltto.cli.main import main
+    from voxeltto.data import procedural_views
+    from voxeltto.data.datasets import write_replica_copy
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        write_replica_copy(
+            procedural_views(12, n_views=4, height=56, width=84, kind="room"), tmp_path / "replica", "room0"
+        )
+        rc = main(
+            [
+                "eval",
+                "--dataset",
+                "replica",
+                "--root",
+                str(tmp_path / "replica"),
+                "--ablation",
+                "depth_loss",
+                "--train-config",
+                "tiny-head",
+                "--train-override",
+                "optim.steps=1",
+                "--train-override",
+                "optim.warmup_steps=0",
+                "--train-override",
+                "run.val_every=0",
+                "--train-override",
+                "run.progress=false",
+                "--settings",
+                "tto@1",
+                "--context-views",
+                "3",
+                "--test-views",
+                "1",
+                "--renderer",
+                "R",
+                "--no-lpips",
+                "--no-figures",
+                "--quiet",
+                "--out",
+                str(tmp_path / "abl"),
+            ]
+        )
+    finally:
+        torch.set_num_threads(n)
+    assert rc == 0, capsys.readouterr().err
+    assert "2 variants, 2 trainings" in capsys.readouterr().out
+    res = json.loads((tmp_path / "abl" / "ablation.json").read_text())
+    depth_w = {}
+    for key, t in res["trainings"].items():
+        cfg = yaml.safe_load((tmp_path / "abl" / "train" / key / "config.yaml").read_text())
+        depth_w[t["variants"][0]] = cfg["loss"]["depth"]
+        assert cfg["optim"]["steps"] == 1
+    assert depth_w == {"full loss": TrainConfig.preset("tiny-head").loss.depth, "no depth loss": 0.0}
+    assert depth_w["full loss"] > 0
+    assert {r["method"] for r in res["rows"]} == {"full loss", "no depth loss"}

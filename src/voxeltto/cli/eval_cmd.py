@@ -13,6 +13,10 @@ EXAMPLES = """examples:
       --weights runs/paper/checkpoints/step_00030000 --preset da3-giant --tto-steps 50 \\
       --sweep 0,5,10,20,50 --out out/eval-scannetpp
 
+  # an ablation: train one head per variant (trainer config + overrides), evaluate each
+  voxeltto eval --dataset replica --root data/Replica --ablation voxel_size --train-config paper \
+      --train-override optim.steps=5000 --settings tto --out runs/ablation-voxel
+
 writes into --out: scenes/<scene>.json (split, per-view metrics, poses, timings), per_scene.csv,
 aggregate.csv, aggregate.json, tables.md (paper-style tables, depth scale policy stated),
 runtime.json + figures/runtime.png, and with --sweep sweep.json/.csv + figures/tto_sweep.png.
@@ -94,6 +98,29 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--method", default="VoxelTTO", help="row label in the tables")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument(
+        "--ablation",
+        choices=("gaussians_per_voxel", "renderer", "voxel_size", "depth_loss"),
+        help="run an ablation study: train every variant, then evaluate it (docs/evaluation.md)",
+    )
+    p.add_argument(
+        "--train-config",
+        metavar="PRESET_OR_FILE",
+        default="tiny-head",
+        help="training config the ablation variants start from (default tiny-head)",
+    )
+    p.add_argument(
+        "--train-override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="training config override for every ablation variant (repeatable)",
+    )
+    p.add_argument(
+        "--voxel-sizes",
+        metavar="S1,S2,...",
+        help="voxel sizes of the voxel_size ablation (default the paper's 0.0015,0.002,0.003,0.005)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     return p
 
@@ -130,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
     )
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)
+    if args.ablation:
+        return _run_ablation(args, opts)
     try:
         summary = run_eval(opts, args.out)
     except PlotDependencyMissing as e:
@@ -138,6 +167,37 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"evaluated {len(summary['scenes'])} scene(s) of {args.dataset} -> {args.out}/tables.md"
         + ("" if lp["available"] else " (LPIPS unavailable: see tables.md)"),
+        file=sys.stdout,
+    )
+    return 0
+
+
+def _run_ablation(args: argparse.Namespace, opts) -> int:
+    from voxeltto.cli.train import load_config
+    from voxeltto.eval.ablations import PAPER_VOXEL_SIZES, ablation_variants, run_ablation
+
+    try:
+        sizes = (
+            PAPER_VOXEL_SIZES
+            if not args.voxel_sizes
+            else tuple(float(x) for x in args.voxel_sizes.split(",") if x.strip())
+        )
+    except ValueError:
+        raise ValueError(
+            f"--voxel-sizes: expected comma-separated numbers, got {args.voxel_sizes!r}"
+        ) from None
+    base = load_config(args.train_config, list(args.train_override))
+    res = run_ablation(
+        args.ablation,
+        base,
+        opts,
+        args.out,
+        variants=ablation_variants(args.ablation, voxel_sizes=sizes),
+        progress=not args.quiet,
+    )
+    print(
+        f"ablation {args.ablation}: {len(res['variants'])} variants, {len(res['trainings'])} trainings -> "
+        f"{args.out}/ablation.md",
         file=sys.stdout,
     )
     return 0
