@@ -180,3 +180,16 @@ def test_scheduler_drives_optimizer_like_the_formula_and_paper_preset():
     paper_loss = TrainConfig.preset("paper").loss
     assert (paper_loss.depth, paper_loss.align, paper_loss.rgb, paper_loss.ssim) == (0.25, 0.25, 0.9, 1.0)
     assert math.isclose(sched.min_lr_ratio, 0.01)
+
+
+def test_head_loss_accepts_bf16_predictions_and_computes_in_float32():
+    """What the CUDA bf16-autocast path hands the loss: bf16 maps in, a float32 loss out."""
+    images, gt = _clip(dtype=torch.float32)
+    depth = torch.where(gt > 0, gt, torch.full_like(gt, 2.0)) + 0.25
+    pred32 = TrainPrediction(rgb=(images * 0.9).clamp(0, 1), depth=depth, vfm_depth=2 * depth)
+    pred16 = TrainPrediction(rgb=pred32.rgb.bfloat16(), depth=depth.bfloat16(),
+                             vfm_depth=(2 * depth).bfloat16())
+    t32, _ = head_loss(pred32, images, gt, LossConfig())
+    t16, _ = head_loss(pred16, images, gt, LossConfig())
+    assert t16.dtype == torch.float32
+    assert float(t16) == pytest.approx(float(t32), rel=2e-2)
