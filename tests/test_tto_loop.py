@@ -202,3 +202,16 @@ def test_held_back_camera_renders_the_scene_in_place():
           f"median depth error {float(rel.median()):.3%}")
     assert iou > 0.75 and iou_wrong < 0.3
     assert float(rel.median()) < 0.05
+
+
+def test_optimize_with_the_assembled_model():
+    from voxeltto.model import VoxelTTO
+    from voxeltto.tto import optimize
+
+    model = VoxelTTO.from_preset("tiny").eval()
+    cams = orbit(3)
+    g, cams_user, res = optimize(model, images(3, seed=5), cams, cfg=TTOConfig(steps=3, progress=False))
+    assert res.skipped is None and len(res.history) == 3 and len(cams_user) == 3
+    assert g.means.shape[0] > 0 and torch.isfinite(g.means).all()
+    # model parameters untouched (only the separate adapters trained)
+    assert not any(p.requires_grad for p in model.vfm.parameters())

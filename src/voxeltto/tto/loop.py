@@ -30,7 +30,7 @@ from .align import first_camera_frame, pose_errors, to_homogeneous
 from .config import TTOConfig
 from .losses import tto_loss
 
-__all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user"]
+__all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user", "optimize"]
 
 log = logging.getLogger("voxeltto.tto")
 
@@ -196,3 +196,17 @@ def gaussians_after_tto(model, images: Tensor, res: TTOResult):
     feats = [p[0] for p, _ in out.feats]
     h = model.head(feats, images, depth_h, res.conf, cams_h)
     return gaussians_to_user(h.decoded.gaussians, u2h), cams_u
+
+
+def optimize(model, images: Tensor, cameras: Cameras | None, view_ids: list[int] | None = None,
+             cfg: TTOConfig | None = None):
+    """TTO + voxel head in one call for a :class:`voxeltto.model.VoxelTTO`.
+
+    images: (N, 3, H, W) in [0, 1]; cameras: given cameras of ``view_ids`` (default all views).
+    Returns (Gaussians in the user frame, the N cameras in the user frame, :class:`TTOResult`).
+    When TTO is skipped without a usable camera pair, the frame is DA3's (``res.skipped`` says why).
+    """
+    res = run_tto(model.vfm, images, cameras, view_ids, cfg)
+    with torch.no_grad():
+        g, cams = gaussians_after_tto(model, images, res)
+    return g, cams, res
