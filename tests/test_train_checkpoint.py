@@ -217,6 +217,12 @@ def test_model_init_and_vfm_weights(tmp_path):
     sd = task.model.vfm.state_dict()
     assert all(torch.equal(sd[k], v) for k, v in vfm.trainable.state_dict().items())
     assert not any(p.requires_grad for p in task.model.vfm.parameters())
+    other = ck.trainable_state(VFMTask.from_spec(ModelSpec(kind="vfm", preset="da3-small"),
+                                                 VFMLossConfig()).trainable)
+    save_file({k: v for k, v in list(other.items())[:50]}, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(ConfigError, match="does not fit VFM preset 'tiny'"):
+        VoxelTTOTask.from_spec(ModelSpec(kind="voxeltto", preset="tiny",
+                                         vfm_weights=str(tmp_path / "bad.safetensors")), LossConfig())
 
 
 def test_resume_with_changed_config_warns(tmp_path):

@@ -12,6 +12,7 @@ written to checkpoints; the VFM stays frozen and in eval mode.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from torch import nn
@@ -56,7 +57,13 @@ class VoxelTTOTask(nn.Module):
             p = Path(spec.vfm_weights)
             if not p.is_file():
                 raise ConfigError(f"model.vfm_weights: no safetensors file at {p}")
-            load_state_dict_file(model.vfm, p, strict=True)
+            # not strict: official DA3-GIANT files also hold its GS head, which VoxelTTO does not build
+            rep = load_state_dict_file(model.vfm, p, strict=False)
+            if rep.missing or rep.mismatched:
+                raise ConfigError(f"model.vfm_weights {p} does not fit VFM preset {spec.preset!r}: {rep}")
+            if rep.unexpected:
+                warnings.warn(f"model.vfm_weights {p}: ignoring {len(rep.unexpected)} key(s) the model does "
+                              f"not use, e.g. {rep.unexpected[:3]}", stacklevel=2)
             model.vfm.requires_grad_(False)
         return cls(model, loss.render_mode)
 
