@@ -41,7 +41,9 @@ class DualDPT(nn.Module):
                 setattr(s, key, FusionBlock(features, has_residual=i != 4))
         f1, f2 = features, 32
         s.output_conv1 = nn.Conv2d(f1, f1 // 2, 3, 1, 1)
-        s.output_conv2 = nn.Sequential(nn.Conv2d(f1 // 2, f2, 3, 1, 1), nn.ReLU(), nn.Conv2d(f2, 2, 1))
+        # in-place ReLUs after the full-resolution convs save one full-resolution buffer
+        s.output_conv2 = nn.Sequential(nn.Conv2d(f1 // 2, f2, 3, 1, 1), nn.ReLU(inplace=True),
+                                       nn.Conv2d(f2, 2, 1))
         # DA3 keeps one aux pre-head per pyramid level but returns only the finest; the coarser
         # ones exist for checkpoint compatibility and are not run.
         s.output_conv1_aux = nn.ModuleList(
@@ -52,7 +54,7 @@ class DualDPT(nn.Module):
         )
         s.output_conv2_aux = nn.ModuleList(
             nn.Sequential(nn.Conv2d(f1 // 2, f2, 3, 1, 1), Permute((0, 2, 3, 1)), nn.LayerNorm(f2),
-                          Permute((0, 3, 1, 2)), nn.ReLU(), nn.Conv2d(f2, 7, 1))
+                          Permute((0, 3, 1, 2)), nn.ReLU(inplace=True), nn.Conv2d(f2, 7, 1))
             for _ in range(aux_levels)
         )
 
@@ -97,5 +99,7 @@ class DualDPT(nn.Module):
         n = B * S
         step = n if chunk is None or chunk >= n else chunk
         parts = [self._forward_chunk([f[a:a + step] for f in flat], H, W) for a in range(0, n, step)]
+        if len(parts) == 1:
+            return {k: v.reshape(B, S, *v.shape[1:]) for k, v in parts[0].items()}
         return {k: torch.cat([p[k] for p in parts], dim=0).reshape(B, S, *parts[0][k].shape[1:])
                 for k in parts[0]}
