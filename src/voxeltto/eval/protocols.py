@@ -357,7 +357,14 @@ def protocol_metrics(
 
     cfg = cfg or ProtocolConfig()
     gt = views.images.float().cpu()
-    rgb = rgb_metrics(renders.float().cpu(), gt, lpips_net=lpips_net)
+    rgb = rgb_metrics(renders.float().cpu(), gt)
+    if lpips_net is not None:
+        # on the network's device (the renders come back on the CPU)
+        dev = next(iter(lpips_net.parameters())).device
+        with torch.no_grad():
+            lp = lpips_net(renders.float().clamp(0, 1).to(dev), gt.to(dev)).cpu().tolist()
+        rgb["lpips"] = lp
+        rgb["mean"]["lpips"] = sum(lp) / len(lp)
     out: dict[str, Any] = {
         "views": len(views),
         "psnr": rgb["mean"]["psnr"],
@@ -416,7 +423,8 @@ def evaluate_scene(
     from voxeltto.pipeline import render_views
 
     rec = reconstruct_setting(backend, context, setting, progress=progress, depth_scale=cfg.depth_scale)
-    g = rec.gaussians.detach().to("cpu", torch.float32)
+    # rendered on the backend's device (render_views returns CPU tensors)
+    g = rec.gaussians.detach().to(dtype=torch.float32)
     res: dict[str, Any] = {
         "setting": setting.name,
         "tto_steps": setting.tto_steps,
@@ -433,7 +441,7 @@ def evaluate_scene(
             continue
         t0 = time.perf_counter()
         renders, rdepth, _ = render_views(
-            g, _frame_cameras(views.cameras.to("cpu"), rec.to_frame), cfg.renderer
+            g, _frame_cameras(views.cameras.to("cpu"), rec.to_frame).to(g.means.device), cfg.renderer
         )
         res["timings_s"][f"render_{proto}"] = time.perf_counter() - t0
         # rendered depth is in the setting's frame: into ground-truth units first
