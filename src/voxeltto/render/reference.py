@@ -158,13 +158,14 @@ def ray_peaks(dirs: Tensor, whiten: Tensor, m0: Tensor) -> tuple[Tensor, Tensor,
     """
     T, P, _ = dirs.shape
     L = whiten.shape[1]
-    cols = whiten.transpose(-1, -2)  # (T, L, j, k) = M[:, k, j]: column j of M
-    g = torch.bmm(dirs, cols.permute(0, 2, 1, 3).reshape(T, 3, L * 3)).view(T, P, L, 3)
-    cm = torch.linalg.cross(cols, m0[:, :, None, :].expand_as(cols), dim=-1)  # (T, L, j, 3)
-    cr = torch.bmm(dirs, cm.permute(0, 2, 1, 3).reshape(T, 3, L * 3)).view(T, P, L, 3)
+    # component-major outputs (T, P, 3, L): the sums over components are then plain adds
+    g = torch.bmm(dirs, whiten.permute(0, 3, 2, 1).reshape(T, 3, 3 * L)).view(T, P, 3, L)
+    cols = whiten.transpose(-1, -2)  # (T, L, j, k): column j of M
+    cm = torch.linalg.cross(cols, m0[:, :, None, :].expand_as(cols), dim=-1)  # (T, L, j, k)
+    cr = torch.bmm(dirs, cm.permute(0, 2, 3, 1).reshape(T, 3, 3 * L)).view(T, P, 3, L)
     gm = torch.bmm(dirs, (cols @ m0[..., None])[..., 0].transpose(1, 2))  # (T, P, L)
-    prec = (g * g).sum(-1)
-    q = (cr * cr).sum(-1) / prec
+    prec = g[:, :, 0] * g[:, :, 0] + g[:, :, 1] * g[:, :, 1] + g[:, :, 2] * g[:, :, 2]
+    q = (cr[:, :, 0] * cr[:, :, 0] + cr[:, :, 1] * cr[:, :, 1] + cr[:, :, 2] * cr[:, :, 2]) / prec
     n2 = (dirs * dirs).sum(-1, keepdim=True)
     tstar = gm / prec * n2.sqrt()
     return q, tstar, prec / n2
