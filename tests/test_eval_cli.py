@@ -33,6 +33,10 @@ def evaluated(tmp_path_factory):
         write_replica_copy(
             procedural_views(11 + i, n_views=N_FRAMES, height=H, width=W, kind="room"), root / "replica", s
         )
+    # too short for 3 context views: skipped with the reason, the others go on
+    write_replica_copy(
+        procedural_views(13, n_views=2, height=H, width=W, kind="room"), root / "replica", "room2"
+    )
     torch.manual_seed(0)
     net = LPIPSVGG()
     with torch.no_grad():
@@ -124,6 +128,11 @@ def test_files_exist(evaluated):
         assert w > 200 and h > 100
     summary = json.loads((out / "eval.json").read_text())
     assert summary["lpips"]["available"] and summary["scenes"] == list(SCENES)
+    assert (
+        list(summary["skipped"]) == ["room2"]
+        and "fewer than the 3 context views" in summary["skipped"]["room2"]
+    )
+    assert not (out / "scenes" / "room2.json").exists()
     assert [s["name"] for s in summary["settings"]] == ["no-tto", "tto@2"]
 
 

@@ -90,6 +90,10 @@ class EvalOptions:
             raise ValueError(f"--tto-steps must be >= 0, got {self.tto_steps}")
         if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
             raise ValueError(f"--sweep needs TTO iteration counts >= 0, got {self.sweep}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(
+                "--device cuda was asked for but torch sees no CUDA device here; use --device cpu"
+            )
         if not Path(self.root).is_dir():
             raise FileNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
         return self
@@ -398,10 +402,16 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
 
     t_all = time.perf_counter()
     scene_results, rows, loaded = [], [], []
+    skipped: dict[str, str] = {}
     runtime_acc: dict[str, dict[str, float]] = {}
     warmed = False
     for scene in tqdm(scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
-        ctx, test, record = load_scene(reader, opts.dataset, scene, sel, opts.seed, backend)
+        try:
+            ctx, test, record = load_scene(reader, opts.dataset, scene, sel, opts.seed, backend)
+        except ValueError as e:  # e.g. fewer frames than context views: say so, go on
+            skipped[scene] = str(e)
+            print(f"warning: {opts.dataset}/{scene} skipped: {e}", file=sys.stderr)
+            continue
         loaded.append((scene, ctx, test))
         if not warmed:  # one-time costs (allocator, lazy init) must not land in the first timing
             backend.predict(ctx.images.to(getattr(backend, "device", "cpu")))
@@ -416,12 +426,15 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             r["timings_s"]["modules"] = br
             acc = runtime_acc.setdefault(st.name, {})
             for k, v in br.items():
-                acc[k] = acc.get(k, 0.0) + v / len(scenes)
+                acc[k] = acc.get(k, 0.0) + v
             res["settings"].append(_strip(r))
         tables.write_json(out / "scenes" / f"{view_stem(scene)}.json", res)
         scene_results.append(res)
         rows += tables.scene_rows(res, opts.method)
 
+    if not scene_results:
+        raise ValueError(f"{opts.dataset}: no scene could be evaluated: {skipped}")
+    runtime_acc = {st: {k: v / len(scene_results) for k, v in d.items()} for st, d in runtime_acc.items()}
     agg = tables.aggregate_rows(rows)
     files = {
         "per_scene_csv": "per_scene.csv",
@@ -435,7 +448,8 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     tables.write_csv(out / "aggregate.csv", agg)
     tables.write_json(out / "aggregate.json", {"rows": agg, "depth_unit": unit})
     tables.write_json(
-        out / "runtime.json", {"seconds_per_scene": runtime_acc, "device": opts.device, "scenes": len(scenes)}
+        out / "runtime.json",
+        {"seconds_per_scene": runtime_acc, "device": opts.device, "scenes": len(scene_results)},
     )
     sweep = None
     if opts.sweep:
@@ -485,6 +499,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         "protocol": cfg.to_dict(),
         "lpips": {"available": lpips_net is not None, "reason": lpips_reason},
         "scenes": [r["scene"] for r in scene_results],
+        "skipped": skipped,
         "files": files,
         "seconds": time.perf_counter() - t_all,
     }
