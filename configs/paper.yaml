@@ -51,6 +51,7 @@ data:
   val_clips: 2
   val_frames: 4
   seed: 0
+  workers: 4
 run:
   out_dir: runs/paper
   seed: 0

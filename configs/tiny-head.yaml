@@ -42,6 +42,7 @@ data:
   val_clips: 2
   val_frames: 2
   seed: 0
+  workers: 0
 run:
   out_dir: runs/tiny-head
   seed: 0

@@ -42,6 +42,7 @@ data:
   val_clips: 1
   val_frames: 2
   seed: 0
+  workers: 0
 run:
   out_dir: runs/toy
   seed: 0

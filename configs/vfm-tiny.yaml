@@ -42,6 +42,7 @@ data:
   val_clips: 2
   val_frames: 3
   seed: 0
+  workers: 0
 run:
   out_dir: runs/vfm-tiny
   seed: 0

@@ -154,3 +154,13 @@ def test_non_finite_loss_stops_with_the_step(tmp_path):
         task.trainable.out.bias.fill_(float("nan"))
     with pytest.raises(FloatingPointError, match="non-finite training loss at step 0"):
         train(TrainConfig.preset("toy").override(_overrides(tmp_path, steps=2)), task=task)
+
+
+def test_background_clip_loading_gives_the_same_steps(tmp_path):
+    base = _overrides(tmp_path / "inline", steps=3)
+    inline = train(TrainConfig.preset("toy").override(base))
+    pre = train(TrainConfig.preset("toy").override({**base, "run.out_dir": str(tmp_path / "pre"),
+                                                    "data.workers": 2}))
+    assert pre.losses == inline.losses
+    with pytest.raises(ValueError, match="data.workers must be >= 0"):
+        TrainConfig.preset("toy").override({"data.workers": -1}).check()

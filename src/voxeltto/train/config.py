@@ -84,6 +84,7 @@ class DataConfig(Config):
     val_clips: int = 2                 # held-out clips (distinct seeds) for validation
     val_frames: int = 4
     seed: int = 0
+    workers: int = 0                   # background threads loading the next step's clips (0: inline)
 
 
 @dataclass
@@ -153,6 +154,8 @@ class TrainConfig(Config):
             errs.append(f"need 1 <= data.min_frames <= data.max_frames, got {d.min_frames}, {d.max_frames}")
         if d.height < 16 or d.width < 16:
             errs.append(f"data.height/width must be >= 16 pixels (SSIM window), got {d.height}x{d.width}")
+        if d.workers < 0:
+            errs.append(f"data.workers must be >= 0, got {d.workers}")
         if d.val_clips < 0 or d.val_frames < 1:
             errs.append(f"data.val_clips must be >= 0 and data.val_frames >= 1, got {d.val_clips}, "
                         f"{d.val_frames}")
@@ -197,7 +200,7 @@ def _paper() -> TrainConfig:
                         vfm_weights="checkpoints/da3-giant-1.1/model.safetensors"),
         optim=OptimConfig(lr=3e-6, min_lr=1e-8, warmup_steps=2000, steps=30000),
         data=DataConfig(datasets=datasets, batch_size=8, min_frames=3, max_frames=16, height=224,
-                        width=448),
+                        width=448, workers=4),
         run=RunConfig(out_dir="runs/paper", log_every=20, val_every=1000, ckpt_every=1000, keep_last=3),
     )
 

@@ -21,12 +21,15 @@ import os
 import time
 import warnings
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from voxeltto.data.views import Views
 
 from .checkpoint import (
     Checkpoint,
@@ -205,6 +208,9 @@ class Trainer:
         if prep.resume is not None:
             self._load(prep.resume)
         self.autocast = info.device.type == "cuda" and cfg.run.bf16
+        self._pool = ThreadPoolExecutor(cfg.data.workers, thread_name_prefix="clips") \
+            if cfg.data.workers > 0 else None
+        self._pending: dict[int, list[Future]] = {}
 
     # -- state -----------------------------------------------------------------------------------
     def _load(self, ck: Checkpoint) -> None:
@@ -238,11 +244,31 @@ class Trainer:
             return torch.autocast("cuda", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _clip_loss(self, model: nn.Module, ref: ClipRef, step: int
-                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor], Any, Any]:
+    def _load_clip(self, ref: ClipRef) -> Views:
         d = self.cfg.data
-        views = self.p.sources[ref.source].clip(ref.seed, ref.n_frames, d.height, d.width)
-        views = views.to(self.info.device)
+        return self.p.sources[ref.source].clip(ref.seed, ref.n_frames, d.height, d.width)
+
+    def _local_refs(self, step: int) -> list[ClipRef]:
+        return shard(clip_plan(self.cfg.data, step), self.info.rank, self.info.world_size)
+
+    def _step_views(self, step: int) -> list[Views]:
+        """This rank's clips of ``step``; with ``data.workers`` > 0 they were loaded in background
+        threads during the previous step, and the next step's loading starts now. The clips depend
+        only on (data.seed, step), so prefetching changes nothing but the wall time."""
+        if self._pool is None:
+            return [self._load_clip(r) for r in self._local_refs(step)]
+        futs = self._pending.pop(step, None)
+        if futs is None:
+            futs = [self._pool.submit(self._load_clip, r) for r in self._local_refs(step)]
+        self._pending.clear()
+        if step + 1 < self.cfg.optim.steps:
+            nxt = self._local_refs(step + 1)
+            self._pending[step + 1] = [self._pool.submit(self._load_clip, r) for r in nxt]
+        return [f.result() for f in futs]
+
+    def _clip_loss(self, model: nn.Module, ref: ClipRef, step: int, views: Views | None = None
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor], Any, Any]:
+        views = (self._load_clip(ref) if views is None else views).to(self.info.device)
         torch.manual_seed(_seed_for(self.cfg.run.seed, step, ref.index))
         with self._autocast():
             pred = model(views)
@@ -291,20 +317,21 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         cfg, info = self.cfg, self.info
         accum = cfg.optim.accum_steps
-        local = shard(clip_plan(cfg.data, self.step), info.rank, info.world_size)
+        local = self._local_refs(self.step)
+        local_views = self._step_views(self.step)
         per_micro = len(local) // accum
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
         tot = torch.zeros((), device=info.device)
         part_sums: dict[str, torch.Tensor] = {}
         for j in range(accum):
-            chunk = local[j * per_micro:(j + 1) * per_micro]
+            chunk = list(zip(local, local_views))[j * per_micro:(j + 1) * per_micro]
             sync = j == accum - 1
             ctx = self.model.no_sync() if (info.enabled and not sync) else contextlib.nullcontext()
             with ctx:
                 micro = torch.zeros((), device=info.device)
-                for ref in chunk:
-                    loss, parts, _, _ = self._clip_loss(self.model, ref, self.step)
+                for ref, views in chunk:
+                    loss, parts, _, _ = self._clip_loss(self.model, ref, self.step, views)
                     micro = micro + loss.float()
                     for k, v in parts.items():
                         part_sums[k] = part_sums.get(k, 0.0) + v.float()
@@ -372,6 +399,9 @@ class Trainer:
                 for cb in callbacks or []:
                     cb(self.step, m)
         finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool, self._pending = None, {}
             if bar is not None:
                 bar.close()
             if log is not None:
