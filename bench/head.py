@@ -118,7 +118,8 @@ def _timed(fn, device, repeat, warmup):
     return out, statistics.median(ts), pm.peak
 
 
-def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, backend: str) -> dict:
+def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, backend: str,
+              compare: bool = False) -> dict:
     cfg = VoxelTTOConfig.preset(preset)
     cfg.head.unet.backend = backend
     torch.manual_seed(0)
@@ -140,6 +141,11 @@ def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, 
             lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat, warmup)
         uf, r["unet_s"], r["unet_mem"] = _timed(lambda: head.refine(vox), device, repeat, warmup)
         dec, r["decode_s"], r["decode_mem"] = _timed(lambda: head.decode(uf, vox), device, repeat, warmup)
+        if compare:  # the same U-Net weights through the other backend, same voxels, same run
+            for b in ("torch", "spconv"):
+                head.cfg.unet.backend = b
+                _, r[f"unet_{b}_s"], _ = _timed(lambda: head.refine(vox), device, repeat, warmup)
+            head.cfg.unet.backend = backend
     r["voxels"], r["gaussians"] = len(vox), len(dec.gaussians)
     r["head_s"] = r["dpt_s"] + r["voxelize_s"] + r["unet_s"] + r["decode_s"]
     r["head_share"] = r["head_s"] / (r["head_s"] + r["vfm_s"])
@@ -158,6 +164,8 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--backend", default="auto", help="sparse backend: auto / torch / spconv")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
+    ap.add_argument("--compare-backends", action="store_true",
+                    help="also time the U-Net on the torch and the spconv backend side by side")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -170,12 +178,17 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for p in args.presets:
         for n in args.views:
-            r = bench_one(p, n, args.size, device, args.repeat, args.warmup, args.backend)
+            r = bench_one(p, n, args.size, device, args.repeat, args.warmup, args.backend,
+                          args.compare_backends)
             head_mem = max(r["dpt_mem"], r["voxelize_mem"], r["unet_mem"], r["decode_mem"])
             print(f"| {p} | {n} | {r['vfm_s']:.3f} | {r['dpt_s']:.3f} | {r['voxelize_s']:.3f} | "
                   f"{r['unet_s']:.3f} | {r['decode_s']:.3f} | {r['head_over_vfm']:.1%} | "
                   f"{r['head_share']:.1%} | {r['voxels']} | {r['gaussians']} | "
                   f"{r['vfm_mem'] / mb:.0f} / {head_mem / mb:.0f} |", flush=True)
+            if args.compare_backends:
+                t, sp = r["unet_torch_s"], r["unet_spconv_s"]
+                print(f"  U-Net backends, {r['voxels']} voxels: torch {t:.3f} s, spconv {sp:.3f} s, "
+                      f"torch/spconv {t / sp:.2f}", flush=True)
 
 
 if __name__ == "__main__":
