@@ -269,3 +269,37 @@ def test_eval_errors(tmp_path, capsys):
         ]
     )
     assert rc == 2 and "unknown preset" in capsys.readouterr().err
+
+
+def test_combine_runs(evaluated, tmp_path, capsys):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(evaluated, other)
+    data = json.loads((other / "aggregate.json").read_text())
+    for r in data["rows"]:  # pretend a second method: same layout, other numbers
+        r["method"] = "Baseline"
+        r["psnr"] = r["psnr"] + 1.0
+    (other / "aggregate.json").write_text(json.dumps(data))
+    rc = main(["eval", "--combine", str(evaluated), str(other), "--out", str(tmp_path / "cmp")])
+    assert rc == 0, capsys.readouterr().err
+    md = _md_tables((tmp_path / "cmp" / "combined.md").read_text())
+    rows = md["Test views (novel-view synthesis)"]
+    assert [(r["Method"], r["Setting"]) for r in rows] == [
+        ("VoxelTTO", "no-tto"),
+        ("VoxelTTO", "tto@2"),
+        ("Baseline", "no-tto"),
+        ("Baseline", "tto@2"),
+    ]
+    ours = json.loads((evaluated / "aggregate.json").read_text())["rows"]
+    t = next(r for r in ours if r["setting"] == "tto@2" and r["protocol"] == "test")
+    assert (
+        rows[3][_header("psnr")] == f"{t['psnr'] + 1.0:.2f}"
+        and rows[1][_header("psnr")] == f"{t['psnr']:.2f}"
+    )
+    with open(tmp_path / "cmp" / "combined.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == 8
+    rc = main(["eval", "--combine", str(evaluated), str(evaluated), "--out", str(tmp_path / "dup")])
+    assert rc == 2 and "same method and setting" in capsys.readouterr().err
+    rc = main(["eval", "--out", str(tmp_path / "x")])
+    assert rc == 2 and "--dataset and --root are required" in capsys.readouterr().err

@@ -13,6 +13,8 @@ EXAMPLES = """examples:
       --weights runs/paper/checkpoints/step_00030000 --preset da3-giant --tto-steps 50 \\
       --sweep 0,5,10,20,50 --out out/eval-scannetpp
 
+  # one table from several runs (label each with --method)
+  voxeltto eval --combine out/eval-a out/eval-b --out out/compare
   # an ablation: train one head per variant (trainer config + overrides), evaluate each
   voxeltto eval --dataset replica --root data/Replica --ablation voxel_size --train-config paper \
       --train-override optim.steps=5000 --settings tto --out runs/ablation-voxel
@@ -44,8 +46,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--dataset", required=True, choices=sorted(DATASETS), help="dataset reader")
-    p.add_argument("--root", required=True, metavar="PATH", help="dataset root, as distributed")
+    p.add_argument("--dataset", choices=sorted(DATASETS), help="dataset reader (required unless --combine)")
+    p.add_argument("--root", metavar="PATH", help="dataset root, as distributed (required unless --combine)")
     p.add_argument("--scenes", nargs="+", metavar="SCENE", help="scenes to evaluate (default: all)")
     p.add_argument(
         "--weights",
@@ -121,6 +123,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
         metavar="S1,S2,...",
         help="voxel sizes of the voxel_size ablation (default the paper's 0.0015,0.002,0.003,0.005)",
     )
+    p.add_argument(
+        "--combine",
+        nargs="+",
+        metavar="EVAL_DIR",
+        help="instead of evaluating: one table (combined.md/.csv/.json) from earlier --out folders",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     return p
 
@@ -131,6 +139,16 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.eval.runner import EvalOptions, run_eval
     from voxeltto.pipeline import check_preset, check_weights
 
+    if args.combine:
+        from voxeltto.eval.tables import merge_runs
+
+        rows = merge_runs(args.combine, args.out)
+        print(
+            f"combined {len(args.combine)} runs ({len(rows)} rows) -> {args.out}/combined.md", file=sys.stdout
+        )
+        return 0
+    if not args.dataset or not args.root:
+        raise CLIError("--dataset and --root are required (unless --combine)")
     opts = EvalOptions(
         dataset=args.dataset,
         root=args.root,

@@ -446,7 +446,18 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     }
     tables.write_csv(out / "per_scene.csv", rows)
     tables.write_csv(out / "aggregate.csv", agg)
-    tables.write_json(out / "aggregate.json", {"rows": agg, "depth_unit": unit})
+    short_reason = None if lpips_reason is None else lpips_reason.splitlines()[0]
+    depth_note = _depth_note(settings, opts.depth_scale, unit)
+    tables.write_json(
+        out / "aggregate.json",
+        {
+            "rows": agg,
+            "dataset": opts.dataset,
+            "depth_unit": unit,
+            "depth_scale_note": depth_note,
+            "lpips_unavailable": short_reason,
+        },
+    )
     tables.write_json(
         out / "runtime.json",
         {"seconds_per_scene": runtime_acc, "device": opts.device, "scenes": len(scene_results)},
@@ -473,7 +484,6 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         if sweep is not None:
             plot_tto_sweep(sweep, out / "figures" / "tto_sweep.png", title=f"{opts.method} on {opts.dataset}")
             files["sweep_figure"] = "figures/tto_sweep.png"
-    short_reason = None if lpips_reason is None else lpips_reason.splitlines()[0]
     notes = [
         f"Frame selection: {sel.strategy}, {sel.n_context} context / "
         f"{'all listed' if sel.n_test <= 0 else sel.n_test} test views"
@@ -484,7 +494,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         agg,
         title=f"{opts.method} on {opts.dataset}",
         depth_unit=unit,
-        depth_scale_note=_depth_note(settings, opts.depth_scale, unit),
+        depth_scale_note=depth_note,
         lpips_note=short_reason,
         per_scene=rows,
         notes=notes,

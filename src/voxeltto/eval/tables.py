@@ -32,6 +32,8 @@ __all__ = [
     "write_csv",
     "format_value",
     "to_jsonable",
+    "load_aggregate",
+    "merge_runs",
 ]
 
 
@@ -257,3 +259,40 @@ def markdown_tables(
             )
         lines.append("")
     return "\n".join(lines)
+
+
+def merge_runs(eval_dirs: list[str | Path], out_dir: str | Path, *, title: str | None = None) -> list[dict]:
+    """One paper-style table from several ``voxeltto eval`` outputs (e.g. methods or checkpoints,
+    each labelled by its ``--method``): ``combined.md``, ``combined.csv`` and ``combined.json`` in
+    ``out_dir``. The runs must share the dataset; rows keep the runs' order. Returns the rows."""
+    rows: list[dict] = []
+    metas = []
+    for d in eval_dirs:
+        p = Path(d) / "aggregate.json"
+        if not p.is_file():
+            raise ValueError(f"{d}: no aggregate.json (not a voxeltto eval output folder)")
+        data = json.loads(p.read_text(encoding="utf-8"))
+        metas.append(data)
+        rows += load_aggregate(p)
+    if not metas:
+        raise ValueError("merge_runs: no eval folders given")
+    datasets = {m.get("dataset") for m in metas}
+    if len(datasets) > 1:
+        raise ValueError(f"merge_runs: the runs are on different datasets {sorted(map(str, datasets))}")
+    keys = [(r["method"], r["setting"], r["protocol"]) for r in rows]
+    if len(set(keys)) != len(keys):
+        raise ValueError("merge_runs: two runs have the same method and setting; label them with --method")
+    notes = sorted({m.get("depth_scale_note") or "" for m in metas})
+    lp = sorted({m.get("lpips_unavailable") for m in metas if m.get("lpips_unavailable")})
+    out = Path(out_dir)
+    write_json(out / "combined.json", {"rows": rows, "sources": [str(d) for d in eval_dirs]})
+    write_csv(out / "combined.csv", rows)
+    md = markdown_tables(
+        rows,
+        title=title or f"Comparison on {next(iter(datasets))}",
+        depth_unit=metas[0].get("depth_unit", "gt units"),
+        depth_scale_note=" / ".join(notes),
+        lpips_note="; ".join(lp) if lp else None,
+    )
+    atomic_write_text(out / "combined.md", md)
+    return rows
