@@ -83,8 +83,9 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     sh_degree: SH bands used (default: all stored). impl: "torch" (reference), "triton" (fused
     kernels: CUDA, or the CPU under TRITON_INTERPRET=1; R fully, V for the median depth, by
     bisection with ``median_iters`` (default 40) steps, its colour from the reference) or "auto"
-    (Triton on CUDA when available). median_iters: solver steps (default: one pass of 6 probes, then
-    8 Newton-bisection steps; or 40 bisection steps with ``median_newton=False``);
+    (currently the reference: the compiled kernels are not yet validated on a GPU).
+    median_iters: solver steps (default: one pass of 6 probes, then 8 Newton-bisection steps; or
+    40 bisection steps with ``median_newton=False``);
     median_min_slope clamps |d log T/dt| in the implicit gradient. chunk_elems bounds the
     (pixel, Gaussian) pairs held at once; checkpoint recomputes chunks in backward.
     """
@@ -97,7 +98,9 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     opts = ReferenceOptions(chunk_elems=int(chunk_elems), median_iters=median_iters,
                             median_newton=median_newton, median_min_slope=median_min_slope,
                             checkpoint=checkpoint)
-    use_triton = impl == "triton" or (impl == "auto" and dev.type == "cuda" and triton_available())
+    # "auto" stays on the reference until the compiled kernels have been checked on a GPU (they are
+    # tested under the Triton interpreter only); ask for impl="triton" explicitly.
+    use_triton = impl == "triton"
     if impl == "triton" and not triton_available():
         raise ValueError("impl='triton' needs the triton package (and CUDA or TRITON_INTERPRET=1)")
     views = []
