@@ -54,6 +54,8 @@ def plot_tto_sweep(sweep: dict, path: str | Path, *, title: str = "TTO iteration
     A metric without values is drawn as an empty panel that says why.
     """
     plt = require_matplotlib()
+    from matplotlib.ticker import MaxNLocator
+
     its = list(sweep["iterations"])
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2))
     what = {
@@ -76,6 +78,8 @@ def plot_tto_sweep(sweep: dict, path: str | Path, *, title: str = "TTO iteration
                 transform=ax.transAxes,
                 fontsize=8,
             )
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("TTO iterations")
         ax.set_ylabel(f"{sweep.get('protocol', 'test')}-view {label}")
         ax.grid(alpha=0.3)

@@ -414,7 +414,10 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             continue
         loaded.append((scene, ctx, test))
         if not warmed:  # one-time costs (allocator, lazy init) must not land in the first timing
-            backend.predict(ctx.images.to(getattr(backend, "device", "cpu")))
+            dev = getattr(backend, "device", "cpu")
+            backend.predict(ctx.images.to(dev))
+            if any(st.uses_tto for st in settings) and len(ctx) >= 2:  # the first backward's set-up too
+                backend.optimize(ctx.images.to(dev), ctx.cameras.to(dev), 1, progress=False)
             warmed = True
         res = {"scene": scene, "split": record, "settings": []}
         for st in settings:
