@@ -4,8 +4,9 @@ A short run of the shipped ``tiny-head`` preset must lower the loss and improve 
 of held-out procedural scenes over the untrained head. The tiny VFM is random (no pretrained
 weights exist here), so its lifted depth is wrong by a margin the head's bounded offsets cannot
 close: the ground-truth depth term cannot fall much, and the thresholds are on the total loss,
-its photometric part (0.9 RGB-L1 + 1.0 SSIM) and PSNR. Observed on the reference machine:
-val PSNR 15.52 -> 17.62 dB, val loss 2.28 -> 2.05, photometric part 1.01 -> 0.79.
+its photometric part (0.9 RGB-L1 + 1.0 SSIM) and PSNR. Observed (one thread, torch 2.13 CPU):
+val PSNR 15.52 -> 17.51 dB, val loss 2.28 -> 2.07 (x0.91), photometric part 1.01 -> 0.81 (x0.80);
+the thresholds are +1 dB, x0.95 and x0.85.
 """
 
 from __future__ import annotations
