@@ -292,3 +292,51 @@ def test_lpips_unavailable_reason(monkeypatch, tmp_path):
     net, why = load_lpips(True, None)
     assert net is None and "LPIPS-VGG weights not found" in why and "nope.pth" in why
     assert load_lpips(False) == (None, "disabled with --no-lpips")
+
+
+def test_two_context_views_use_first_camera_alignment(scene):
+    ctx, test = scene
+    two = ctx.select([0, 2])
+    be = OracleBackend(two, _frame())
+    cfg = ProtocolConfig(renderer="R")
+    no = evaluate_scene(be, two, test, Setting("no-tto"), cfg)
+    tto = evaluate_scene(be, two, test, Setting("tto@1", 1), cfg)
+    assert no["pose"]["align"] == "first_camera" and no["pose"]["trans_err"]["max"] < 1e-5
+    # first-camera alignment normalises scale by the mean camera distance: exact for a similarity
+    assert abs(no["input"]["depth_scale_factor"] - 1 / 2.5) < 1e-5
+    for k in ("psnr", "abs_rel", "coverage"):
+        assert abs(no["test"][k] - tto["test"][k]) <= 2e-3 * max(1.0, abs(tto["test"][k])), k
+
+
+def test_run_eval_without_depth(tmp_path):
+    """A dataset without depth (DL3DV layout): RGB metrics only, depth columns absent, not 0."""
+    from voxeltto.data import procedural_views
+    from voxeltto.data.datasets import write_dl3dv_copy
+    from voxeltto.eval.runner import EvalOptions, run_eval
+
+    write_dl3dv_copy(
+        procedural_views(4, n_views=4, height=28, width=42, kind="room"), tmp_path / "dl3dv", "s1"
+    )
+    opts = EvalOptions(
+        dataset="dl3dv",
+        root=str(tmp_path / "dl3dv"),
+        preset="tiny",
+        weights="random",
+        settings="no-tto",
+        n_context=3,
+        n_test=1,
+        lpips=False,
+        figures=False,
+        progress=False,
+        renderer="R",
+    )
+    summary = run_eval(opts, tmp_path / "out")
+    assert summary["scenes"] == ["s1"] and summary["lpips"]["reason"] == "disabled with --no-lpips"
+    agg = tables.load_aggregate(tmp_path / "out" / "aggregate.json")
+    assert {r["protocol"] for r in agg} == {"input", "test"}
+    for r in agg:
+        assert math.isfinite(r["psnr"]) and r["abs_rel"] is None and r["rmse"] is None and r["lpips"] is None
+    md = (tmp_path / "out" / "tables.md").read_text()
+    head = next(ln for ln in md.splitlines() if ln.startswith("| Method |"))
+    assert "PSNR" in head and "LPIPS" in head and "AbsRel" not in head
+    assert "dl3dv has no ground-truth depth: RGB metrics only" in md

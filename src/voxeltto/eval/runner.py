@@ -450,7 +450,11 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     tables.write_csv(out / "per_scene.csv", rows)
     tables.write_csv(out / "aggregate.csv", agg)
     short_reason = None if lpips_reason is None else lpips_reason.splitlines()[0]
-    depth_note = _depth_note(settings, opts.depth_scale, unit)
+    depth_note = (
+        _depth_note(settings, opts.depth_scale, unit)
+        if getattr(reader, "has_depth", False)
+        else f"{opts.dataset} has no ground-truth depth: RGB metrics only."
+    )
     tables.write_json(
         out / "aggregate.json",
         {
