@@ -1,41 +1,201 @@
-"""``voxeltto demo``: the embedded-default end-to-end run.
+"""``voxeltto demo``: the embedded-default end-to-end run (what ``make demo`` runs).
 
-Until the trained demo weights land (see the demo issue) this runs the longest pipeline that
-exists and says so.
+A procedural room that no training run has seen (fixed seed) is ray-cast into 12 frames of a
+video-like trajectory; 8 are inputs and 4 are held back as test views. The scene is
+reconstructed three times and every result is scored on the held-back views:
+
+1. **unposed**: images only; the model predicts cameras, the test cameras are placed by the
+   first-camera alignment of the input trajectories (the TTO convention);
+2. **posed + TTO**: images and the true cameras; LoRA test-time optimization aligns the VFM;
+3. **geometry oracle**: the true depth and cameras go straight into the voxel head (lift,
+   voxelize, U-Net, self-splitting decoder) and the V renderer. This isolates the head and the
+   renderer from the VFM, so it is meaningful even when the VFM is untrained.
+
+Weights: the preset's bundled weights when they exist, else an untrained (seeded) model, and the
+demo says so: then runs 1 and 2 show the plumbing and TTO's pose fit, not reconstruction quality.
+Outputs (scene.ply, renders, depth, report.html per run, and ``demo_summary.json``) go to --out.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
+import sys
+import time
+from pathlib import Path
 
 import torch
 
+EPILOG = """examples:
+  voxeltto demo                       # writes demo_out/
+  voxeltto demo --out /tmp/d --seed 11 --tto-steps 40
+"""
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    p = sub.add_parser("demo", help="run the built-in end-to-end demo",
-                       description="Run the built-in end-to-end demo on a procedural scene.")
+    p = sub.add_parser("demo", help="run the built-in end-to-end demo on a procedural scene",
+                       description=__doc__.split("\n\n")[1], epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=1234, help="procedural scene seed (default: 1234, unseen)")
+    p.add_argument("--preset", default="tiny", help="model preset (default: tiny)")
+    p.add_argument("--weights", default=None,
+                   help="weights file/folder/hub id (default: the preset's bundled weights, else untrained)")
+    p.add_argument("--tto-steps", type=int, default=20, help="TTO steps for the posed run (default: 20)")
+    p.add_argument("--size", default="112x168", help="image size HxW, multiples of 14 (default: 112x168)")
+    p.add_argument("--renderer", default="V", choices=["V", "R"])
+    p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from voxeltto.core import Cameras, intrinsics_matrix, make_w2c, quat_to_rotmat, umeyama
+class GroundTruthDepthBackend:
+    """A :class:`voxeltto.pipeline.Backend` whose depth and cameras are the ground truth.
 
-    g = torch.Generator().manual_seed(args.seed)
-    n = 8
-    ang = torch.linspace(0, 2 * math.pi, n + 1)[:-1]
-    centres = torch.stack([3 * torch.cos(ang), torch.zeros(n), 3 * torch.sin(ang)], -1)
-    q = torch.randn(n, 4, generator=g)
-    w2c = make_w2c(quat_to_rotmat(q), -(quat_to_rotmat(q) @ centres[..., None])[..., 0])
-    K = intrinsics_matrix(torch.full((n,), 200.0), torch.full((n,), 200.0), torch.full((n,), 112.0),
-                          torch.full((n,), 112.0))
-    cams = Cameras(w2c, K, 224, 224)
-    sim = umeyama(cams.centers, 2.0 * cams.centers + 1.0)
-    print("VoxelTTO demo (foundation stage): the networks, renderer and data generator are not in this")
-    print("build yet, so the demo only exercises the shared camera/geometry layer:")
-    print(f"  built {len(cams)} orbit cameras at {cams.height}x{cams.width}; mean centre distance "
-          f"{cams.centers.norm(dim=-1).mean():.3f}")
-    print(f"  Umeyama recovered scale {float(sim.s):.6f} (expected 2.0)")
+    The model's VFM only supplies the patch features for the feature DPT; depth, confidence and
+    cameras are the true ones, so what is measured is the voxel head and the renderer.
+    """
+
+    name = "ground-truth depth and cameras -> voxel head"
+
+    def __init__(self, model, depths: torch.Tensor, device: str = "cpu") -> None:
+        self.model = model
+        self.depths = depths
+        self.device = device
+
+    def predict_cameras(self, images: torch.Tensor):
+        return self._cameras
+
+    def prepare(self, cameras) -> GroundTruthDepthBackend:
+        self._cameras = cameras
+        return self
+
+    def optimize(self, images, cameras, steps, *, progress=True):
+        from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
+        from voxeltto.pipeline import Prediction
+
+        depth = self.depths.to(self.device)
+        cams_n, u2h = normalize_cameras(cameras, depth)
+        conf = torch.full_like(depth, 2.0)  # DA3-style confidence (>= 1): uniform
+        with torch.no_grad():
+            out = self.model.run_vfm(images.to(self.device))[0]
+            feats = [p[0] for p, _ in out.feats]
+            h = self.model.head(feats, images, depth * u2h.s, conf, cams_n)
+        g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
+        return Prediction(g, cameras, depth, conf, voxels=len(h.voxels)), []
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must look like 112x168, got {text!r}") from None
+    if h <= 0 or w <= 0 or h % 14 or w % 14:
+        raise ValueError(f"--size {text}: both sides must be positive multiples of 14 (the patch size)")
+    return h, w
+
+
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.3f}" if abs(x) < 100 else f"{x:.1f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+    from voxeltto.pipeline import (
+        ReconstructOptions,
+        bundled_weights,
+        evaluate_views,
+        load_backend,
+        reconstruct,
+        write_reconstruction,
+    )
+
+    h, w = _parse_size(args.size)
+    progress = not args.quiet
+    out = Path(args.out)
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if progress:
+            print(msg, file=sys.stderr, flush=True)
+
+    say(f"[demo] ray-casting procedural room (seed {args.seed}): 12 frames at {h}x{w} ...")
+    scene = make_scene(args.seed, "room")
+    cams = make_trajectory(scene, 12, "video", h, w, seed=args.seed)
+    views = render_views(scene, cams)
+    test_idx = [1, 4, 7, 10]
+    in_idx = [i for i in range(12) if i not in test_idx]
+    inputs, test = views.select(in_idx), views.select(test_idx)
+
+    weights = args.weights
+    trained = weights is not None or bundled_weights(args.preset).is_file()
+    if not trained:
+        weights = "random"
+        say(f"[demo] NOTE: no trained weights are bundled for preset {args.preset!r} yet "
+            f"(expected {bundled_weights(args.preset)}); the VFM and head are UNTRAINED (seeded). Runs "
+            "1-2 then show the pipeline and TTO's pose fit, not reconstruction quality; run 3 feeds the "
+            "true depth to the head.")
+    backend = load_backend(args.preset, weights, "cpu")
+    opts = ReconstructOptions(preset=args.preset, weights=weights, tto_steps=args.tto_steps,
+                              renderer=args.renderer, progress=progress)
+
+    unposed_in, posed_in = inputs.select(list(range(len(inputs)))), inputs.select(list(range(len(inputs))))
+    unposed_in.meta = {**inputs.meta, "has_cameras": False}
+    posed_in.meta = {**inputs.meta, "has_cameras": True}
+
+    runs = {}
+    say("[demo] run 1/3: unposed ...")
+    rec = reconstruct(unposed_in, opts, backend=backend)
+    runs["unposed"] = (rec, evaluate_views(rec, test, input_cameras=inputs.cameras, renderer=args.renderer))
+    say(f"[demo] run 2/3: posed, {args.tto_steps} TTO steps ...")
+    rec = reconstruct(posed_in, opts, backend=backend)
+    runs["posed + TTO"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
+    say("[demo] run 3/3: geometry oracle (true depth + cameras -> voxel head) ...")
+    oracle = GroundTruthDepthBackend(backend.model, posed_in.depths).prepare(posed_in.cameras)
+    rec = reconstruct(posed_in, opts, backend=oracle)
+    runs["geometry oracle"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
+
+    rows = []
+    for name, (rec, (m, renders, _)) in runs.items():
+        s = rec.summary
+        tto = s.get("tto", {})
+        rows.append({
+            "run": name,
+            "input PSNR": s["metrics"]["input views"].get("PSNR"),
+            "input SSIM": s["metrics"]["input views"].get("SSIM"),
+            "test PSNR": m.get("PSNR"), "test SSIM": m.get("SSIM"), "test AbsRel": m.get("AbsRel"),
+            "rot err before (deg)": tto.get("rot_err_deg", {}).get("before"),
+            "rot err after (deg)": tto.get("rot_err_deg", {}).get("after"),
+            "gaussians": s["counts"]["gaussians"],
+            "time (s)": s["timings_s"]["total"],
+        })
+        sub = out / name.replace(" + ", "_").replace(" ", "_")
+        rec.summary["metrics"]["test views"] = m
+        extra = {"title": f"VoxelTTO demo: {name}", "test_gt": test.images, "test_renders": renders,
+                 "test_names": list(test.names)}
+        write_reconstruction(rec, sub, progress=False, report_extra=extra)
+
+    cols = list(rows[0])
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append("| " + " | ".join(r["run"] if c == "run" else str(r[c]) if c == "gaussians"
+                                       else _fmt(r[c]) for c in cols) + " |")
+    table = "\n".join(lines)
+    stage_times = {name: rec.summary["timings_s"] for name, (rec, _) in runs.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"seed": args.seed, "size": [h, w], "preset": args.preset, "trained_weights": trained,
+               "input_views": len(inputs), "test_views": len(test), "rows": rows, "timings_s": stage_times,
+               "total_s": round(time.perf_counter() - t0, 2)}
+    from voxeltto.io.atomic import atomic_write_text
+
+    atomic_write_text(out / "demo_summary.json", json.dumps(summary, indent=2, default=float))
+    atomic_write_text(out / "demo_table.md", table + "\n")
+    print(f"\nVoxelTTO demo: procedural room seed {args.seed}, {len(inputs)} input + {len(test)} test views "
+          f"at {h}x{w}, preset {args.preset}, {'trained' if trained else 'UNTRAINED'} weights, renderer "
+          f"{args.renderer}\n")
+    print(table)
+    print("\ntime per stage (s):")
+    for name, t in stage_times.items():
+        print(f"  {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
+    print(f"\nwrote {out}/ (per run: scene.ply, cameras.json, renders/, depth/, report.html; "
+          f"demo_summary.json, demo_table.md) in {summary['total_s']:.1f} s")
     return 0

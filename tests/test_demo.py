@@ -1,0 +1,28 @@
+"""`voxeltto demo` end to end on a small procedural scene (the embedded default, reduced size)."""
+
+from __future__ import annotations
+
+import json
+
+from voxeltto.cli.main import main
+
+
+def test_demo_runs_and_the_geometry_oracle_renders_test_views(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--size", "42x56", "--tto-steps", "3", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "| run |" in printed and "geometry oracle" in printed
+    summary = json.loads((out / "demo_summary.json").read_text())
+    rows = {r["run"]: r for r in summary["rows"]}
+    assert set(rows) == {"unposed", "posed + TTO", "geometry oracle"}
+    # With the true depth and cameras the untrained voxel head's prior must reproduce the held-back
+    # views far better than a flat image (about 10 dB here) and their depth closely.
+    oracle = rows["geometry oracle"]
+    assert oracle["test PSNR"] > 16.0
+    assert oracle["test AbsRel"] < 0.15
+    assert oracle["input PSNR"] > 25.0
+    # TTO ran against the given cameras and reports before/after errors
+    posed = rows["posed + TTO"]
+    assert posed["rot err before (deg)"] is not None and posed["rot err after (deg)"] is not None
+    for run in ("unposed", "posed_TTO", "geometry_oracle"):
+        assert (out / run / "scene.ply").is_file() and (out / run / "report.html").is_file()
