@@ -18,23 +18,13 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-
-def _time(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _timing import median_time
 
 
 def random_gaussians(n: int, degree: int = 2, seed: int = 0):
@@ -108,7 +98,7 @@ def bench_writes(n_views: int, h: int, w: int, n: int, repeat: int) -> list[str]
         write_report(d / "report.html", rec.summary, inputs=imgs, renders=imgs, depths=depth,
                      names=list(views.names))
 
-    t_s, t_d = _time(staged, repeat), _time(direct, repeat)
+    t_s, t_d = median_time(staged, repeat), median_time(direct, repeat)
     shutil.rmtree(root, ignore_errors=True)
     return [f"| write_reconstruction, {n} Gaussians + {n_views} views | {t_s * 1e3:.0f} ms | direct writes "
             f"{t_d * 1e3:.0f} ms | {t_s / t_d:.2f} |"]
@@ -119,8 +109,8 @@ def bench_viewer(n: int, repeat: int) -> list[str]:
     from voxeltto.viewer import pack_gaussians
 
     g = random_gaussians(n)
-    t_v = _time(lambda: pack_gaussians(g), repeat)
-    t_s = _time(lambda: gaussians_to_splat_bytes(g, sort=False), repeat)
+    t_v = median_time(lambda: pack_gaussians(g), repeat)
+    t_s = median_time(lambda: gaussians_to_splat_bytes(g, sort=False), repeat)
     mb = len(pack_gaussians(g)) / 2**20
     return [f"| viewer buffer, {n} Gaussians ({mb:.1f} MiB) | {t_v * 1e3:.0f} ms | .splat bytes "
             f"{t_s * 1e3:.0f} ms | {t_v / t_s:.2f} |"]
@@ -131,10 +121,10 @@ def bench_video(frames: int, h: int, w: int, repeat: int) -> list[str]:
 
     x = torch.rand(frames, 3, h, w)
     root = Path(tempfile.mkdtemp())
-    t_g = _time(lambda: media.write_video(root / "a.gif", x), repeat)
+    t_g = median_time(lambda: media.write_video(root / "a.gif", x), repeat)
     if media.video_encoder() is None:
         return [f"| GIF, {frames} frames {h}x{w} | {t_g * 1e3:.0f} ms | MP4: no encoder installed | - |"]
-    t_m = _time(lambda: media.write_video(root / "a.mp4", x), repeat)
+    t_m = median_time(lambda: media.write_video(root / "a.mp4", x), repeat)
     return [f"| GIF, {frames} frames {h}x{w} | {t_g * 1e3:.0f} ms | MP4 {t_m * 1e3:.0f} ms | "
             f"{t_g / t_m:.2f} |"]
 

@@ -16,25 +16,13 @@ Each figure is the median of ``--repeat`` runs after one warm-up.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-
-def _time(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _timing import median_time
 
 
 def main() -> None:
@@ -61,12 +49,12 @@ def main() -> None:
     for kind in ("room", "object", "outdoor"):
         scene = make_scene(0, kind)
         cams = make_trajectory(scene, args.frames, "video", H, W, seed=0)
-        t_on = _time(
+        t_on = median_time(
             lambda scene=scene, cams=cams: render_views(scene, cams, device=args.device), args.repeat
         )
         procedural._visible_primitives = lambda s, c: s.primitives
         try:
-            t_off = _time(
+            t_off = median_time(
                 lambda scene=scene, cams=cams: render_views(scene, cams, device=args.device), args.repeat
             )
         finally:
@@ -93,8 +81,8 @@ def main() -> None:
         d = Path(d)
         write_model(model, d / "bin", binary=True)
         write_model(model, d / "txt", binary=False)
-        tb = _time(lambda: read_model(d / "bin"), args.repeat)
-        tt = _time(lambda: read_model(d / "txt"), args.repeat)
+        tb = median_time(lambda: read_model(d / "bin"), args.repeat)
+        tt = median_time(lambda: read_model(d / "txt"), args.repeat)
         print(
             f"| COLMAP read, {n} images + 100k points, binary | {tb:.3f} s | | text {tt:.3f} s | "
             f"binary {tt / tb:.2f}x faster |"
@@ -103,7 +91,7 @@ def main() -> None:
         for i in range(16):
             save_image(d / "imgs" / f"{i:03d}.png", v.images[i])
         write_transforms(d / "imgs" / "transforms.json", v.cameras, [f"{i:03d}.png" for i in range(16)])
-        tl = _time(lambda: load_input(d / "imgs", d / "imgs" / "transforms.json"), args.repeat)
+        tl = median_time(lambda: load_input(d / "imgs", d / "imgs" / "transforms.json"), args.repeat)
         print(f"| load_input 16 PNG {H}x{W} + transforms.json | {tl:.3f} s | {16 / tl:.1f} | | |")
 
 

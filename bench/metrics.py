@@ -16,23 +16,13 @@ Each figure is the median of ``--repeat`` runs after one warm-up.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-
-def _time(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _timing import median_time
 
 
 def bench_ssim(size: int, repeat: int) -> list[str]:
@@ -50,8 +40,8 @@ def bench_ssim(size: int, repeat: int) -> list[str]:
                                       use_sample_covariance=False, data_range=1.0, channel_axis=0)
                 for x, y in zip(a, b)]
 
-    t_ours = _time(lambda: ssim(a, b), repeat)
-    t_sk = _time(sk, repeat)
+    t_ours = median_time(lambda: ssim(a, b), repeat)
+    t_sk = median_time(sk, repeat)
     diff = float(np.abs(ssim(a, b).double().numpy() - np.array(sk())).max())
     return [f"| SSIM {n}x3x{h}x{w} float32 | {t_ours * 1e3:.1f} ms | skimage {t_sk * 1e3:.1f} ms | "
             f"{t_ours / t_sk:.2f} | max diff {diff:.1e} |"]
@@ -70,7 +60,7 @@ def bench_lpips(size: int, repeat: int) -> list[str]:
     x = torch.rand(1, 3, 128 * size, 128 * size, generator=g)
     y = torch.rand(1, 3, 128 * size, 128 * size, generator=g)
     with torch.no_grad():
-        t_ours = _time(lambda: net(x, y), repeat)
+        t_ours = median_time(lambda: net(x, y), repeat)
     row = f"| LPIPS-VGG 1x3x{128 * size}x{128 * size} float32, no grad | {t_ours * 1e3:.0f} ms |"
     try:
         _ensure_torchvision_layout()
@@ -79,7 +69,7 @@ def bench_lpips(size: int, repeat: int) -> list[str]:
         # timing only: the trunk weights differ from ours, the layer shapes are the same
         ref = lpips.LPIPS(net="vgg", pretrained=True, pnet_rand=True, verbose=False)
         with torch.no_grad():
-            t_ref = _time(lambda: ref(x, y, normalize=True), repeat)
+            t_ref = median_time(lambda: ref(x, y, normalize=True), repeat)
         row += f" lpips {t_ref * 1e3:.0f} ms | {t_ours / t_ref:.2f} | same architecture, own weights |"
     except ImportError as e:
         row += f" lpips not installed ({e}) | - | |"
@@ -127,11 +117,11 @@ def bench_nn(size: int, repeat: int) -> list[str]:
     def brute():
         return torch.cat([torch.cdist(ta[i: i + 2048], tb).min(1).values for i in range(0, n, 2048)])
 
-    t_kd = _time(lambda: nearest_distances(a, b), repeat)
-    t_bf = _time(brute, 1)
+    t_kd = median_time(lambda: nearest_distances(a, b), repeat)
+    t_bf = median_time(brute, 1)
     diff = float(np.abs(nearest_distances(a, b) - brute().numpy()).max())
     pts = rng.uniform(0, 20 * size ** (1 / 3), size=(100_000 * size, 3))
-    t_ds = _time(lambda: radius_downsample(pts, 0.2), 1)
+    t_ds = median_time(lambda: radius_downsample(pts, 0.2), 1)
     return [f"| nearest distances {n} -> {n} (float64) | {t_kd * 1e3:.0f} ms | "
             f"brute cdist {t_bf * 1e3:.0f} ms | {t_kd / t_bf:.3f} | max diff {diff:.1e} |",
             f"| DTU 0.2 mm thinning of {len(pts)} points | {t_ds * 1e3:.0f} ms | - | - | |"]
@@ -149,10 +139,10 @@ def bench_io(size: int, repeat: int) -> list[str]:
                    torch.randn(n, 16, 3, generator=g))
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "s.ply"
-        t_w = _time(lambda: write_ply(p, gs), repeat)
-        t_r = _time(lambda: read_ply(p), repeat)
+        t_w = median_time(lambda: write_ply(p, gs), repeat)
+        t_r = median_time(lambda: read_ply(p), repeat)
         mb = p.stat().st_size / 2**20
-        t_s = _time(lambda: write_splat(Path(d) / "s.splat", gs), repeat)
+        t_s = median_time(lambda: write_splat(Path(d) / "s.splat", gs), repeat)
     return [f"| PLY write {n} Gaussians, SH deg 3 ({mb:.0f} MiB) | {t_w * 1e3:.0f} ms | - | - | |",
             f"| PLY read, same file | {t_r * 1e3:.0f} ms | - | - | |",
             f"| .splat write, same Gaussians | {t_s * 1e3:.0f} ms | - | - | |"]

@@ -9,22 +9,12 @@ Prints a markdown table; figures go into the training section of BENCHMARKS.md.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
-
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up (oneDNN kernels, allocator)
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _timing import median_time
 
 
 def main() -> None:
@@ -61,11 +51,11 @@ def main() -> None:
         task = VoxelTTOTask.from_spec(ModelSpec(kind="voxeltto", preset="tiny"), cfg)
         task.set_grad_checkpointing(ckpt)
         task.train()
-        t = _median_time(step_fn(task, cfg), args.repeats)
+        t = median_time(step_fn(task, cfg), args.repeats)
         results[(mode, ckpt)] = t
         with torch.no_grad():
             task.eval()
-            tv = _median_time(lambda task=task: task.model(views.images, views.cameras), args.repeats)
+            tv = median_time(lambda task=task: task.model(views.images, views.cameras), args.repeats)
         rows.append((f"tiny head step (fwd+bwd), {mode}{' + grad ckpt' if ckpt else ''}, "
                      f"{args.frames}x{args.size}x{args.size}", t, t / results[("V", False)],
                      f"model fwd alone (no grad) {tv * 1e3:.0f} ms"))
@@ -78,7 +68,7 @@ def main() -> None:
         toy.zero_grad(set_to_none=True)
         loss, _ = head_loss(toy(tv_views), tv_views.images, tv_views.depths, cfg)
         loss.backward()
-    t_toy = _median_time(toy_step, args.repeats)
+    t_toy = median_time(toy_step, args.repeats)
     rows.append(("toy task step (fwd+bwd), 2x16x16", t_toy, t_toy / results[("V", False)], ""))
 
     task = VoxelTTOTask.from_spec(ModelSpec(kind="voxeltto", preset="tiny"), LossConfig())
@@ -96,8 +86,8 @@ def main() -> None:
         def save():
             k[0] += 1
             save_checkpoint(root, k[0], w, state, {}, keep_last=2)
-        t_save = _median_time(save, args.repeats)
-        t_load = _median_time(lambda: load_checkpoint(root), args.repeats)
+        t_save = median_time(save, args.repeats)
+        t_load = median_time(lambda: load_checkpoint(root), args.repeats)
     rows.append((f"checkpoint write, head {n_par / 1e3:.0f} k params + Adam state (fsync, rename)", t_save,
                  None, ""))
     rows.append(("checkpoint read (safetensors + weights_only state)", t_load, None, ""))

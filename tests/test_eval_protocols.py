@@ -31,14 +31,6 @@ from voxeltto.pipeline import Prediction
 C0 = 0.28209479177387814
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # ------------------------------------------------------------------------------------------------
 # frame selection
 # ------------------------------------------------------------------------------------------------

@@ -18,15 +18,6 @@ from voxeltto.train.loop import preflight
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread (OpenMP spinning on a shared, oversubscribed CPU is several times slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _weights(seed=0):
     g = torch.Generator().manual_seed(seed)
     return {"a.weight": torch.randn(3, 4, generator=g), "a.bias": torch.randn(3, generator=g)}

@@ -12,20 +12,9 @@ the thresholds are +1 dB, x0.95 and x0.85.
 from __future__ import annotations
 
 import pytest
-import torch
 
 from voxeltto.train import TrainConfig, load_checkpoint, train
 from voxeltto.train.logging import read_metrics
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread: on a shared, oversubscribed CPU OpenMP spinning makes these runs several
-    times slower; restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _photometric(row):

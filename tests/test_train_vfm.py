@@ -15,15 +15,6 @@ from voxeltto.train.toy import toy_views
 from voxeltto.train.vfm_pretrain import VFMTask, vfm_losses
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread (OpenMP spinning on a shared, oversubscribed CPU is several times slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _views():
     v = toy_views(3, 3, 28, 28)
     g = torch.Generator().manual_seed(0)

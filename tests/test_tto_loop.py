@@ -19,14 +19,6 @@ from voxeltto.vfm.net import VFMOutput
 H, W = 28, 42
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def orbit(n: int, radius: float = 3.0, arc: float = 0.8, f: float = 40.0) -> Cameras:
     """Cameras on an arc around the origin, looking at it (OpenCV axes)."""
     ang = torch.linspace(-arc / 2, arc / 2, n)

@@ -12,14 +12,6 @@ from voxeltto.core.geometry import Sim3, make_w2c, quat_to_rotmat
 from voxeltto.tto import TTOConfig, first_camera_frame, pose_errors, rotation_loss, tto_loss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def cams(m=5, seed=0, dtype=torch.float64):
     g = torch.Generator().manual_seed(seed)
     w2c = make_w2c(quat_to_rotmat(torch.randn(m, 4, generator=g, dtype=dtype)),

@@ -42,15 +42,6 @@ def _fixtures() -> list[Path]:
 
 FIXTURES = _fixtures()
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _cases(d: Path) -> list[str]:
     with np.load(d / "cases.npz") as z:
         return sorted({k.split("/", 1)[0] for k in z.files})

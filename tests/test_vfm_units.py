@@ -16,15 +16,6 @@ from voxeltto.vfm.ref_view import reorder, restore_order, select_reference_view
 from voxeltto.vfm.rope import apply_rope, local_positions, rope_tables
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_cfg(**kw) -> DA3Config:
     base = dict(name="vits", embed_dim=64, depth=6, num_heads=2, alt_start=2, qknorm_start=2, rope_start=2,
                 out_layers=[2, 3, 4, 5], head_features=16, head_out_channels=[8, 16, 32, 32], cam_enc_heads=2)

@@ -19,7 +19,14 @@ from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.gaussians import Gaussians
-from voxeltto.core.geometry import Sim3, camera_centers, normalize_quat, quat_multiply, rotmat_to_quat
+from voxeltto.core.geometry import (
+    Sim3,
+    camera_centers,
+    normalize_quat,
+    normalize_to_first_camera,
+    quat_multiply,
+    rotmat_to_quat,
+)
 
 __all__ = ["normalize_cameras", "transform_gaussians", "gaussians_to_user"]
 
@@ -28,23 +35,20 @@ def normalize_cameras(cameras: Cameras, depth: Tensor | None = None, *, eps: flo
                       ) -> tuple[Cameras, Sim3]:
     """User cameras -> (cameras in the normalised frame, Sim3 user -> normalised).
 
-    depth: optional (N, H, W) user-unit depth, only used for the single-view fallback.
+    The TTO convention (:func:`voxeltto.core.geometry.normalize_to_first_camera`); without a
+    baseline (one view, coincident centres) the first view's median ``depth`` (N, H, W), in user
+    units, is set to 1 instead.
     """
-    w2c = cameras.w2c
-    first = w2c[0]
-    one = torch.ones((), dtype=w2c.dtype, device=w2c.device)
-    to_first = Sim3(one, first[:3, :3], first[:3, 3])
-    dist = camera_centers(to_first.apply_w2c(w2c)).norm(dim=-1).mean()
-    if float(dist) > eps:
-        s = 1.0 / dist
-    elif depth is not None:
+    w2c, sim = normalize_to_first_camera(cameras.w2c, eps=eps)
+    no_baseline = float(camera_centers(w2c).norm(dim=-1).mean()) <= eps
+    if no_baseline and depth is not None:
         d0 = depth[0][torch.isfinite(depth[0]) & (depth[0] > 0)]
-        s = 1.0 / d0.median().to(w2c) if d0.numel() else one
-    else:
-        s = one
-    eye = torch.eye(3, dtype=w2c.dtype, device=w2c.device)
-    sim = Sim3(s, eye, torch.zeros(3, dtype=w2c.dtype, device=w2c.device)).compose(to_first)
-    return Cameras(sim.apply_w2c(w2c), cameras.K.clone(), cameras.height, cameras.width), sim
+        if d0.numel():
+            eye = torch.eye(3, dtype=w2c.dtype, device=w2c.device)
+            unit = Sim3(1.0 / d0.median().to(w2c), eye, torch.zeros(3, dtype=w2c.dtype, device=w2c.device))
+            sim = unit.compose(sim)
+            w2c = unit.apply_w2c(w2c)
+    return Cameras(w2c, cameras.K.clone(), cameras.height, cameras.width), sim
 
 
 def transform_gaussians(g: Gaussians, sim: Sim3) -> Gaussians:
