@@ -54,8 +54,8 @@ def test_gradcheck_all_parameters(mode, output):
         if output in ("alpha", "depth_expected", "depth", "median_t") and name == "sh":
             continue
         assert gr is not None and gr.abs().sum() > 0, f"no gradient reaches {name}"
-    # fast mode checks random directional derivatives (v^T J u) against central differences
-    assert torch.autograd.gradcheck(f, params, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+    # the full Jacobian of the weighted sum against central differences (about 20 s CPU for all cases)
+    assert torch.autograd.gradcheck(f, params, eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
 def test_median_depth_function_gradcheck_and_root():
