@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     inputs, test = views.select(in_idx), views.select(test_idx)
 
     weights = args.weights
-    trained = weights is not None or bundled_weights(args.preset).is_file()
+    trained = weights not in (None, "random") or (weights is None and bundled_weights(args.preset).is_file())
     if not trained:
         weights = "random"
         say(f"[demo] NOTE: no trained weights are bundled for preset {args.preset!r} yet "

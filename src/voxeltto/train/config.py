@@ -47,6 +47,7 @@ class VFMLossConfig(Config):
     depth_grad: float = 0.5      # L1 of the log-depth x/y gradients (sharp edges)
     camera: float = 1.0          # L1 on the DA3 pose encoding (translation, quaternion, fov)
     ray: float = 0.5             # L1 on per-pixel ray directions derived from predicted cameras
+    cond_prob: float = 0.0       # share of clips run with the true cameras given (camera encoder)
 
 
 @dataclass

@@ -54,8 +54,13 @@ def _valid(d: Tensor) -> Tensor:
     return torch.isfinite(d) & (d > 0)
 
 
-def vfm_losses(out, views: Views, cfg: VFMLossConfig) -> tuple[Tensor, dict[str, Tensor]]:
-    """The four VFM losses of one clip (batch of 1); ``out`` is a :class:`voxeltto.vfm.VFMOutput`."""
+def vfm_losses(out, views: Views, cfg: VFMLossConfig, scale: Tensor | None = None
+               ) -> tuple[Tensor, dict[str, Tensor]]:
+    """The four VFM losses of one clip (batch of 1); ``out`` is a :class:`voxeltto.vfm.VFMOutput`.
+
+    scale: the factor from the network's units to the first-camera frame when it was given the
+    true cameras (DA3's median distance); None fits it per clip from the depth.
+    """
     if views.depths is None:
         raise ValueError("VFM mode needs ground-truth depth in every clip")
     w2c_n, sim = normalize_to_first_camera(views.cameras.w2c.double())
@@ -66,8 +71,11 @@ def vfm_losses(out, views: Views, cfg: VFMLossConfig) -> tuple[Tensor, dict[str,
     m = _valid(gt_d) & _valid(pred_d)
     if not bool(m.any()):
         raise ValueError("clip has no valid depth pixels")
-    with torch.no_grad():
-        s = (gt_d[m] / pred_d[m]).median()
+    if scale is not None:  # conditioned on the true cameras: the scale is fixed by them
+        s = scale.to(pred_d).detach()
+    else:
+        with torch.no_grad():
+            s = (gt_d[m] / pred_d[m]).median()
     log_p = torch.log(torch.where(m, pred_d * s, torch.ones_like(pred_d)))
     log_g = torch.log(torch.where(m, gt_d, torch.ones_like(gt_d)))
     parts: dict[str, Tensor] = {}
@@ -124,5 +132,15 @@ class VFMTask(nn.Module):
         if views.height % ps or views.width % ps:
             raise ValueError(f"VFM mode needs image sizes that are multiples of {ps}, got "
                              f"{views.height}x{views.width}")
-        out = self.vfm(imagenet_normalize(views.images)[None], ref_view_strategy="first")
+        x = imagenet_normalize(views.images)[None]
+        # a share of clips sees the true cameras so the camera encoder (posed runs, TTO) is trained
+        # too; the draw uses the clip's own seeded RNG, so runs stay reproducible
+        if self.loss_cfg.cond_prob > 0 and float(torch.rand(())) < self.loss_cfg.cond_prob:
+            from voxeltto.vfm.preprocess import normalize_extrinsics
+
+            w2c_n, _ = normalize_to_first_camera(views.cameras.w2c.double())
+            w2c_da3, med = normalize_extrinsics(w2c_n.float()[None])
+            out = self.vfm(x, w2c_da3, views.cameras.K.float()[None], ref_view_strategy="first")
+            return vfm_losses(out, views, self.loss_cfg, scale=med)
+        out = self.vfm(x, ref_view_strategy="first")
         return vfm_losses(out, views, self.loss_cfg)

@@ -1,0 +1,61 @@
+# Demo weights, stage 1 (issue 11): the tiny preset's DA3-architecture VFM trained from scratch
+# on procedural clips at the demo's image size; see scripts/train_demo_weights.sh.
+mode: vfm
+model:
+  kind: vfm
+  preset: tiny
+  overrides: []
+  init: null
+  vfm_weights: null
+loss:
+  depth: 0.25
+  align: 0.25
+  rgb: 0.9
+  ssim: 1.0
+  align_mode: scale
+  render_mode: V
+vfm_loss:
+  depth: 1.0
+  depth_grad: 0.5
+  camera: 1.0
+  ray: 0.5
+  cond_prob: 0.5
+optim:
+  lr: 0.0015
+  min_lr: 1.0e-05
+  warmup_steps: 50
+  steps: 700
+  betas:
+  - 0.9
+  - 0.999
+  eps: 1.0e-08
+  weight_decay: 0.0
+  grad_clip: 1.0
+  accum_steps: 1
+data:
+  datasets:
+  - kind: procedural
+    path: null
+    weight: 1.0
+  batch_size: 2
+  min_frames: 2
+  max_frames: 5
+  height: 112
+  width: 168
+  val_clips: 2
+  val_frames: 3
+  seed: 0
+  workers: 0
+run:
+  out_dir: runs/tiny-vfm
+  seed: 0
+  device: auto
+  bf16: true
+  grad_checkpointing: false
+  log_every: 10
+  val_every: 350
+  ckpt_every: 50
+  keep_last: 2
+  resume: auto
+  tensorboard: false
+  progress: true
