@@ -12,6 +12,8 @@ EXAMPLES = """examples:
   voxeltto eval --dataset scannetpp --root data/scannetpp --scenes 0a5c013435 \\
       --weights runs/paper/checkpoints/step_00030000 --preset da3-giant --tto-steps 50 \\
       --sweep 0,5,10,20,50 --out out/eval-scannetpp
+  # DTU (IDR layout) with the Chamfer surface metric: official ObsMask/ + Points/stl/ data
+  voxeltto eval --dataset dtu --root data/DTU --dtu-eval-root "data/SampleSet/MVS Data" --out out/eval-dtu
 
   # one table from several runs (label each with --method)
   voxeltto eval --combine out/eval-a out/eval-b --out out/compare
@@ -90,6 +92,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
         help="LPIPS-VGG weights (one file: VGG16 trunk + v0.1 heads); default: the usual lookup",
     )
     p.add_argument("--no-lpips", action="store_true", help="do not compute LPIPS")
+    p.add_argument(
+        "--dtu-eval-root",
+        metavar="PATH",
+        help="DTU only: the official evaluation data ('MVS Data' with ObsMask/ and Points/stl/) for "
+        "the Chamfer surface metric; default: looked up in --root and its parent",
+    )
     p.add_argument(
         "--sweep",
         type=_ints,
@@ -172,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
         figures=not args.no_figures,
         method=args.method,
         progress=not args.quiet,
+        dtu_eval_root=args.dtu_eval_root,
     )
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)

@@ -417,9 +417,14 @@ def evaluate_scene(
     *,
     lpips_net=None,
     progress: bool = False,
+    surface=None,
 ) -> dict:
     """One scene under one setting: {"input": metrics, "test": metrics or None, "pose": errors,
-    "depth_scale": policy, "timings_s": {...}, "counts": {...}}."""
+    "depth_scale": policy, "timings_s": {...}, "counts": {...}}.
+
+    ``surface``: optional callable (depth (N, H, W) in ground-truth units, alpha (N, H, W), views)
+    -> dict, e.g. :class:`voxeltto.eval.surface.DTUSurface`; its result goes under each protocol's
+    ``surface`` and its ``chamfer_*`` values next to the image metrics."""
     from voxeltto.pipeline import render_views
 
     rec = reconstruct_setting(backend, context, setting, progress=progress, depth_scale=cfg.depth_scale)
@@ -440,7 +445,7 @@ def evaluate_scene(
             res[proto] = None
             continue
         t0 = time.perf_counter()
-        renders, rdepth, _ = render_views(
+        renders, rdepth, ralpha = render_views(
             g, _frame_cameras(views.cameras.to("cpu"), rec.to_frame).to(g.means.device), cfg.renderer
         )
         res["timings_s"][f"render_{proto}"] = time.perf_counter() - t0
@@ -450,5 +455,11 @@ def evaluate_scene(
         res[proto] = protocol_metrics(renders, rdepth, views, lpips_net=lpips_net, depth_scale=scale, cfg=cfg)
         if "depth_scale_factor" in res[proto]:  # the whole factor from rendered to ground-truth depth
             res[proto]["depth_scale_factor"] *= rec.gt_scale
+        if surface is not None:  # the rendered depth at the given cameras, in their units
+            t0 = time.perf_counter()
+            surf = surface(rdepth, ralpha, views)
+            res["timings_s"][f"surface_{proto}"] = time.perf_counter() - t0
+            res[proto]["surface"] = surf
+            res[proto].update({k: v for k, v in surf.items() if k.startswith("chamfer_")})
         res[proto]["renders"] = renders  # dropped before writing JSON; kept for figures
     return res

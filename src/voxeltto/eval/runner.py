@@ -13,6 +13,11 @@ setting evaluated (:func:`protocols.evaluate_scene`). Written into ``out_dir`` (
 * ``runtime.json`` + ``figures/runtime.png``: seconds per module and setting (mean per scene);
 * with ``sweep`` iterations: ``sweep.json`` / ``sweep.csv`` + ``figures/tto_sweep.png``;
 * ``eval.json``: options, LPIPS status, frame selection and the list of files.
+
+DTU (``dataset="dtu"``) adds the surface metric of :mod:`eval.surface` to every protocol: DTU
+Chamfer accuracy / completeness / overall (mm) of the fused rendered depth, with the official
+evaluation data from ``dtu_eval_root`` or found beside the scenes; ``None`` (n/a) plus the reason
+when it is absent.
 """
 
 from __future__ import annotations
@@ -82,6 +87,8 @@ class EvalOptions:
     method: str = "VoxelTTO"
     progress: bool = True
     dataset_kwargs: dict[str, Any] = field(default_factory=dict)
+    dtu_eval_root: str | None = None  # DTU "MVS Data" (ObsMask/, Points/stl/); None: beside the scenes
+    surface: dict[str, Any] = field(default_factory=dict)  # eval.surface.SurfaceConfig fields
 
     def validate(self) -> EvalOptions:
         parse_settings(self.settings, self.tto_steps)
@@ -96,6 +103,12 @@ class EvalOptions:
             )
         if not Path(self.root).is_dir():
             raise FileNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
+        if self.dtu_eval_root is not None and not Path(self.dtu_eval_root).is_dir():
+            raise FileNotFoundError(f"--dtu-eval-root {self.dtu_eval_root} is not a folder")
+        from .surface import SurfaceConfig
+
+        if self.surface:
+            SurfaceConfig.from_dict(dict(self.surface))  # unknown or bad fields fail here
         return self
 
 
@@ -359,6 +372,26 @@ def _depth_note(settings: list[Setting], depth_scale: str, unit: str) -> str:
     return "; ".join(parts) + f". Depth metrics on valid ground-truth pixels; RMSE in {unit}."
 
 
+def _surface_note(status: dict[str, dict], cfg, eval_root, failures: list[str] = ()) -> str:
+    """How the DTU Chamfer was computed, and which scenes (or rows) have none and why."""
+    from .surface import SurfaceConfig
+
+    cfg = cfg or SurfaceConfig()
+    bad = {s: d["reason"] for s, d in status.items() if not d.get("available")}
+    if status and len(bad) == len(status) and len(set(bad.values())) == 1:
+        return f"unavailable ({next(iter(bad.values()))}); shown as n/a, never as 0."
+    text = (
+        "official protocol (0.2 mm thinning, ObsMask, ground plane, "
+        f"{cfg.max_dist:g} mm cap) on the rendered depth of each protocol's views fused into one "
+        f"cloud (pixels with alpha >= {cfg.min_alpha:g}"
+        + (", object masks applied when the dataset has them" if cfg.use_masks else "")
+        + f"), mapped to DTU world mm; evaluation data: {eval_root}."
+    )
+    if bad or failures:
+        text += " n/a for " + "; ".join([f"{s}: {r}" for s, r in bad.items()] + list(failures)) + "."
+    return text
+
+
 def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     """Evaluate ``opts.dataset`` and write every output into ``out_dir`` (see the module docstring).
     Returns the ``eval.json`` summary."""
@@ -399,10 +432,22 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     )
     model = getattr(backend, "model", None)
     timer = ModuleTimer.for_model(model) if model is not None else ModuleTimer({})
+    surface_cfg = surface_root = surface_root_error = None
+    if opts.dataset == "dtu":
+        from .surface import SurfaceConfig, find_dtu_eval_root
+
+        surface_cfg = SurfaceConfig.from_dict(dict(opts.surface)) if opts.surface else SurfaceConfig()
+        try:
+            surface_root = find_dtu_eval_root(opts.root, opts.dtu_eval_root)
+        except ValueError as e:
+            surface_root_error = str(e)
+            print(f"warning: DTU Chamfer unavailable: {e}", file=sys.stderr)
 
     t_all = time.perf_counter()
     scene_results, rows, loaded = [], [], []
     skipped: dict[str, str] = {}
+    surface_status: dict[str, dict] = {}
+    surface_failures: list[str] = []
     runtime_acc: dict[str, dict[str, float]] = {}
     warmed = False
     for scene in tqdm(scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
@@ -420,10 +465,23 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
                 backend.optimize(ctx.images.to(dev), ctx.cameras.to(dev), 1, progress=False)
             warmed = True
         res = {"scene": scene, "split": record, "settings": []}
+        surface = None
+        if surface_cfg is not None:
+            from .surface import dtu_surface_for_scene
+
+            surface = dtu_surface_for_scene(surface_root, surface_root_error, scene, surface_cfg)
+            res["surface"] = surface.info()
+            surface_status[scene] = res["surface"]
         for st in settings:
             with timer.active():
-                r = evaluate_scene(backend, ctx, test, st, cfg, lpips_net=lpips_net, progress=False)
+                r = evaluate_scene(
+                    backend, ctx, test, st, cfg, lpips_net=lpips_net, progress=False, surface=surface
+                )
             mods = timer.take()
+            for proto in ("input", "test"):  # e.g. nothing rendered inside the scan's box
+                sm = (r.get(proto) or {}).get("surface")
+                if sm is not None and not sm["available"] and res["surface"]["available"]:
+                    surface_failures.append(f"{scene} {st.name} {proto}: {sm['reason']}")
             render_s = sum(v for k, v in r["timings_s"].items() if k.startswith("render_"))
             br = runtime_breakdown(mods, r["timings_s"]["reconstruct"], render_s, st.uses_tto)
             r["timings_s"]["modules"] = br
@@ -455,6 +513,11 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         if getattr(reader, "has_depth", False)
         else f"{opts.dataset} has no ground-truth depth: RGB metrics only."
     )
+    surface_note = (
+        _surface_note(surface_status, surface_cfg, surface_root, surface_failures)
+        if surface_cfg is not None
+        else None
+    )
     tables.write_json(
         out / "aggregate.json",
         {
@@ -463,6 +526,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             "depth_unit": unit,
             "depth_scale_note": depth_note,
             "lpips_unavailable": short_reason,
+            "surface_note": surface_note,
         },
     )
     tables.write_json(
@@ -505,6 +569,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         lpips_note=short_reason,
         per_scene=rows,
         notes=notes,
+        surface_note=surface_note,
     )
     from voxeltto.io.atomic import atomic_write_text
 
@@ -515,6 +580,14 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         "frame_selection": sel.to_dict(),
         "protocol": cfg.to_dict(),
         "lpips": {"available": lpips_net is not None, "reason": lpips_reason},
+        "surface": None
+        if surface_cfg is None
+        else {
+            "eval_root": None if surface_root is None else str(surface_root),
+            "config": surface_cfg.to_dict(),
+            "scenes": surface_status,
+            "note": surface_note,
+        },
         "scenes": [r["scene"] for r in scene_results],
         "skipped": skipped,
         "files": files,

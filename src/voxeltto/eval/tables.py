@@ -22,6 +22,7 @@ from voxeltto.io.atomic import atomic_write_text
 
 __all__ = [
     "METRICS",
+    "SURFACE_METRICS",
     "MD_DECIMALS",
     "Metric",
     "scene_rows",
@@ -56,7 +57,13 @@ METRICS: tuple[Metric, ...] = (
     Metric("delta_1.25", "δ<1.25", True, 4),
     Metric("coverage", "cover", True, 4),
 )
-MD_DECIMALS = {m.key: m.decimals for m in METRICS}
+# DTU Chamfer of the fused rendered depth (mm); columns only where a row carries them (dtu)
+SURFACE_METRICS: tuple[Metric, ...] = (
+    Metric("chamfer_acc", "Acc. (mm)", False, 3),
+    Metric("chamfer_comp", "Comp. (mm)", False, 3),
+    Metric("chamfer_overall", "Overall (mm)", False, 3),
+)
+MD_DECIMALS = {m.key: m.decimals for m in METRICS + SURFACE_METRICS}
 POSE_METRICS = ("rot_err_deg_mean", "rot_err_deg_max", "trans_err_mean", "trans_err_max")
 PROTOCOL_TITLES = {"input": "Input views (context re-rendered)", "test": "Test views (novel-view synthesis)"}
 
@@ -107,6 +114,9 @@ def scene_rows(scene_result: dict, method: str) -> list[dict]:
             }
             for met in METRICS:
                 row[met.key] = m.get(met.key)
+            for met in SURFACE_METRICS:
+                if met.key in m:
+                    row[met.key] = m[met.key]
             if pose:
                 row["rot_err_deg_mean"] = pose["rot_err_deg"]["mean"]
                 row["rot_err_deg_max"] = pose["rot_err_deg"]["max"]
@@ -136,7 +146,8 @@ def aggregate_rows(rows: list[dict]) -> list[dict]:
             "views": sum(int(r["views"]) for r in rs),
             "depth_scale": rs[0]["depth_scale"],
         }
-        for key in [m.key for m in METRICS] + list(POSE_METRICS):
+        surf = [m.key for m in SURFACE_METRICS if any(m.key in r for r in rs)]
+        for key in [m.key for m in METRICS] + list(POSE_METRICS) + surf:
             vals = [_num(r.get(key)) for r in rs]
             vals = [v for v in vals if v is not None]
             agg[key] = sum(vals) / len(vals) if vals else None
@@ -151,15 +162,21 @@ CSV_FIELDS = (
 )
 
 
+def _surface_cols(rows: list[dict]) -> list[Metric]:
+    return [m for m in SURFACE_METRICS if any(m.key in r for r in rows)]
+
+
 def rows_to_csv(rows: list[dict]) -> str:
-    """CSV text; a missing/unavailable value is an empty cell (never 0)."""
+    """CSV text; a missing/unavailable value is an empty cell (never 0). The surface columns
+    appear when a row carries them (DTU)."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
+    fields = list(CSV_FIELDS) + [m.key for m in _surface_cols(rows)]
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
-    numeric = set(CSV_FIELDS[7:])
+    numeric = set(fields[7:])
     for r in rows:
         row = {}
-        for k in CSV_FIELDS:
+        for k in fields:
             if k in numeric:
                 n = _num(r.get(k))
                 row[k] = "" if n is None else repr(n)
@@ -189,9 +206,12 @@ def markdown_tables(
     lpips_note: str | None,
     per_scene: list[dict] | None = None,
     notes: list[str] = (),
+    surface_note: str | None = None,
 ) -> str:
     """Paper-style Markdown: one table per protocol (rows: method / setting), a pose table, and
-    optionally a per-scene table. ``lpips_note``: why LPIPS is unavailable (None: it is)."""
+    optionally a per-scene table. ``lpips_note``: why LPIPS is unavailable (None: it is).
+    Rows carrying the DTU Chamfer keys get its columns (n/a when None); ``surface_note`` says how
+    it was computed or why it is unavailable."""
     arrows = {True: "↑", False: "↓"}
 
     def header(m: Metric) -> str:
@@ -204,6 +224,7 @@ def markdown_tables(
         if not rs:
             continue
         cols = [m for m in METRICS if any(_num(r.get(m.key)) is not None for r in rs) or m.key == "lpips"]
+        cols += _surface_cols(rs)
         lines += [
             f"## {PROTOCOL_TITLES[proto]}",
             "",
@@ -241,20 +262,23 @@ def markdown_tables(
         if lpips_note is None
         else f"LPIPS: unavailable ({lpips_note}); shown as n/a, never as 0."
     )
+    if surface_note is not None:
+        lines += ["", f"Surface (DTU Chamfer, mm): {surface_note}"]
     for n in notes:
         lines += ["", n]
     lines.append("")
     if per_scene:
+        pcols = list(METRICS) + _surface_cols(per_scene)
         lines += [
             "## Per scene",
             "",
-            "| Scene | Setting | Protocol | " + " | ".join(header(m) for m in METRICS) + " |",
-            "|---|---|---|" + "---:|" * len(METRICS),
+            "| Scene | Setting | Protocol | " + " | ".join(header(m) for m in pcols) + " |",
+            "|---|---|---|" + "---:|" * len(pcols),
         ]
         for r in per_scene:
             lines.append(
                 f"| {r['scene']} | {r['setting']} | {r['protocol']} | "
-                + " | ".join(format_value(r.get(m.key), m.decimals) for m in METRICS)
+                + " | ".join(format_value(r.get(m.key), m.decimals) for m in pcols)
                 + " |"
             )
         lines.append("")
@@ -284,6 +308,7 @@ def merge_runs(eval_dirs: list[str | Path], out_dir: str | Path, *, title: str |
         raise ValueError("merge_runs: two runs have the same method and setting; label them with --method")
     notes = sorted({m.get("depth_scale_note") or "" for m in metas})
     lp = sorted({m.get("lpips_unavailable") for m in metas if m.get("lpips_unavailable")})
+    sn = sorted({m.get("surface_note") for m in metas if m.get("surface_note")})
     out = Path(out_dir)
     write_json(out / "combined.json", {"rows": rows, "sources": [str(d) for d in eval_dirs]})
     write_csv(out / "combined.csv", rows)
@@ -293,6 +318,7 @@ def merge_runs(eval_dirs: list[str | Path], out_dir: str | Path, *, title: str |
         depth_unit=metas[0].get("depth_unit", "gt units"),
         depth_scale_note=" / ".join(notes),
         lpips_note="; ".join(lp) if lp else None,
+        surface_note=" / ".join(sn) if sn else None,
     )
     atomic_write_text(out / "combined.md", md)
     return rows
