@@ -352,23 +352,59 @@ def test_shift_raises_chamfer_by_the_shift(world, idr, tmp_path):
         assert 3.5 <= r["chamfer_overall"] - b["chamfer_overall"] <= 5.0, (key, r, b)
 
 
-def test_missing_evaluation_data_is_na_with_reason(world, idr, tmp_path):
-    """No ObsMask/STL anywhere: the surface columns are n/a (JSON null, empty CSV cell), never 0,
-    and the reason is written into tables.md and eval.json."""
+def test_cli_missing_evaluation_data_is_na_with_reason(world, tmp_path):
+    """``voxeltto eval --dataset dtu`` with the real (tiny, untrained) model and no ObsMask/STL
+    anywhere: the surface columns are n/a (JSON null, empty CSV cell), never 0, and the reason is
+    written into tables.md and eval.json."""
+    from voxeltto.cli.main import main
+
     root = write_scene(world, tmp_path / "bare", masks=True, cameras_file="cameras.npz", eval_root=None)
-    summary, agg = run(world, root, tmp_path / "out", normalized=False, settings="tto@0")
+    out = tmp_path / "out"
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rc = main(
+            [
+                "eval",
+                "--dataset",
+                "dtu",
+                "--root",
+                str(root),
+                "--preset",
+                "tiny",
+                "--weights",
+                "random",
+                "--context-views",
+                "3",
+                "--test-views",
+                "1",
+                "--settings",
+                "no-tto",
+                "--no-lpips",
+                "--no-figures",
+                "--quiet",
+                "--out",
+                str(out),
+            ]
+        )
+    finally:
+        torch.set_num_threads(n)
+    assert rc == 0
+    agg = json.loads((out / "aggregate.json").read_text())
+    summary = json.loads((out / "eval.json").read_text())
+    assert {r["protocol"] for r in agg["rows"]} == {"input", "test"}
     for r in agg["rows"]:
         assert r["chamfer_acc"] is None and r["chamfer_comp"] is None and r["chamfer_overall"] is None
         assert r["psnr"] is not None and math.isfinite(r["psnr"])
     assert "no DTU evaluation data" in agg["surface_note"] and "--dtu-eval-root" in agg["surface_note"]
     sc = summary["surface"]["scenes"]["dtu_scan24"]
     assert not sc["available"] and "no DTU evaluation data" in sc["reason"]
-    with open(tmp_path / "out" / "aggregate.csv", newline="") as f:
+    with open(out / "aggregate.csv", newline="") as f:
         assert all(c["chamfer_overall"] == "" for c in csv.DictReader(f))
-    md = (tmp_path / "out" / "tables.md").read_text()
+    md = (out / "tables.md").read_text()
     head = next(ln for ln in md.splitlines() if ln.startswith("| Method |"))
     assert "Overall (mm)" in head
-    row = next(ln for ln in md.splitlines() if ln.startswith("| VoxelTTO | tto@0 |"))
+    row = next(ln for ln in md.splitlines() if ln.startswith("| VoxelTTO | no-tto |"))
     assert row.rstrip(" |").endswith("n/a | n/a | n/a")
     assert "Surface (DTU Chamfer, mm): unavailable (no DTU evaluation data" in md
 
