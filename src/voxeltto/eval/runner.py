@@ -381,7 +381,7 @@ def _surface_note(status: dict[str, dict], cfg, eval_root, failures: list[str] =
     if status and len(bad) == len(status) and len(set(bad.values())) == 1:
         return f"unavailable ({next(iter(bad.values()))}); shown as n/a, never as 0."
     text = (
-        "official protocol (0.2 mm thinning, ObsMask, ground plane, "
+        f"official protocol ({cfg.downsample:g} mm thinning, ObsMask, ground plane, "
         f"{cfg.max_dist:g} mm cap) on the rendered depth of each protocol's views fused into one "
         f"cloud (pixels with alpha >= {cfg.min_alpha:g}"
         + (", object masks applied when the dataset has them" if cfg.use_masks else "")
