@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from test_vfm_units import _one_thread, random_net  # noqa: F401
+from test_vfm_units import random_net
 from voxeltto.vfm.attention import Attention
 from voxeltto.vfm.lora import (
     LoRAQKV,

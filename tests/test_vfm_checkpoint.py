@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from test_vfm_units import _one_thread, random_net, tiny_cfg  # noqa: F401
+from test_vfm_units import random_net, tiny_cfg
 from voxeltto.vfm import DA3Net
 from voxeltto.vfm.checkpoint import CheckpointError, load_da3, load_state_dict_file, resolve_checkpoint
 
