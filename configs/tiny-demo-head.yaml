@@ -39,8 +39,8 @@ data:
   batch_size: 1
   min_frames: 2
   max_frames: 4
-  height: 112
-  width: 168
+  height: 56
+  width: 84
   val_clips: 2
   val_frames: 4
   seed: 0

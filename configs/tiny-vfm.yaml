@@ -1,5 +1,5 @@
 # Demo weights, stage 1 (issue 11): the tiny preset's DA3-architecture VFM trained from scratch
-# on procedural clips at the demo's image size; see scripts/train_demo_weights.sh.
+# on procedural clips (56x84: 4x cheaper than the demo's 112x168); see scripts/train_demo_weights.sh.
 mode: vfm
 model:
   kind: vfm
@@ -24,7 +24,7 @@ optim:
   lr: 0.0015
   min_lr: 1.0e-05
   warmup_steps: 50
-  steps: 700
+  steps: 1200
   betas:
   - 0.9
   - 0.999
@@ -40,8 +40,8 @@ data:
   batch_size: 2
   min_frames: 2
   max_frames: 5
-  height: 112
-  width: 168
+  height: 56
+  width: 84
   val_clips: 2
   val_frames: 3
   seed: 0
@@ -53,7 +53,7 @@ run:
   bf16: true
   grad_checkpointing: false
   log_every: 10
-  val_every: 350
+  val_every: 400
   ckpt_every: 50
   keep_last: 2
   resume: auto

@@ -54,3 +54,73 @@ def test_fixed_scale_is_not_refitted():
     assert float(fitted["depth"]) == pytest.approx(0.0, abs=1e-5)
     assert float(fixed["depth"]) == pytest.approx(0.0, abs=1e-5)
     assert float(wrong["depth"]) == pytest.approx(float(torch.log(torch.tensor(2.0))), rel=1e-4)
+
+
+# --- the bundled weights ----------------------------------------------------------------------
+
+# Measured with the bundled weights (scripts/train_demo_weights.sh; docs/demo_weights.md) at 42x56,
+# 3 TTO steps, trained minus untrained on seeds 2468 / 97531: unposed PSNR +2.45 / +3.73 dB, SSIM
+# +0.24 / +0.09; posed PSNR +0.35 / +1.71 dB, SSIM +0.039 / +0.015; predicted-pose rotation error
+# 8.8 vs 100.7 / 18.9 vs 57.6 deg. The margins below stay under those gaps. Depth AbsRel is NOT
+# checked: at the held-back views the trained model's depth is still worse than the untrained
+# model's near-empty render (AbsRel ~1); see the model card.
+MARGINS = {"unposed": {"PSNR": 1.0, "SSIM": 0.04}, "posed": {"PSNR": 0.1, "SSIM": 0.005}}
+MARGIN_ROT_DEG = 20.0
+
+
+def _demo_runs(backend, seed: int, size=(42, 56), tto_steps: int = 3) -> dict[str, dict[str, float]]:
+    """The demo's runs 1-2 (unposed; posed + TTO) on procedural room ``seed``: test-view metrics."""
+    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+    from voxeltto.pipeline import ReconstructOptions, evaluate_views, reconstruct
+
+    scene = make_scene(seed, "room")
+    views = render_views(scene, make_trajectory(scene, 12, "video", *size, seed=seed))
+    test_idx = [1, 4, 7, 10]
+    inputs, test = views.select([i for i in range(12) if i not in test_idx]), views.select(test_idx)
+    opts = ReconstructOptions(preset="tiny", tto_steps=tto_steps, progress=False)
+    out = {}
+    for name, posed in (("unposed", False), ("posed", True)):
+        v = inputs.select(list(range(len(inputs))))
+        v.meta = {**inputs.meta, "has_cameras": posed}
+        rec = reconstruct(v, opts, backend=backend)
+        m, _, _ = evaluate_views(rec, test, input_cameras=None if posed else inputs.cameras)
+        if posed:
+            m["rot_before"] = rec.summary["tto"]["rot_err_deg"]["before"]
+        out[name] = m
+    return out
+
+
+@pytest.fixture(scope="module")
+def backends():
+    from voxeltto.pipeline import bundled_weights, load_backend
+
+    if not bundled_weights("tiny").is_file():
+        pytest.fail(f"the tiny preset's bundled weights are missing: {bundled_weights('tiny')}")
+    torch.set_num_threads(1)
+    return load_backend("tiny", None), load_backend("tiny", "random")
+
+
+def test_bundled_weights_load_whole_model():
+    from safetensors.torch import load_file
+
+    from voxeltto.model import VoxelTTO
+    from voxeltto.pipeline import bundled_weights
+
+    path = bundled_weights("tiny")
+    assert path.stat().st_size <= 30 * 2**20
+    sd = load_file(str(path))
+    own = VoxelTTO.from_preset("tiny").state_dict()
+    assert {k for k in sd if k.startswith("vfm.")} == {k for k in own if k.startswith("vfm.")}
+    assert {k for k in sd if k.startswith("head.")} == {k for k in own if k.startswith("head.")}
+    assert all(sd[k].shape == own[k].shape and torch.isfinite(sd[k]).all() for k in sd)
+
+
+@pytest.mark.parametrize("seed", [2468, 97531])  # room scenes no training clip drew (random 31-bit seeds)
+def test_trained_beats_untrained_on_unseen_scenes(backends, seed):
+    trained, untrained = (_demo_runs(b, seed) for b in backends)
+    print(f"seed {seed}: trained {trained}; untrained {untrained}")
+    for run in ("unposed", "posed"):
+        t, u = trained[run], untrained[run]
+        for key, margin in MARGINS[run].items():
+            assert t[key] > u[key] + margin, (run, key, t, u)
+    assert trained["posed"]["rot_before"] < untrained["posed"]["rot_before"] - MARGIN_ROT_DEG
