@@ -19,15 +19,7 @@ import time
 
 import torch
 
-
-def _med(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from _timing import median_time
 
 
 def main() -> None:
@@ -60,14 +52,14 @@ def main() -> None:
     rgb, depth, _ = render_views(g, test.cameras, "R")
     r = args.repeat
     rows = [
-        ("reconstruct no-TTO", _med(lambda: reconstruct_setting(be, ctx, Setting("no-tto")), r)),
+        ("reconstruct no-TTO", median_time(lambda: reconstruct_setting(be, ctx, Setting("no-tto")), r)),
         (f"reconstruct TTO@{args.tto_steps}",
-         _med(lambda: reconstruct_setting(be, ctx, Setting("t", args.tto_steps)), r)),
-        ("render 2 test views V", _med(lambda: render_views(g, test.cameras, "V"), r)),
-        ("render 2 test views R", _med(lambda: render_views(g, test.cameras, "R"), r)),
-        ("PSNR + SSIM (2 views)", _med(lambda: rgb_metrics(rgb, test.images), r)),
-        ("depth metrics (2 views)", _med(lambda: depth_metrics(depth, test.depths, per_view=True), r)),
-        ("LPIPS-VGG (2 views)", _med(lambda: torch.no_grad()(net)(rgb, test.images), r)),
+         median_time(lambda: reconstruct_setting(be, ctx, Setting("t", args.tto_steps)), r)),
+        ("render 2 test views V", median_time(lambda: render_views(g, test.cameras, "V"), r)),
+        ("render 2 test views R", median_time(lambda: render_views(g, test.cameras, "R"), r)),
+        ("PSNR + SSIM (2 views)", median_time(lambda: rgb_metrics(rgb, test.images), r)),
+        ("depth metrics (2 views)", median_time(lambda: depth_metrics(depth, test.depths, per_view=True), r)),
+        ("LPIPS-VGG (2 views)", median_time(lambda: torch.no_grad()(net)(rgb, test.images), r)),
     ]
     print(f"tiny model, {len(ctx)} context + {len(test)} test views at {args.height}x{args.width}, "
           f"{len(g)} Gaussians, {args.threads} thread(s)")
