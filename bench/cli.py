@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _timing import median_time
+from _common import median_time
 
 
 def random_gaussians(n: int, degree: int = 2, seed: int = 0):

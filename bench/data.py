@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from _timing import median_time
+from _common import median_time
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from _timing import median_time
+from _common import median_time
 
 
 def main() -> None:

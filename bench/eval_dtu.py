@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import median_time  # noqa: E402
+from _common import median_time  # noqa: E402
 
 
 def _views(n: int, h: int, w: int):

@@ -19,53 +19,17 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
-import threading
 import time
 
 import torch
 
+from _common import PeakMem
 from voxeltto.core.cameras import Cameras, intrinsics_matrix
 from voxeltto.core.geometry import make_w2c
 from voxeltto.head.normalize import normalize_cameras
 from voxeltto.model import VoxelTTO, VoxelTTOConfig
 from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-class PeakMem:
-    def __init__(self, device: torch.device) -> None:
-        self.device, self.peak = device, 0
-
-    def __enter__(self):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            self.base = torch.cuda.memory_allocated()
-        else:
-            self.base, self.stop = _rss(), False
-            self.thread = threading.Thread(target=self._poll, daemon=True)
-            self.thread.start()
-        return self
-
-    def _poll(self) -> None:
-        while not self.stop:
-            self.peak = max(self.peak, _rss() - self.base)
-            time.sleep(0.002)
-
-    def __exit__(self, *exc) -> None:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            self.peak = torch.cuda.max_memory_allocated() - self.base
-        else:
-            self.stop = True
-            self.thread.join()
-            self.peak = max(self.peak, _rss() - self.base)
 
 
 def orbit_scene(n: int, size: int, device) -> tuple[Cameras, torch.Tensor, torch.Tensor]:

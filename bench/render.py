@@ -16,40 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
-import threading
 import time
 
 import torch
 
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-class PeakRSS:
-    """Resident-set peak above the starting level, sampled every 2 ms (bytes)."""
-
-    def __enter__(self):
-        self.base = _rss()
-        self.peak = self.base
-        self.stop = False
-        self.th = threading.Thread(target=self._poll, daemon=True)
-        self.th.start()
-        return self
-
-    def _poll(self):
-        while not self.stop:
-            self.peak = max(self.peak, _rss())
-            time.sleep(0.002)
-
-    def __exit__(self, *exc):
-        self.stop = True
-        self.th.join()
-        self.peak = max(self.peak, _rss()) - self.base
+from _common import PeakMem
 
 
 def scene(n: int, device: str, seed: int = 0):
@@ -96,7 +69,7 @@ def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool)
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     t_cpu, t_wall = time.process_time(), time.perf_counter()
-    with PeakRSS() as mem, torch.set_grad_enabled(backward):
+    with PeakMem() as mem, torch.set_grad_enabled(backward):
         out = step()
         if cuda:
             torch.cuda.synchronize()

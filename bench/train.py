@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from _timing import median_time
+from _common import median_time
 
 
 def main() -> None:

@@ -21,7 +21,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from vfm import PeakMem, _sync, ensure_exact_rss  # noqa: E402
+from _common import PeakMem, ensure_exact_rss  # noqa: E402
+from vfm import _sync  # noqa: E402
 from voxeltto.core.cameras import Cameras, intrinsics_matrix  # noqa: E402
 from voxeltto.core.geometry import make_w2c, quat_to_rotmat  # noqa: E402
 from voxeltto.tto import TTOConfig, tto_loss  # noqa: E402

@@ -17,65 +17,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import statistics
-import sys
-import threading
 import time
 
 import torch
 
+from _common import PeakMem, ensure_exact_rss
 from voxeltto.vfm import DA3Config, DA3Net
-
-
-def ensure_exact_rss() -> None:
-    """Re-exec with a fixed glibc mmap threshold, so freed large tensors leave the resident set
-    (glibc otherwise raises the threshold after frees and keeps them in the heap); the CPU
-    peak-memory figures are then the live memory of the measured call."""
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_") is None and sys.platform.startswith("linux"):
-        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-class PeakMem:
-    """Peak memory of the enclosed block above its starting level (bytes)."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.peak = 0
-
-    def __enter__(self):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            self.base = torch.cuda.memory_allocated()
-        else:
-            self.base = _rss()
-            self._stop = False
-            self._max = self.base
-
-            def sample():
-                while not self._stop:
-                    self._max = max(self._max, _rss())
-                    time.sleep(0.002)
-
-            self._t = threading.Thread(target=sample, daemon=True)
-            self._t.start()
-        return self
-
-    def __exit__(self, *exc):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            self.peak = torch.cuda.max_memory_allocated() - self.base
-        else:
-            self._stop = True
-            self._t.join()
-            self.peak = max(self._max, _rss()) - self.base
 
 
 def _official(variant: str):
