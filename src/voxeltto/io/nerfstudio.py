@@ -24,6 +24,7 @@ from voxeltto.core import Cameras
 from voxeltto.core.cameras import OPENGL_TO_OPENCV
 
 from .atomic import atomic_write_text
+from .poses import rigid_pose_4x4
 
 __all__ = ["NerfstudioFrame", "read_transforms", "parse_transforms", "write_transforms", "frames_to_cameras"]
 
@@ -62,22 +63,7 @@ def _finite_number(v: Any, key: str, where: str) -> float:
 
 
 def _matrix(v: Any, where: str) -> np.ndarray:
-    try:
-        a = np.array(v, dtype=np.float64)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"{where}: 'transform_matrix' is not a numeric matrix") from e
-    if a.shape not in ((4, 4), (3, 4)):
-        raise ValueError(f"{where}: 'transform_matrix' must be 4x4 or 3x4, got shape {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{where}: 'transform_matrix' has non-finite entries")
-    full = np.eye(4)
-    full[: a.shape[0]] = a
-    R = full[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-        raise ValueError(
-            f"{where}: 'transform_matrix' rotation is not a proper rotation (scaled, sheared or mirrored)"
-        )
-    return full
+    return rigid_pose_4x4(v, where, "'transform_matrix'")
 
 
 def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, Any]]:

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from voxeltto.io.atomic import atomic_path, atomic_write_text
+from voxeltto.io.poses import rigid_pose_4x4
 
 __all__ = ["read_json", "write_json", "save_npy", "load_npy", "check_pose", "rodrigues", "rotation_log"]
 
@@ -46,17 +47,7 @@ def load_npy(path: Path) -> np.ndarray:
 
 def check_pose(M: np.ndarray, where: str) -> np.ndarray:
     """A finite rigid 4x4 (or 3x4, padded) matrix, else ValueError."""
-    M = np.asarray(M, dtype=np.float64)
-    if M.shape not in ((4, 4), (3, 4)):
-        raise ValueError(f"{where}: pose must be 4x4, got shape {M.shape}")
-    if not np.isfinite(M).all():
-        raise ValueError(f"{where}: pose has non-finite values")
-    out = np.eye(4)
-    out[: M.shape[0]] = M
-    R = out[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: pose rotation is not a rotation")
-    return out
+    return rigid_pose_4x4(M, where, "pose")
 
 
 def rodrigues(r: np.ndarray) -> np.ndarray:
