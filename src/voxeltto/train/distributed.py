@@ -75,7 +75,12 @@ def init_distributed(device: str = "auto") -> DistInfo:
 
 def shutdown_distributed(info: DistInfo) -> None:
     if info.enabled and dist.is_initialized():
-        dist.destroy_process_group()
+        # all ranks reach teardown before any closes its connections: a rank leaving early made
+        # gloo abort the other one ("terminate called without an active exception") at exit
+        try:
+            dist.barrier()
+        finally:
+            dist.destroy_process_group()
 
 
 def shard(items: list, rank: int, world_size: int) -> list:
