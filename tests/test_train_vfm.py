@@ -94,3 +94,24 @@ def test_short_vfm_mode_run_lowers_heldout_loss(tmp_path):
     v0, v1 = res.val[0], res.val[-1]
     assert v1["loss"] <= 0.9 * v0["loss"], (v0, v1)
     assert v1["camera"] < v0["camera"] and v1["ray"] < v0["ray"], (v0, v1)
+
+
+def test_vfm_overrides_resize_the_network_and_bad_ones_fail():
+    spec = ModelSpec(kind="vfm", preset="tiny", overrides=["embed_dim=48", "num_heads=3"])
+    task = VFMTask.from_spec(spec, VFMLossConfig())
+    assert task.vfm.cfg.embed_dim == 48 and task.vfm.cfg.num_heads == 3
+    with pytest.raises(ConfigError, match="model.overrides"):
+        VFMTask.from_spec(ModelSpec(kind="vfm", preset="tiny", overrides=["no_such_field=1"]), VFMLossConfig())
+
+
+def test_procedural_source_draws_only_the_named_scene_kinds():
+    from voxeltto.train.config import DataConfig, DatasetSpec
+    from voxeltto.train.data import build_sources
+
+    (src,) = build_sources(DataConfig(datasets=[DatasetSpec(kind="procedural", scenes=["room"])]))
+    kinds = {src.clip(seed, 2, 14, 14).meta.get("scene_kind") for seed in range(3)}
+    assert kinds == {"room"}, kinds
+    (mixed,) = build_sources(DataConfig(datasets=[DatasetSpec(kind="procedural")]))
+    assert {mixed.clip(seed, 2, 14, 14).meta.get("scene_kind") for seed in range(3)} == {"room", "object", "outdoor"}
+    with pytest.raises(ConfigError, match="procedural scenes"):
+        build_sources(DataConfig(datasets=[DatasetSpec(kind="procedural", scenes=["cave"])]))

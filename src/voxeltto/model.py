@@ -27,6 +27,7 @@ from voxeltto.head.decoder import DecodedGaussians
 from voxeltto.head.head import VoxelHead
 from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
 from voxeltto.head.voxelize import Voxels
+from voxeltto.tto.config import TTOConfig
 from voxeltto.vfm import DA3Config, DA3Net, VFMOutput
 from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
 
@@ -38,6 +39,7 @@ class VoxelTTOConfig(Config):
     vfm: DA3Config = field(default_factory=DA3Config)
     head: HeadConfig = field(default_factory=HeadConfig)
     ref_view_strategy: str = "first"  # the predicted world frame is input view 0
+    tto: TTOConfig = field(default_factory=TTOConfig)  # the preset's TTO defaults (lr, rank, ...)
 
 
 def _vfm(name: str) -> DA3Config:

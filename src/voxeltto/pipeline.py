@@ -93,6 +93,7 @@ class Prediction:
     timings_s: dict[str, float] = field(default_factory=dict)
     pose_cameras: Cameras | None = None  # the cameras the model predicts (pose errors); None: cameras
     tto_log: list[dict] | None = None  # per TTO step: loss, rot_err_deg, trans_err (the TTO's own log)
+    scale_fit: dict | None = None  # the depth-scale fit to the given cameras (voxeltto.tto.scale)
 
 
 class Backend(Protocol):
@@ -255,6 +256,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
                "rot_err_deg": {"before": rot0, "after": rot1},
                "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+        if pred.scale_fit is not None:
+            tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
         if pred.tto_log:
             tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
     assert pred is not None
@@ -619,16 +622,18 @@ class VoxelTTOBackend:
         from voxeltto.tto import TTOConfig, run_tto
 
         images = images.to(self.device)
-        cfg = TTOConfig(steps=int(steps), progress=progress)
+        cfg = getattr(self.model.cfg, "tto", None) or TTOConfig()
+        cfg = cfg.replace(steps=int(steps), progress=progress)
         res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
-        u2h, cams_u = res.user_to_head, res.cameras_user
+        u2h = res.user_to_head
+        cams_u, depth_u = res.lift_inputs()
         cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
         with torch.no_grad():
             feats = [p[0] for p, _ in res.output.feats]
-            h = self.model.head(feats, images, res.depth_user * u2h.s, res.conf, cams_h)
+            h = self.model.head(feats, images, depth_u * u2h.s, res.conf, cams_h)
         g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
-        pred = Prediction(g, cams_u, res.depth_user.detach(), res.conf.detach(), voxels=len(h.voxels),
-                          tto_log=list(res.history))
+        pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
+                          pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit)
         return pred, [float(r["loss"]) for r in res.history]
 
 

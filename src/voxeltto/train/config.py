@@ -67,11 +67,14 @@ class OptimConfig(Config):
 class DatasetSpec(Config):
     """One training source. ``procedural``: generated scenes (no path); ``views``: a folder of
     ``*.safetensors`` files written by :meth:`voxeltto.data.views.Views.save`, one scene each;
-    ``toy``: the toy task's images. Other kinds are read through ``voxeltto.data`` readers."""
+    ``toy``: the toy task's images. Other kinds are read through ``voxeltto.data`` readers.
+    ``scenes``: procedural only, the scene kinds to draw from (default all: room, object,
+    outdoor, picked by the clip seed)."""
 
     kind: str = "procedural"
     path: str | None = None
     weight: float = 1.0
+    scenes: list[str] | None = None
 
 
 @dataclass

@@ -66,15 +66,19 @@ class ToySource(ClipSource):
 class ProceduralSource(ClipSource):
     name = "procedural"
 
-    def __init__(self, cache_dir: str | None = None):
+    def __init__(self, cache_dir: str | None = None, scenes: list[str] | None = None):
         from voxeltto.data import procedural_views  # noqa: F401 (fail early if missing)
 
         self.cache_dir = cache_dir
+        self.scenes = tuple(scenes) if scenes else _SCENE_KINDS
+        bad = [k for k in self.scenes if k not in _SCENE_KINDS]
+        if bad:
+            raise ConfigError(f"procedural scenes {bad}: expected a subset of {list(_SCENE_KINDS)}")
 
     def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
         from voxeltto.data import procedural_views
 
-        kind = _SCENE_KINDS[seed % len(_SCENE_KINDS)]
+        kind = self.scenes[seed % len(self.scenes)]
         return procedural_views(seed, n_frames, height, width, kind=kind, trajectory="video",
                                 cache_dir=self.cache_dir)
 
@@ -117,7 +121,7 @@ def build_sources(cfg: DataConfig) -> list[ClipSource]:
         elif spec.kind == "procedural":
             if spec.path is not None:  # optional disk cache
                 Path(spec.path).mkdir(parents=True, exist_ok=True)
-            out.append(ProceduralSource(spec.path))
+            out.append(ProceduralSource(spec.path, spec.scenes))
         elif spec.kind == "views":
             _check_readable_dir(spec, i)
             out.append(ViewsFolderSource(spec.path))

@@ -120,7 +120,13 @@ class VFMTask(nn.Module):
     def from_spec(cls, spec: ModelSpec, loss: VFMLossConfig) -> VFMTask:
         from voxeltto.vfm import DA3Net
 
-        return cls(DA3Net(_vfm_config(spec.preset)), loss)
+        cfg = _vfm_config(spec.preset)
+        if spec.overrides:  # e.g. ["embed_dim=64", "num_heads=4"]: a resized VFM of the same design
+            try:
+                cfg = cfg.override(list(spec.overrides))
+            except Exception as e:
+                raise ConfigError(f"model.overrides: {e}") from None
+        return cls(DA3Net(cfg), loss)
 
     def set_grad_checkpointing(self, on: bool) -> None:
         self.vfm.set_gradient_checkpointing(on)

@@ -11,13 +11,22 @@ __all__ = ["TTOConfig"]
 
 @dataclass
 class TTOConfig(Config):
-    """L_TTO = lambda_pose (L_rot + w_t L_trans) + lambda_K L_K (see :mod:`voxeltto.tto.losses`)."""
+    """L_TTO = lambda_pose (L_rot + w_t L_trans) + lambda_K L_K (see :mod:`voxeltto.tto.losses`).
+
+    After the loop the prediction is prepared for the voxel head: ``lift_cameras="given"``
+    lifts the views that have a given camera with that camera (the user's poses are trusted;
+    the adapted VFM supplies depth and the cameras of views without one), ``"predicted"`` with
+    the adapted VFM's own aligned cameras. ``scale_fit`` then re-fits the depth scale to the
+    lift cameras by cross-view consistency (:mod:`voxeltto.tto.scale`): the trajectory
+    alignment's scale rests on the predicted translations, the least reliable output.
+    """
 
     steps: int = 20  # Adam steps on the adapters (the paper's budget)
     lr: float = 1e-3  # Adam learning rate of the adapters
     rank: int = 8  # LoRA rank
     alpha: float | None = None  # LoRA scale alpha / rank (None: 1)
     blocks: list[int] | None = None  # adapted blocks (None: every block from alt_start)
+    rot_loss: str = "angle"  # "angle" (geodesic, steady gradient near the optimum) or "chordal"
     lambda_pose: float = 1.0
     w_t: float = 1.0  # translation weight inside the pose term
     lambda_K: float = 0.1  # intrinsics term (0 disables it)
@@ -28,6 +37,21 @@ class TTOConfig(Config):
     ref_view_strategy: str = "first"  # predicted world = input view 0
     seed: int = 0  # LoRA A initialisation
     progress: bool = True  # tqdm bar with the per-step log
+    lift_cameras: str = "given"  # "given" or "predicted" (see the class docstring)
+    scale_fit: str = "rgb"  # "rgb", "depth", "rgb+depth" or "none": the consistency terms used
+    scale_span: float = 8.0  # search the depth scale within [1/span, span] x the alignment's
+
+    def __post_init__(self) -> None:
+        from voxeltto.core.config import ConfigError
+
+        if self.rot_loss not in ("angle", "chordal"):
+            raise ConfigError(f"rot_loss must be 'angle' or 'chordal', got {self.rot_loss!r}")
+        if self.lift_cameras not in ("given", "predicted"):
+            raise ConfigError(f"lift_cameras must be 'given' or 'predicted', got {self.lift_cameras!r}")
+        if self.scale_fit not in ("rgb", "depth", "rgb+depth", "none"):
+            raise ConfigError(f"scale_fit must be rgb, depth, rgb+depth or none, got {self.scale_fit!r}")
+        if not self.scale_span > 1:
+            raise ConfigError(f"scale_span must be > 1, got {self.scale_span}")
 
 
 @register_preset("default")

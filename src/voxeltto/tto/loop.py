@@ -30,7 +30,8 @@ from .align import first_camera_frame, pose_errors, to_homogeneous
 from .config import TTOConfig
 from .losses import tto_loss
 
-__all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user", "optimize"]
+__all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user", "optimize",
+           "prepare_lift"]
 
 log = logging.getLogger("voxeltto.tto")
 
@@ -43,7 +44,9 @@ class TTOResult:
     (first given camera = identity, unit mean centre distance), the voxel head's frame;
     history: per step {loss, rot, trans, K, rot_err_deg, trans_err} (errors before that step's
     update); final_errors: per-view (rot_err_deg, trans_err) of the given views after TTO;
-    skipped: why TTO did not run (None when it ran)."""
+    skipped: why TTO did not run (None when it ran). cameras_lift / depth_lift: what the voxel
+    head lifts (user frame and units; see ``TTOConfig.lift_cameras`` / ``scale_fit``), None
+    without given cameras; scale_fit: the depth-scale fit's report (``tto.scale``)."""
 
     output: VFMOutput
     cameras_user: Cameras
@@ -56,6 +59,41 @@ class TTOResult:
     final_errors: tuple[Tensor, Tensor] | None = None
     adapters: LoRAAdapters | None = None
     skipped: str | None = None
+    cameras_lift: Cameras | None = None
+    depth_lift: Tensor | None = None
+    scale_fit: dict | None = None
+
+    def lift_inputs(self) -> tuple[Cameras, Tensor]:
+        """(cameras, depth) for the voxel head, user frame and units."""
+        if self.cameras_lift is not None and self.depth_lift is not None:
+            return self.cameras_lift, self.depth_lift
+        return self.cameras_user, self.depth_user
+
+
+def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
+    """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
+    from .scale import fit_depth_scale
+
+    if gt is None or len(res.view_ids) < 2:
+        return res
+    ids = res.view_ids
+    cams = res.cameras_user
+    if cfg.lift_cameras == "given":
+        w2c, K = cams.w2c.clone(), cams.K.clone()
+        w2c[ids], K[ids] = gt.w2c.to(w2c), gt.K.to(K)
+        cams = Cameras(w2c, K, cams.height, cams.width)
+    depth = res.depth_user
+    info = None
+    if cfg.scale_fit != "none":
+        wd = 0.0 if cfg.scale_fit == "rgb" else 1.0
+        wr = 0.0 if cfg.scale_fit == "depth" else 1.0
+        k, info = fit_depth_scale(depth[ids], cams[ids], conf=res.conf[ids], images=images[ids].float(),
+                                  w_depth=wd, w_rgb=wr, span=cfg.scale_span)
+        depth = depth * k
+        log.info("depth scale fitted to the lift cameras: x%.4f (%s)", k, "used" if info["used"] else
+                 info.get("reason", "kept"))
+    res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
+    return res
 
 
 def pred_to_user_sim(pred_w2c: Tensor, gt_w2c: Tensor) -> tuple[Sim3, Sim3, Sim3]:
@@ -133,7 +171,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         with torch.no_grad():
             out = net(x, ref_view_strategy=cfg.ref_view_strategy)
         usable = cameras if cameras is not None and len(cameras) >= 2 else None
-        return align_to_user(out, ids if usable is not None else [], usable, [], None, reason)
+        res = align_to_user(out, ids if usable is not None else [], usable, [], None, reason)
+        return prepare_lift(res, images, usable, cfg)
 
     adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
     opt = torch.optim.Adam(adapters.parameters(), lr=cfg.lr)
@@ -176,23 +215,24 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         bar.close()
     with torch.no_grad():
         out = forward_from_prefix(net, prefix)
-    return align_to_user(out, ids, cameras, history, adapters, None)
+    return prepare_lift(align_to_user(out, ids, cameras, history, adapters, None), images, cameras, cfg)
 
 
 def gaussians_after_tto(model, images: Tensor, res: TTOResult):
     """Run the voxel head of ``model`` (a :class:`voxeltto.model.VoxelTTO`) on the adapted
     prediction and return (Gaussians in the user frame, the N cameras in the user frame).
 
-    The head works in the TTO frame (``res.user_to_head``): the aligned predicted cameras and
-    depth are mapped there, and the Gaussians are mapped back to the user's units.
+    The head works in the TTO frame (``res.user_to_head``): the lift cameras and depth
+    (:meth:`TTOResult.lift_inputs`) are mapped there, and the Gaussians are mapped back to the
+    user's units.
     """
     from voxeltto.head.normalize import gaussians_to_user
 
     out = res.output
     u2h = res.user_to_head
-    cams_u = res.cameras_user
+    cams_u, depth_u = res.lift_inputs()
     cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
-    depth_h = res.depth_user * u2h.s
+    depth_h = depth_u * u2h.s
     feats = [p[0] for p, _ in out.feats]
     h = model.head(feats, images, depth_h, res.conf, cams_h)
     return gaussians_to_user(h.decoded.gaussians, u2h), cams_u

@@ -1,7 +1,8 @@
 """TTO losses on the aligned cameras (see :mod:`voxeltto.tto.align`).
 
-* L_rot = 1/(2M) sum_i [3 - tr(R_pred,i^T R_gt,i)] (= mean of 1 - cos(angle_i)), rotations
-  relative to the first camera;
+* L_rot, rotations relative to the first camera: by default (``rot_loss="angle"``) the mean
+  geodesic angle in radians; ``"chordal"``: 1/(2M) sum_i [3 - tr(R_pred,i^T R_gt,i)]
+  (= mean of 1 - cos(angle_i)), whose gradient fades near agreement;
 * L_trans = SmoothL1(c_pred, c_gt; beta_t), mean over views and axes, on the first-camera-frame,
   unit-mean-distance camera centres;
 * L_K = SmoothL1 on (fx / W, fy / H, cx / W, cy / H) (intrinsics normalised by the image size so
@@ -17,13 +18,29 @@ from torch import Tensor
 
 from .align import first_camera_frame
 
-__all__ = ["rotation_loss", "translation_loss", "intrinsics_loss", "tto_loss"]
+__all__ = ["rotation_loss", "rotation_angle_loss", "translation_loss", "intrinsics_loss", "tto_loss"]
 
 
 def rotation_loss(R_pred: Tensor, R_gt: Tensor) -> Tensor:
     """(M, 3, 3) x 2 -> () 1/(2M) sum [3 - tr(R_pred^T R_gt)]."""
     tr = (R_pred * R_gt).sum(dim=(-1, -2))  # tr(A^T B) = sum A * B
     return (3.0 - tr).sum() / (2 * R_pred.shape[0])
+
+
+def rotation_angle_loss(R_pred: Tensor, R_gt: Tensor, eps: float = 1e-30) -> Tensor:
+    """(M, 3, 3) x 2 -> () mean geodesic angle (radians) of R_pred^T R_gt.
+
+    atan2(|axis| sin, cos) from the skew and trace parts stays accurate at small and large angles;
+    ``eps`` under the square root keeps the gradient finite at exact agreement. Unlike the
+    chordal 1 - cos(theta), its gradient does not vanish as theta -> 0, which matters with a
+    20-step budget.
+    """
+    Rr = R_pred.transpose(-1, -2) @ R_gt
+    v = torch.stack([Rr[..., 2, 1] - Rr[..., 1, 2], Rr[..., 0, 2] - Rr[..., 2, 0],
+                     Rr[..., 1, 0] - Rr[..., 0, 1]], dim=-1)
+    sin = 0.5 * torch.sqrt((v * v).sum(-1) + eps)
+    cos = 0.5 * (Rr.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+    return torch.atan2(sin, cos).mean()
 
 
 def translation_loss(c_pred: Tensor, c_gt: Tensor, beta: float = 0.1) -> Tensor:
@@ -54,7 +71,7 @@ def tto_loss(pred_w2c: Tensor, pred_K: Tensor, gt_w2c: Tensor, gt_K: Tensor | No
         raise ValueError("the TTO loss needs at least 2 cameras (1 has no relative pose)")
     Rp, cp, _ = first_camera_frame(pred_w2c)
     Rg, cg, _ = first_camera_frame(gt_w2c.to(pred_w2c))
-    l_rot = rotation_loss(Rp, Rg)
+    l_rot = rotation_angle_loss(Rp, Rg) if cfg.rot_loss == "angle" else rotation_loss(Rp, Rg)
     l_t = translation_loss(cp, cg, cfg.beta_t)
     loss = cfg.lambda_pose * (l_rot + cfg.w_t * l_t)
     l_k = torch.zeros((), dtype=loss.dtype, device=loss.device)
