@@ -144,6 +144,25 @@ def test_feature_dpt_shapes_and_checks():
         dpt(feats, torch.rand(n, 3, 27, 42))
 
 
+def test_feature_dpt_rgb_path_is_full_resolution_and_local():
+    """One changed pixel changes the features at that pixel and only in its 5 x 5 window (two 3x3
+    convs, then a 1x1 fuse): the RGB branch is per pixel at full resolution, and the heavy convs
+    (on the token features) never see the image."""
+    torch.manual_seed(5)
+    cfg = FeatureDPTConfig(dim_in=32, features=8, out_channels=[4, 8, 16, 16], feature_dim=6,
+                           image_channels=4)
+    dpt = FeatureDPT(cfg).double()
+    feats = [torch.randn(1, 2 * 3, 32, dtype=torch.float64) for _ in range(4)]
+    images = torch.rand(1, 3, 28, 42, dtype=torch.float64)
+    bumped = images.clone()
+    bumped[0, :, 10, 20] += 0.5
+    diff = (dpt(feats, bumped) - dpt(feats, images)).abs().amax(1)[0]  # (H, W)
+    assert diff[10, 20] > 1e-6
+    window = torch.zeros_like(diff, dtype=torch.bool)
+    window[8:13, 18:23] = True
+    assert float(diff[~window].max()) == 0.0
+
+
 def _cams(n=3):
     Rs = torch.stack([quat_to_rotmat(torch.tensor([math.cos(a), 0.2 * math.sin(a), math.sin(a), 0.1]))
                       for a in (0.1 * torch.arange(n)).tolist()])

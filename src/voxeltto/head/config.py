@@ -1,9 +1,10 @@
 """Configs of the voxel-aligned Gaussian head, with presets paired to the VFM presets.
 
 Widths at ``da3-giant`` are chosen so the trainable head has 75.3 M parameters (the paper's
-figure; we land at 75.09 M, checked in ``tests/test_model_params.py``): a 256-wide feature DPT
-like DA3's own head (36.0 M), a four-level sparse U-Net 64-128-256-408 with two residual blocks
-per level and side (38.9 M) and a 256-wide decoder (0.2 M).
+figure; we land at 74.65 M, -0.9 %, checked in ``tests/test_model.py``): a 256-wide feature DPT
+like DA3's own head (35.6 M; its output branch runs at the fusion resolution, see
+:mod:`.feature_dpt`), a four-level sparse U-Net 64-128-256-408 with two residual blocks per level
+and side (38.9 M) and a 256-wide decoder (0.2 M).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ class FeatureDPTConfig(Config):
     features: int = 64
     out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
     feature_dim: int = 32  # C of the lifted per-pixel feature
-    image_channels: int = 16  # full-resolution RGB branch added before the output convs
+    image_channels: int = 16  # full-resolution RGB branch, fused 1x1 with the upsampled features
     patch_size: int = 14
     chunk: int = 8  # views per chunk (memory)
 

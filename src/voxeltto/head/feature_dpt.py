@@ -4,6 +4,14 @@ Built like DA3's own DPT from the shared blocks in :mod:`voxeltto.vfm.dpt_blocks
 1x1 projections, UV embedding, x4/x2/x1//2 resizers, RefineNet fusion), but separate from the
 frozen one, with one output branch and a full-resolution RGB branch (the token grid is 14x
 coarser than the pixels whose colours and edges the Gaussians must reproduce).
+
+Where the work happens (why): the fusion ends at 8x the token grid (296 x 296 for 518 px). The
+output branch's 3x3 conv (f -> f/2, as DA3's own ``output_conv1``) and the 1x1 to
+``feature_dim`` run there; the result is bilinearly upsampled to H x W, and only cheap layers run
+at full resolution: the RGB branch (3 -> c -> c, 3x3) and a 1x1 fuse of [upsampled features, RGB
+branch], added residually. A 3x3 conv on the concatenated
+full-resolution map (the previous layout) cost ~100 GFLOP per 518 px view at da3-base, more than
+the whole fusion pyramid.
 """
 
 from __future__ import annotations
@@ -40,9 +48,11 @@ class FeatureDPT(nn.Module):
             nn.Conv2d(3, cfg.image_channels, 3, 1, 1), nn.ReLU(),
             nn.Conv2d(cfg.image_channels, cfg.image_channels, 3, 1, 1),
         )
-        self.out = nn.Sequential(
-            nn.Conv2d(f + cfg.image_channels, f, 3, 1, 1), nn.ReLU(), nn.Conv2d(f, cfg.feature_dim, 1),
-        )
+        # at the fusion resolution (8x the token grid): 3x3 f -> f/2, ReLU, 1x1 -> feature_dim
+        h = max(1, f // 2)
+        self.out = nn.Sequential(nn.Conv2d(f, h, 3, 1, 1), nn.ReLU(), nn.Conv2d(h, cfg.feature_dim, 1))
+        # at full resolution: 1x1 over [upsampled features, RGB branch], added to the features
+        self.fuse = nn.Conv2d(cfg.feature_dim + cfg.image_channels, cfg.feature_dim, 1)
 
     def _pe(self, x: Tensor, H: int, W: int) -> Tensor:
         return x + uv_pos_embed(x.shape[1], x.shape[-2], x.shape[-1], W / H, x.dtype, x.device)[None]
@@ -59,9 +69,9 @@ class FeatureDPT(nn.Module):
         y = self.fusion[3](l4, size=l3.shape[2:])
         y = self.fusion[2](y, l3, size=l2.shape[2:])
         y = self.fusion[1](y, l2, size=l1.shape[2:])
-        y = self.fusion[0](y, l1)
-        y = self._pe(interpolate(y, (H, W)), H, W)
-        return self.out(torch.cat([F.relu(y), self.image_branch(images)], dim=1))
+        y = self.fusion[0](y, l1)  # (n, f, 8h, 8w)
+        y = interpolate(self.out(F.relu(self._pe(y, H, W))), (H, W))  # (n, C_f, H, W)
+        return y + self.fuse(F.relu(torch.cat([y, self.image_branch(images)], dim=1)))
 
     def forward(self, feats: list[Tensor], images: Tensor) -> Tensor:
         """feats: 4 x (N, h*w, 2C) patch tokens; images: (N, 3, H, W) in [0, 1] -> (N, C_f, H, W)."""
