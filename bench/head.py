@@ -13,23 +13,63 @@ Weights are random, so the VFM's depth is meaningless; to get realistic voxel co
 lifts a ray-cast depth instead: a sphere of radius 0.4 R seen by cameras on a circular orbit of
 radius R, 60 degree field of view, in the TTO frame (unit mean camera distance), voxel 0.002.
 The VFM still runs on the same images so its cost is real.
+
+``--compare`` also times, on the same inputs in the same run, the previous implementations the
+current ones replaced: the feature DPT with its output branch at full resolution
+(:class:`LegacyFeatureDPT`, a 3x3 conv on [features, RGB branch] at H x W; same trunk weights)
+against the current one, and the U-Net with the gather-table submanifold conv
+(``use_subm_impl("gather")``) against the rulebook one (same weights, same voxels).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from _common import PeakMem
 from voxeltto.core.cameras import Cameras, intrinsics_matrix
 from voxeltto.core.geometry import make_w2c
+from voxeltto.head.config import FeatureDPTConfig
+from voxeltto.head.feature_dpt import FeatureDPT
 from voxeltto.head.normalize import normalize_cameras
+from voxeltto.head.sparse.torch_backend import use_subm_impl
 from voxeltto.model import VoxelTTO, VoxelTTOConfig
+from voxeltto.vfm.dpt_blocks import interpolate
 from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
+
+
+class LegacyFeatureDPT(FeatureDPT):
+    """The feature DPT before its output branch moved to the fusion resolution (for --compare):
+    fusion output upsampled to H x W, UV embedding, then Conv3x3(f + c_img -> f), ReLU,
+    Conv1x1(f -> C_f) on [features, RGB branch] at full resolution."""
+
+    def __init__(self, cfg: FeatureDPTConfig) -> None:
+        super().__init__(cfg)
+        f = cfg.features
+        del self.fuse
+        self.out = nn.Sequential(nn.Conv2d(f + cfg.image_channels, f, 3, 1, 1), nn.ReLU(),
+                                 nn.Conv2d(f, cfg.feature_dim, 1))
+
+    def _chunk(self, feats: list[torch.Tensor], images: torch.Tensor) -> torch.Tensor:
+        n, _, H, W = images.shape
+        ph, pw = H // self.cfg.patch_size, W // self.cfg.patch_size
+        levels = []
+        for k, x in enumerate(feats):
+            x = self.norm(x).transpose(1, 2).reshape(n, -1, ph, pw)
+            levels.append(self.resize_layers[k](self._pe(self.projects[k](x), H, W)))
+        l1, l2, l3, l4 = (getattr(self.scratch, f"layer{i}_rn")(levels[i - 1]) for i in (1, 2, 3, 4))
+        y = self.fusion[3](l4, size=l3.shape[2:])
+        y = self.fusion[2](y, l3, size=l2.shape[2:])
+        y = self.fusion[1](y, l2, size=l1.shape[2:])
+        y = self._pe(interpolate(self.fusion[0](y, l1), (H, W)), H, W)
+        return self.out(torch.cat([F.relu(y), self.image_branch(images)], dim=1))
 
 
 def orbit_scene(n: int, size: int, device) -> tuple[Cameras, torch.Tensor, torch.Tensor]:
@@ -83,7 +123,7 @@ def _timed(fn, device, repeat, warmup):
 
 
 def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, backend: str,
-              compare: bool = False) -> dict:
+              compare_backends: bool = False, compare: bool = False) -> dict:
     cfg = VoxelTTOConfig.preset(preset)
     cfg.head.unet.backend = backend
     torch.manual_seed(0)
@@ -105,7 +145,16 @@ def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, 
             lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat, warmup)
         uf, r["unet_s"], r["unet_mem"] = _timed(lambda: head.refine(vox), device, repeat, warmup)
         dec, r["decode_s"], r["decode_mem"] = _timed(lambda: head.decode(uf, vox), device, repeat, warmup)
-        if compare:  # the same U-Net weights through the other backend, same voxels, same run
+        if compare:  # the replaced implementations, same inputs, same run
+            legacy = LegacyFeatureDPT(head.cfg.dpt).to(device).eval()
+            trunk = {k: v for k, v in head.feature_dpt.state_dict().items()
+                     if not k.startswith(("out.", "fuse."))}
+            legacy.load_state_dict(trunk, strict=False)  # the shared trunk; the output branches differ
+            _, r["dpt_legacy_s"], _ = _timed(lambda: legacy(feats, images), device, repeat, warmup)
+            del legacy
+            with use_subm_impl("gather"):
+                _, r["unet_gather_s"], _ = _timed(lambda: head.refine(vox), device, repeat, warmup)
+        if compare_backends:  # the same U-Net weights through the other backend, same voxels, same run
             for b in ("torch", "spconv"):
                 head.cfg.unet.backend = b
                 _, r[f"unet_{b}_s"], _ = _timed(lambda: head.refine(vox), device, repeat, warmup)
@@ -130,12 +179,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     ap.add_argument("--compare-backends", action="store_true",
                     help="also time the U-Net on the torch and the spconv backend side by side")
+    ap.add_argument("--compare", action="store_true",
+                    help="also time the replaced implementations on the same inputs: the full-resolution "
+                         "feature-DPT output branch and the gather-table submanifold conv")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"device {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'CPU'}), "
-          f"threads {torch.get_num_threads()}, torch {torch.__version__}")
+          f"threads {torch.get_num_threads()}, torch {torch.__version__}, "
+          f"load average {' / '.join(f'{v:.2f}' for v in os.getloadavg())} (1 / 5 / 15 min)")
     mb = 2**20
     print("| preset | views | VFM s | feat DPT s | lift+vox s | U-Net s | decode s | head / VFM | head share "
           "| voxels | Gaussians | peak MiB (VFM / head stages) |")
@@ -143,12 +196,20 @@ def main() -> None:
     for p in args.presets:
         for n in args.views:
             r = bench_one(p, n, args.size, device, args.repeat, args.warmup, args.backend,
-                          args.compare_backends)
+                          args.compare_backends, args.compare)
             head_mem = max(r["dpt_mem"], r["voxelize_mem"], r["unet_mem"], r["decode_mem"])
             print(f"| {p} | {n} | {r['vfm_s']:.3f} | {r['dpt_s']:.3f} | {r['voxelize_s']:.3f} | "
                   f"{r['unet_s']:.3f} | {r['decode_s']:.3f} | {r['head_over_vfm']:.1%} | "
                   f"{r['head_share']:.1%} | {r['voxels']} | {r['gaussians']} | "
                   f"{r['vfm_mem'] / mb:.0f} / {head_mem / mb:.0f} |", flush=True)
+            if args.compare:
+                old_head = r["head_s"] - r["dpt_s"] - r["unet_s"] + r["dpt_legacy_s"] + r["unet_gather_s"]
+                print(f"  same inputs: feature DPT full-res output branch {r['dpt_legacy_s']:.3f} s, current "
+                      f"{r['dpt_s']:.3f} s (x{r['dpt_legacy_s'] / r['dpt_s']:.2f}); U-Net subm gather "
+                      f"{r['unet_gather_s']:.3f} s, rulebook {r['unet_s']:.3f} s "
+                      f"(x{r['unet_gather_s'] / r['unet_s']:.2f}); head / VFM with both replaced ones "
+                      f"{old_head / r['vfm_s']:.1%}; load average {os.getloadavg()[0]:.2f}",
+                      flush=True)
             if args.compare_backends:
                 t, sp = r["unet_torch_s"], r["unet_spconv_s"]
                 print(f"  U-Net backends, {r['voxels']} voxels: torch {t:.3f} s, spconv {sp:.3f} s, "

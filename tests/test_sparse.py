@@ -105,6 +105,68 @@ def test_gradcheck_float64_torch_backend():
     assert torch.autograd.gradcheck(fn, (f, *ws), fast_mode=True)
 
 
+@pytest.mark.parametrize("k", [3, 5])
+def test_rulebook_matches_gather_reference_forward_and_backward(k):
+    torch.manual_seed(7)
+    c = _coords(n=500, extent=11, seed=7, batch=2)
+    f0 = torch.randn(len(c), 6)
+    w = torch.randn(5, k, k, k, 6) * 0.2
+    b = torch.randn(5)
+    ramp = torch.linspace(-1, 1, len(c) * 5).view(len(c), 5)
+    out = {}
+    for impl in tb.SUBM_IMPLS:
+        f, wi, bi = (t.clone().requires_grad_() for t in (f0, w, b))
+        y = tb.subm_conv3d(SparseTensor.from_coords(f, c, backend="torch"), wi, bi, impl=impl).feats
+        (y * ramp).sum().backward()
+        out[impl] = (y.detach(), f.grad, wi.grad, bi.grad)
+    for a, r in zip(out["rulebook"], out["gather"]):
+        torch.testing.assert_close(a, r, atol=1e-5, rtol=1e-5)
+    # each existing pair once: the rulebook holds exactly the table's present taps, none of the centre
+    x = SparseTensor.from_coords(f0, c, backend="torch")
+    rules, table = tb._rulebook(x, k), tb._neighbour_table(x, k)
+    centre = k**3 // 2
+    assert len(rules[centre][0]) == 0
+    for t, (rows_in, rows_out) in enumerate(rules):
+        if t != centre:
+            assert torch.equal(rows_out, torch.nonzero(table[:, t] < len(c)).squeeze(1))
+            assert torch.equal(rows_in, table[rows_out, t])
+
+
+def test_rulebook_is_deterministic_and_chunk_independent(monkeypatch):
+    torch.manual_seed(8)
+    c = _coords(n=600, extent=12, seed=8)
+    f, w = torch.randn(len(c), 8), torch.randn(4, 3, 3, 3, 8)
+    x = SparseTensor.from_coords(f, c, backend="torch")
+    ref = tb.subm_conv3d(x, w, None, impl="rulebook").feats
+    assert torch.equal(tb.subm_conv3d(x, w, None, impl="rulebook").feats, ref)
+    monkeypatch.setattr(tb, "_CHUNK_ELEMS", 8 * 7)  # 7 pairs per chunk: many index_add_ calls per tap
+    torch.testing.assert_close(tb.subm_conv3d(x, w, None, impl="rulebook").feats, ref, atol=1e-6, rtol=1e-6)
+
+
+def test_gradcheck_float64_rulebook_and_gather():
+    torch.manual_seed(9)
+    c = _coords(n=60, extent=5, seed=9)
+    x0 = SparseTensor.from_coords(torch.zeros(len(c), 3, dtype=torch.float64), c, backend="torch")
+    f = torch.randn(len(c), 3, dtype=torch.float64, requires_grad=True)
+    w = (torch.randn(2, 3, 3, 3, 3, dtype=torch.float64) * 0.3).requires_grad_()
+    b = torch.randn(2, dtype=torch.float64, requires_grad=True)
+    for impl in tb.SUBM_IMPLS:
+        def fn(f, w, b, impl=impl):
+            return tb.subm_conv3d(x0.replace(f), w, b, impl=impl).feats
+
+        assert torch.autograd.gradcheck(fn, (f, w, b))
+
+
+def test_use_subm_impl_switches_the_default():
+    assert tb.SUBM_IMPL == "rulebook"
+    with tb.use_subm_impl("gather"):
+        assert tb.SUBM_IMPL == "gather"
+    assert tb.SUBM_IMPL == "rulebook"
+    with pytest.raises(ValueError, match="unknown subm impl"):
+        tb.subm_conv3d(SparseTensor.from_coords(torch.zeros(2, 1), torch.zeros(2, 3, dtype=torch.long)),
+                       torch.zeros(1, 3, 3, 3, 1), None, impl="dense")
+
+
 def test_resolve_backend():
     assert resolve_backend("auto", "cpu") == "torch"
     with pytest.raises(ValueError, match="unknown sparse backend"):

@@ -7,21 +7,50 @@ a checkpoint moves between backends unchanged. Dense equivalents (checked in the
 * k2/s2 down: ``F.conv3d(..., stride=2)`` at the parents ``floor(c / 2)``,
 * k2 inverse: ``F.conv_transpose3d(..., W.permute(4, 0, 1, 2, 3), stride=2)`` at the children.
 
-Rulebooks are gather tables (row of the neighbour / child at each kernel tap, a zero row where
-absent), so each conv is one gather and one GEMM per chunk of rows: no scatter in the forward
-pass, and results are deterministic on CPU and GPU.
+Two submanifold implementations, held together by the tests (forward, backward, gradcheck):
+
+* ``impl="rulebook"`` (default; spconv's native algorithm): per kernel offset the (in_row,
+  out_row) pairs that exist; each tap gathers only its pairs, runs one GEMM with that tap's weight
+  and adds into its output rows. The centre tap pairs every row with itself (one GEMM, no
+  gather). A surface voxel has ~11 of its 27 neighbour sites (42 % on bench/head.py's sphere),
+  so this skips ~60 % of the multiplies; autograd keeps only the gathered pairs for backward.
+  Deterministic: within one tap every output row occurs at most once, so each ``index_add_`` adds
+  at most one term per element, and the taps are added in a fixed order.
+* ``impl="gather"`` (the reference): a (V, k^3) gather table (a zero row where a neighbour is
+  absent), one gather and one GEMM per chunk of rows, absent taps multiplied as zeros.
+
+The k2/s2 down conv uses a gather table of the 8 children and the inverse one GEMM to all 8
+children, then a pick.
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+from collections.abc import Iterator
 
 import torch
 from torch import Tensor
 
 from .tensor import SparseTensor
 
-__all__ = ["subm_conv3d", "down_conv3d", "inverse_conv3d", "coord_keys"]
+__all__ = ["SUBM_IMPLS", "use_subm_impl", "subm_conv3d", "down_conv3d", "inverse_conv3d", "coord_keys"]
+
+SUBM_IMPLS = ("rulebook", "gather")
+SUBM_IMPL = "rulebook"  # what impl=None means; bench/head.py --compare switches it
+
+
+@contextlib.contextmanager
+def use_subm_impl(impl: str) -> Iterator[None]:
+    """Run the enclosed block's submanifold convs (impl=None) with ``impl`` (benchmarks, tests)."""
+    global SUBM_IMPL
+    if impl not in SUBM_IMPLS:
+        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS}")
+    old, SUBM_IMPL = SUBM_IMPL, impl
+    try:
+        yield
+    finally:
+        SUBM_IMPL = old
 
 
 def coord_keys(coords: Tensor, lo: Tensor, ext: Tensor) -> Tensor:
@@ -35,7 +64,7 @@ def coord_keys(coords: Tensor, lo: Tensor, ext: Tensor) -> Tensor:
 _CHUNK_ELEMS = 1 << 24  # gathered (rows x taps x C_in) elements per matmul
 
 
-def _neighbour_table(x: SparseTensor, k: int) -> Tensor:
+def _neighbour_table(x: SparseTensor, k: int, cache: bool = True) -> Tensor:
     """(V, k^3) row of the neighbour at each kernel offset (x, y, z order), V where absent."""
     key = ("subm", x.stride, k)
     if key in x.cache:
@@ -54,7 +83,8 @@ def _neighbour_table(x: SparseTensor, k: int) -> Tensor:
         pos = torch.searchsorted(skeys, q).clamp_max(len(skeys) - 1)
         cols.append(torch.where(skeys[pos] == q, perm[pos], torch.full_like(pos, len(c))))
     table = torch.stack(cols, 1)
-    x.cache[key] = table
+    if cache:
+        x.cache[key] = table
     return table
 
 
@@ -68,11 +98,54 @@ def _gather_matmul(feats: Tensor, table: Tensor, w: Tensor) -> Tensor:
     return torch.cat(parts) if parts else feats.new_zeros(0, cout)
 
 
-def subm_conv3d(x: SparseTensor, weight: Tensor, bias: Tensor | None) -> SparseTensor:
-    """Submanifold conv (output sites = input sites). weight: (C_out, k, k, k, C_in)."""
+def _rulebook(x: SparseTensor, k: int) -> list[tuple[Tensor, Tensor]]:
+    """Per kernel tap (x, y, z order): (in_rows, out_rows) of the neighbour pairs that exist,
+    out_rows ascending; the centre tap is left empty (it is the identity pairing)."""
+    key = ("subm_rulebook", x.stride, k)
+    if key in x.cache:
+        return x.cache[key]
+    table = _neighbour_table(x, k, cache=False)
+    centre = k**3 // 2
+    empty = table.new_zeros(0)
+    rules = []
+    for t in range(k**3):
+        if t == centre:
+            rules.append((empty, empty))
+            continue
+        out_rows = torch.nonzero(table[:, t] < len(table)).squeeze(1)
+        rules.append((table[out_rows, t], out_rows))
+    x.cache[key] = rules
+    return rules
+
+
+def _rulebook_matmul(feats: Tensor, rules: list[tuple[Tensor, Tensor]], w: Tensor) -> Tensor:
+    """out = feats @ w[centre] + sum_t scatter(out_rows_t, feats[in_rows_t] @ w[t]).
+    w: (T, C_in, C_out); pairs are processed in chunks of ``_CHUNK_ELEMS`` gathered elements."""
+    centre = w.shape[0] // 2
+    out = feats @ w[centre]
+    step = max(1, _CHUNK_ELEMS // max(1, feats.shape[1]))
+    for t, (rows_in, rows_out) in enumerate(rules):
+        for a in range(0, len(rows_out), step):
+            # unique rows within a tap: one add per element, deterministic on CPU and CUDA
+            out.index_add_(0, rows_out[a:a + step], feats.index_select(0, rows_in[a:a + step]) @ w[t])
+    return out
+
+
+def subm_conv3d(
+    x: SparseTensor, weight: Tensor, bias: Tensor | None, impl: str | None = None
+) -> SparseTensor:
+    """Submanifold conv (output sites = input sites). weight: (C_out, k, k, k, C_in);
+    impl: "rulebook" (only the neighbour pairs that exist), "gather" (the reference) or None
+    (``SUBM_IMPL``, the rulebook unless :func:`use_subm_impl` says otherwise)."""
+    impl = SUBM_IMPL if impl is None else impl
     k = weight.shape[1]
     w = weight.reshape(weight.shape[0], k**3, weight.shape[-1]).permute(1, 2, 0)  # (T, C_in, C_out)
-    out = _gather_matmul(x.feats, _neighbour_table(x, k), w)
+    if impl == "rulebook":
+        out = _rulebook_matmul(x.feats, _rulebook(x, k), w)
+    elif impl == "gather":
+        out = _gather_matmul(x.feats, _neighbour_table(x, k), w)
+    else:
+        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS}")
     if bias is not None:
         out = out + bias
     return x.replace(out)
