@@ -22,16 +22,18 @@ def room():
     return render_views(scene, cams)
 
 
-@pytest.mark.parametrize("terms", ["rgb", "depth", "rgb+depth"])
-def test_fit_recovers_a_known_scale(room, terms):
+@pytest.mark.parametrize(("terms", "tol"), [("rgb", 0.04), ("rgb+depth", 0.04), ("depth", 0.12)])
+def test_fit_recovers_a_known_scale(room, terms, tol):
+    """Exact depth at a wrong scale: the vote finds the factor (the depth term alone is the
+    blunter one: its per-pixel curves are shallow on planes, hence the wider tolerance)."""
     wd = 0.0 if terms == "rgb" else 1.0
     wr = 0.0 if terms == "depth" else 1.0
     for true in (0.4, 2.5):  # depth given at 1/true of its real size
         k, info = fit_depth_scale(room.depths / true, room.cameras, images=room.images, w_depth=wd,
                                   w_rgb=wr, span=8.0, pixels=1024)
         assert info["used"], info
-        assert k == pytest.approx(true, rel=0.04), (terms, true, k)
-        assert info["cost"] < info["cost_init"]
+        assert k == pytest.approx(true, rel=tol), (terms, true, k)
+        assert info["cost"] < info["cost_init"] and info["votes"] >= 32
 
 
 def test_cost_is_lowest_at_the_true_scale(room):
@@ -75,7 +77,8 @@ def test_rotation_angle_loss_is_the_geodesic_angle():
     want = rotation_angle(A.transpose(-1, -2) @ B).mean()
     assert float(rotation_angle_loss(A, B)) == pytest.approx(float(want), abs=1e-9)
     near = _rots(16, 2, scale=1e-4)  # tiny angles: accurate, not swamped by the eps
-    assert float(rotation_angle_loss(A, A @ near)) == pytest.approx(float(rotation_angle(near).mean()), rel=1e-6)
+    want_near = float(rotation_angle(near).mean())
+    assert float(rotation_angle_loss(A, A @ near)) == pytest.approx(want_near, rel=1e-6)
 
 
 def test_rotation_angle_loss_gradients():
@@ -134,3 +137,26 @@ def test_lift_inputs_use_the_given_cameras_and_a_fitted_scale(room):
     res_p = run_tto(net, v.images, v.cameras, cfg=cfg.replace(lift_cameras="predicted", scale_fit="none"))
     cams_p, depth_p = res_p.lift_inputs()
     assert torch.allclose(cams_p.w2c, res_p.cameras_user.w2c) and torch.equal(depth_p, res_p.depth_user)
+
+
+def test_textureless_images_do_not_vote(room):
+    """A flat grey room has no parallax to measure in colour: the fit keeps its initial scale."""
+    grey = torch.full_like(room.images, 0.5)
+    k, info = fit_depth_scale(room.depths * 3.0, room.cameras, init=0.9, images=grey, w_depth=0.0)
+    assert k == 0.9 and not info["used"] and "clear optimum" in info["reason"]
+
+
+def test_vote_tolerates_an_imperfect_depth_shape(room):
+    """Per-view scale errors of up to 15 % and a smooth warp (what a weak VFM gives): the colour
+    vote still lands near the scale that best fits the truth."""
+    g = torch.Generator().manual_seed(3)
+    V, H, W = room.depths.shape
+    per_view = torch.exp(0.15 * (2 * torch.rand(V, 1, 1, generator=g) - 1))
+    yy = torch.linspace(-1, 1, H)[:, None]
+    xx = torch.linspace(-1, 1, W)[None]
+    warp = torch.exp(0.08 * torch.sin(2.0 * xx + 1.0) * torch.cos(1.5 * yy))
+    bad = room.depths * per_view * warp / 2.0
+    m = torch.isfinite(room.depths)
+    best = float((room.depths[m] / bad[m]).median())  # ~2
+    k, info = fit_depth_scale(bad, room.cameras, images=room.images, w_depth=0.0)
+    assert info["used"] and k == pytest.approx(best, rel=0.1), (k, best)

@@ -63,7 +63,9 @@ def _tiny() -> VoxelTTOConfig:
                     head_out_channels=[8, 16, 32, 32], cam_enc_heads=2, cam_enc_depth=1)
     head = HeadConfig.preset("tiny")
     head.voxel.voxel_size = 0.02
-    return VoxelTTOConfig(vfm=vfm, head=head)
+    # a 32-wide network moves little per Adam step at DA3's lr; 3e-2 was the best of
+    # 1e-3 .. 1e-1 for the bundled weights' 20-step TTO (docs/demo_weights.md)
+    return VoxelTTOConfig(vfm=vfm, head=head, tto=TTOConfig(lr=3e-2))
 
 
 @dataclass

@@ -6,8 +6,9 @@ from the *predicted* camera translations, the least reliable part of the predict
 wrong depth scale misplaces every lifted point once the depth is lifted with the given cameras.
 The given cameras fix the scale themselves: lifted with the right factor ``k``, a pixel of view
 ``i`` lands in view ``j`` at the depth that view ``j`` predicts there; with a wrong factor the
-fixed baselines put it elsewhere. :func:`fit_depth_scale` minimises that cross-view disagreement
-over ``k`` (one dimension: a coarse log grid, then a fine one around the best value).
+fixed baselines put it elsewhere. :func:`fit_depth_scale` lets every sampled pixel vote for
+the ``k`` that minimises its own disagreement and takes the median vote (a coarse log grid,
+then a fine one around it).
 
     k, info = fit_depth_scale(depth_user, given_cameras, init=1.0)
     depth_user = depth_user * k
@@ -26,6 +27,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
@@ -63,6 +65,20 @@ def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, c
     j's depth at its nearest pixel) plus ``w_rgb * min(|colour error|, trunc_rgb)`` rescaled to
     [0, trunc]; a point outside view j or behind it costs the cap of each term.
     """
+    caps = w_depth * trunc + w_rgb * trunc
+    total = torch.zeros(scales.numel(), dtype=torch.float64)
+    count = 0
+    for _, _, c, ok in _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, trunc,
+                                   trunc_rgb, seed):
+        total += torch.where(torch.isfinite(c), c, torch.full_like(c, caps))[:, ok].sum(1).cpu()
+        count += int(ok.sum())
+    return total / max(count, 1)
+
+
+def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, trunc, trunc_rgb, seed):
+    """Yields (i, j, cost (S, P), sampled (P,)) for every ordered view pair: the capped terms of
+    the sampled pixels of view i in view j, NaN where the point is not seen by j at that scale
+    (outside, behind, or on invalid depth for the depth term)."""
     V, H, W = depth.shape
     if len(cameras) != V or (cameras.height, cameras.width) != (H, W):
         raise ValueError(f"need {V} cameras of {H}x{W} images, got {len(cameras)} of "
@@ -73,8 +89,9 @@ def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, c
     if not bool((scales > 0).all()):
         raise ValueError("scales must be positive")
     d = depth.detach().to(torch.float64)
-    w2c = cameras.w2c.detach().to(torch.float64)
-    K = cameras.K.detach().to(torch.float64)
+    w2c = cameras.w2c.detach().to(torch.float64).to(d.device)
+    K = cameras.K.detach().to(torch.float64).to(d.device)
+    scales = scales.to(d.device)
     gen = torch.Generator().manual_seed(seed)
     idx, ok = _samples(d, None if conf is None else conf.detach(), pixels, gen)
     ys = (idx // W).to(torch.float64) + 0.5
@@ -87,10 +104,9 @@ def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, c
     C = -torch.einsum("vji,vj->vi", R, t)  # centres
     rays_w = torch.einsum("vji,vpj->vpi", R, rays_c)  # R^T ray
     dflat = d.reshape(V, -1)
-    total = torch.zeros(len(scales), dtype=torch.float64, device=d.device)
-    count = 0
-    if images is not None:
-        img = images.detach().to(torch.float64)
+    use_rgb = images is not None and w_rgb > 0
+    if use_rgb:
+        img = images.detach().to(torch.float64).to(d.device)
         col_i = torch.gather(img.reshape(V, 3, -1), 2, idx[:, None].expand(-1, 3, -1))  # (V, 3, P)
     for i in range(V):
         X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w[i])[None]  # (S, P, 3)
@@ -104,44 +120,69 @@ def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, c
             u = K[j, 0, 0] * pc[..., 0] / zs + K[j, 0, 2]
             v = K[j, 1, 1] * pc[..., 1] / zs + K[j, 1, 2]
             inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            ui = u.clamp(0, W - 1).long()
-            vi = v.clamp(0, H - 1).long()
-            dj = dflat[j][vi * W + ui]
-            good = inside & torch.isfinite(dj) & (dj > 0) & ok[i][None]
-            dj = torch.where(good, dj, torch.ones_like(dj))
-            r = (torch.log(zs) - torch.log(dj * scales[:, None])).abs()
-            r = torch.where(good, r.clamp_max(trunc), torch.full_like(r, trunc))
-            total += w_depth * (r * ok[i][None]).sum(1)
-            if images is not None and w_rgb > 0:
+            cost = torch.zeros_like(z)
+            seen = inside
+            if w_depth > 0:
+                dj = dflat[j][v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()]
+                seen = seen & torch.isfinite(dj) & (dj > 0)
+                dj = torch.where(seen, dj, torch.ones_like(dj))
+                r = (torch.log(zs) - torch.log(dj * scales[:, None])).abs()
+                cost = cost + w_depth * r.clamp_max(trunc)
+            if use_rgb:
                 grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)[None]  # (1, S, P, 2)
-                cj = torch.nn.functional.grid_sample(img[j:j + 1], grid, mode="bilinear",
-                                                     align_corners=False)[0]  # (3, S, P)
-                e = (cj - col_i[i][:, None]).abs().mean(0)
-                e = torch.where(inside, e.clamp_max(trunc_rgb), torch.full_like(e, trunc_rgb))
-                e = e * (trunc / trunc_rgb)  # both terms on the same [0, trunc] range
-                total += w_rgb * (e * ok[i][None]).sum(1)
-            count += int(ok[i].sum())
-    return total / max(count, 1)
+                cj = F.grid_sample(img[j:j + 1], grid, mode="bilinear", padding_mode="border",
+                                   align_corners=False)[0]  # (3, S, P)
+                e = (cj - col_i[i][:, None]).abs().mean(0).clamp_max(trunc_rgb)
+                cost = cost + w_rgb * e * (trunc / trunc_rgb)  # both terms on the same [0, trunc] range
+            yield i, j, torch.where(seen, cost, torch.full_like(cost, float("nan"))), ok[i]
 
 
-def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span: float = 4.0,
+def _votes(pairs, log_grid: Tensor, distinct: float) -> Tensor:
+    """Log-scales voted by the (pixel, other view) cost curves with a clear interior minimum:
+    seen at the minimum and both grid neighbours, not at the grid's edge, and deeper than the
+    curve's median (over the scales where it is seen) by ``distinct``."""
+    out = []
+    n = len(log_grid)
+    for _, _, c, ok in pairs:
+        c = c[:, ok]
+        finite = torch.isfinite(c)
+        mn, b = torch.where(finite, c, torch.full_like(c, float("inf"))).min(0)
+        inner = (b > 0) & (b < n - 1)
+        bl, br = (b - 1).clamp_min(0), (b + 1).clamp_max(n - 1)
+        cols = torch.arange(c.shape[1], device=c.device)
+        nb = finite[bl, cols] & finite[br, cols]
+        sharp = c.nanmedian(0).values - mn > distinct
+        good = inner & nb & sharp & torch.isfinite(mn)
+        out.append(log_grid.to(c.device)[b[good]])
+    return torch.cat(out) if out else log_grid.new_zeros(0)
+
+
+def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span: float = 8.0,
                     conf: Tensor | None = None, images: Tensor | None = None, w_depth: float = 1.0,
                     w_rgb: float = 1.0, coarse: int = 49, fine: int = 25, pixels: int = 2048,
-                    trunc: float = 0.2, seed: int = 0) -> tuple[float, dict]:
-    """The factor ``k`` in ``[init / span, init * span]`` that minimises
-    :func:`depth_consistency_cost` of ``k * depth`` under ``cameras``.
+                    trunc: float = 0.2, distinct: float = 0.1, min_votes: int = 32,
+                    seed: int = 0) -> tuple[float, dict]:
+    """The factor ``k`` in ``[init / span, init * span]`` that best reconciles ``k * depth``
+    with ``cameras`` (the terms of :func:`depth_consistency_cost`).
 
-    Returns (k, info) with info = {"scale", "init", "cost_init", "cost", "used"} (+ "reason"
-    when not used); ``used`` is False and k = init when the cameras have no baseline, the cost
-    does not depend on k, keeps falling at the edge of the search (k -> 0 or infinity: no
-    parallax left to measure) or is not lowered. ``images`` (V, 3, H, W) enable the colour
+    Each sampled pixel votes, in each other view that sees it, for the scale that minimises its
+    cost curve there, when that curve has a clear interior minimum (its median minus its minimum
+    exceeds ``distinct * trunc``); k is the median vote, on a coarse log grid and then on a fine
+    one around it. Voting, rather than minimising the mean cost, keeps the optimum sharp when
+    the depth map's shape is imperfect, and ignores textureless pixels (flat curves) and the
+    parallax-free limit k -> infinity that a mean cost drifts towards with short baselines.
+
+    Returns (k, info) with info = {"scale", "init", "votes", "cost_init", "cost", "used"}
+    (+ "reason" when not used): ``used`` is False and k = init when the cameras have no
+    baseline or fewer than ``min_votes`` pixels vote. ``images`` (V, 3, H, W) enable the colour
     term (weight ``w_rgb``), ``w_depth`` weighs the depth term.
     """
     if not (init > 0 and math.isfinite(init)):
         raise ValueError(f"init must be a positive finite scale, got {init}")
     if span <= 1:
         raise ValueError(f"span must be > 1, got {span}")
-    info = {"scale": float(init), "init": float(init), "cost_init": None, "cost": None, "used": False}
+    info: dict = {"scale": float(init), "init": float(init), "votes": 0, "cost_init": None, "cost": None,
+                  "used": False}
     centres = cameras.centers.detach().double()
     base = (centres - centres.mean(0)).norm(dim=-1).max()
     d = depth.detach().double()
@@ -152,23 +193,18 @@ def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span:
     kw = dict(conf=conf, images=images, w_depth=w_depth, w_rgb=w_rgb, pixels=pixels, trunc=trunc, seed=seed)
     lo, hi = math.log(init / span), math.log(init * span)
     grid = torch.linspace(lo, hi, coarse, dtype=torch.float64)
-    cost = depth_consistency_cost(depth, cameras, grid.exp(), **kw)
-    c_init = float(depth_consistency_cost(depth, cameras, torch.tensor([init]), **kw)[0])
-    info["cost_init"] = c_init
-    if float(cost.max() - cost.min()) < 1e-3 * trunc:  # flat: the scale is unobservable here
-        info.update(cost=c_init, reason="flat cost")
+    kp = (conf, images, w_depth, w_rgb, pixels, trunc, 0.3, seed)
+    votes = _votes(_pair_terms(depth, cameras, grid.exp(), *kp), grid, distinct * trunc)
+    if len(votes) < min_votes:
+        info.update(votes=len(votes), reason=f"only {len(votes)} pixels with a clear optimum")
         return float(init), info
-    b = int(cost.argmin())
+    centre = float(votes.median())
     step = (hi - lo) / (coarse - 1)
-    g2 = torch.linspace(float(grid[b]) - step, float(grid[b]) + step, fine, dtype=torch.float64)
-    c2 = depth_consistency_cost(depth, cameras, g2.exp(), **kw)
-    b2 = int(c2.argmin())
-    k, c = float(g2[b2].exp()), float(c2[b2])
-    if b in (0, coarse - 1):  # the cost keeps falling at the search edge: no interior optimum
-        info.update(cost=c_init, reason="optimum at the search edge")
-        return float(init), info
-    if c >= c_init:  # never worse than where we started
-        info["cost"] = c_init
-        return float(init), info
-    info.update(scale=k, cost=c, used=True)
+    g2 = torch.linspace(centre - 2 * step, centre + 2 * step, fine, dtype=torch.float64)
+    v2 = _votes(_pair_terms(depth, cameras, g2.exp(), *kp), g2, distinct * trunc)
+    if len(v2) >= min_votes:
+        centre, votes = float(v2.median()), v2
+    k = math.exp(centre)
+    cost = depth_consistency_cost(depth, cameras, torch.tensor([init, k]), **kw)
+    info.update(scale=k, votes=len(votes), cost_init=float(cost[0]), cost=float(cost[1]), used=True)
     return k, info
