@@ -1,12 +1,14 @@
-# Demo weights, stage 2 (issue 11): the tiny preset's voxel head trained on procedural clips with
-# the stage-1 VFM frozen; see scripts/train_demo_weights.sh.
+# Demo weights, last stage (issue 11): the tiny preset's voxel head trained on procedural rooms with
+# the VFM frozen, fed as the posed demo run feeds it (vfm_input: unposed = the VFM without cameras,
+# its depth scale fitted to the clip's cameras, lifted with them); see scripts/train_demo_weights.sh.
 mode: head
 model:
   kind: voxeltto
   preset: tiny
   overrides: []
   init: null
-  vfm_weights: null  # scripts/train_demo_weights.sh sets the stage-1 VFM weights
+  vfm_weights: null  # scripts/train_demo_weights.sh sets the trained VFM's weights
+  vfm_input: unposed
 loss:
   depth: 0.25
   align: 0.25
@@ -36,8 +38,10 @@ data:
   - kind: procedural
     path: null
     weight: 1.0
+    scenes:
+    - room
   batch_size: 1
-  min_frames: 2
+  min_frames: 3
   max_frames: 4
   height: 56
   width: 84

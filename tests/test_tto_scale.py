@@ -160,3 +160,26 @@ def test_vote_tolerates_an_imperfect_depth_shape(room):
     best = float((room.depths[m] / bad[m]).median())  # ~2
     k, info = fit_depth_scale(bad, room.cameras, images=room.images, w_depth=0.0)
     assert info["used"] and k == pytest.approx(best, rel=0.1), (k, best)
+
+
+def test_keep_best_ends_on_the_lowest_loss(room):
+    """At a step size that makes Adam overshoot, TTO returns the adapters of the lowest loss seen."""
+    from voxeltto.model import VoxelTTOConfig
+    from voxeltto.tto.align import to_homogeneous
+    from voxeltto.vfm import DA3Net
+
+    torch.manual_seed(0)
+    net = DA3Net(VoxelTTOConfig.preset("tiny").vfm)
+    v = room.select(list(range(4)))
+
+    def final_loss(res):
+        cams = res.output.cameras(0)
+        loss, _ = tto_loss(to_homogeneous(cams.w2c), cams.K, v.cameras.w2c, v.cameras.K, (v.height, v.width))
+        return float(loss)
+
+    cfg = TTOConfig(steps=8, lr=0.5, progress=False, scale_fit="none")
+    best = run_tto(net, v.images, v.cameras, cfg=cfg)
+    last = run_tto(net, v.images, v.cameras, cfg=cfg.replace(keep_best=False))
+    lowest = min(r["loss"] for r in best.history)
+    assert final_loss(best) <= lowest + 1e-5
+    assert final_loss(last) > lowest  # the overshoot this guards against

@@ -63,9 +63,9 @@ def _tiny() -> VoxelTTOConfig:
                     head_out_channels=[8, 16, 32, 32], cam_enc_heads=2, cam_enc_depth=1)
     head = HeadConfig.preset("tiny")
     head.voxel.voxel_size = 0.02
-    # a 32-wide network moves little per Adam step at DA3's lr; 3e-2 was the best of
-    # 1e-3 .. 1e-1 for the bundled weights' 20-step TTO (docs/demo_weights.md)
-    return VoxelTTOConfig(vfm=vfm, head=head, tto=TTOConfig(lr=3e-2))
+    # a 32-wide network moves little per Adam step at DA3's lr: lr, rank and translation weight
+    # from a sweep of the bundled weights' 20-step TTO on unseen rooms (docs/demo_weights.md)
+    return VoxelTTOConfig(vfm=vfm, head=head, tto=TTOConfig(lr=3e-2, rank=16, w_t=0.1))
 
 
 @dataclass
@@ -176,10 +176,39 @@ class VoxelTTO(nn.Module):
                 depth = out.depth[0] * med  # DA3's median-normalised units -> the TTO frame
         return out, cams, depth, sim
 
-    def forward(self, images: Tensor, cameras: Cameras | None = None) -> VoxelTTOOutput:
-        """images (N, 3, H, W) in [0, 1], H and W multiples of 14; cameras: optional N user cameras."""
-        out, cams, depth, sim = self.run_vfm(images, cameras)
+    def forward(self, images: Tensor, cameras: Cameras | None = None, *,
+                vfm_input: str = "cameras") -> VoxelTTOOutput:
+        """images (N, 3, H, W) in [0, 1], H and W multiples of 14; cameras: optional N user cameras.
+
+        vfm_input (with cameras): ``"cameras"`` conditions the VFM on them (DA3's posed mode);
+        ``"unposed"`` runs it without them, as the posed inference path does before TTO: its
+        depth is brought into the cameras' frame (trajectory alignment, then the depth scale
+        fitted to the given cameras, ``self.cfg.tto``) and lifted with the given cameras.
+        """
+        if cameras is not None and vfm_input == "unposed":
+            out, cams, depth, sim = self._run_vfm_unposed_lift(images, cameras)
+        elif vfm_input in ("cameras", "unposed"):
+            out, cams, depth, sim = self.run_vfm(images, cameras)
+        else:
+            raise ValueError(f"vfm_input must be 'cameras' or 'unposed', got {vfm_input!r}")
         feats = [p[0] for p, _ in out.feats]
         h = self.head(feats, images, depth, out.depth_conf[0], cams)
         d = h.decoded
         return VoxelTTOOutput(out, cams, depth, sim, h.voxels, d.gaussians, d.voxel, d.child, h.pixel_feats)
+
+    def _run_vfm_unposed_lift(self, images: Tensor, cameras: Cameras
+                              ) -> tuple[VFMOutput, Cameras, Tensor, Sim3]:
+        from voxeltto.tto.loop import align_to_user, prepare_lift
+
+        n = images.shape[0]
+        if len(cameras) != n or (cameras.height, cameras.width) != tuple(images.shape[-2:]):
+            raise ValueError(f"cameras ({len(cameras)} of {cameras.height}x{cameras.width}) do not "
+                             f"match images {n}x{images.shape[-2]}x{images.shape[-1]}")
+        cameras = cameras.to(device=images.device, dtype=torch.float32)
+        with torch.no_grad():
+            out = self.vfm(imagenet_normalize(images)[None], ref_view_strategy=self.cfg.ref_view_strategy)
+            res = prepare_lift(align_to_user(out, list(range(n)), cameras), images, cameras, self.cfg.tto)
+        cams_u, depth_u = res.lift_inputs()
+        u2h = res.user_to_head
+        cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
+        return out, cams_h, depth_u * u2h.s, u2h

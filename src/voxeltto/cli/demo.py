@@ -1,12 +1,14 @@
 """``voxeltto demo``: the embedded-default end-to-end run (what ``make demo`` runs).
 
 A procedural room that no training run has seen (fixed seed) is ray-cast into 12 frames of a
-video-like trajectory; 8 are inputs and 4 are held back as test views. The scene is
+video-like trajectory (56x84 by default: the bundled tiny VFM's training size); 8 are inputs and
+4 are held back as test views. The scene is
 reconstructed three times and every result is scored on the held-back views:
 
 1. **unposed**: images only; the model predicts cameras, the test cameras are placed by the
    first-camera alignment of the input trajectories (the TTO convention);
-2. **posed + TTO**: images and the true cameras; LoRA test-time optimization aligns the VFM;
+2. **posed + TTO**: images and the true cameras; LoRA test-time optimization aligns the VFM,
+   whose depth is then scaled to the given cameras (``voxeltto.tto.scale``) and lifted with them;
 3. **geometry oracle**: the true depth and cameras go straight into the voxel head (lift,
    voxelize, U-Net, self-splitting decoder) and the V renderer. This isolates the head and the
    renderer from the VFM, so it is meaningful even when the VFM is untrained.
@@ -42,7 +44,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None,
                    help="weights file/folder/hub id (default: the preset's bundled weights, else untrained)")
     p.add_argument("--tto-steps", type=int, default=20, help="TTO steps for the posed run (default: 20)")
-    p.add_argument("--size", default="112x168", help="image size HxW, multiples of 14 (default: 112x168)")
+    p.add_argument("--size", default="56x84",
+                   help="image size HxW, multiples of 14 (default: 56x84, the size the bundled tiny VFM was "
+                        "trained at; other sizes change its patch grid)")
     p.add_argument("--renderer", default="V", choices=["V", "R"])
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p

@@ -95,13 +95,17 @@ class DataConfig(Config):
 class ModelSpec(Config):
     """Which model is trained. ``kind``: ``voxeltto`` (frozen VFM + trainable head) or ``toy``.
     ``preset`` names the model preset; ``init`` an optional safetensors file of head weights;
-    ``vfm_weights`` an optional safetensors file for the frozen VFM."""
+    ``vfm_weights`` an optional safetensors file for the frozen VFM. ``vfm_input``: how the head
+    gets its depth in head mode, ``cameras`` (the VFM conditioned on the clip's cameras) or
+    ``unposed`` (the VFM without them, its depth scale fitted to the cameras: the posed
+    inference path, see :meth:`voxeltto.model.VoxelTTO.forward`)."""
 
     kind: Literal["voxeltto", "toy", "vfm"] = "voxeltto"
     preset: str = "tiny"
     overrides: list[str] = field(default_factory=list)
     init: str | None = None
     vfm_weights: str | None = None
+    vfm_input: Literal["cameras", "unposed"] = "cameras"
 
 
 @dataclass

@@ -28,13 +28,17 @@ __all__ = ["VoxelTTOTask"]
 class VoxelTTOTask(nn.Module):
     find_unused_parameters = True  # a clip may leave parts of the sparse U-Net unused
 
-    def __init__(self, model: nn.Module, render_mode: str = "V", *, near: float = 0.01):
+    def __init__(self, model: nn.Module, render_mode: str = "V", *, near: float = 0.01,
+                 vfm_input: str = "cameras"):
         super().__init__()
         if render_mode not in ("V", "R"):
             raise ConfigError(f"loss.render_mode must be 'V' or 'R', got {render_mode!r}")
+        if vfm_input not in ("cameras", "unposed"):
+            raise ConfigError(f"model.vfm_input must be 'cameras' or 'unposed', got {vfm_input!r}")
         self.model = model
         self.render_mode = render_mode
         self.near = near
+        self.vfm_input = vfm_input
 
     @property
     def trainable(self) -> nn.Module:
@@ -65,7 +69,7 @@ class VoxelTTOTask(nn.Module):
                 warnings.warn(f"model.vfm_weights {p}: ignoring {len(rep.unexpected)} key(s) the model does "
                               f"not use, e.g. {rep.unexpected[:3]}", stacklevel=2)
             model.vfm.requires_grad_(False)
-        return cls(model, loss.render_mode)
+        return cls(model, loss.render_mode, vfm_input=spec.vfm_input)
 
     def set_grad_checkpointing(self, on: bool) -> None:
         """Recompute the head's activations in backward (the renderer checkpoints its own chunks)."""
@@ -76,7 +80,7 @@ class VoxelTTOTask(nn.Module):
         self._ckpt = bool(on)
 
     def _head_forward(self, views: Views):
-        return self.model(views.images, views.cameras)
+        return self.model(views.images, views.cameras, vfm_input=self.vfm_input)
 
     def forward(self, views: Views) -> TrainPrediction:
         from voxeltto.render import render

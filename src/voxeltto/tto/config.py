@@ -32,6 +32,8 @@ class TTOConfig(Config):
     lambda_K: float = 0.1  # intrinsics term (0 disables it)
     beta_t: float = 0.1  # SmoothL1 transition of the (unit-mean-distance) translations
     beta_K: float = 0.01  # SmoothL1 transition of the image-size-normalised intrinsics
+    schedule: str = "constant"  # "constant" or "cosine" (to 0.1 lr over the steps)
+    keep_best: bool = True  # end on the adapters with the lowest loss seen (Adam at a high lr oscillates)
     early_stop_loss: float = 0.0  # stop once the loss is below this (0: never)
     early_stop_patience: int = 0  # stop after this many steps without a 1% improvement (0: never)
     ref_view_strategy: str = "first"  # predicted world = input view 0
@@ -44,6 +46,8 @@ class TTOConfig(Config):
     def __post_init__(self) -> None:
         from voxeltto.core.config import ConfigError
 
+        if self.schedule not in ("constant", "cosine"):
+            raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if self.rot_loss not in ("angle", "chordal"):
             raise ConfigError(f"rot_loss must be 'angle' or 'chordal', got {self.rot_loss!r}")
         if self.lift_cameras not in ("given", "predicted"):

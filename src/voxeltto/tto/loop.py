@@ -70,6 +70,10 @@ class TTOResult:
         return self.cameras_user, self.depth_user
 
 
+def rec_loss(loss: Tensor) -> float:
+    return float(loss.detach())
+
+
 def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
     """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
     from .scale import fit_depth_scale
@@ -176,6 +180,10 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
 
     adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
     opt = torch.optim.Adam(adapters.parameters(), lr=cfg.lr)
+    sched = None
+    if cfg.schedule == "cosine" and cfg.steps > 1:
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.steps, eta_min=0.1 * cfg.lr)
+    best_loss, best_state = math.inf, None
     prefix = frozen_prefix(net, x, ref_view_strategy=cfg.ref_view_strategy)
     gt_w2c, gt_K = cameras.w2c, cameras.K
     history: list[dict] = []
@@ -190,9 +198,14 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         loss, parts = tto_loss(to_homogeneous(w2c[0, ids]), K[0, ids], gt_w2c, gt_K, (H, W), cfg)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"TTO loss became {float(loss)} at step {step}")
+        if cfg.keep_best and rec_loss(loss) < best_loss:  # the adapters this loss was computed with
+            best_loss = rec_loss(loss)
+            best_state = {k: v.detach().clone() for k, v in adapters.state_dict().items()}
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
         rot_e, tr_e = pose_errors(w2c[0, ids], gt_w2c)
         rec = dict(parts, step=step, rot_err_deg=float(rot_e.mean()), trans_err=float(tr_e.mean()))
         history.append(rec)
@@ -213,6 +226,13 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
                     break
     if bar is not None:
         bar.close()
+    if cfg.keep_best and best_state is not None:
+        with torch.no_grad():  # the last update's loss was never measured
+            _, w2c, K = net.predict_pose(prefix)
+            final, _ = tto_loss(to_homogeneous(w2c[0, ids]), K[0, ids], gt_w2c, gt_K, (H, W), cfg)
+        if best_loss < float(final):
+            adapters.load_state_dict(best_state)
+            log.info("TTO: keeping the adapters of the lowest loss %.5f (last %.5f)", best_loss, float(final))
     with torch.no_grad():
         out = forward_from_prefix(net, prefix)
     return prepare_lift(align_to_user(out, ids, cameras, history, adapters, None), images, cameras, cfg)

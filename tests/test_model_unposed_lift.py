@@ -1,0 +1,50 @@
+"""VoxelTTO.forward(..., vfm_input="unposed"): the posed inference path without TTO (unposed VFM,
+depth scale fitted to the given cameras, lifted with them), as head training can use it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+from voxeltto.head.normalize import normalize_cameras
+from voxeltto.model import VoxelTTO
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    model = VoxelTTO.from_preset("tiny").eval()
+    scene = make_scene(5, "room")
+    views = render_views(scene, make_trajectory(scene, 3, "video", 28, 42, seed=5))
+    return model, views
+
+
+def test_unposed_lift_uses_the_given_cameras_in_the_head_frame(setup):
+    model, v = setup
+    with torch.no_grad():
+        out = model(v.images, v.cameras, vfm_input="unposed")
+    want, sim = normalize_cameras(v.cameras)
+    assert torch.allclose(out.cameras.w2c, want.w2c, atol=1e-5)
+    assert float(out.normalization.s) == pytest.approx(float(sim.s), rel=1e-5)
+    # back in user units the cameras are the given ones, whatever the VFM predicted
+    assert torch.allclose(out.cameras_user().w2c, v.cameras.w2c, atol=1e-4)
+    assert len(out.gaussians) > 0 and torch.isfinite(out.gaussians.means).all()
+
+
+def test_unposed_lift_trains_the_head_only(setup):
+    from voxeltto.train.config import ConfigError
+    from voxeltto.train.task import VoxelTTOTask
+
+    model, v = setup
+    task = VoxelTTOTask(model, "R", vfm_input="unposed").train()
+    pred = task(v)
+    (pred.rgb.mean() + pred.depth[pred.depth_valid].mean()).backward()
+    head_grads = [p.grad for p in model.head.parameters() if p.grad is not None]
+    assert head_grads and all(torch.isfinite(g).all() for g in head_grads)
+    assert all(p.grad is None for p in model.vfm.parameters())
+    model.zero_grad(set_to_none=True)
+    with pytest.raises(ConfigError, match="vfm_input"):
+        VoxelTTOTask(model, "R", vfm_input="posed")
+    with pytest.raises(ValueError, match="vfm_input"):
+        model(v.images, v.cameras, vfm_input="nope")
