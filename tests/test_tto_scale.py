@@ -11,7 +11,7 @@ from voxeltto.core.geometry import quat_to_rotmat, rotation_angle
 from voxeltto.data.procedural import make_scene, make_trajectory, render_views
 from voxeltto.tto import TTOConfig, run_tto
 from voxeltto.tto.losses import rotation_angle_loss, tto_loss
-from voxeltto.tto.scale import depth_consistency_cost, fit_depth_scale
+from voxeltto.tto.scale import depth_consistency_cost, fit_depth_scale, fit_view_scales
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,9 @@ def test_lift_inputs_use_the_given_cameras_and_a_fitted_scale(room):
     assert torch.allclose(cams.K, v.cameras.K)
     assert not torch.allclose(res.cameras_user.w2c, v.cameras.w2c, atol=1e-3)
     k = float(res.scale_fit["scale"])
-    assert torch.allclose(depth, res.depth_user * k)
+    per_view = torch.tensor(res.scale_fit["per_view"]["scales"]) if "per_view" in res.scale_fit else 1.0
+    assert torch.allclose(depth, res.depth_user * k * torch.as_tensor(per_view).reshape(-1, 1, 1).float(),
+                          rtol=1e-4)
     res_p = run_tto(net, v.images, v.cameras, cfg=cfg.replace(lift_cameras="predicted", scale_fit="none"))
     cams_p, depth_p = res_p.lift_inputs()
     assert torch.allclose(cams_p.w2c, res_p.cameras_user.w2c) and torch.equal(depth_p, res_p.depth_user)
@@ -183,3 +185,13 @@ def test_keep_best_ends_on_the_lowest_loss(room):
     lowest = min(r["loss"] for r in best.history)
     assert final_loss(best) <= lowest + 1e-5
     assert final_loss(last) > lowest  # the overshoot this guards against
+
+
+def test_view_scales_recover_per_view_errors(room):
+    """Exact depth with a known factor per view: each view's own votes undo it."""
+    err = torch.tensor([1.0, 1.25, 0.8, 1.1, 0.9, 1.3, 0.75, 1.0])
+    k, info = fit_view_scales(room.depths * err[:, None, None], room.cameras, images=room.images)
+    assert min(info["votes"]) >= 32, info
+    assert torch.allclose(k * err.double(), torch.ones(8, dtype=torch.float64), rtol=0.04), k * err
+    with pytest.raises(ValueError, match="span"):
+        fit_view_scales(room.depths, room.cameras, span=0.5)

@@ -41,7 +41,8 @@ class TTOConfig(Config):
     progress: bool = True  # tqdm bar with the per-step log
     lift_cameras: str = "given"  # "given" or "predicted" (see the class docstring)
     scale_fit: str = "rgb"  # "rgb", "depth", "rgb+depth" or "none": the consistency terms used
-    scale_span: float = 8.0  # search the depth scale within [1/span, span] x the alignment's
+    scale_span: float = 32.0  # search the depth scale within [1/span, span] x the alignment's
+    scale_per_view: bool = True  # then one factor per view in [1/1.5, 1.5] (tto.scale.fit_view_scales)
 
     def __post_init__(self) -> None:
         from voxeltto.core.config import ConfigError

@@ -76,7 +76,7 @@ def rec_loss(loss: Tensor) -> float:
 
 def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
     """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
-    from .scale import fit_depth_scale
+    from .scale import fit_depth_scale, fit_view_scales
 
     if gt is None or len(res.view_ids) < 2:
         return res
@@ -96,6 +96,12 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
         depth = depth * k
         log.info("depth scale fitted to the lift cameras: x%.4f (%s)", k, "used" if info["used"] else
                  info.get("reason", "kept"))
+        if cfg.scale_per_view and info["used"]:
+            kv, vinfo = fit_view_scales(depth[ids], cams[ids], conf=res.conf[ids], images=images[ids].float(),
+                                        w_depth=wd, w_rgb=wr)
+            depth = depth.clone()
+            depth[ids] = depth[ids] * kv.to(depth)[:, None, None]
+            info = {**info, "per_view": vinfo}
     res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
     return res
 

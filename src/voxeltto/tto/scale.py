@@ -10,8 +10,9 @@ fixed baselines put it elsewhere. :func:`fit_depth_scale` lets every sampled pix
 the ``k`` that minimises its own disagreement and takes the median vote (a coarse log grid,
 then a fine one around it).
 
-    k, info = fit_depth_scale(depth_user, given_cameras, init=1.0)
-    depth_user = depth_user * k
+    k, info = fit_depth_scale(depth_user, given_cameras, images=images, w_depth=0.0)
+    k_v, _ = fit_view_scales(depth_user * k, given_cameras, images=images)  # (V,) per view
+    depth_user = depth_user * k * k_v[:, None, None]
 
 The cost is a truncated mean over sampled pixels and view pairs of a depth term
 ``|log z_j(X_i(k)) - log(k D_j(pi_j(X_i(k))))|`` and/or a colour term ``|I_i(p) - I_j(pi_j(X_i(k)))|``
@@ -32,7 +33,7 @@ from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
 
-__all__ = ["depth_consistency_cost", "fit_depth_scale"]
+__all__ = ["depth_consistency_cost", "fit_depth_scale", "fit_view_scales"]
 
 
 def _samples(depth: Tensor, conf: Tensor | None, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -137,13 +138,14 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
             yield i, j, torch.where(seen, cost, torch.full_like(cost, float("nan"))), ok[i]
 
 
-def _votes(pairs, log_grid: Tensor, distinct: float) -> Tensor:
+def _votes(pairs, log_grid: Tensor, distinct: float) -> tuple[Tensor, Tensor]:
     """Log-scales voted by the (pixel, other view) cost curves with a clear interior minimum:
     seen at the minimum and both grid neighbours, not at the grid's edge, and deeper than the
-    curve's median (over the scales where it is seen) by ``distinct``."""
-    out = []
+    curve's median (over the scales where it is seen) by ``distinct``. Returns (votes, the
+    source view of each vote)."""
+    out, src = [], []
     n = len(log_grid)
-    for _, _, c, ok in pairs:
+    for i, _, c, ok in pairs:
         c = c[:, ok]
         finite = torch.isfinite(c)
         mn, b = torch.where(finite, c, torch.full_like(c, float("inf"))).min(0)
@@ -154,12 +156,43 @@ def _votes(pairs, log_grid: Tensor, distinct: float) -> Tensor:
         sharp = c.nanmedian(0).values - mn > distinct
         good = inner & nb & sharp & torch.isfinite(mn)
         out.append(log_grid.to(c.device)[b[good]])
-    return torch.cat(out) if out else log_grid.new_zeros(0)
+        src.append(torch.full((int(good.sum()),), i, dtype=torch.long, device=c.device))
+    if not out:
+        return log_grid.new_zeros(0), torch.zeros(0, dtype=torch.long)
+    return torch.cat(out), torch.cat(src)
 
 
-def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span: float = 8.0,
+def fit_view_scales(depth: Tensor, cameras: Cameras, *, span: float = 1.5, steps: int = 41,
+                    images: Tensor | None = None, conf: Tensor | None = None, w_depth: float = 0.0,
+                    w_rgb: float = 1.0, pixels: int = 2048, trunc: float = 0.2, distinct: float = 0.1,
+                    min_votes: int = 32, seed: int = 0) -> tuple[Tensor, dict]:
+    """Per-view factors ``k_v`` in ``[1 / span, span]`` for a depth that is already at about the
+    right global scale (:func:`fit_depth_scale`): the median vote of each view's own pixels.
+
+    With the colour term alone (the default) a pixel's cost depends only on its own view's
+    depth, so each view's vote measures that view's scale error against the given cameras; a
+    weak VFM's views disagree in scale by 10-30 %. Views with fewer than ``min_votes`` votes
+    keep 1. Returns ((V,) float64 factors, info {"scales", "votes"}).
+    """
+    if span <= 1:
+        raise ValueError(f"span must be > 1, got {span}")
+    V = depth.shape[0]
+    grid = torch.linspace(-math.log(span), math.log(span), steps, dtype=torch.float64)
+    votes, src = _votes(_pair_terms(depth, cameras, grid.exp(), conf, images, w_depth, w_rgb, pixels, trunc,
+                                    0.3, seed), grid, distinct * trunc)
+    k = torch.ones(V, dtype=torch.float64)
+    counts = []
+    for v in range(V):
+        mine = votes[src == v]
+        counts.append(len(mine))
+        if len(mine) >= min_votes:
+            k[v] = float(mine.median().exp())
+    return k, {"scales": [round(float(x), 5) for x in k], "votes": counts}
+
+
+def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span: float = 32.0,
                     conf: Tensor | None = None, images: Tensor | None = None, w_depth: float = 1.0,
-                    w_rgb: float = 1.0, coarse: int = 49, fine: int = 25, pixels: int = 2048,
+                    w_rgb: float = 1.0, coarse: int = 65, fine: int = 25, pixels: int = 2048,
                     trunc: float = 0.2, distinct: float = 0.1, min_votes: int = 32,
                     seed: int = 0) -> tuple[float, dict]:
     """The factor ``k`` in ``[init / span, init * span]`` that best reconciles ``k * depth``
@@ -194,14 +227,14 @@ def fit_depth_scale(depth: Tensor, cameras: Cameras, init: float = 1.0, *, span:
     lo, hi = math.log(init / span), math.log(init * span)
     grid = torch.linspace(lo, hi, coarse, dtype=torch.float64)
     kp = (conf, images, w_depth, w_rgb, pixels, trunc, 0.3, seed)
-    votes = _votes(_pair_terms(depth, cameras, grid.exp(), *kp), grid, distinct * trunc)
+    votes, _ = _votes(_pair_terms(depth, cameras, grid.exp(), *kp), grid, distinct * trunc)
     if len(votes) < min_votes:
         info.update(votes=len(votes), reason=f"only {len(votes)} pixels with a clear optimum")
         return float(init), info
     centre = float(votes.median())
     step = (hi - lo) / (coarse - 1)
     g2 = torch.linspace(centre - 2 * step, centre + 2 * step, fine, dtype=torch.float64)
-    v2 = _votes(_pair_terms(depth, cameras, g2.exp(), *kp), g2, distinct * trunc)
+    v2, _ = _votes(_pair_terms(depth, cameras, g2.exp(), *kp), g2, distinct * trunc)
     if len(v2) >= min_votes:
         centre, votes = float(v2.median()), v2
     k = math.exp(centre)
