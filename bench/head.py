@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/head.py                                  # CUDA: the full grid
     .venv/bin/python bench/head.py --presets da3-small --views 2    # a CPU-sized subset
+    .venv/bin/python bench/head.py --presets da3-base --views 32 --head-only   # head stages only
 
 For every (preset, views) it times, in one process and one run (median of ``--repeat`` after
 ``--warmup`` runs; peak memory of the last): the VFM forward (camera-conditioned), the feature
@@ -123,7 +124,7 @@ def _timed(fn, device, repeat, warmup):
 
 
 def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, backend: str,
-              compare_backends: bool = False, compare: bool = False) -> dict:
+              compare_backends: bool = False, compare: bool = False, head_only: bool = False) -> dict:
     cfg = VoxelTTOConfig.preset(preset)
     cfg.head.unet.backend = backend
     torch.manual_seed(0)
@@ -136,10 +137,19 @@ def bench_one(preset: str, n: int, size: int, device, repeat: int, warmup: int, 
     head = model.head
     r = {"preset": preset, "views": n, "size": size}
     with torch.no_grad():
-        vfm_out, r["vfm_s"], r["vfm_mem"] = _timed(
-            lambda: model.vfm(x, w2c_da3, ncams.K[None], ref_view_strategy="first"), device, repeat, warmup)
-        feats = [p[0] for p, _ in vfm_out.feats]
-        conf = vfm_out.depth_conf[0]
+        if head_only:  # random tokens of the VFM's shapes; the head's cost does not depend on them
+            hw = (size // cfg.head.dpt.patch_size) ** 2
+            g = torch.Generator(device=device).manual_seed(0)
+            feats = [torch.randn(n, hw, cfg.head.dpt.dim_in, generator=g, device=device) for _ in range(4)]
+            conf = torch.ones(n, size, size, device=device)
+            r["vfm_s"], r["vfm_mem"] = math.nan, 0
+        else:
+            vfm_out, r["vfm_s"], r["vfm_mem"] = _timed(
+                lambda: model.vfm(x, w2c_da3, ncams.K[None], ref_view_strategy="first"),
+                device, repeat, warmup)
+            feats = [p[0] for p, _ in vfm_out.feats]
+            conf = vfm_out.depth_conf[0]
+            del vfm_out
         pf, r["dpt_s"], r["dpt_mem"] = _timed(lambda: head.feature_dpt(feats, images), device, repeat, warmup)
         vox, r["voxelize_s"], r["voxelize_mem"] = _timed(
             lambda: head.voxelize(pf, images, depth, conf, ncams), device, repeat, warmup)
@@ -182,6 +192,10 @@ def main() -> None:
     ap.add_argument("--compare", action="store_true",
                     help="also time the replaced implementations on the same inputs: the full-resolution "
                          "feature-DPT output branch and the gather-table submanifold conv")
+    ap.add_argument("--head-only", action="store_true",
+                    help="skip the VFM forward (the feature DPT gets random tokens of its shapes, "
+                         "confidence 1) for view counts whose VFM forward does not fit the machine; "
+                         "VFM columns read nan")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -196,7 +210,7 @@ def main() -> None:
     for p in args.presets:
         for n in args.views:
             r = bench_one(p, n, args.size, device, args.repeat, args.warmup, args.backend,
-                          args.compare_backends, args.compare)
+                          args.compare_backends, args.compare, args.head_only)
             head_mem = max(r["dpt_mem"], r["voxelize_mem"], r["unet_mem"], r["decode_mem"])
             print(f"| {p} | {n} | {r['vfm_s']:.3f} | {r['dpt_s']:.3f} | {r['voxelize_s']:.3f} | "
                   f"{r['unet_s']:.3f} | {r['decode_s']:.3f} | {r['head_over_vfm']:.1%} | "

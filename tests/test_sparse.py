@@ -157,11 +157,18 @@ def test_gradcheck_float64_rulebook_and_gather():
         assert torch.autograd.gradcheck(fn, (f, w, b))
 
 
-def test_use_subm_impl_switches_the_default():
-    assert tb.SUBM_IMPL == "rulebook"
+def test_use_subm_impl_switches_the_default_and_auto_picks_by_size():
+    assert tb.SUBM_IMPL == "auto"
     with tb.use_subm_impl("gather"):
         assert tb.SUBM_IMPL == "gather"
-    assert tb.SUBM_IMPL == "rulebook"
+    assert tb.SUBM_IMPL == "auto"
+    torch.manual_seed(10)
+    for n, ch, picked in ((200, 4, "gather"), (3000, 16, "rulebook")):
+        c = _coords(n=n, extent=20, seed=10)
+        assert (len(c) * ch < tb.AUTO_GATHER_BELOW) == (picked == "gather")
+        x = SparseTensor.from_coords(torch.randn(len(c), ch), c, backend="torch")
+        w = torch.randn(2, 3, 3, 3, ch)
+        assert torch.equal(tb.subm_conv3d(x, w, None).feats, tb.subm_conv3d(x, w, None, impl=picked).feats)
     with pytest.raises(ValueError, match="unknown subm impl"):
         tb.subm_conv3d(SparseTensor.from_coords(torch.zeros(2, 1), torch.zeros(2, 3, dtype=torch.long)),
                        torch.zeros(1, 3, 3, 3, 1), None, impl="dense")
@@ -176,8 +183,14 @@ def test_resolve_backend():
 
 
 @needs_spconv
+@pytest.mark.parametrize("impl", tb.SUBM_IMPLS)
 @pytest.mark.parametrize("seed", [4, 5, 6])
-def test_spconv_matches_torch_forward_and_backward(seed):
+def test_spconv_matches_torch_forward_and_backward(seed, impl):
+    with tb.use_subm_impl(impl):
+        _spconv_matches_torch(seed)
+
+
+def _spconv_matches_torch(seed):
     torch.manual_seed(seed)
     c = _coords(n=400, extent=10, seed=seed, batch=2)
     f0 = torch.randn(len(c), 4)

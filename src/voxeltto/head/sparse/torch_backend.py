@@ -9,10 +9,11 @@ a checkpoint moves between backends unchanged. Dense equivalents (checked in the
 
 Two submanifold implementations, held together by the tests (forward, backward, gradcheck):
 
-* ``impl="rulebook"`` (default; spconv's native algorithm): per kernel offset the (in_row,
-  out_row) pairs that exist; each tap gathers only its pairs, runs one GEMM with that tap's weight
-  and adds into its output rows. The centre tap pairs every row with itself (one GEMM, no
-  gather). A surface voxel has ~11 of its 27 neighbour sites (42 % on bench/head.py's sphere),
+* ``impl="rulebook"`` (spconv's native algorithm; the default above ``AUTO_GATHER_BELOW``
+  elements): per kernel offset the (in_row, out_row) pairs that exist; each tap gathers only its
+  pairs, runs one GEMM with that tap's weight and adds into its output rows. The centre tap pairs
+  every row with itself (one GEMM, no gather). A surface voxel has ~11 of its 27 neighbour sites
+  (42 % on bench/head.py's sphere),
   so this skips ~60 % of the multiplies; autograd keeps only the gathered pairs for backward.
   Deterministic: within one tap every output row occurs at most once, so each ``index_add_`` adds
   at most one term per element, and the taps are added in a fixed order.
@@ -37,15 +38,19 @@ from .tensor import SparseTensor
 __all__ = ["SUBM_IMPLS", "use_subm_impl", "subm_conv3d", "down_conv3d", "inverse_conv3d", "coord_keys"]
 
 SUBM_IMPLS = ("rulebook", "gather")
-SUBM_IMPL = "rulebook"  # what impl=None means; bench/head.py --compare switches it
+SUBM_IMPL = "auto"  # what impl=None means; bench/head.py --compare switches it
+# "auto": the gather table below this many V x C_in elements, where the rulebook's 26 small
+# GEMMs and scatters cost more than the absent taps' zeros (bench/sparse.py: gather 2.5-3x
+# faster at 858 voxels x 8 channels, about even at ~2k x 16, the rulebook faster from ~3.5k x 16)
+AUTO_GATHER_BELOW = 1 << 15
 
 
 @contextlib.contextmanager
 def use_subm_impl(impl: str) -> Iterator[None]:
     """Run the enclosed block's submanifold convs (impl=None) with ``impl`` (benchmarks, tests)."""
     global SUBM_IMPL
-    if impl not in SUBM_IMPLS:
-        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS}")
+    if impl not in SUBM_IMPLS + ("auto",):
+        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS + ('auto',)}")
     old, SUBM_IMPL = SUBM_IMPL, impl
     try:
         yield
@@ -135,9 +140,12 @@ def subm_conv3d(
     x: SparseTensor, weight: Tensor, bias: Tensor | None, impl: str | None = None
 ) -> SparseTensor:
     """Submanifold conv (output sites = input sites). weight: (C_out, k, k, k, C_in);
-    impl: "rulebook" (only the neighbour pairs that exist), "gather" (the reference) or None
-    (``SUBM_IMPL``, the rulebook unless :func:`use_subm_impl` says otherwise)."""
+    impl: "rulebook" (only the neighbour pairs that exist), "gather" (the reference), "auto" (by
+    size, see ``AUTO_GATHER_BELOW``) or None (``SUBM_IMPL``: "auto" unless :func:`use_subm_impl`
+    says otherwise)."""
     impl = SUBM_IMPL if impl is None else impl
+    if impl == "auto":
+        impl = "gather" if x.feats.numel() < AUTO_GATHER_BELOW else "rulebook"
     k = weight.shape[1]
     w = weight.reshape(weight.shape[0], k**3, weight.shape[-1]).permute(1, 2, 0)  # (T, C_in, C_out)
     if impl == "rulebook":
@@ -145,7 +153,7 @@ def subm_conv3d(
     elif impl == "gather":
         out = _gather_matmul(x.feats, _neighbour_table(x, k), w)
     else:
-        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS}")
+        raise ValueError(f"unknown subm impl {impl!r}; choose one of {SUBM_IMPLS + ('auto',)}")
     if bias is not None:
         out = out + bias
     return x.replace(out)
