@@ -48,3 +48,16 @@ def test_unposed_lift_trains_the_head_only(setup):
         VoxelTTOTask(model, "R", vfm_input="posed")
     with pytest.raises(ValueError, match="vfm_input"):
         model(v.images, v.cameras, vfm_input="nope")
+
+
+def test_backend_tto_does_not_leak_into_the_next_scene(setup):
+    """After a posed reconstruction (TTO adapters fitted) the same backend predicts the next scene
+    exactly as a fresh one does."""
+    from voxeltto.pipeline import VoxelTTOBackend
+
+    model, v = setup
+    be = VoxelTTOBackend(model)
+    before = be.predict_cameras(v.images)
+    be.optimize(v.images, v.cameras, 3, progress=False)
+    after = be.predict_cameras(v.images)
+    assert torch.equal(before.w2c, after.w2c) and torch.equal(before.K, after.K)

@@ -632,6 +632,10 @@ class VoxelTTOBackend:
             feats = [p[0] for p, _ in res.output.feats]
             h = self.model.head(feats, images, depth_u * u2h.s, res.conf, cams_h)
         g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
+        if res.adapters is not None:
+            from voxeltto.vfm.lora import disable_lora
+
+            disable_lora(self.model.vfm)  # this scene's adapters must not shape the next prediction
         pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
                           pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit)
         return pred, [float(r["loss"]) for r in res.history]
