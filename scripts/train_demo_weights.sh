@@ -2,8 +2,9 @@
 # Reproduces the bundled demo weights of the `tiny` preset (issue 11):
 #   src/voxeltto/assets/weights/tiny.safetensors  (whole model: vfm.* + head.*)
 # Stage 1 trains the tiny DA3-architecture VFM from scratch on procedural clips
-# (configs/tiny-vfm.yaml); stage 2 (optional, TRAIN_HEAD=1) trains the voxel head with that VFM
-# frozen (configs/tiny-demo-head.yaml); stage 3 writes the whole model into one safetensors file.
+# (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only);
+# stage 2 (optional, TRAIN_HEAD=1) trains the voxel head with that VFM frozen
+# (configs/tiny-demo-head.yaml); stage 3 writes the whole model into one safetensors file.
 # Then it scores the result with `voxeltto demo` on the default seed and two more unseen ones.
 #
 # usage: scripts/train_demo_weights.sh [RUNS_DIR] [OUT_FILE]
@@ -27,7 +28,11 @@ print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"
 "$VOX" train configs/tiny-vfm.yaml run.out_dir="$RUNS/vfm2" run.progress=false \
   model.init="$(latest "$RUNS/vfm")" vfm_loss.cond_prob=0.7 optim.lr=0.001 optim.warmup_steps=20 \
   optim.steps=1400 data.seed=1 run.seed=1 ${VFM_ARGS:-}
-VFM_W=$(latest "$RUNS/vfm2")
+# 1c. fine-tune on procedural ROOMS only (the demo's scene family), 4-8 frames per clip like the
+#     demo's 8 inputs, mostly unposed (TTO runs the VFM unposed): configs/tiny-vfm-rooms.yaml
+"$VOX" train configs/tiny-vfm-rooms.yaml run.out_dir="$RUNS/vfm3" run.progress=false \
+  model.init="$(latest "$RUNS/vfm2")" ${VFM_ARGS:-}
+VFM_W=$(latest "$RUNS/vfm3")
 
 # 2. voxel head with the VFM frozen (0.25 depth + 0.25 align + 0.9 RGB + 1.0 SSIM). Off by default:
 #    about 10 s per step on 2 shared CPU cores, so the bundled weights skip it (TRAIN_HEAD=1 runs it).

@@ -1,5 +1,6 @@
 """Demo weights (issue 11): the posed-clip share of VFM pre-training, and the bundled ``tiny``
-weights (load, and beat the untrained model on unseen procedural scenes)."""
+weights (load; on unseen procedural rooms: the issue's targets where reached, regression bounds
+where not, and better than the same model untrained)."""
 
 from __future__ import annotations
 
@@ -58,13 +59,21 @@ def test_fixed_scale_is_not_refitted():
 
 # --- the bundled weights ----------------------------------------------------------------------
 
-# Measured with the bundled weights (scripts/train_demo_weights.sh; docs/demo_weights.md) at 42x56,
-# 3 TTO steps, trained minus untrained on seeds 2468 / 97531: unposed PSNR +2.45 / +3.73 dB, SSIM
-# +0.24 / +0.09; posed PSNR +0.35 / +1.71 dB, SSIM +0.039 / +0.015; predicted-pose rotation error
-# 8.8 vs 100.7 / 18.9 vs 57.6 deg. The margins below stay under those gaps. Depth AbsRel is NOT
-# checked: at the held-back views the trained model's depth is still worse than the untrained
-# model's near-empty render (AbsRel ~1); see the model card.
-MARGINS = {"unposed": {"PSNR": 1.0, "SSIM": 0.04}, "posed": {"PSNR": 0.1, "SSIM": 0.005}}
+# Issue 11's targets for the posed (TTO) run on unseen rooms: test-view PSNR >= 24 dB, depth
+# AbsRel <= 5 %, TTO lowering the rotation error >= 3x, posed beating unposed. Measured with the
+# bundled weights at the demo's 56x84, 20 TTO steps (docs/demo_weights.md, "Demo metrics"): see
+# seeds 2468 / 97531, trained: posed test PSNR 28.59 / 27.25 dB, AbsRel 0.067 / 0.065, rotation error
+# 12.19 -> 4.74 / 12.53 -> 4.96 deg (2.6x / 2.5x), unposed test PSNR 18.69 / 10.06, SSIM 0.373 /
+# 0.075; untrained: unposed PSNR 15.22 / 4.83, SSIM 0.013 / -0.001, posed AbsRel 0.101 / 0.160,
+# rotation error before TTO 108.7 / 59.6 deg. The PSNR and posed-beats-unposed targets are checked
+# as the issue states them; AbsRel and the TTO factor are NOT reached yet, so those two are checked
+# at bounds under what is reached (a regression guard, not the target).
+PSNR_TARGET = 24.0
+POSED_OVER_UNPOSED_DB = 3.0
+ABSREL_REACHED = 0.10  # target 0.05
+TTO_FACTOR_REACHED = 1.8  # target 3.0
+MARGINS_UNPOSED = {"PSNR": 1.5, "SSIM": 0.05}  # trained minus untrained
+MARGIN_ABSREL_POSED = 0.02  # untrained minus trained
 MARGIN_ROT_DEG = 20.0
 
 
@@ -86,6 +95,7 @@ def _demo_runs(backend, seed: int, size=(42, 56), tto_steps: int = 3) -> dict[st
         m, _, _ = evaluate_views(rec, test, input_cameras=None if posed else inputs.cameras)
         if posed:
             m["rot_before"] = rec.summary["tto"]["rot_err_deg"]["before"]
+            m["rot_after"] = rec.summary["tto"]["rot_err_deg"]["after"]
         out[name] = m
     return out
 
@@ -116,11 +126,16 @@ def test_bundled_weights_load_whole_model():
 
 
 @pytest.mark.parametrize("seed", [2468, 97531])  # room scenes no training clip drew (random 31-bit seeds)
-def test_trained_beats_untrained_on_unseen_scenes(backends, seed):
-    trained, untrained = (_demo_runs(b, seed) for b in backends)
+def test_demo_targets_on_unseen_scenes(backends, seed):
+    trained, untrained = (_demo_runs(b, seed, size=(56, 84), tto_steps=20) for b in backends)
     print(f"seed {seed}: trained {trained}; untrained {untrained}")
-    for run in ("unposed", "posed"):
-        t, u = trained[run], untrained[run]
-        for key, margin in MARGINS[run].items():
-            assert t[key] > u[key] + margin, (run, key, t, u)
-    assert trained["posed"]["rot_before"] < untrained["posed"]["rot_before"] - MARGIN_ROT_DEG
+    posed, unposed = trained["posed"], trained["unposed"]
+    assert posed["PSNR"] >= PSNR_TARGET, posed
+    assert posed["PSNR"] > unposed["PSNR"] + POSED_OVER_UNPOSED_DB, (posed, unposed)
+    assert posed["AbsRel"] < ABSREL_REACHED, posed
+    assert posed["rot_before"] > TTO_FACTOR_REACHED * posed["rot_after"], posed
+    # the training is what does it: the same seeded model untrained is worse
+    for key, margin in MARGINS_UNPOSED.items():
+        assert unposed[key] > untrained["unposed"][key] + margin, (key, unposed, untrained["unposed"])
+    assert posed["AbsRel"] < untrained["posed"]["AbsRel"] - MARGIN_ABSREL_POSED, (posed, untrained["posed"])
+    assert posed["rot_before"] < untrained["posed"]["rot_before"] - MARGIN_ROT_DEG
