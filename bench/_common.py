@@ -12,15 +12,16 @@ from collections.abc import Callable
 import torch
 
 
-def median_time(fn: Callable[[], object], repeat: int) -> float:
-    """Median wall time of ``repeat`` calls of ``fn`` after one warm-up call (kernels, allocator)."""
+def median_time(fn: Callable[[], object], repeat: int, reduce: Callable = statistics.median) -> float:
+    """Median (or ``reduce``, e.g. ``min``) wall time of ``repeat`` calls of ``fn`` after one warm-up
+    call (kernels, allocator)."""
     fn()
     ts = []
     for _ in range(repeat):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return float(reduce(ts))
 
 
 def rss() -> int:

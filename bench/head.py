@@ -58,18 +58,9 @@ class LegacyFeatureDPT(FeatureDPT):
         self.out = nn.Sequential(nn.Conv2d(f + cfg.image_channels, f, 3, 1, 1), nn.ReLU(),
                                  nn.Conv2d(f, cfg.feature_dim, 1))
 
-    def _chunk(self, feats: list[torch.Tensor], images: torch.Tensor) -> torch.Tensor:
-        n, _, H, W = images.shape
-        ph, pw = H // self.cfg.patch_size, W // self.cfg.patch_size
-        levels = []
-        for k, x in enumerate(feats):
-            x = self.norm(x).transpose(1, 2).reshape(n, -1, ph, pw)
-            levels.append(self.resize_layers[k](self._pe(self.projects[k](x), H, W)))
-        l1, l2, l3, l4 = (getattr(self.scratch, f"layer{i}_rn")(levels[i - 1]) for i in (1, 2, 3, 4))
-        y = self.fusion[3](l4, size=l3.shape[2:])
-        y = self.fusion[2](y, l3, size=l2.shape[2:])
-        y = self.fusion[1](y, l2, size=l1.shape[2:])
-        y = self._pe(interpolate(self.fusion[0](y, l1), (H, W)), H, W)
+    def output(self, y: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+        H, W = images.shape[-2:]
+        y = self._pe(interpolate(y, (H, W)), H, W)
         return self.out(torch.cat([F.relu(y), self.image_branch(images)], dim=1))
 
 

@@ -12,10 +12,10 @@ the features and the weight. It prints the share of the 27 taps that hold a voxe
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
+from _common import median_time
 from voxeltto.head.sparse import SparseTensor
 from voxeltto.head.sparse import torch_backend as tb
 
@@ -29,13 +29,7 @@ def shell(radius: float, seed: int = 0) -> torch.Tensor:
 
 
 def best(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
+    return median_time(fn, repeat, reduce=min)
 
 
 def _call(x: SparseTensor, w: torch.Tensor, impl: str, backward: bool):

@@ -101,7 +101,8 @@ def test_vfm_overrides_resize_the_network_and_bad_ones_fail():
     task = VFMTask.from_spec(spec, VFMLossConfig())
     assert task.vfm.cfg.embed_dim == 48 and task.vfm.cfg.num_heads == 3
     with pytest.raises(ConfigError, match="model.overrides"):
-        VFMTask.from_spec(ModelSpec(kind="vfm", preset="tiny", overrides=["no_such_field=1"]), VFMLossConfig())
+        bad = ModelSpec(kind="vfm", preset="tiny", overrides=["no_such_field=1"])
+        VFMTask.from_spec(bad, VFMLossConfig())
 
 
 def test_procedural_source_draws_only_the_named_scene_kinds():
@@ -112,6 +113,7 @@ def test_procedural_source_draws_only_the_named_scene_kinds():
     kinds = {src.clip(seed, 2, 14, 14).meta.get("scene_kind") for seed in range(3)}
     assert kinds == {"room"}, kinds
     (mixed,) = build_sources(DataConfig(datasets=[DatasetSpec(kind="procedural")]))
-    assert {mixed.clip(seed, 2, 14, 14).meta.get("scene_kind") for seed in range(3)} == {"room", "object", "outdoor"}
+    kinds = {mixed.clip(seed, 2, 14, 14).meta.get("scene_kind") for seed in range(3)}
+    assert kinds == {"room", "object", "outdoor"}
     with pytest.raises(ConfigError, match="procedural scenes"):
         build_sources(DataConfig(datasets=[DatasetSpec(kind="procedural", scenes=["cave"])]))

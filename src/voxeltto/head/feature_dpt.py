@@ -57,7 +57,8 @@ class FeatureDPT(nn.Module):
     def _pe(self, x: Tensor, H: int, W: int) -> Tensor:
         return x + uv_pos_embed(x.shape[1], x.shape[-2], x.shape[-1], W / H, x.dtype, x.device)[None]
 
-    def _chunk(self, feats: list[Tensor], images: Tensor) -> Tensor:
+    def pyramid(self, feats: list[Tensor], images: Tensor) -> Tensor:
+        """The DPT's fused map at its native resolution: (n, f, 8h, 8w) for an h x w token grid."""
         n, _, H, W = images.shape
         p = self.cfg.patch_size
         ph, pw = H // p, W // p
@@ -69,9 +70,16 @@ class FeatureDPT(nn.Module):
         y = self.fusion[3](l4, size=l3.shape[2:])
         y = self.fusion[2](y, l3, size=l2.shape[2:])
         y = self.fusion[1](y, l2, size=l1.shape[2:])
-        y = self.fusion[0](y, l1)  # (n, f, 8h, 8w)
-        y = interpolate(self.out(F.relu(self._pe(y, H, W))), (H, W))  # (n, C_f, H, W)
+        return self.fusion[0](y, l1)
+
+    def output(self, y: Tensor, images: Tensor) -> Tensor:
+        """Fused map (n, f, 8h, 8w) + images (n, 3, H, W) -> features (n, C_f, H, W)."""
+        H, W = images.shape[-2:]
+        y = interpolate(self.out(F.relu(self._pe(y, H, W))), (H, W))
         return y + self.fuse(F.relu(torch.cat([y, self.image_branch(images)], dim=1)))
+
+    def _chunk(self, feats: list[Tensor], images: Tensor) -> Tensor:
+        return self.output(self.pyramid(feats, images), images)
 
     def forward(self, feats: list[Tensor], images: Tensor) -> Tensor:
         """feats: 4 x (N, h*w, 2C) patch tokens; images: (N, 3, H, W) in [0, 1] -> (N, C_f, H, W)."""
