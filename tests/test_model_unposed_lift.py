@@ -61,3 +61,29 @@ def test_backend_tto_does_not_leak_into_the_next_scene(setup):
     be.optimize(v.images, v.cameras, 3, progress=False)
     after = be.predict_cameras(v.images)
     assert torch.equal(before.w2c, after.w2c) and torch.equal(before.K, after.K)
+
+
+def test_target_views_are_held_out_of_the_input_and_rendered(setup):
+    """data.target_views: the model sees the context views only; every view is rendered, the
+    held-out ones from the context's Gaussians at their own cameras, with no VFM depth there."""
+    from voxeltto.render import render
+    from voxeltto.train.config import ConfigError, TrainConfig
+    from voxeltto.train.task import VoxelTTOTask
+
+    model, v = setup
+    task = VoxelTTOTask(model, "R", target_views=1).eval()
+    assert task.split(3) == ([0, 2], [1]) and task.split(5) == ([0, 1, 3, 4], [2])
+    assert VoxelTTOTask(model, "R", target_views=2).split(5) == ([0, 2, 4], [1, 3])
+    assert task.split(2) == ([0, 1], [])  # too few views to hold one out
+    with torch.no_grad():
+        pred = task(v)
+        out = model(v.images[[0, 2]], v.cameras[[0, 2]])
+        cams = out.normalization.apply_w2c(v.cameras.w2c)
+        from voxeltto.core.cameras import Cameras
+
+        ref = render(out.gaussians, Cameras(cams, v.cameras.K, v.height, v.width), mode="R")
+    assert pred.rgb.shape == v.images.shape
+    assert torch.allclose(pred.rgb, ref.rgb, atol=1e-5)
+    assert torch.isnan(pred.vfm_depth[1]).all() and torch.isfinite(pred.vfm_depth[[0, 2]]).any()
+    with pytest.raises(ConfigError, match="target_views"):
+        TrainConfig.preset("tiny-head").override({"data.target_views": 5}).check()

@@ -89,6 +89,8 @@ class DataConfig(Config):
     val_frames: int = 4
     seed: int = 0
     workers: int = 0                   # background threads loading the next step's clips (0: inline)
+    target_views: int = 0              # head mode: views per clip held out of the model's input and
+                                       # rendered for the loss (novel-view supervision); 0: none
 
 
 @dataclass
@@ -167,6 +169,11 @@ class TrainConfig(Config):
         if d.val_clips < 0 or d.val_frames < 1:
             errs.append(f"data.val_clips must be >= 0 and data.val_frames >= 1, got {d.val_clips}, "
                         f"{d.val_frames}")
+        if d.target_views < 0:
+            errs.append(f"data.target_views must be >= 0, got {d.target_views}")
+        elif d.target_views and d.min_frames - d.target_views < 2:
+            errs.append(f"data.target_views={d.target_views} must leave >= 2 context views in the "
+                        f"smallest clip (data.min_frames={d.min_frames})")
         if not d.datasets:
             errs.append("data.datasets is empty: name at least one source")
         for i, ds in enumerate(d.datasets):

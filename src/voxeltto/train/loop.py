@@ -86,7 +86,7 @@ def build_task(cfg: TrainConfig) -> nn.Module:
     if kind == "voxeltto":
         from .task import VoxelTTOTask
 
-        return VoxelTTOTask.from_spec(cfg.model, cfg.loss)
+        return VoxelTTOTask.from_spec(cfg.model, cfg.loss, cfg.data.target_views)
     if kind == "vfm":
         from .vfm_pretrain import VFMTask
 

@@ -15,8 +15,10 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import torch
 from torch import nn
 
+from voxeltto.core.cameras import Cameras
 from voxeltto.data.views import Views
 
 from .config import ConfigError, LossConfig, ModelSpec
@@ -29,7 +31,7 @@ class VoxelTTOTask(nn.Module):
     find_unused_parameters = True  # a clip may leave parts of the sparse U-Net unused
 
     def __init__(self, model: nn.Module, render_mode: str = "V", *, near: float = 0.01,
-                 vfm_input: str = "cameras"):
+                 vfm_input: str = "cameras", target_views: int = 0):
         super().__init__()
         if render_mode not in ("V", "R"):
             raise ConfigError(f"loss.render_mode must be 'V' or 'R', got {render_mode!r}")
@@ -39,13 +41,16 @@ class VoxelTTOTask(nn.Module):
         self.render_mode = render_mode
         self.near = near
         self.vfm_input = vfm_input
+        if target_views < 0:
+            raise ConfigError(f"data.target_views must be >= 0, got {target_views}")
+        self.target_views = int(target_views)
 
     @property
     def trainable(self) -> nn.Module:
         return self.model.head
 
     @classmethod
-    def from_spec(cls, spec: ModelSpec, loss: LossConfig) -> VoxelTTOTask:
+    def from_spec(cls, spec: ModelSpec, loss: LossConfig, target_views: int = 0) -> VoxelTTOTask:
         from voxeltto.model import VoxelTTO, VoxelTTOConfig
 
         try:
@@ -69,7 +74,7 @@ class VoxelTTOTask(nn.Module):
                 warnings.warn(f"model.vfm_weights {p}: ignoring {len(rep.unexpected)} key(s) the model does "
                               f"not use, e.g. {rep.unexpected[:3]}", stacklevel=2)
             model.vfm.requires_grad_(False)
-        return cls(model, loss.render_mode, vfm_input=spec.vfm_input)
+        return cls(model, loss.render_mode, vfm_input=spec.vfm_input, target_views=target_views)
 
     def set_grad_checkpointing(self, on: bool) -> None:
         """Recompute the head's activations in backward (the renderer checkpoints its own chunks)."""
@@ -79,23 +84,46 @@ class VoxelTTOTask(nn.Module):
             return
         self._ckpt = bool(on)
 
+    def split(self, n: int) -> tuple[list[int], list[int]]:
+        """(context, target) view indices of an n-view clip: ``target_views`` held out of the
+        model's input, evenly spaced between the first and the last view (view 0 stays: it is the
+        frame's reference), while >= 2 context views remain; else nothing is held out."""
+        k = self.target_views
+        if k <= 0 or n - k < 2:
+            return list(range(n)), []
+        # interior frames (interpolation, not extrapolation), evenly spaced
+        tgt = sorted({1 + int((i + 0.5) * (n - 2) / k) for i in range(k)})
+        return [i for i in range(n) if i not in tgt], tgt
+
     def _head_forward(self, views: Views):
         return self.model(views.images, views.cameras, vfm_input=self.vfm_input)
 
     def forward(self, views: Views) -> TrainPrediction:
+        """Renders every view of the clip; with ``target_views`` the model sees only the context
+        views, so the held-out ones supervise novel-view rendering (no VFM depth there: NaN)."""
         from voxeltto.render import render
 
+        ctx, tgt = self.split(len(views))
+        inputs = views.select(ctx) if tgt else views
         if getattr(self, "_ckpt", False) and self.training:
             from torch.utils.checkpoint import checkpoint
 
-            out = checkpoint(self._head_forward, views, use_reentrant=False)
+            out = checkpoint(self._head_forward, inputs, use_reentrant=False)
         else:
-            out = self._head_forward(views)
-        r = render(out.gaussians, out.cameras, mode=self.render_mode, near=self.near)
+            out = self._head_forward(inputs)
+        cams = out.cameras
+        vfm_depth = out.depth
+        if tgt:  # every view's camera in the head frame; the VFM saw only the context views
+            w2c = out.normalization.apply_w2c(views.cameras.w2c.to(cams.w2c))
+            cams = Cameras(w2c, views.cameras.K.to(cams.K), views.height, views.width)
+            vfm_depth = torch.full((len(views), views.height, views.width), float("nan"),
+                                   dtype=out.depth.dtype, device=out.depth.device)
+            vfm_depth[ctx] = out.depth
+        r = render(out.gaussians, cams, mode=self.render_mode, near=self.near)
         s = out.normalization.s.to(r.depth)  # user -> head frame scale; camera z scales by it
         if self.render_mode == "V":
             depth, valid = r.depth, r.valid
         else:
             depth, valid = r.depth_expected_norm, r.alpha > 0.5
         return TrainPrediction(rgb=r.rgb, depth=depth / s, depth_valid=valid, alpha=r.alpha,
-                               vfm_depth=(out.depth / s.to(out.depth)).detach())
+                               vfm_depth=(vfm_depth / s.to(vfm_depth)).detach())
