@@ -195,3 +195,14 @@ def test_view_scales_recover_per_view_errors(room):
     assert torch.allclose(k * err.double(), torch.ones(8, dtype=torch.float64), rtol=0.04), k * err
     with pytest.raises(ValueError, match="span"):
         fit_view_scales(room.depths, room.cameras, span=0.5)
+
+
+def test_many_views_compare_a_bounded_spread_of_partners():
+    from voxeltto.tto import scale as sc
+
+    c = torch.tensor([[float(i), 0.0, 0.0] for i in range(20)], dtype=torch.float64)
+    p = sc._partners(c, 5, sc.MAX_PARTNERS)
+    assert len(p) == sc.MAX_PARTNERS and 5 not in p and len(set(p)) == len(p)
+    assert 4 in p or 6 in p  # the nearest
+    assert 19 in p  # the farthest (most parallax)
+    assert sc._partners(c[:4], 1, sc.MAX_PARTNERS) == [0, 2, 3]

@@ -76,8 +76,23 @@ def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, c
     return total / max(count, 1)
 
 
+MAX_PARTNERS = 7  # other views each view is compared with: the cost is O(V * this), not O(V^2)
+
+
+def _partners(centres: Tensor, i: int, k: int) -> list[int]:
+    """All other views, or with more than ``k`` of them ``k`` spread evenly over the others sorted by
+    centre distance from view i (near ones overlap most, far ones give the most parallax)."""
+    others = [j for j in range(len(centres)) if j != i]
+    if len(others) <= k:
+        return others
+    dist = (centres[others] - centres[i]).norm(dim=-1)
+    order = [others[int(t)] for t in torch.argsort(dist, stable=True)]
+    picks = torch.linspace(0, len(order) - 1, k).round().long().tolist()
+    return [order[t] for t in dict.fromkeys(picks)]
+
+
 def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, trunc, trunc_rgb, seed):
-    """Yields (i, j, cost (S, P), sampled (P,)) for every ordered view pair: the capped terms of
+    """Yields (i, j, cost (S, P), sampled (P,)) for every view i and its partners j: the capped terms of
     the sampled pixels of view i in view j, NaN where the point is not seen by j at that scale
     (outside, behind, or on invalid depth for the depth term)."""
     V, H, W = depth.shape
@@ -111,9 +126,7 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
         col_i = torch.gather(img.reshape(V, 3, -1), 2, idx[:, None].expand(-1, 3, -1))  # (V, 3, P)
     for i in range(V):
         X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w[i])[None]  # (S, P, 3)
-        for j in range(V):
-            if j == i:
-                continue
+        for j in _partners(C, i, MAX_PARTNERS):
             pc = torch.einsum("ab,spb->spa", R[j], X) + t[j]
             z = pc[..., 2]
             front = z > 1e-9
