@@ -41,14 +41,15 @@ data:
     scenes:
     - room
   batch_size: 1
-  min_frames: 3
-  max_frames: 4
+  min_frames: 4
+  max_frames: 5
   height: 56
   width: 84
   val_clips: 2
   val_frames: 4
   seed: 0
   workers: 0
+  target_views: 1  # one view per clip held out of the input, rendered for the loss
 run:
   out_dir: runs/tiny-demo-head
   seed: 0

@@ -35,7 +35,8 @@ print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"
 VFM_W=$(latest "$RUNS/vfm3")
 
 # 2. voxel head with the VFM frozen (0.25 depth + 0.25 align + 0.9 RGB + 1.0 SSIM). Off by default:
-#    about 10 s per step on 2 shared CPU cores, so the bundled weights skip it (TRAIN_HEAD=1 runs it).
+#    ~12 s per step on 2 shared CPU cores; 50-75 steps made the demo worse (docs/demo_weights.md),
+#    so the bundled weights skip it (TRAIN_HEAD=1 runs it).
 #    Without it the head is the preset's seeded initialisation (torch.manual_seed(0), as
 #    voxeltto.pipeline.load_backend builds it), whose prior already renders true depth well.
 HEAD_W=none
