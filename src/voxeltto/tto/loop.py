@@ -70,10 +70,6 @@ class TTOResult:
         return self.cameras_user, self.depth_user
 
 
-def rec_loss(loss: Tensor) -> float:
-    return float(loss.detach())
-
-
 def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
     """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
     from .scale import fit_depth_scale, fit_view_scales
@@ -204,8 +200,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         loss, parts = tto_loss(to_homogeneous(w2c[0, ids]), K[0, ids], gt_w2c, gt_K, (H, W), cfg)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"TTO loss became {float(loss)} at step {step}")
-        if cfg.keep_best and rec_loss(loss) < best_loss:  # the adapters this loss was computed with
-            best_loss = rec_loss(loss)
+        if cfg.keep_best and float(loss.detach()) < best_loss:  # the adapters it was computed with
+            best_loss = float(loss.detach())
             best_state = {k: v.detach().clone() for k, v in adapters.state_dict().items()}
         opt.zero_grad(set_to_none=True)
         loss.backward()
