@@ -208,7 +208,5 @@ class VoxelTTO(nn.Module):
         with torch.no_grad():
             out = self.vfm(imagenet_normalize(images)[None], ref_view_strategy=self.cfg.ref_view_strategy)
             res = prepare_lift(align_to_user(out, list(range(n)), cameras), images, cameras, self.cfg.tto)
-        cams_u, depth_u = res.lift_inputs()
-        u2h = res.user_to_head
-        cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
-        return out, cams_h, depth_u * u2h.s, u2h
+        cams_h, depth_h = res.head_inputs()
+        return out, cams_h, depth_h, res.user_to_head

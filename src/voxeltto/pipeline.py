@@ -625,13 +625,12 @@ class VoxelTTOBackend:
         cfg = getattr(self.model.cfg, "tto", None) or TTOConfig()
         cfg = cfg.replace(steps=int(steps), progress=progress)
         res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
-        u2h = res.user_to_head
         cams_u, depth_u = res.lift_inputs()
-        cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
+        cams_h, depth_h = res.head_inputs()
         with torch.no_grad():
             feats = [p[0] for p, _ in res.output.feats]
-            h = self.model.head(feats, images, depth_u * u2h.s, res.conf, cams_h)
-        g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
+            h = self.model.head(feats, images, depth_h, res.conf, cams_h)
+        g = gaussians_to_user(h.decoded.gaussians, res.user_to_head).detach()
         if res.adapters is not None:
             from voxeltto.vfm.lora import disable_lora
 

@@ -69,6 +69,12 @@ class TTOResult:
             return self.cameras_lift, self.depth_lift
         return self.cameras_user, self.depth_user
 
+    def head_inputs(self) -> tuple[Cameras, Tensor]:
+        """:meth:`lift_inputs` in the head's frame (``user_to_head`` applied)."""
+        cams, depth = self.lift_inputs()
+        u2h = self.user_to_head
+        return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
+
 
 def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
     """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
@@ -250,14 +256,10 @@ def gaussians_after_tto(model, images: Tensor, res: TTOResult):
     """
     from voxeltto.head.normalize import gaussians_to_user
 
-    out = res.output
-    u2h = res.user_to_head
-    cams_u, depth_u = res.lift_inputs()
-    cams_h = Cameras(u2h.apply_w2c(cams_u.w2c), cams_u.K, cams_u.height, cams_u.width)
-    depth_h = depth_u * u2h.s
-    feats = [p[0] for p, _ in out.feats]
+    cams_h, depth_h = res.head_inputs()
+    feats = [p[0] for p, _ in res.output.feats]
     h = model.head(feats, images, depth_h, res.conf, cams_h)
-    return gaussians_to_user(h.decoded.gaussians, u2h), cams_u
+    return gaussians_to_user(h.decoded.gaussians, res.user_to_head), res.lift_inputs()[0]
 
 
 def optimize(model, images: Tensor, cameras: Cameras | None, view_ids: list[int] | None = None,
