@@ -35,10 +35,14 @@ def require_matplotlib():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG atomically and close it (also when writing fails)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    finally:
+        require_matplotlib().close(fig)
     return path
 
 
@@ -85,10 +89,7 @@ def plot_tto_sweep(sweep: dict, path: str | Path, *, title: str = "TTO iteration
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    try:
-        return _save(fig, Path(path))
-    finally:
-        plt.close(fig)
+    return _save(fig, path)
 
 
 def plot_runtime(
@@ -117,7 +118,4 @@ def plot_runtime(
     ax.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.set_title(title)
     fig.tight_layout()
-    try:
-        return _save(fig, Path(path))
-    finally:
-        plt.close(fig)
+    return _save(fig, path)
