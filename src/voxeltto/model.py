@@ -65,7 +65,7 @@ def _tiny() -> VoxelTTOConfig:
     head.voxel.voxel_size = 0.02
     # a 32-wide network moves little per Adam step at DA3's lr: lr, rank and translation weight
     # from a sweep of the bundled weights' 20-step TTO on unseen rooms (docs/demo_weights.md)
-    return VoxelTTOConfig(vfm=vfm, head=head, tto=TTOConfig(lr=3e-2, rank=16, w_t=0.03))
+    return VoxelTTOConfig(vfm=vfm, head=head, tto=TTOConfig(lr=3e-2, rank=16, w_t=0.03, depth_refine=True))
 
 
 @dataclass

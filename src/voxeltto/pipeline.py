@@ -94,6 +94,7 @@ class Prediction:
     pose_cameras: Cameras | None = None  # the cameras the model predicts (pose errors); None: cameras
     tto_log: list[dict] | None = None  # per TTO step: loss, rot_err_deg, trans_err (the TTO's own log)
     scale_fit: dict | None = None  # the depth-scale fit to the given cameras (voxeltto.tto.scale)
+    depth_refine: dict | None = None  # the photometric depth refinement's report (voxeltto.tto.refine)
 
 
 class Backend(Protocol):
@@ -258,6 +259,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
                "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
         if pred.scale_fit is not None:
             tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
+        if pred.depth_refine is not None:
+            tto["depth_refine"] = dict(pred.depth_refine)
         if pred.tto_log:
             tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
     assert pred is not None
@@ -636,7 +639,8 @@ class VoxelTTOBackend:
 
             disable_lora(self.model.vfm)  # this scene's adapters must not shape the next prediction
         pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
-                          pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit)
+                          pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit,
+                          depth_refine=res.depth_refine)
         return pred, [float(r["loss"]) for r in res.history]
 
 

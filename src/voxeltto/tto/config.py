@@ -19,6 +19,9 @@ class TTOConfig(Config):
     the adapted VFM's own aligned cameras. ``scale_fit`` then re-fits the depth scale to the
     lift cameras by cross-view consistency (:mod:`voxeltto.tto.scale`): the trajectory
     alignment's scale rests on the predicted translations, the least reliable output.
+    ``depth_refine`` finally moves each pixel's depth within a narrow band to where its colour
+    re-projects best into the other given views (:mod:`voxeltto.tto.refine`); it assumes
+    brightness constancy, so it is on for the procedural ``tiny`` demo preset and off by default.
     """
 
     steps: int = 20  # Adam steps on the adapters (the paper's budget)
@@ -43,6 +46,11 @@ class TTOConfig(Config):
     scale_fit: str = "rgb"  # "rgb", "depth", "rgb+depth" or "none": the consistency terms used
     scale_span: float = 32.0  # search the depth scale within [1/span, span] x the alignment's
     scale_per_view: bool = True  # then one factor per view in [1/1.5, 1.5] (tto.scale.fit_view_scales)
+    depth_refine: bool = False  # then a per-pixel photometric sweep of the depth (tto.refine)
+    refine_span: float = 1.5  # the sweep's band: [1/span, span] x the scale-fitted depth
+    refine_steps: int = 41  # candidate factors in the band (odd)
+    refine_window: int = 3  # side of the patch the colour error is averaged over (odd)
+    refine_smooth: int = 5  # side of the median filter of the per-pixel factors (odd; 1: none)
 
     def __post_init__(self) -> None:
         from voxeltto.core.config import ConfigError
@@ -57,6 +65,13 @@ class TTOConfig(Config):
             raise ConfigError(f"scale_fit must be rgb, depth, rgb+depth or none, got {self.scale_fit!r}")
         if not self.scale_span > 1:
             raise ConfigError(f"scale_span must be > 1, got {self.scale_span}")
+        if not self.refine_span > 1:
+            raise ConfigError(f"refine_span must be > 1, got {self.refine_span}")
+        if self.refine_steps < 3 or self.refine_steps % 2 == 0:
+            raise ConfigError(f"refine_steps must be odd and >= 3, got {self.refine_steps}")
+        for name in ("refine_window", "refine_smooth"):
+            if getattr(self, name) < 1 or getattr(self, name) % 2 == 0:
+                raise ConfigError(f"{name} must be odd and >= 1, got {getattr(self, name)}")
 
 
 @register_preset("default")

@@ -46,7 +46,8 @@ class TTOResult:
     update); final_errors: per-view (rot_err_deg, trans_err) of the given views after TTO;
     skipped: why TTO did not run (None when it ran). cameras_lift / depth_lift: what the voxel
     head lifts (user frame and units; see ``TTOConfig.lift_cameras`` / ``scale_fit``), None
-    without given cameras; scale_fit: the depth-scale fit's report (``tto.scale``)."""
+    without given cameras; scale_fit: the depth-scale fit's report (``tto.scale``); depth_refine:
+    the photometric refinement's report (``tto.refine``), None when it did not run."""
 
     output: VFMOutput
     cameras_user: Cameras
@@ -62,6 +63,7 @@ class TTOResult:
     cameras_lift: Cameras | None = None
     depth_lift: Tensor | None = None
     scale_fit: dict | None = None
+    depth_refine: dict | None = None
 
     def lift_inputs(self) -> tuple[Cameras, Tensor]:
         """(cameras, depth) for the voxel head, user frame and units."""
@@ -104,6 +106,16 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
             depth = depth.clone()
             depth[ids] = depth[ids] * kv.to(depth)[:, None, None]
             info = {**info, "per_view": vinfo}
+    if cfg.depth_refine:
+        from .refine import refine_depth
+
+        depth = depth.clone()
+        depth[ids], rinfo = refine_depth(depth[ids], cams[ids], images[ids], span=cfg.refine_span,
+                                         steps=cfg.refine_steps, window=cfg.refine_window,
+                                         smooth=cfg.refine_smooth)
+        res.depth_refine = rinfo
+        log.info("depth refined photometrically: %.0f%% of the pixels moved, mean |log f| %.3f",
+                 100 * rinfo["changed"], rinfo["mean_abs_log"])
     res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
     return res
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
 
-__all__ = ["depth_consistency_cost", "fit_depth_scale", "fit_view_scales"]
+__all__ = ["depth_consistency_cost", "fit_depth_scale", "fit_view_scales", "project_points"]
 
 
 def _samples(depth: Tensor, conf: Tensor | None, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -91,6 +91,22 @@ def _partners(centres: Tensor, i: int, k: int) -> list[int]:
     return [order[t] for t in dict.fromkeys(picks)]
 
 
+def project_points(X: Tensor, R: Tensor, t: Tensor, K: Tensor, H: int, W: int
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """World points ``X`` (..., 3) into one camera (w2c ``R`` (3, 3), ``t`` (3,), pixel ``K``).
+
+    Returns (u, v, z, inside), each (...): pixel coordinates (pixel centres at +0.5), camera z
+    (1 for points behind the camera, so divisions stay finite) and whether the point is in front
+    and inside the H x W image."""
+    pc = torch.einsum("ab,...b->...a", R, X) + t
+    z = pc[..., 2]
+    front = z > 1e-9
+    zs = torch.where(front, z, torch.ones_like(z))
+    u = K[0, 0] * pc[..., 0] / zs + K[0, 2]
+    v = K[1, 1] * pc[..., 1] / zs + K[1, 2]
+    return u, v, zs, front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+
+
 def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, trunc, trunc_rgb, seed):
     """Yields (i, j, cost (S, P), sampled (P,)) for every view i and its partners j: the capped terms of
     the sampled pixels of view i in view j, NaN where the point is not seen by j at that scale
@@ -127,14 +143,8 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
     for i in range(V):
         X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w[i])[None]  # (S, P, 3)
         for j in _partners(C, i, MAX_PARTNERS):
-            pc = torch.einsum("ab,spb->spa", R[j], X) + t[j]
-            z = pc[..., 2]
-            front = z > 1e-9
-            zs = torch.where(front, z, torch.ones_like(z))
-            u = K[j, 0, 0] * pc[..., 0] / zs + K[j, 0, 2]
-            v = K[j, 1, 1] * pc[..., 1] / zs + K[j, 1, 2]
-            inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            cost = torch.zeros_like(z)
+            u, v, zs, inside = project_points(X, R[j], t[j], K[j], H, W)
+            cost = torch.zeros_like(zs)
             seen = inside
             if w_depth > 0:
                 dj = dflat[j][v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()]
