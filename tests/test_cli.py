@@ -138,11 +138,12 @@ class OracleBackend:
                                    torch.full((len(idx), H, W), 2.0), voxels=len(g) // 2,
                                    timings_s={"vfm": 0.0})
 
-    def optimize(self, images, cameras, steps, *, progress=True):
+    def optimize(self, images, cameras, steps, *, progress=True, **options):
         idx = self._match(images)
         gt = self.gt.select(idx)
         g = splats_from_depth(images, gt.depths, cameras)
         self.calls.append(("optimize", steps))
+        self.options = options
         self.last = g
         conf = torch.full((len(idx), H, W), 2.0)
         pred = pipeline.Prediction(g, cameras, gt.depths, conf, voxels=len(g) // 2)
@@ -247,6 +248,20 @@ def test_posed_colmap(scene, oracle, tmp_path, capsys):
     assert rc == 0, err
     check_posed_outputs(out, scene, oracle.calls, stdout)
     assert not (out / "report.html").exists()
+
+
+@pytest.mark.parametrize(("flag", "want"), [(None, {}), ("on", {"depth_refine": True}),
+                                          ("off", {"depth_refine": False})])
+def test_depth_refine_flag_reaches_the_backend(scene, oracle, tmp_path, capsys, flag, want):
+    """auto (the default) leaves the preset's choice to the backend: no option is passed at all,
+    so backends without the refinement keep working."""
+    cams_path = write_transforms(tmp_path / "transforms.json", scene["views"].cameras, scene["names"])
+    extra = [] if flag is None else ["--depth-refine", flag]
+    rc, _, err = run_cli(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
+                          "--tto-steps", "1", "--renderer", "R", "--no-report", "--quiet",
+                          "--out", str(tmp_path / "out"), *extra], capsys)
+    assert rc == 0, err
+    assert oracle.options == want
 
 
 def test_posed_our_cameras_json(scene, oracle, tmp_path, capsys):

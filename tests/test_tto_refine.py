@@ -150,3 +150,18 @@ def test_tto_lift_applies_the_refinement_when_configured(room):
     want, info = refine_depth(off.depth_lift, off.cameras_lift, v.images, span=1.2)
     assert torch.allclose(on.depth_lift, want) and info["changed"] == on.depth_refine["changed"]
     assert not torch.allclose(on.depth_lift, off.depth_lift)
+
+
+def test_backend_override_switches_the_refinement(room):
+    """VoxelTTOBackend.optimize(depth_refine=...) overrides the preset (tiny: on) and reports it."""
+    from voxeltto.model import VoxelTTO, VoxelTTOConfig
+    from voxeltto.pipeline import VoxelTTOBackend
+
+    torch.manual_seed(0)
+    assert VoxelTTOConfig.preset("tiny").tto.depth_refine
+    be = VoxelTTOBackend(VoxelTTO(VoxelTTOConfig.preset("tiny")))
+    v = room.select(list(range(3)))
+    on, _ = be.optimize(v.images, v.cameras, 1, progress=False)
+    off, _ = be.optimize(v.images, v.cameras, 1, progress=False, depth_refine=False)
+    assert on.depth_refine is not None and on.depth_refine["changed"] > 0 and off.depth_refine is None
+    assert not torch.allclose(on.depth, off.depth)

@@ -58,6 +58,7 @@ class ReconstructOptions:
     max_views: int | None = None
     device: str = "cpu"
     progress: bool = True
+    depth_refine: bool | None = None  # photometric depth refinement after TTO; None: the preset's choice
 
     def validate(self) -> ReconstructOptions:
         if self.renderer not in ("V", "R"):
@@ -106,10 +107,11 @@ class Backend(Protocol):
         """Unposed: images (N, 3, H, W) in [0, 1] -> prediction in the model's frame."""
         ...
 
-    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *,
-                 progress: bool = True) -> tuple[Prediction, list[float]]:
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
+                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
         """TTO against ``cameras`` for ``steps`` steps (0: alignment only). Returns the
-        prediction in the cameras' frame and units, and the loss of every step."""
+        prediction in the cameras' frame and units, and the loss of every step.
+        ``depth_refine`` overrides the preset's ``TTOConfig.depth_refine`` (None: keep it)."""
         ...
 
 
@@ -251,7 +253,10 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         rot0, tr0 = _mean_errors(before, gt)
         _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
         with timer("tto"):
-            pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps, progress=opt.progress)
+            # only when asked: backends without the refinement keep working with the default
+            kw = {} if opt.depth_refine is None else {"depth_refine": opt.depth_refine}
+            pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
+                                            progress=opt.progress, **kw)
         _merge(timer, pred.timings_s, "tto")
         rot1, tr1 = _mean_errors(_pose_cams(pred), gt)
         tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
@@ -617,8 +622,8 @@ class VoxelTTOBackend:
             out, _, _, _ = self.model.run_vfm(images.to(self.device))
         return out.cameras(0)
 
-    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *,
-                 progress: bool = True) -> tuple[Prediction, list[float]]:
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
+                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
         """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
         head on the adapted prediction; everything in the cameras' frame and units."""
         from voxeltto.head.normalize import gaussians_to_user
@@ -627,6 +632,8 @@ class VoxelTTOBackend:
         images = images.to(self.device)
         cfg = getattr(self.model.cfg, "tto", None) or TTOConfig()
         cfg = cfg.replace(steps=int(steps), progress=progress)
+        if depth_refine is not None:
+            cfg = cfg.replace(depth_refine=bool(depth_refine))
         res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
         cams_u, depth_u = res.lift_inputs()
         cams_h, depth_h = res.head_inputs()

@@ -73,7 +73,7 @@ class GroundTruthDepthBackend:
         self._cameras = cameras
         return self
 
-    def optimize(self, images, cameras, steps, *, progress=True):
+    def optimize(self, images, cameras, steps, *, progress=True, depth_refine=None):  # exact depth: kept
         from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
         from voxeltto.pipeline import Prediction
 

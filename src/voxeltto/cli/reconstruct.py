@@ -42,6 +42,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
     p.add_argument("--tto-steps", type=int, default=20, help="TTO iterations when cameras are given "
                                                              "(default 20; 0 = align only)")
+    p.add_argument("--depth-refine", choices=("auto", "on", "off"), default="auto",
+                   help="with --cameras: refine the depth photometrically against the given cameras "
+                        "after TTO (voxeltto.tto.refine; assumes constant brightness across views); "
+                        "auto (default): the preset's choice (on for tiny, off for the DA3 presets)")
     p.add_argument("--renderer", choices=("V", "R"), default="V",
                    help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
     p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
@@ -136,7 +140,9 @@ def run(args: argparse.Namespace) -> int:
 
     opt = ReconstructOptions(preset=args.preset, weights=args.weights, tto_steps=args.tto_steps,
                              renderer=args.renderer, max_views=args.max_views, device=args.device,
-                             progress=not args.quiet).validate()
+                             progress=not args.quiet,
+                             depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
+                             ).validate()
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
     check_weights(opt.weights, opt.preset)
     views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
