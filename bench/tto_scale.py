@@ -1,4 +1,5 @@
-"""Cost of the depth-scale fit to the given cameras (``voxeltto.tto.scale``) beside TTO itself.
+"""Cost of the depth-scale fit and the photometric depth refinement to the given cameras
+(``voxeltto.tto.scale``, ``voxeltto.tto.refine``) beside TTO itself.
 
     .venv/bin/python bench/tto_scale.py --threads 1
 
@@ -6,7 +7,10 @@ For V procedural-room views (exact depth scaled by 0.3, so the fit has work to d
 ``fit_depth_scale`` (global, colour votes) and ``fit_view_scales`` (per view), and, in the same
 run on the same views, 20 TTO steps of the tiny preset's random VFM. The fit samples a fixed
 number of pixels per view and compares each view with at most ``MAX_PARTNERS`` others, so its cost
-grows with V, not V^2, and barely with the image size.
+grows with V, not V^2, and barely with the image size. The refinement sweeps every pixel
+(41 candidates x at most ``MAX_PARTNERS`` partners), so it grows with V and the pixel count; it
+is timed on the exact depth times a smooth per-pixel distortion (up to +-20 %), and the AbsRel
+before / after shows what it recovers.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from _common import median_time
 from voxeltto.data.procedural import make_scene, make_trajectory, render_views
 from voxeltto.model import VoxelTTOConfig
 from voxeltto.tto import run_tto
+from voxeltto.tto.refine import refine_depth
 from voxeltto.tto.scale import MAX_PARTNERS, fit_depth_scale, fit_view_scales
 from voxeltto.vfm import DA3Net
 
@@ -32,7 +37,18 @@ def row(net, tto_cfg, n: int, h: int, w: int, repeat: int) -> str:
     tg = median_time(lambda: fit_depth_scale(d, v.cameras, images=v.images, w_depth=0.0), repeat)
     tv = median_time(lambda: fit_view_scales(d * k, v.cameras, images=v.images), repeat)
     tt = median_time(lambda: run_tto(net, v.images, v.cameras, cfg=tto_cfg), 1)
-    return f"| {n} | {h}x{w} | {tg:.2f} | {tv:.2f} | {tt:.2f} | {(tg + tv) / tt:.2f} | {k:.3f} |"
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+    bent = v.depths * torch.exp(0.2 * torch.cos(2.5 * (xx ** 2 + yy ** 2) + torch.arange(n)[:, None, None]))
+    tr = median_time(lambda: refine_depth(bent, v.cameras, v.images), repeat)
+    out, _ = refine_depth(bent, v.cameras, v.images)
+    a0, a1 = _absrel(bent, v.depths), _absrel(out, v.depths)
+    return (f"| {n} | {h}x{w} | {tg:.2f} | {tv:.2f} | {tr:.2f} | {tt:.2f} | {(tg + tv) / tt:.2f} "
+            f"| {tr / tt:.2f} | {k:.3f} | {a0:.3f} -> {a1:.3f} |")
+
+
+def _absrel(d, gt):
+    ok = torch.isfinite(gt) & (gt > 0)
+    return float(((d - gt).abs() / gt)[ok].mean())
 
 
 def main() -> None:
@@ -49,8 +65,9 @@ def main() -> None:
     net = DA3Net(cfg.vfm).eval()
     tto_cfg = cfg.tto.replace(steps=20, progress=False, scale_fit="none")
     print(f"MAX_PARTNERS {MAX_PARTNERS}, torch threads {torch.get_num_threads()}")
-    print("| views | HxW | global fit s | per-view fit s | 20 TTO steps s | fits / TTO | scale (3.333) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| views | HxW | global fit s | per-view fit s | refine s | 20 TTO steps s | fits / TTO "
+          "| refine / TTO | scale (3.333) | refine AbsRel |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         h, w = (int(x) for x in size.split("x"))
         for n in args.views:
