@@ -14,7 +14,8 @@ def test_demo_runs_and_the_geometry_oracle_renders_test_views(tmp_path, capsys):
     assert "| run |" in printed and "geometry oracle" in printed
     summary = json.loads((out / "demo_summary.json").read_text())
     rows = {r["run"]: r for r in summary["rows"]}
-    assert set(rows) == {"unposed", "posed + TTO", "geometry oracle"}
+    # the tiny preset refines the posed depth photometrically, so the demo also shows it without
+    assert set(rows) == {"unposed", "posed + TTO", "posed + TTO, no depth refine", "geometry oracle"}
     # With the true depth and cameras the untrained voxel head's prior must reproduce the held-back
     # views far better than a flat image (about 10 dB here) and their depth closely.
     oracle = rows["geometry oracle"]
@@ -24,5 +25,5 @@ def test_demo_runs_and_the_geometry_oracle_renders_test_views(tmp_path, capsys):
     # TTO ran against the given cameras and reports before/after errors
     posed = rows["posed + TTO"]
     assert posed["rot err before (deg)"] is not None and posed["rot err after (deg)"] is not None
-    for run in ("unposed", "posed_TTO", "geometry_oracle"):
+    for run in ("unposed", "posed_TTO", "posed_TTO_no_refine", "geometry_oracle"):
         assert (out / run / "scene.ply").is_file() and (out / run / "report.html").is_file()

@@ -2,13 +2,16 @@
 
 A procedural room that no training run has seen (fixed seed) is ray-cast into 12 frames of a
 video-like trajectory (56x84 by default: the bundled tiny VFM's training size); 8 are inputs and
-4 are held back as test views. The scene is
-reconstructed three times and every result is scored on the held-back views:
+4 are held back as test views. The scene is reconstructed three (or four) times and every result
+is scored on the held-back views:
 
 1. **unposed**: images only; the model predicts cameras, the test cameras are placed by the
    first-camera alignment of the input trajectories (the TTO convention);
 2. **posed + TTO**: images and the true cameras; LoRA test-time optimization aligns the VFM,
-   whose depth is then scaled to the given cameras (``voxeltto.tto.scale``) and lifted with them;
+   whose depth is then scaled to the given cameras (``voxeltto.tto.scale``), refined against them
+   photometrically when the preset does so (``voxeltto.tto.refine``; ``tiny`` does) and lifted
+   with them. With the refinement on, the posed run is repeated without it (``posed + TTO, no
+   depth refine``) to show what it contributes;
 3. **geometry oracle**: the true depth and cameras go straight into the voxel head (lift,
    voxelize, U-Net, self-splitting decoder) and the V renderer. This isolates the head and the
    renderer from the VFM, so it is meaningful even when the VFM is untrained.
@@ -24,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -146,14 +150,24 @@ def run(args: argparse.Namespace) -> int:
     unposed_in.meta = {**inputs.meta, "has_cameras": False}
     posed_in.meta = {**inputs.meta, "has_cameras": True}
 
-    runs = {}
-    say("[demo] run 1/3: unposed ...")
+    # the photometric depth refinement (tto.refine) is part of the posed run when the preset
+    # enables it; the demo then also shows the posed run without it, so its share is visible
+    refines = bool(getattr(getattr(getattr(backend, "model", None), "cfg", None), "tto", None)
+                   and backend.model.cfg.tto.depth_refine)
+    n_runs = 4 if refines else 3
+    runs, folders = {}, {}
+    say(f"[demo] run 1/{n_runs}: unposed ...")
     rec = reconstruct(unposed_in, opts, backend=backend)
     runs["unposed"] = (rec, evaluate_views(rec, test, input_cameras=inputs.cameras, renderer=args.renderer))
-    say(f"[demo] run 2/3: posed, {args.tto_steps} TTO steps ...")
+    say(f"[demo] run 2/{n_runs}: posed, {args.tto_steps} TTO steps ...")
     rec = reconstruct(posed_in, opts, backend=backend)
     runs["posed + TTO"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
-    say("[demo] run 3/3: geometry oracle (true depth + cameras -> voxel head) ...")
+    if refines:
+        say(f"[demo] run 3/{n_runs}: posed, {args.tto_steps} TTO steps, without the depth refinement ...")
+        rec = reconstruct(posed_in, replace(opts, depth_refine=False), backend=backend)
+        runs["posed + TTO, no depth refine"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
+        folders["posed + TTO, no depth refine"] = "posed_TTO_no_refine"
+    say(f"[demo] run {n_runs}/{n_runs}: geometry oracle (true depth + cameras -> voxel head) ...")
     oracle = GroundTruthDepthBackend(backend.model, posed_in.depths).prepare(posed_in.cameras)
     rec = reconstruct(posed_in, opts, backend=oracle)
     runs["geometry oracle"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
@@ -172,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
             "gaussians": s["counts"]["gaussians"],
             "time (s)": s["timings_s"]["total"],
         })
-        sub = out / name.replace(" + ", "_").replace(" ", "_")
+        sub = out / folders.get(name, name.replace(" + ", "_").replace(" ", "_"))
         rec.summary["metrics"]["test views"] = m
         extra = {"title": f"VoxelTTO demo: {name}", "test_gt": test.images, "test_renders": renders,
                  "test_names": list(test.names)}
