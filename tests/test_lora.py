@@ -16,6 +16,8 @@ from voxeltto.vfm.lora import (
     forward_from_prefix,
     frozen_prefix,
     get_adapters,
+    gradient_probe,
+    init_from_gradient_probe,
     load_adapters,
     lora_param_count,
     remove_lora,
@@ -182,3 +184,37 @@ def test_gradient_checkpointing_gives_the_same_adapter_gradients():
     net.set_gradient_checkpointing(False)
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_gradient_probe_init_takes_the_top_singular_subspace_and_matching_b_grads():
+    net = random_net()
+    x = _inputs(views=3)
+    rank = 4
+    adapters = add_lora(net, rank=rank, alpha=8.0)  # scale 2: the B gradients must carry it
+    prefix = frozen_prefix(net, x)
+    with torch.no_grad():
+        frozen = forward_from_prefix(net, prefix).pose_enc
+    gradient_probe(adapters)
+    out = forward_from_prefix(net, prefix)
+    assert torch.equal(out.pose_enc, frozen)  # the probe is a zero delta
+    _loss(out).backward()
+    G = {k: m.probe.grad.clone() for k, m in adapters.layers.items()}
+    init_from_gradient_probe(adapters)
+    injected = {}
+    for k, m in adapters.layers.items():
+        assert m.probe is None
+        assert torch.allclose(m.A @ m.A.t(), torch.eye(rank), atol=1e-5)  # orthonormal rows
+        S = torch.linalg.svdvals(G[k])
+        # A spans the top-rank right-singular subspace: G keeps the top singular values' energy
+        assert torch.allclose((G[k] @ m.A.t()).square().sum(), S[:rank].square().sum(), rtol=1e-4)
+        injected[k] = [B.grad.clone() for B in (m.B_q, m.B_k, m.B_v)]
+    # the injected B gradients are what a backward pass with the new A gives (B = 0 still)
+    for p in adapters.parameters():
+        p.grad = None
+    _loss(forward_from_prefix(net, prefix)).backward()
+    for k, m in adapters.layers.items():
+        for B, g in zip((m.B_q, m.B_k, m.B_v), injected[k]):
+            assert torch.allclose(B.grad, g, rtol=1e-4, atol=1e-8)
+            assert g.abs().max() > 0
+    with pytest.raises(ValueError, match="gradient_probe"):
+        init_from_gradient_probe(adapters)

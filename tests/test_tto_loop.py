@@ -207,3 +207,21 @@ def test_optimize_with_the_assembled_model():
     assert g.means.shape[0] > 0 and torch.isfinite(g.means).all()
     # model parameters untouched (only the separate adapters trained)
     assert not any(p.requires_grad for p in model.vfm.parameters())
+
+
+def test_gradient_init_with_fixed_a_fits_only_b():
+    """lora_init="gradient", train_A=False: A is the first gradient's subspace and stays there, the
+    B are fitted. (On this random net it is no faster than a random, trained A; on the bundled
+    weights it is: tests/test_tto_bundled.py.)"""
+    net = tto_net()
+    x = images(4)
+    cfg = TTOConfig(steps=10, lr=1e-2, progress=False, lora_init="gradient", train_A=False)
+    res = run_tto(net, x, orbit(4), cfg=cfg)
+    rot0, rot1 = res.history[0]["rot_err_deg"], float(res.final_errors[0].mean())
+    assert rot1 < rot0 / 3
+    for m in res.adapters.layers.values():
+        assert not m.A.requires_grad and m.B_q.requires_grad
+        assert torch.allclose(m.A @ m.A.t(), torch.eye(m.rank), atol=1e-5)  # still as initialised
+        assert float(m.B_v.detach().abs().max()) > 0
+    with pytest.raises(Exception, match="lora_init"):
+        TTOConfig(lora_init="pissa")

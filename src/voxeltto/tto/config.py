@@ -28,6 +28,10 @@ class TTOConfig(Config):
     lr: float = 1e-3  # Adam learning rate of the adapters
     rank: int = 8  # LoRA rank
     alpha: float | None = None  # LoRA scale alpha / rank (None: 1)
+    # LoRA down-projections A: "random" (kaiming-uniform) or "gradient" (the top-rank right-singular
+    # vectors of the first step's loss gradient w.r.t. each adapted qkv weight; no extra pass)
+    lora_init: str = "random"
+    train_A: bool = True  # False: only the up-projections B are fitted (A stays at its init)
     blocks: list[int] | None = None  # adapted blocks (None: every block from alt_start)
     rot_loss: str = "angle"  # "angle" (geodesic, steady gradient near the optimum) or "chordal"
     lambda_pose: float = 1.0
@@ -57,6 +61,8 @@ class TTOConfig(Config):
 
         if self.schedule not in ("constant", "cosine"):
             raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.lora_init not in ("random", "gradient"):
+            raise ConfigError(f"lora_init must be 'random' or 'gradient', got {self.lora_init!r}")
         if self.rot_loss not in ("angle", "chordal"):
             raise ConfigError(f"rot_loss must be 'angle' or 'chordal', got {self.rot_loss!r}")
         if self.lift_cameras not in ("given", "predicted"):

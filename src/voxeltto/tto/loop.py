@@ -22,7 +22,14 @@ from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import Sim3
-from voxeltto.vfm.lora import LoRAAdapters, add_lora, forward_from_prefix, frozen_prefix
+from voxeltto.vfm.lora import (
+    LoRAAdapters,
+    add_lora,
+    forward_from_prefix,
+    frozen_prefix,
+    gradient_probe,
+    init_from_gradient_probe,
+)
 from voxeltto.vfm.net import DA3Net, VFMOutput
 from voxeltto.vfm.preprocess import imagenet_normalize
 
@@ -199,7 +206,10 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         return prepare_lift(res, images, usable, cfg)
 
     adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
-    opt = torch.optim.Adam(adapters.parameters(), lr=cfg.lr)
+    params = [p for name, p in adapters.named_parameters() if cfg.train_A or not name.endswith(".A")]
+    for name, p in adapters.named_parameters():
+        p.requires_grad_(cfg.train_A or not name.endswith(".A"))
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     sched = None
     if cfg.schedule == "cosine" and cfg.steps > 1:
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.steps, eta_min=0.1 * cfg.lr)
@@ -214,6 +224,9 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
 
         bar = tqdm(total=cfg.steps, desc="TTO", leave=False)
     for step in range(cfg.steps):
+        probe = cfg.lora_init == "gradient" and step == 0
+        if probe:  # B = 0: the loss is the frozen model's, its qkv-weight gradient sets A
+            gradient_probe(adapters)
         _, w2c, K = net.predict_pose(prefix)
         loss, parts = tto_loss(to_homogeneous(w2c[0, ids]), K[0, ids], gt_w2c, gt_K, (H, W), cfg)
         if not torch.isfinite(loss):
@@ -223,6 +236,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
             best_state = {k: v.detach().clone() for k, v in adapters.state_dict().items()}
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if probe:
+            init_from_gradient_probe(adapters)
         opt.step()
         if sched is not None:
             sched.step()

@@ -5,6 +5,10 @@ Per adapted block one shared down-projection A (r x C) and three up-projections 
 
     qkv(x) + scale * [B_q A x, B_k A x, B_v A x],   scale = alpha / r
 
+A is kaiming-uniform by default; :func:`gradient_probe` / :func:`init_from_gradient_probe` set it
+instead to the top-r right-singular vectors of the loss gradient with respect to the whole qkv
+weight (the subspace the first full-weight step would move; LoRA-GA-style, B still 0).
+
 Adapters are float32 whatever the frozen base runs in (bf16 on CUDA) and live in a separate
 :class:`LoRAAdapters` module, outside ``DA3Net.state_dict()``: official checkpoints still load
 strictly and adapters are saved/loaded alone (safetensors).
@@ -25,7 +29,8 @@ from torch import Tensor, nn
 
 __all__ = ["LoRAQKV", "LoRAAdapters", "add_lora", "remove_lora", "get_adapters", "enable_lora",
            "disable_lora", "reset_lora", "save_adapters", "load_adapters", "lora_param_count",
-           "count_lora_params_for", "frozen_prefix", "forward_from_prefix"]
+           "count_lora_params_for", "frozen_prefix", "forward_from_prefix", "gradient_probe",
+           "init_from_gradient_probe"]
 
 
 class LoRAQKV(nn.Module):
@@ -42,6 +47,7 @@ class LoRAQKV(nn.Module):
         self.B_k = nn.Parameter(torch.zeros(dim, rank))
         self.B_v = nn.Parameter(torch.zeros(dim, rank))
         self.enabled = True
+        self.probe: Tensor | None = None  # (3C, C) zero delta whose .grad is dL/dW_qkv (gradient_probe)
         self.reset_parameters()
 
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
@@ -57,7 +63,23 @@ class LoRAQKV(nn.Module):
         with torch.autocast(device_type=x.device.type, enabled=False):
             h = x.float() @ self.A.t()
             B = torch.cat([self.B_q, self.B_k, self.B_v], dim=0)
-            return (h @ B.t()) * self.scale
+            out = (h @ B.t()) * self.scale
+            if self.probe is not None:
+                out = out + x.float() @ self.probe.t()
+            return out
+
+    def init_from_gradient(self, G: Tensor) -> None:
+        """A := the top-r right-singular vectors of G = dL/dW_qkv (3C, C), orthonormal rows (rows
+        beyond C keep their init); with B = 0 the B gradient is then scale * G_{q,k,v} A^T, which
+        is written to the B's .grad (what a backward pass with this A gives)."""
+        with torch.no_grad():
+            G = G.to(self.A)
+            _, _, Vh = torch.linalg.svd(G, full_matrices=False)
+            k = min(self.rank, Vh.shape[0])
+            self.A[:k] = Vh[:k]
+            C = self.A.shape[1]
+            for i, B in enumerate((self.B_q, self.B_k, self.B_v)):
+                B.grad = self.scale * G[i * C:(i + 1) * C] @ self.A.t()
 
 
 class LoRAAdapters(nn.Module):
@@ -100,6 +122,27 @@ def add_lora(net, rank: int = 8, blocks: list[int] | None = None, alpha: float |
         vit.blocks[i].attn.lora = adapters.layers[str(i)]
     object.__setattr__(net, "_lora_adapters", adapters)
     return adapters
+
+
+def gradient_probe(adapters: LoRAAdapters) -> None:
+    """Attach a zero full-rank delta to every adapter: after the next loss.backward() its .grad
+    is the loss gradient with respect to that block's qkv weight (the outputs are unchanged)."""
+    for m in adapters.layers.values():
+        C = m.A.shape[1]
+        m.probe = torch.zeros(3 * C, C, device=m.A.device, dtype=torch.float32, requires_grad=True)
+
+
+def init_from_gradient_probe(adapters: LoRAAdapters) -> None:
+    """After :func:`gradient_probe` and a backward pass with all B = 0: every A := the top-r
+    right-singular vectors of its block's qkv gradient, the B gradients set to match, probes removed."""
+    for m in adapters.layers.values():
+        if m.probe is None or m.probe.grad is None:
+            raise ValueError("init_from_gradient_probe needs gradient_probe and a backward pass first")
+        if any(bool(B.detach().abs().max() > 0) for B in (m.B_q, m.B_k, m.B_v)):
+            raise ValueError("the gradient initialisation needs untrained adapters (B = 0)")
+        G = m.probe.grad
+        m.probe = None
+        m.init_from_gradient(G)
 
 
 def get_adapters(net) -> LoRAAdapters | None:
