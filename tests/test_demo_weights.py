@@ -4,6 +4,8 @@ where not, and better than the same model untrained)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -60,27 +62,24 @@ def test_fixed_scale_is_not_refitted():
 # --- the bundled weights ----------------------------------------------------------------------
 
 # Issue 11's targets for the posed (TTO) run on unseen rooms: test-view PSNR >= 24 dB, depth
-# AbsRel <= 5 %, TTO lowering the rotation error >= 3x, posed beating unposed. Measured with the
-# bundled weights at the demo's 56x84, 20 TTO steps (docs/demo_weights.md, "Demo metrics"), seeds
-# 2468 / 97531, trained: posed test PSNR 30.49 / 28.40 dB, AbsRel 0.030 / 0.030 (with the
-# photometric depth refinement, tto.refine), rotation error 12.19 -> 4.74 / 12.53 -> 4.96 deg
-# (2.6x / 2.5x), unposed test PSNR 18.69 / 10.06. PSNR, AbsRel and posed-beats-unposed are checked
-# as the issue states them; the TTO factor is NOT reached yet, so it is checked at a bound under
-# what is reached (a regression guard, not the target).
+# AbsRel <= 5 %, TTO lowering the rotation error >= 3x, posed beating unposed; all four are checked
+# as the issue states them. Measured with the bundled weights at the demo's 56x84, 20 TTO steps
+# (docs/demo_weights.md, "Demo metrics"), seeds 2468 / 97531, trained: posed test PSNR 30.69 /
+# 28.54 dB, AbsRel 0.029 / 0.030 (0.069 / 0.065 without the photometric refinement; untrained
+# 0.103 / 0.149), rotation error 12.19 -> 1.27 / 12.53 -> 3.85 deg (9.6x / 3.3x; over 30 random
+# rooms 25 reach 3x, scripts/tto_rooms.py), unposed test PSNR 18.69 / 10.06 (untrained 15.22 / 4.83).
 PSNR_TARGET = 24.0
 POSED_OVER_UNPOSED_DB = 3.0
 ABSREL_TARGET = 0.05
-TTO_FACTOR_REACHED = 1.8  # target 3.0
+TTO_FACTOR_TARGET = 3.0
 MARGINS_UNPOSED = {"PSNR": 1.5, "SSIM": 0.05}  # trained minus untrained
-# untrained minus trained: small, since the photometric refinement recovers much of even a random
-# VFM's depth from the given cameras (untrained: 0.036 / 0.046); the trained VFM's own depth is
-# what the margin guards
-MARGIN_ABSREL_POSED = 0.004
+MARGIN_ABSREL_POSED = 0.02  # untrained minus trained, posed without the refinement
 MARGIN_ROT_DEG = 20.0
 
 
 def _demo_runs(backend, seed: int, size=(42, 56), tto_steps: int = 3) -> dict[str, dict[str, float]]:
-    """The demo's runs 1-2 (unposed; posed + TTO) on procedural room ``seed``: test-view metrics."""
+    """The demo's runs (unposed; posed + TTO; posed + TTO without the depth refinement) on
+    procedural room ``seed``: test-view metrics."""
     from voxeltto.data.procedural import make_scene, make_trajectory, render_views
     from voxeltto.pipeline import ReconstructOptions, evaluate_views, reconstruct
 
@@ -90,10 +89,11 @@ def _demo_runs(backend, seed: int, size=(42, 56), tto_steps: int = 3) -> dict[st
     inputs, test = views.select([i for i in range(12) if i not in test_idx]), views.select(test_idx)
     opts = ReconstructOptions(preset="tiny", tto_steps=tto_steps, progress=False)
     out = {}
-    for name, posed in (("unposed", False), ("posed", True)):
+    runs = (("unposed", False, None), ("posed", True, None), ("posed, no refine", True, False))
+    for name, posed, refine in runs:
         v = inputs.select(list(range(len(inputs))))
         v.meta = {**inputs.meta, "has_cameras": posed}
-        rec = reconstruct(v, opts, backend=backend)
+        rec = reconstruct(v, replace(opts, depth_refine=refine), backend=backend)
         m, _, _ = evaluate_views(rec, test, input_cameras=None if posed else inputs.cameras)
         if posed:
             m["rot_before"] = rec.summary["tto"]["rot_err_deg"]["before"]
@@ -135,9 +135,13 @@ def test_demo_targets_on_unseen_scenes(backends, seed):
     assert posed["PSNR"] >= PSNR_TARGET, posed
     assert posed["PSNR"] > unposed["PSNR"] + POSED_OVER_UNPOSED_DB, (posed, unposed)
     assert posed["AbsRel"] <= ABSREL_TARGET, posed
-    assert posed["rot_before"] > TTO_FACTOR_REACHED * posed["rot_after"], posed
+    assert posed["rot_before"] >= TTO_FACTOR_TARGET * posed["rot_after"], posed
     # the training is what does it: the same seeded model untrained is worse
     for key, margin in MARGINS_UNPOSED.items():
         assert unposed[key] > untrained["unposed"][key] + margin, (key, unposed, untrained["unposed"])
-    assert posed["AbsRel"] < untrained["posed"]["AbsRel"] - MARGIN_ABSREL_POSED, (posed, untrained["posed"])
+    # the VFM's own depth (lifted after the scale fit, before the photometric refinement, which
+    # recovers much of even a random VFM's depth from the given cameras)
+    own, own_untrained = trained["posed, no refine"], untrained["posed, no refine"]
+    assert own["AbsRel"] < own_untrained["AbsRel"] - MARGIN_ABSREL_POSED, (own, own_untrained)
+    assert posed["AbsRel"] < own["AbsRel"], (posed, own)  # and the refinement helps
     assert posed["rot_before"] < untrained["posed"]["rot_before"] - MARGIN_ROT_DEG
