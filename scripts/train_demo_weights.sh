@@ -5,7 +5,7 @@
 # (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only);
 # stage 2 (optional, TRAIN_HEAD=1) trains the voxel head with that VFM frozen
 # (configs/tiny-demo-head.yaml); stage 3 writes the whole model into one safetensors file.
-# Then it scores the result with `voxeltto demo` on the default seed and two more unseen ones.
+# Then it scores the result with `voxeltto demo` on five unseen seeds (the model card's table).
 #
 # usage: scripts/train_demo_weights.sh [RUNS_DIR] [OUT_FILE]
 # CPU threads: TORCH_THREADS (default 1, as the bundled run). Extra overrides for both stages: VFM_ARGS / HEAD_ARGS.
@@ -66,7 +66,13 @@ with atomic_path(out) as tmp:
 print(f"wrote {out}: {len(sd)} tensors")
 PYEOF
 
-# 4. the model card's figures: the demo on the default seed and two more unseen seeds
-for SEED in 1234 4321 777; do
-  "$VOX" demo --weights "$OUT" --seed "$SEED" --out "$RUNS/demo_$SEED" --quiet
+# 4. the model card's figures (docs/demo_weights.md): the demo on the five unseen seeds, trained and
+#    untrained, the table, and TTO's rotation factor over 30 random rooms
+for SEED in 1234 4321 777 2468 97531; do
+  "$VOX" demo --weights "$OUT" --seed "$SEED" --out "$RUNS/card/trained_$SEED" --quiet
+  "$VOX" demo --weights random --seed "$SEED" --out "$RUNS/card/untrained_$SEED" --quiet
 done
+"$PY" scripts/demo_table.py "$RUNS"/card/trained_1234 "$RUNS"/card/untrained_1234 \
+  "$RUNS"/card/trained_4321 "$RUNS"/card/untrained_4321 "$RUNS"/card/trained_777 "$RUNS"/card/untrained_777 \
+  "$RUNS"/card/trained_2468 "$RUNS"/card/untrained_2468 "$RUNS"/card/trained_97531 "$RUNS"/card/untrained_97531
+"$PY" scripts/tto_rooms.py --rooms 30 --draw 2026 --weights "$OUT"
