@@ -8,7 +8,9 @@ the bundled weights); the factor is the mean rotation error of the VFM's predict
 TTO over the one after it (first-camera alignment, as the demo reports). ``--set`` overrides
 TTOConfig fields (``key=value``, parsed as Python literals where possible). Prints one line per
 room, then the minimum, the geometric mean and how many rooms reach 3x. The depth-scale fit and
-the refinement are skipped: they do not change the poses.
+the refinement are skipped: they do not change the poses. ``--reconstruct`` also runs the demo's
+posed reconstruction (TTO, scale fit, refinement, head, V renderer) and its geometry oracle on each
+room and prints their test-view PSNR and depth AbsRel (the issue's 24 dB / 5 % targets).
 """
 
 from __future__ import annotations
@@ -35,14 +37,34 @@ def _value(text: str):
         return text
 
 
-def room_factor(model, seed: int, cfg) -> tuple[float, float]:
-    """(rotation error before, after) in degrees for procedural room ``seed``."""
+def room_views(seed: int):
+    """(8 input views with has_cameras, 4 test views) of procedural room ``seed``, as the demo."""
     scene = make_scene(seed, "room")
     views = render_views(scene, make_trajectory(scene, 12, "video", 56, 84, seed=seed))
     inp = views.select([i for i in range(12) if i not in (1, 4, 7, 10)])
+    inp.meta = {**inp.meta, "has_cameras": True}
+    return inp, views.select([1, 4, 7, 10])
+
+
+def room_factor(model, inp, cfg) -> tuple[float, float]:
+    """(rotation error before, after) in degrees."""
     res = run_tto(model.vfm, inp.images, inp.cameras, cfg=cfg)
     disable_lora(model.vfm)
     return float(res.history[0]["rot_err_deg"]), float(res.final_errors[0].mean())
+
+
+def room_quality(backend, inp, test, steps: int) -> dict[str, float]:
+    """Test-view PSNR / AbsRel of the posed reconstruction and of the geometry oracle."""
+    from voxeltto.cli.demo import GroundTruthDepthBackend
+    from voxeltto.pipeline import ReconstructOptions, evaluate_views, reconstruct
+
+    opts = ReconstructOptions(preset="tiny", tto_steps=steps, progress=False)
+    out = {}
+    oracle = GroundTruthDepthBackend(backend.model, inp.depths).prepare(inp.cameras)
+    for name, be in (("posed", backend), ("oracle", oracle)):
+        m, _, _ = evaluate_views(reconstruct(inp, opts, backend=be), test)
+        out[f"{name} PSNR"], out[f"{name} AbsRel"] = m["PSNR"], m["AbsRel"]
+    return out
 
 
 def main() -> None:
@@ -53,24 +75,42 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--weights", default=None, help="default: the bundled tiny weights")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="TTOConfig overrides")
+    ap.add_argument("--reconstruct", action="store_true",
+                    help="also the posed reconstruction and the geometry oracle: test-view PSNR / AbsRel")
     args = ap.parse_args()
     torch.set_num_threads(1)
     rng = random.Random(args.draw)
     seeds = args.seeds or [rng.randrange(1, 2**31) for _ in range(args.rooms)]
     over = dict(kv.split("=", 1) for kv in args.set)
-    model = load_backend("tiny", args.weights, "cpu").model
+    backend = load_backend("tiny", args.weights, "cpu")
+    model = backend.model
     cfg = model.cfg.tto.replace(steps=args.steps, progress=False, scale_fit="none", depth_refine=False,
                                 **{k: _value(v) for k, v in over.items()})
     print(f"TTO: steps {cfg.steps}, lr {cfg.lr}, rank {cfg.rank}, lora_init {cfg.lora_init}, "
           f"train_A {cfg.train_A}")
-    factors = []
+    factors, quality = [], []
     for s in seeds:
-        before, after = room_factor(model, s, cfg)
+        inp, test = room_views(s)
+        before, after = room_factor(model, inp, cfg)
         factors.append(before / after)
-        print(f"room {s}: {before:.2f} -> {after:.2f} deg (x{before / after:.2f})", flush=True)
+        line = f"room {s}: {before:.2f} -> {after:.2f} deg (x{before / after:.2f})"
+        if args.reconstruct:
+            if over:
+                raise SystemExit("--reconstruct uses the preset's TTO settings; drop --set")
+            q = room_quality(backend, inp, test, args.steps)
+            quality.append(q)
+            line += "; " + ", ".join(f"{k} {v:.3f}" for k, v in q.items())
+        print(line, flush=True)
     g = math.exp(sum(map(math.log, factors)) / len(factors))
     print(f"{len(factors)} rooms: min x{min(factors):.2f}, geometric mean x{g:.2f}, "
           f">= 3x on {sum(f >= 3 for f in factors)}/{len(factors)}")
+    if quality:
+        n = len(quality)
+        for who in ("posed", "oracle"):
+            psnr = sorted(q[f"{who} PSNR"] for q in quality)
+            absrel = sorted(q[f"{who} AbsRel"] for q in quality)
+            print(f"{who}: PSNR >= 24 on {sum(x >= 24 for x in psnr)}/{n} (median {psnr[n // 2]:.2f}), "
+                  f"AbsRel <= 0.05 on {sum(x <= 0.05 for x in absrel)}/{n} (median {absrel[n // 2]:.3f})")
 
 
 if __name__ == "__main__":

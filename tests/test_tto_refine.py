@@ -1,6 +1,7 @@
 """Photometric depth refinement with the given cameras (tto.refine): the true depth of a
 ray-cast room is recovered from a distorted copy, kept when it is already right, and the
-sweep respects its band, invalid pixels, textureless images and similarity transforms."""
+sweep respects its band, invalid pixels, textureless images and similarity transforms; the
+free-space filter drops floaters and keeps true and merely occluded points."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 from voxeltto.core.cameras import Cameras
 from voxeltto.data.procedural import make_scene, make_trajectory, render_views
 from voxeltto.tto import TTOConfig, run_tto
-from voxeltto.tto.refine import _median_filter, refine_depth
+from voxeltto.tto.refine import _median_filter, free_space_filter, refine_depth
 
 
 @pytest.fixture(scope="module")
@@ -165,3 +166,52 @@ def test_backend_override_switches_the_refinement(room):
     off, _ = be.optimize(v.images, v.cameras, 1, progress=False, depth_refine=False)
     assert on.depth_refine is not None and on.depth_refine["changed"] > 0 and off.depth_refine is None
     assert not torch.allclose(on.depth, off.depth)
+
+
+def test_free_space_filter_keeps_the_true_depth(room):
+    keep, info = free_space_filter(room.depths, room.cameras)
+    assert info["dropped"] < 0.01 and keep.float().mean() > 0.99, info
+
+
+def test_free_space_filter_drops_floaters_and_keeps_occluded_points(room):
+    d = room.depths.clone()
+    d[2, 10:20, 20:35] *= 0.5  # pulled towards camera 2: in front of what the others see
+    d[5, 10:20, 20:35] *= 1.6  # pushed away from camera 5: behind surfaces, only occluded
+    d[0, :3, :3] = float("nan")
+    keep, info = free_space_filter(d, room.cameras)
+    assert float(keep[2, 10:20, 20:35].float().mean()) < 0.1
+    assert float(keep[5, 10:20, 20:35].float().mean()) > 0.9
+    assert not keep[0, :3, :3].any()
+    rest = torch.ones_like(keep)
+    rest[2, 10:20, 20:35] = rest[5, 10:20, 20:35] = False
+    rest[0, :3, :3] = False
+    # true points survive, except some where view 5's too-far depth makes them look like floaters
+    # to view 5 (the price of min_views=1; other views' points cover those surfaces too)
+    assert float(keep[rest].float().mean()) > 0.95
+    assert 0.01 < info["dropped"] < 0.05
+    # a looser vote keeps more
+    keep3, _ = free_space_filter(d, room.cameras, min_views=3)
+    assert bool((keep3 | ~keep).all()) and int(keep3.sum()) >= int(keep.sum())
+    with pytest.raises(ValueError, match="tau"):
+        free_space_filter(d, room.cameras, tau=1.5)
+    with pytest.raises(ValueError, match="min_views"):
+        free_space_filter(d, room.cameras, min_views=0)
+
+
+def test_tto_lift_mask_hides_floaters_from_the_head_only(room):
+    """free_space=True: the head's depth is NaN (not lifted) outside the mask; the reported lift
+    depth is whole."""
+    from voxeltto.model import VoxelTTOConfig
+    from voxeltto.vfm import DA3Net
+
+    torch.manual_seed(0)
+    net = DA3Net(VoxelTTOConfig.preset("tiny").vfm)
+    v = room.select(list(range(4)))
+    res = run_tto(net, v.images, v.cameras, cfg=TTOConfig(steps=1, progress=False, free_space=True))
+    assert res.lift_mask is not None and res.free_space is not None
+    _, depth = res.lift_inputs()
+    _, depth_h = res.head_inputs()
+    assert torch.isfinite(depth).all()
+    assert torch.equal(torch.isnan(depth_h), ~res.lift_mask)
+    want, _ = free_space_filter(depth, res.cameras_lift)
+    assert torch.equal(res.lift_mask, want)

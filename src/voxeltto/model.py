@@ -67,7 +67,8 @@ def _tiny() -> VoxelTTOConfig:
     # from a sweep of the bundled weights' 20-step TTO on unseen rooms (docs/demo_weights.md);
     # A from the first gradient and held fixed (only B fitted): over 50 rooms, 20 steps lower the
     # rotation error >= 3x on 48 (random, trained A at lr 3e-2: 25); 25 steps on all 50.
-    # The posed depth is refined photometrically (procedural scenes: constant brightness holds)
+    # The posed depth is refined photometrically (procedural scenes: constant brightness holds);
+    # the free-space filter stays off (mixed over 14 rooms: AbsRel 3 better, 2 worse by > 1 point)
     tto = TTOConfig(lr=4e-2, rank=16, w_t=0.03, lora_init="gradient", train_A=False, depth_refine=True)
     return VoxelTTOConfig(vfm=vfm, head=head, tto=tto)
 

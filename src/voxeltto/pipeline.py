@@ -96,6 +96,7 @@ class Prediction:
     tto_log: list[dict] | None = None  # per TTO step: loss, rot_err_deg, trans_err (the TTO's own log)
     scale_fit: dict | None = None  # the depth-scale fit to the given cameras (voxeltto.tto.scale)
     depth_refine: dict | None = None  # the photometric depth refinement's report (voxeltto.tto.refine)
+    free_space: dict | None = None  # the free-space filter's report (voxeltto.tto.refine)
 
 
 class Backend(Protocol):
@@ -266,6 +267,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
             tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
         if pred.depth_refine is not None:
             tto["depth_refine"] = dict(pred.depth_refine)
+        if pred.free_space is not None:
+            tto["free_space_filter"] = dict(pred.free_space)
         if pred.tto_log:
             tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
     assert pred is not None
@@ -647,7 +650,7 @@ class VoxelTTOBackend:
             disable_lora(self.model.vfm)  # this scene's adapters must not shape the next prediction
         pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
                           pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit,
-                          depth_refine=res.depth_refine)
+                          depth_refine=res.depth_refine, free_space=res.free_space)
         return pred, [float(r["loss"]) for r in res.history]
 
 

@@ -22,6 +22,8 @@ class TTOConfig(Config):
     ``depth_refine`` finally moves each pixel's depth within a narrow band to where its colour
     re-projects best into the other given views (:mod:`voxeltto.tto.refine`); it assumes
     brightness constancy, so it is on for the procedural ``tiny`` demo preset and off by default.
+    ``free_space`` leaves out of the lift the given views' points that lie in front of a surface
+    another given view sees (:func:`voxeltto.tto.refine.free_space_filter`): floaters.
     """
 
     steps: int = 20  # Adam steps on the adapters (the paper's budget)
@@ -55,6 +57,9 @@ class TTOConfig(Config):
     refine_steps: int = 41  # candidate factors in the band (odd)
     refine_window: int = 3  # side of the patch the colour error is averaged over (odd)
     refine_smooth: int = 5  # side of the median filter of the per-pixel factors (odd; 1: none)
+    free_space: bool = False  # lift only points in front of no other view's surface (opt-in: mixed results)
+    free_space_tau: float = 0.05  # "in front": nearer than (1 - tau) x the other view's depth
+    free_space_views: int = 1  # dropped when in front in at least this many other views
 
     def __post_init__(self) -> None:
         from voxeltto.core.config import ConfigError
@@ -75,6 +80,10 @@ class TTOConfig(Config):
             raise ConfigError(f"refine_span must be > 1, got {self.refine_span}")
         if self.refine_steps < 3 or self.refine_steps % 2 == 0:
             raise ConfigError(f"refine_steps must be odd and >= 3, got {self.refine_steps}")
+        if not 0 < self.free_space_tau < 1:
+            raise ConfigError(f"free_space_tau must be in (0, 1), got {self.free_space_tau}")
+        if self.free_space_views < 1:
+            raise ConfigError(f"free_space_views must be >= 1, got {self.free_space_views}")
         for name in ("refine_window", "refine_smooth"):
             if getattr(self, name) < 1 or getattr(self, name) % 2 == 0:
                 raise ConfigError(f"{name} must be odd and >= 1, got {getattr(self, name)}")

@@ -54,7 +54,9 @@ class TTOResult:
     skipped: why TTO did not run (None when it ran). cameras_lift / depth_lift: what the voxel
     head lifts (user frame and units; see ``TTOConfig.lift_cameras`` / ``scale_fit``), None
     without given cameras; scale_fit: the depth-scale fit's report (``tto.scale``); depth_refine:
-    the photometric refinement's report (``tto.refine``), None when it did not run."""
+    the photometric refinement's report (``tto.refine``), None when it did not run; lift_mask:
+    (N, H, W) bool, the pixels the head lifts (None: all; ``TTOConfig.free_space``), free_space:
+    that filter's report."""
 
     output: VFMOutput
     cameras_user: Cameras
@@ -71,6 +73,8 @@ class TTOResult:
     depth_lift: Tensor | None = None
     scale_fit: dict | None = None
     depth_refine: dict | None = None
+    lift_mask: Tensor | None = None
+    free_space: dict | None = None
 
     def lift_inputs(self) -> tuple[Cameras, Tensor]:
         """(cameras, depth) for the voxel head, user frame and units."""
@@ -79,9 +83,12 @@ class TTOResult:
         return self.cameras_user, self.depth_user
 
     def head_inputs(self) -> tuple[Cameras, Tensor]:
-        """:meth:`lift_inputs` in the head's frame (``user_to_head`` applied)."""
+        """:meth:`lift_inputs` in the head's frame (``user_to_head`` applied), NaN (not lifted)
+        outside ``lift_mask``."""
         cams, depth = self.lift_inputs()
         u2h = self.user_to_head
+        if self.lift_mask is not None:
+            depth = torch.where(self.lift_mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
         return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
 
 
@@ -123,6 +130,14 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
         res.depth_refine = rinfo
         log.info("depth refined photometrically: %.0f%% of the pixels moved, mean |log f| %.3f",
                  100 * rinfo["changed"], rinfo["mean_abs_log"])
+    if cfg.free_space:
+        from .refine import free_space_filter
+
+        mask = torch.ones(depth.shape, dtype=torch.bool, device=depth.device)
+        mask[ids], res.free_space = free_space_filter(depth[ids], cams[ids], tau=cfg.free_space_tau,
+                                                      min_views=cfg.free_space_views)
+        res.lift_mask = mask
+        log.info("free-space filter: %.1f%% of the pixels not lifted", 100 * res.free_space["dropped"])
     res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
     return res
 

@@ -28,6 +28,13 @@ scenes and calibrated captures; on photos with exposure changes it should stay o
 presets' default).
 
     depth_refined, info = refine_depth(depth, cameras, images)  # (V, H, W), same units
+    keep, finfo = free_space_filter(depth_refined, cameras)     # (V, H, W) bool: pixels to lift
+
+:func:`free_space_filter` then finds the points that cannot be where the depth puts them: a
+point that lands clearly *in front of* the surface another view sees at that spot would hide that
+surface from that view, which saw it (a free-space violation, as in visibility-based depth-map
+fusion). A few such floaters, from pixels the sweep got wrong, cost far more in novel views than
+their share of the pixels (each one covers the surface behind it), so the lift leaves them out.
 
 Cost: ``steps * partners`` bilinear samples per pixel (41 * 7 for 8 views), chunked over the
 candidate factors to bound memory; no gradients flow (the result is a fixed input to the head).
@@ -45,7 +52,7 @@ from voxeltto.core.cameras import Cameras
 
 from .scale import MAX_PARTNERS, _partners, project_points
 
-__all__ = ["refine_depth"]
+__all__ = ["free_space_filter", "refine_depth"]
 
 
 def _box(x: Tensor, k: int, H: int, W: int) -> Tensor:
@@ -166,3 +173,50 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
     info["changed"] = moved / max(total, 1)
     info["mean_abs_log"] = abs_log / max(moved, 1)
     return out, info
+
+
+def free_space_filter(depth: Tensor, cameras: Cameras, *, tau: float = 0.05, min_views: int = 1,
+                      partners: int = MAX_PARTNERS) -> tuple[Tensor, dict]:
+    """Which pixels to lift: those whose point violates the free space of fewer than ``min_views``
+    other views.
+
+    depth: (V, H, W) camera z (NaN / <= 0: invalid, never kept); cameras: the V cameras. Pixel p of
+    view i lifts to X; for each partner j that X projects into, X violates j's free space when its
+    depth in j is below ``(1 - tau)`` times the *nearest* depth view j has within one pixel of the
+    projection (the 3x3 minimum, so a point on a depth edge is not blamed for a one-pixel
+    misregistration). Points behind j's surface are merely occluded there and never count.
+    Returns ((V, H, W) bool keep, info {"dropped": fraction of the valid pixels dropped, "tau",
+    "min_views"}).
+    """
+    if depth.dim() != 3:
+        raise ValueError(f"depth must be (V, H, W), got {tuple(depth.shape)}")
+    V, H, W = depth.shape
+    if len(cameras) != V or (cameras.height, cameras.width) != (H, W):
+        raise ValueError(f"need {V} cameras of {H}x{W} images, got {len(cameras)} of "
+                         f"{cameras.height}x{cameras.width}")
+    if not 0 < tau < 1:
+        raise ValueError(f"tau must be in (0, 1), got {tau}")
+    if min_views < 1:
+        raise ValueError(f"min_views must be >= 1, got {min_views}")
+    dev = depth.device
+    d = depth.detach().float()
+    valid = torch.isfinite(d) & (d > 0)
+    info = {"dropped": 0.0, "tau": tau, "min_views": min_views}
+    if V < 2:
+        return valid, info
+    cams = cameras.to(device=dev, dtype=torch.float32)
+    origins, dirs = cams.rays(normalize=False)
+    R, t, K = cams.w2c[:, :3, :3], cams.w2c[:, :3, 3], cams.K
+    # nearest surface within one pixel; invalid pixels see nothing (infinitely far)
+    near = -F.max_pool2d(-torch.where(valid, d, torch.full_like(d, float("inf")))[:, None], 3, 1, 1)[:, 0]
+    votes = torch.zeros(V, H * W, device=dev)
+    for i in range(V):
+        z_i = torch.where(valid[i], d[i], torch.ones_like(d[i])).reshape(-1, 1)
+        X = origins[i].reshape(-1, 3) + dirs[i].reshape(-1, 3) * z_i
+        for j in _partners(cams.centers, i, partners):
+            u, v, z, inside = project_points(X, R[j], t[j], K[j], H, W)
+            seen = near[j][v.clamp(0, H - 1).long(), u.clamp(0, W - 1).long()]
+            votes[i] += (inside & (z < (1 - tau) * seen)).float()
+    keep = valid & (votes.reshape(V, H, W) < min_views)
+    info["dropped"] = float((valid & ~keep).sum()) / max(int(valid.sum()), 1)
+    return keep, info
