@@ -50,7 +50,7 @@ def test_decoder_prior_is_exact(n):
     torch.testing.assert_close(g.quats, torch.tensor([[1.0, 0, 0, 0]]).expand(V * n, 4))
     assert g.sh.shape == (V * n, 9, 3)
     torch.testing.assert_close(sh_to_rgb(g.sh[:, 0]), colors.repeat_interleave(n, 0), atol=1e-6, rtol=0)
-    assert float(g.sh[:, 1:].abs().max()) == 0.0
+    assert float(g.sh[:, 1:].detach().abs().max()) == 0.0
     g.validate()
 
 
