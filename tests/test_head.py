@@ -35,7 +35,8 @@ def test_decoder_prior_is_exact(n):
     dec = SelfSplittingDecoder(12, cfg)
     V, s = 7, 0.01
     centers, colors = torch.randn(V, 3), torch.rand(V, 3)
-    out = dec(torch.randn(V, 12), centers, colors, s)
+    with torch.no_grad():  # values only (float() of a grad-requiring tensor warns)
+        out = dec(torch.randn(V, 12), centers, colors, s)
     g = out.gaussians
     assert len(g) == V * n
     assert out.voxel.tolist() == [v for v in range(V) for _ in range(n)]
@@ -50,7 +51,7 @@ def test_decoder_prior_is_exact(n):
     torch.testing.assert_close(g.quats, torch.tensor([[1.0, 0, 0, 0]]).expand(V * n, 4))
     assert g.sh.shape == (V * n, 9, 3)
     torch.testing.assert_close(sh_to_rgb(g.sh[:, 0]), colors.repeat_interleave(n, 0), atol=1e-6, rtol=0)
-    assert float(g.sh[:, 1:].detach().abs().max()) == 0.0
+    assert float(g.sh[:, 1:].abs().max()) == 0.0
     g.validate()
 
 
