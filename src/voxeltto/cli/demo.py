@@ -152,8 +152,7 @@ def run(args: argparse.Namespace) -> int:
 
     # the photometric depth refinement (tto.refine) is part of the posed run when the preset
     # enables it; the demo then also shows the posed run without it, so its share is visible
-    refines = bool(getattr(getattr(getattr(backend, "model", None), "cfg", None), "tto", None)
-                   and backend.model.cfg.tto.depth_refine)
+    refines = bool(backend.model.cfg.tto.depth_refine)
     n_runs = 4 if refines else 3
     runs, folders = {}, {}
     say(f"[demo] run 1/{n_runs}: unposed ...")

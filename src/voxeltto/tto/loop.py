@@ -221,10 +221,9 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         return prepare_lift(res, images, usable, cfg)
 
     adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
-    params = [p for name, p in adapters.named_parameters() if cfg.train_A or not name.endswith(".A")]
     for name, p in adapters.named_parameters():
         p.requires_grad_(cfg.train_A or not name.endswith(".A"))
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = torch.optim.Adam([p for p in adapters.parameters() if p.requires_grad], lr=cfg.lr)
     sched = None
     if cfg.schedule == "cosine" and cfg.steps > 1:
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.steps, eta_min=0.1 * cfg.lr)

@@ -112,6 +112,7 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
     cams = cameras.to(device=dev, dtype=torch.float32)
     origins, dirs = cams.rays(normalize=False)  # (V, H, W, 3): X = o + z * dir
     R, t, K = cams.w2c[:, :3, :3], cams.w2c[:, :3, 3], cams.K
+    centres = cams.centers
     logf = torch.linspace(-math.log(span), math.log(span), steps, device=dev)
     P = H * W
     chunk = max(1, min(steps, max_samples // P))
@@ -124,14 +125,16 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
             continue
         z = torch.where(valid, di, torch.ones_like(di))
         ray = dirs[i].reshape(-1, 3) * z[:, None]
+        origin = origins[i].reshape(-1, 3)[None]
+        js = _partners(centres, i, partners)
         colour = img[i].reshape(3, 1, P)
         cost = torch.empty(steps, P, device=dev)
         seen = torch.zeros(steps, P, dtype=torch.bool, device=dev)  # by at least one partner
         for s0 in range(0, steps, chunk):
             f = logf[s0:s0 + chunk].exp()
-            X = origins[i].reshape(-1, 3)[None] + f[:, None, None] * ray[None]  # (s, P, 3)
+            X = origin + f[:, None, None] * ray[None]  # (s, P, 3)
             best = torch.full((len(f), P), trunc, device=dev)
-            for j in _partners(cams.centers, i, partners):
+            for j in js:
                 u, v, _, inside = project_points(X, R[j], t[j], K[j], H, W)
                 grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)[None]  # (1, s, P, 2)
                 cj = F.grid_sample(img[j:j + 1], grid, mode="bilinear", padding_mode="border",
@@ -210,10 +213,11 @@ def free_space_filter(depth: Tensor, cameras: Cameras, *, tau: float = 0.05, min
     # nearest surface within one pixel; invalid pixels see nothing (infinitely far)
     near = -F.max_pool2d(-torch.where(valid, d, torch.full_like(d, float("inf")))[:, None], 3, 1, 1)[:, 0]
     votes = torch.zeros(V, H * W, device=dev)
+    centres = cams.centers
     for i in range(V):
         z_i = torch.where(valid[i], d[i], torch.ones_like(d[i])).reshape(-1, 1)
         X = origins[i].reshape(-1, 3) + dirs[i].reshape(-1, 3) * z_i
-        for j in _partners(cams.centers, i, partners):
+        for j in _partners(centres, i, partners):
             u, v, z, inside = project_points(X, R[j], t[j], K[j], H, W)
             seen = near[j][v.clamp(0, H - 1).long(), u.clamp(0, W - 1).long()]
             votes[i] += (inside & (z < (1 - tau) * seen)).float()
