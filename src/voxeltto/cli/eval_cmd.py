@@ -142,7 +142,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.cli.main import CLIError
+    from voxeltto.core.errors import InputError
     from voxeltto.eval.figures import PlotDependencyMissing
     from voxeltto.eval.runner import EvalOptions, run_eval
     from voxeltto.pipeline import check_preset, check_weights
@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     if not args.dataset or not args.root:
-        raise CLIError("--dataset and --root are required (unless --combine)")
+        raise InputError("--dataset and --root are required (unless --combine)")
     opts = EvalOptions(
         dataset=args.dataset,
         root=args.root,
@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = run_eval(opts, args.out)
     except PlotDependencyMissing as e:
-        raise CLIError(str(e)) from None
+        raise InputError(str(e)) from None
     lp = summary["lpips"]
     print(
         f"evaluated {len(summary['scenes'])} scene(s) of {args.dataset} -> {args.out}/tables.md"

@@ -29,7 +29,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.cli.main import CLIError
+    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import load_scene, write_ply
 
     g, cams, names = load_scene(args.scene)
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         write_glb_gaussians(out, g, min_opacity=1.0 / 255.0)
     else:
         if cams is None:
-            raise CLIError(f"{args.scene}: no cameras.json, nothing to export as COLMAP")
+            raise InputError(f"{args.scene}: no cameras.json, nothing to export as COLMAP")
         import torch
 
         from voxeltto.core.sh import sh_to_rgb

@@ -1,17 +1,32 @@
-"""Entry point of the ``voxeltto`` console script."""
+"""Entry point of the ``voxeltto`` console script, and its one top-level error handler.
+
+What the user sees when a command does not finish:
+
+* a mistake the user can fix (:class:`voxeltto.core.errors.UserError`, or a ``ValueError`` /
+  ``FileNotFoundError`` with a user-facing message from the library's checks): one line
+  ``voxeltto CMD: error: ...`` on stderr, exit code 2;
+* Ctrl-C or SIGTERM: one line ``voxeltto CMD: interrupted, nothing written``, exit code 130
+  (outputs are staged and swapped in as a whole, so an interrupted run leaves the previous ones);
+* anything else is a bug: the traceback, then a line asking to report it, exit code 1.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
+import threading
+import traceback
+from collections.abc import Iterator
+
+from voxeltto.core.errors import UserError
 
 # Sub-command modules, in the order ``--help`` lists them.
 COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
 
-
-class CLIError(Exception):
-    """An error the user can fix; printed without a traceback, exit code 2."""
+EXIT_USER, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="voxeltto",
         description="Photos (with or without cameras) -> voxel-aligned 3D Gaussian Splatting scene.",
+        epilog="exit codes: 0 done, 2 a mistake in the command or its inputs (one-line message), "
+               "130 interrupted (nothing written), 1 an internal error (please report it).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"voxeltto {__version__}")
@@ -27,8 +44,33 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         mod = importlib.import_module(f"voxeltto.cli.{name}")
         p = mod.add_parser(sub)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _interrupted=getattr(mod, "INTERRUPTED", "nothing written"))
     return parser
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that clean-up (staging folders) runs as for Ctrl-C."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def is_user_error(e: BaseException) -> bool:
+    """True for the errors the CLI reports as one line (exit 2)."""
+    return isinstance(e, UserError | ValueError | FileNotFoundError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,15 +79,27 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 1
+    name = f"voxeltto {args.command}"
     try:
-        return int(args._run(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError) as e:
-        print(f"voxeltto {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        with _sigterm_as_interrupt():
+            return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"\n{name}: interrupted, {args._interrupted}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as e:
+        if is_user_error(e):
+            msg = " ".join(str(e).split()) or type(e).__name__
+            print(f"{name}: error: {msg}", file=sys.stderr)
+            return EXIT_USER
+        traceback.print_exc()
+        print(f"{name}: internal error ({type(e).__name__}): this is a bug in voxeltto, not in your input; "
+              "please report it on the project's issue tracker with the command line and the traceback "
+              "above", file=sys.stderr)
+        return EXIT_BUG
 
 
 if __name__ == "__main__":
-    # run the imported module's main so `python -m` raises and catches the same CLIError class
+    # run the imported module's main so `python -m` raises and catches the same error classes
     from voxeltto.cli.main import main as _main
 
     sys.exit(_main())

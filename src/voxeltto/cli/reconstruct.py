@@ -69,7 +69,7 @@ def _friendly(e: ValueError) -> str:
 
 def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
     """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
-    from voxeltto.cli.main import CLIError
+    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import is_our_cameras_json
     from voxeltto.data.inputs import load_input
 
@@ -77,20 +77,20 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
         d = Path(images[0])
         entries = [p for p in d.iterdir() if not p.name.startswith(".")]
         if not entries:
-            raise CLIError(f"{d}: the folder is empty; put the photos (.png, .jpg, ...) there or pass the "
+            raise InputError(f"{d}: the folder is empty; put the photos (.png, .jpg, ...) there or pass the "
                            "files with --images a.jpg b.jpg ...")
     for f in images:
         if not Path(f).exists():
-            raise CLIError(f"{f}: no such file or folder (check the --images path)")
+            raise InputError(f"{f}: no such file or folder (check the --images path)")
     src = images[0] if len(images) == 1 else list(images)
     if cameras is not None and not Path(cameras).exists():
-        raise CLIError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
+        raise InputError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
     try:
         if cameras is not None and is_our_cameras_json(Path(cameras)):
             return _load_with_cameras_json(src, Path(cameras), skip_unmatched)
         return load_input(src, cameras, skip_unmatched=skip_unmatched)
     except ValueError as e:
-        raise CLIError(_friendly(e)) from None
+        raise InputError(_friendly(e)) from None
 
 
 def _load_with_cameras_json(images, path: Path, skip_unmatched: bool):

@@ -38,7 +38,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from voxeltto.cli.main import CLIError
+    from voxeltto.core.errors import InputError
     from voxeltto.cli.media import colorize_depth, save_png, write_video
     from voxeltto.cli.scene_io import load_cameras_file, load_scene
     from voxeltto.cli.trajectory import interpolate_trajectory, orbit_trajectory
@@ -50,12 +50,12 @@ def run(args: argparse.Namespace) -> int:
     elif scene_cams is not None:
         cams, names = scene_cams, scene_names
     else:
-        raise CLIError(f"{args.scene}: no cameras.json in the scene; pass --cameras FILE")
+        raise InputError(f"{args.scene}: no cameras.json in the scene; pass --cameras FILE")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.trajectory:
         if args.frames < 2:
-            raise CLIError("--frames must be at least 2")
+            raise InputError("--frames must be at least 2")
         traj = orbit_trajectory(cams, args.frames) if args.trajectory == "orbit" else \
             interpolate_trajectory(cams, args.frames)
         rgb, _, _ = render_views(g, traj, args.renderer, progress=not args.quiet)

@@ -31,7 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.cli.main import CLIError
+    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import load_scene
     from voxeltto.viewer import make_server, screenshot, serve_in_thread, write_static_viewer
 
@@ -43,10 +43,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))
         except ValueError:
-            raise CLIError(f"--size must look like 960x640, got {args.size!r}") from None
+            raise InputError(f"--size must look like 960x640, got {args.size!r}") from None
         if w < 320 or h < 200:
             # headless Chromium clamps smaller windows and the still comes out empty
-            raise CLIError(f"--size {args.size} is too small for a headless still; use at least 320x200")
+            raise InputError(f"--size {args.size} is too small for a headless still; use at least 320x200")
         srv, url = serve_in_thread(g, cams, host=args.host, port=args.port)
         try:
             print(f"wrote {screenshot(url, args.screenshot, width=w, height=h)}")

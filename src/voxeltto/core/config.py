@@ -22,14 +22,12 @@ from typing import Any, TypeVar
 
 import yaml
 
+from voxeltto.core.errors import ConfigError
+
 __all__ = ["Config", "register_preset", "ConfigError"]
 
 C = TypeVar("C", bound="Config")
 _PRESETS: dict[type, dict[str, Callable[[], Config]]] = {}
-
-
-class ConfigError(ValueError):
-    """A config that cannot be built: unknown key, wrong type, unknown preset."""
 
 
 def register_preset(name: str):

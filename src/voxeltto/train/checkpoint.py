@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from voxeltto.core.errors import CheckpointError
 from voxeltto.io.atomic import atomic_write_text
 
 __all__ = [
@@ -38,10 +39,6 @@ __all__ = [
 
 FORMAT = 1
 WEIGHTS, STATE, META, LATEST = "weights.safetensors", "state.pt", "meta.json", "latest"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, unreadable or does not fit the model being trained."""
 
 
 @dataclass

@@ -22,6 +22,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from voxeltto.core.errors import WeightsError
+
 from .config import HUB_IDS, DA3Config
 
 __all__ = ["CheckpointError", "LoadReport", "load_state_dict_file", "load_da3", "read_safetensors",
@@ -31,8 +33,8 @@ HUB_PREFIX = "model."
 WEIGHT_NAMES = ("model.safetensors", "weights.safetensors")
 
 
-class CheckpointError(FileNotFoundError):
-    """A checkpoint that is missing or does not match the model."""
+class CheckpointError(WeightsError):
+    """DA3 weights that are missing or do not match the model (a :class:`WeightsError`)."""
 
 
 @dataclass
