@@ -29,8 +29,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import load_scene, write_ply
+    from voxeltto.core.errors import InputError
 
     g, cams, names = load_scene(args.scene)
     out = Path(args.out) if args.out else Path(args.scene) / _DEFAULT[args.format]

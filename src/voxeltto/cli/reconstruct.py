@@ -69,8 +69,8 @@ def _friendly(e: ValueError) -> str:
 
 def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
     """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
-    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import is_our_cameras_json
+    from voxeltto.core.errors import InputError
     from voxeltto.data.inputs import load_input
 
     if len(images) == 1 and Path(images[0]).is_dir():

@@ -38,10 +38,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from voxeltto.core.errors import InputError
     from voxeltto.cli.media import colorize_depth, save_png, write_video
     from voxeltto.cli.scene_io import load_cameras_file, load_scene
     from voxeltto.cli.trajectory import interpolate_trajectory, orbit_trajectory
+    from voxeltto.core.errors import InputError
     from voxeltto.pipeline import render_views, view_stem
 
     g, scene_cams, scene_names = load_scene(args.scene)

@@ -31,8 +31,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.core.errors import InputError
     from voxeltto.cli.scene_io import load_scene
+    from voxeltto.core.errors import InputError
     from voxeltto.viewer import make_server, screenshot, serve_in_thread, write_static_viewer
 
     g, cams, _ = load_scene(args.scene)
