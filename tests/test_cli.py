@@ -338,18 +338,18 @@ def test_max_views_and_tto_zero(scene, oracle, tmp_path, capsys):
 
 def test_failed_run_leaves_no_partial_outputs(scene, oracle, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "scene.ply").write_bytes(b"previous run")
+    argv = ["reconstruct", "--images", str(scene["images"]), "--renderer", "R", "--quiet", "--out", str(out)]
+    assert run_cli(argv, capsys)[0] == 0  # a previous good output
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
     def boom(*a, **k):
         raise ValueError("disk full (simulated)")
 
     monkeypatch.setattr("voxeltto.cli.media.save_png", boom)
-    rc, _, err = run_cli(["reconstruct", "--images", str(scene["images"]), "--renderer", "R", "--quiet",
-                          "--out", str(out)], capsys)
+    rc, _, err = run_cli(argv, capsys)
     assert rc == 2 and "disk full" in err
-    assert (out / "scene.ply").read_bytes() == b"previous run"
-    assert sorted(p.name for p in out.iterdir()) == ["scene.ply"]
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left beside it
 
 
 # ------------------------------------------------------------------------------------------------

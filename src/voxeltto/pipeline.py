@@ -22,10 +22,7 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -43,7 +40,7 @@ __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "available_presets",
     "evaluate_views",
     "check_preset", "check_weights", "load_backend",
-    "reconstruct", "render_views", "select_views", "view_stem", "write_reconstruction",
+    "reconstruct", "render_views", "select_views", "view_stem", "write_outputs", "write_reconstruction",
 ]
 
 
@@ -369,66 +366,71 @@ def _finite(x: Any) -> Any:
 
 
 def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bool = True,
-                         progress: bool = True, report_extra: dict[str, Any] | None = None) -> dict[str, str]:
-    """Write every output of ``rec`` into ``out_dir`` (see ``voxeltto reconstruct --help``).
+                         progress: bool = True, report_extra: dict[str, Any] | None = None,
+                         inputs: list[str | Path] | tuple = ()) -> dict[str, str]:
+    """Write every output of ``rec`` as the folder ``out_dir`` (see ``voxeltto reconstruct --help``).
 
     report_extra: more keyword arguments of :func:`voxeltto.report.build_report` (e.g. the demo's
-    ``test_gt``, ``test_renders``, ``test_names``, ``metrics``, ``title``).
+    ``test_gt``, ``test_renders``, ``test_names``, ``metrics``, ``title``). inputs: the run's
+    input paths, which ``out_dir`` must not be or hold.
 
-    Everything is written into a hidden staging folder inside ``out_dir`` first and moved into
-    place only when all of it succeeded, ``scene.ply`` last; on failure the staging folder is
-    removed and any previous outputs stay as they were. Returns {what: path}.
+    ``out_dir`` must be missing, empty or a previous output (:func:`voxeltto.io.outdir.check_output_dir`,
+    which callers should also run before computing). Everything is written into a hidden sibling
+    folder and swapped in as a whole (:func:`voxeltto.io.outdir.staged_output`): on failure or an
+    interrupt the previous output stays as it was. Returns {what: path}.
     """
+    from voxeltto.io.outdir import staged_output
+
+    _say(progress, f"writing outputs to {out_dir} ...")
+    with staged_output(out_dir, inputs=inputs) as stage:
+        files = write_outputs(rec, stage, report=report, progress=progress, report_extra=report_extra)
+    out = Path(out_dir)
+    return {k: str(out / v) for k, v in files.items()}
+
+
+def write_outputs(rec: Reconstruction, folder: Path, *, report: bool = True, progress: bool = True,
+                  report_extra: dict[str, Any] | None = None) -> dict[str, str]:
+    """Write the outputs of ``rec`` into the existing empty ``folder`` (a staging folder);
+    returns {what: name inside it}."""
     from tqdm import tqdm
 
     from voxeltto.cli.media import colorize_depth, save_png
     from voxeltto.io import colmap as colmap_io
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+    stage = Path(folder)
     t0 = time.perf_counter()
-    try:
-        stems = _unique_stems(rec.views.names)
-        _write_scene_ply(stage / "scene.ply", rec.gaussians)
-        _write_cameras_json(stage / "cameras.json", rec.cameras, list(rec.views.names))
-        model = colmap_io.cameras_to_model(rec.cameras.to(dtype=torch.float64), list(rec.views.names))
-        colmap_io.write_model(model, stage / "colmap", binary=False)
-        for sub in ("depth", "conf", "renders"):
-            (stage / sub).mkdir()
-        for i in tqdm(range(len(rec.views)), desc="write", disable=not progress, leave=False):
-            s = stems[i]
-            np.save(stage / "depth" / f"{s}.npy", rec.depth[i].numpy().astype(np.float32))
-            save_png(stage / "depth" / f"{s}.png", colorize_depth(rec.depth[i]))
-            np.save(stage / "conf" / f"{s}.npy", rec.conf[i].numpy().astype(np.float32))
-            c = rec.conf[i]
-            save_png(stage / "conf" / f"{s}.png", colorize_depth(1.0 / c.clamp_min(1e-6), lo=0.0, hi=1.0))
-            save_png(stage / "renders" / f"{s}.png", rec.renders[i])
-            np.save(stage / "renders" / f"{s}_depth.npy", rec.render_depth[i].numpy().astype(np.float32))
-        files = {"scene": "scene.ply", "cameras": "cameras.json", "colmap": "colmap", "depth": "depth",
-                 "conf": "conf", "renders": "renders", "summary": "summary.json"}
-        if report:
-            from voxeltto.report import write_report
+    stems = _unique_stems(rec.views.names)
+    _write_scene_ply(stage / "scene.ply", rec.gaussians)
+    _write_cameras_json(stage / "cameras.json", rec.cameras, list(rec.views.names))
+    model = colmap_io.cameras_to_model(rec.cameras.to(dtype=torch.float64), list(rec.views.names))
+    colmap_io.write_model(model, stage / "colmap", binary=False)
+    for sub in ("depth", "conf", "renders"):
+        (stage / sub).mkdir()
+    for i in tqdm(range(len(rec.views)), desc="write", disable=not progress, leave=False):
+        s = stems[i]
+        np.save(stage / "depth" / f"{s}.npy", rec.depth[i].numpy().astype(np.float32))
+        save_png(stage / "depth" / f"{s}.png", colorize_depth(rec.depth[i]))
+        np.save(stage / "conf" / f"{s}.npy", rec.conf[i].numpy().astype(np.float32))
+        c = rec.conf[i]
+        save_png(stage / "conf" / f"{s}.png", colorize_depth(1.0 / c.clamp_min(1e-6), lo=0.0, hi=1.0))
+        save_png(stage / "renders" / f"{s}.png", rec.renders[i])
+        np.save(stage / "renders" / f"{s}_depth.npy", rec.render_depth[i].numpy().astype(np.float32))
+    files = {"scene": "scene.ply", "cameras": "cameras.json", "colmap": "colmap", "depth": "depth",
+             "conf": "conf", "renders": "renders", "summary": "summary.json"}
+    if report:
+        from voxeltto.report import write_report
 
-            kw = {"inputs": rec.views.images, "renders": rec.renders, "depths": rec.depth,
-                  "names": list(rec.views.names), **(report_extra or {})}
-            write_report(stage / "report.html", rec.summary, **kw)
-            files["report"] = "report.html"
-        rec.summary["timings_s"]["write"] = round(time.perf_counter() - t0, 4)
-        rec.summary["files"] = files
-        (stage / "summary.json").write_text(json.dumps(_finite(rec.summary), indent=2, default=_json_default))
-        # move into place: folders and small files first, the scene last
-        order = [p for p in sorted(stage.iterdir()) if p.name != "scene.ply"] + [stage / "scene.ply"]
-        for p in order:
-            dst = out / p.name
-            if dst.is_dir() and not dst.is_symlink():
-                shutil.rmtree(dst)
-            os.replace(p, dst)
-        if not report and (out / "report.html").is_file():
-            (out / "report.html").unlink()  # a previous run's report would describe another scene
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-    return {k: str(out / v) for k, v in files.items()}
+        kw = {"inputs": rec.views.images, "renders": rec.renders, "depths": rec.depth,
+              "names": list(rec.views.names), **(report_extra or {})}
+        write_report(stage / "report.html", rec.summary, **kw)
+        files["report"] = "report.html"
+    rec.summary["timings_s"]["write"] = round(time.perf_counter() - t0, 4)
+    rec.summary["files"] = files
+    from voxeltto.io.atomic import atomic_write_text
+
+    text = json.dumps(_finite(rec.summary), indent=2, default=_json_default)
+    atomic_write_text(stage / "summary.json", text)
+    return files
 
 
 def _unique_stems(names: list[str]) -> list[str]:

@@ -18,7 +18,8 @@ is scored on the held-back views:
 
 Weights: the preset's bundled weights when they exist, else an untrained (seeded) model, and the
 demo says so: then runs 1 and 2 show the plumbing and TTO's pose fit, not reconstruction quality.
-Outputs (scene.ply, renders, depth, report.html per run, and ``demo_summary.json``) go to --out.
+Outputs (scene.ply, renders, depth, report.html per run, and ``demo_summary.json``) go to --out,
+which must be new, empty or an earlier demo's output (replaced as a whole when the demo finished).
 """
 
 from __future__ import annotations
@@ -108,18 +109,20 @@ def _fmt(x) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+    from voxeltto.io.outdir import check_output_dir, staged_output
     from voxeltto.pipeline import (
         ReconstructOptions,
         bundled_weights,
         evaluate_views,
         load_backend,
         reconstruct,
-        write_reconstruction,
+        write_outputs,
     )
 
     h, w = _parse_size(args.size)
     progress = not args.quiet
     out = Path(args.out)
+    check_output_dir(out)  # before any computation
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:
@@ -171,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     rec = reconstruct(posed_in, opts, backend=oracle)
     runs["geometry oracle"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
 
-    rows = []
+    rows, writes = [], []
     for name, (rec, (m, renders, _)) in runs.items():
         s = rec.summary
         tto = s.get("tto", {})
@@ -185,11 +188,11 @@ def run(args: argparse.Namespace) -> int:
             "gaussians": s["counts"]["gaussians"],
             "time (s)": s["timings_s"]["total"],
         })
-        sub = out / folders.get(name, name.replace(" + ", "_").replace(" ", "_"))
+        sub = folders.get(name, name.replace(" + ", "_").replace(" ", "_"))
         rec.summary["metrics"]["test views"] = m
         extra = {"title": f"VoxelTTO demo: {name}", "test_gt": test.images, "test_renders": renders,
                  "test_names": list(test.names)}
-        write_reconstruction(rec, sub, progress=False, report_extra=extra)
+        writes.append((rec, sub, extra))
 
     cols = list(rows[0])
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -198,14 +201,18 @@ def run(args: argparse.Namespace) -> int:
                                        else _fmt(r[c]) for c in cols) + " |")
     table = "\n".join(lines)
     stage_times = {name: rec.summary["timings_s"] for name, (rec, _) in runs.items()}
-    out.mkdir(parents=True, exist_ok=True)
     summary = {"seed": args.seed, "size": [h, w], "preset": args.preset, "trained_weights": trained,
                "input_views": len(inputs), "test_views": len(test), "rows": rows, "timings_s": stage_times,
                "total_s": round(time.perf_counter() - t0, 2)}
     from voxeltto.io.atomic import atomic_write_text
 
-    atomic_write_text(out / "demo_summary.json", json.dumps(summary, indent=2, default=float))
-    atomic_write_text(out / "demo_table.md", table + "\n")
+    say(f"[demo] writing {out}/ ...")
+    with staged_output(out) as stage:  # all of it or nothing; a previous demo output is replaced
+        for rec, sub, extra in writes:
+            (stage / sub).mkdir()
+            write_outputs(rec, stage / sub, progress=False, report_extra=extra)
+        atomic_write_text(stage / "demo_summary.json", json.dumps(summary, indent=2, default=float))
+        atomic_write_text(stage / "demo_table.md", table + "\n")
     print(f"\nVoxelTTO demo: procedural room seed {args.seed}, {len(inputs)} input + {len(test)} test views "
           f"at {h}x{w}, preset {args.preset}, {'trained' if trained else 'UNTRAINED'} weights, renderer "
           f"{args.renderer}\n")

@@ -21,7 +21,13 @@ EXAMPLES = """examples:
 writes into --out: scene.ply (3DGS PLY), cameras.json, colmap/ (COLMAP text model), depth/ and
 conf/ (.npy + colourised .png per view), renders/ (input views re-rendered), summary.json
 (timings_s per stage, counts, TTO losses and pose errors before/after when cameras were given)
-and report.html (self-contained). Outputs appear only when the whole run succeeded.
+and report.html (self-contained).
+
+--out must be a new or empty folder, or the --out folder of an earlier run, which is then replaced
+as a whole. A folder holding anything else (your photos, a COLMAP model, other files) is refused
+and left untouched, as is any input path; this is checked before any computation. The outputs are
+built in a hidden folder beside --out and swapped in by one rename only when the whole run
+succeeded: a failed or interrupted run leaves the previous outputs as they were.
 """
 
 
@@ -54,7 +60,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="ignore images without a camera (and cameras without an image) instead of failing")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder: new, empty, or an earlier run's --out (replaced as a whole); "
+                        "never a folder with other files")
     return p
 
 
@@ -143,11 +151,16 @@ def run(args: argparse.Namespace) -> int:
                              progress=not args.quiet,
                              depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
                              ).validate()
+    from voxeltto.io.outdir import check_output_dir
+
+    inputs = [*args.images, args.cameras, None if args.weights in (None, "random") else args.weights]
+    check_output_dir(args.out, inputs=inputs)  # before any computation: hours may follow
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
     check_weights(opt.weights, opt.preset)
     views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
     rec = reconstruct(views, opt)
-    files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet)
+    files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet,
+                                 inputs=inputs)
     s = rec.summary
     c = s["counts"]
     lines = [f"reconstructed {c['views']} views -> {c['gaussians']} Gaussians from {c['voxels']} voxels "

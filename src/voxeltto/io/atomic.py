@@ -1,6 +1,8 @@
 """Atomic file writes: write to a temporary file in the target folder, fsync, then rename.
 
 A crash or exception mid-write leaves the previous file (or nothing), never a half-written one.
+The file gets the mode a plain ``open(path, "w")`` would give it (0644 under the usual umask 022),
+not the temporary file's 0600.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "current_umask"]
 
 
 @contextlib.contextmanager
@@ -26,10 +28,18 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb+") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def current_umask() -> int:
+    """The process umask (read by setting and restoring it)."""
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
