@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -12,7 +13,9 @@ from ..core.gaussians import Gaussians
 from .project import prepare_view
 from .reference import ReferenceOptions, rasterize_r, rasterize_v
 
-__all__ = ["RenderOutput", "render", "triton_available"]
+__all__ = ["RenderOutput", "render", "triton_available", "compiled_cpu_available", "IMPLS"]
+
+IMPLS = ("auto", "torch", "numba", "triton")
 
 
 @dataclass
@@ -25,7 +28,8 @@ class RenderOutput:
     peak points); depth_expected_norm = depth_expected / max(alpha, 1e-10);
     n_contrib (N, H, W) long: Gaussians composited per pixel.
     V only (None in R): median_t (ray distance), median_z (camera z), valid (bool: T(inf) < 1/2 and
-    T(t_near) > 1/2; median maps are 0 elsewhere).
+    T(t_near) > 1/2; median maps are 0 elsewhere). impl: the implementation that ran ("torch",
+    "numba" or "triton"; for V under "triton" the colour comes from the reference).
     """
 
     rgb: Tensor
@@ -38,6 +42,7 @@ class RenderOutput:
     median_t: Tensor | None = None
     median_z: Tensor | None = None
     valid: Tensor | None = None
+    impl: str = "torch"
 
 
 def triton_available() -> bool:
@@ -50,6 +55,46 @@ def triton_available() -> bool:
         return False
 
 
+def compiled_cpu_available() -> bool:
+    """True when the numba CPU kernels import (``impl="numba"``; what ``auto`` picks on the CPU)."""
+    from . import cpu
+
+    return cpu.AVAILABLE
+
+
+_warned_fallback = False
+
+
+def _resolve_impl(impl: str, device: torch.device) -> str:
+    """The implementation ``impl`` means for tensors on ``device``."""
+    global _warned_fallback
+    if impl == "triton" and not triton_available():
+        raise ValueError("impl='triton' needs the triton package (and CUDA or TRITON_INTERPRET=1)")
+    if impl == "numba":
+        if device.type != "cpu":
+            raise ValueError(f"impl='numba' renders CPU tensors only, got {device.type} tensors")
+        if not compiled_cpu_available():
+            from . import cpu
+
+            raise ValueError(f"impl='numba' needs numba (pip install numba): {cpu.IMPORT_ERROR}")
+    if impl != "auto":
+        return impl
+    if device.type != "cpu":
+        # the Triton kernels are tested under the interpreter only; "auto" stays on the reference on
+        # CUDA until scripts/gpu_check.sh has passed on a GPU (ask for impl="triton" explicitly)
+        return "torch"
+    if compiled_cpu_available():
+        return "numba"
+    if not _warned_fallback:
+        from . import cpu
+
+        warnings.warn(f"voxeltto.render: the compiled CPU renderer is unavailable ({cpu.IMPORT_ERROR}); "
+                      "using the much slower PyTorch reference. Install numba to fix this.",
+                      RuntimeWarning, stacklevel=3)
+        _warned_fallback = True
+    return "torch"
+
+
 def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: float, far: float,
            impl: str, median_iters: int | None, chunk_elems: int) -> None:
     if not isinstance(gaussians, Gaussians):
@@ -58,8 +103,8 @@ def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: 
         raise ValueError(f"render expects a core.Cameras, got {type(cameras).__name__}")
     if mode not in ("V", "R"):
         raise ValueError(f"mode must be 'V' or 'R', got {mode!r}")
-    if impl not in ("auto", "torch", "triton"):
-        raise ValueError(f"impl must be 'auto', 'torch' or 'triton', got {impl!r}")
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {', '.join(map(repr, IMPLS))}, got {impl!r}")
     if not (0 < near < far):
         raise ValueError(f"need 0 < near < far, got near={near} far={far}")
     if median_iters is not None and int(median_iters) < 0:
@@ -80,14 +125,18 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     mode "V": stochastic solid with exact ray evaluation, per-pixel t* order, median depth.
     background: (3,) colour added as T_final * bg (default black). near/far cull on the camera z of
     each mean (V also starts its median search at the ray point with z = near).
-    sh_degree: SH bands used (default: all stored). impl: "torch" (reference), "triton" (fused
-    kernels: CUDA, or the CPU under TRITON_INTERPRET=1; R fully, V for the median depth, by
-    bisection with ``median_iters`` (default 40) steps, its colour from the reference) or "auto"
-    (currently the reference: the compiled kernels are not yet validated on a GPU).
-    median_iters: solver steps (default: one pass of 6 probes, then 8 Newton-bisection steps; or
-    40 bisection steps with ``median_newton=False``);
+    sh_degree: SH bands used (default: all stored). impl: "torch" (the reference, the definition),
+    "numba" (compiled CPU kernels of both modes, forward and backward, :mod:`.cpu`; the median is
+    solved to convergence in float64, so ``median_iters``/``median_newton``/``chunk_elems``/
+    ``checkpoint`` do not apply), "triton" (fused kernels: CUDA, or the CPU under
+    TRITON_INTERPRET=1; R fully, V for the median depth, by bisection with ``median_iters``
+    (default 40) steps, its colour from the reference) or "auto": "numba" for CPU tensors (the
+    reference, with one warning, when numba cannot be imported), the reference on CUDA (the Triton
+    kernels are not yet validated on a GPU). ``RenderOutput.impl`` says which ran.
+    median_iters: reference solver steps (default: one pass of 6 probes, then 8 Newton-bisection
+    steps; or 40 bisection steps with ``median_newton=False``);
     median_min_slope clamps |d log T/dt| in the implicit gradient. chunk_elems bounds the
-    (pixel, Gaussian) pairs held at once; checkpoint recomputes chunks in backward.
+    (pixel, Gaussian) pairs the reference holds at once; checkpoint recomputes its chunks in backward.
     """
     _check(gaussians, cameras, mode, background, near, far, impl, median_iters, chunk_elems)
     dtype, dev = gaussians.dtype, gaussians.device
@@ -98,22 +147,25 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     opts = ReferenceOptions(chunk_elems=int(chunk_elems), median_iters=median_iters,
                             median_newton=median_newton, median_min_slope=median_min_slope,
                             checkpoint=checkpoint)
-    # "auto" stays on the reference until the compiled kernels have been checked on a GPU (they are
-    # tested under the Triton interpreter only); ask for impl="triton" explicitly.
+    impl = _resolve_impl(impl, dev)
     use_triton = impl == "triton"
-    if impl == "triton" and not triton_available():
-        raise ValueError("impl='triton' needs the triton package (and CUDA or TRITON_INTERPRET=1)")
+    if impl == "numba":
+        from .cpu import rasterize_r_cpu, rasterize_v_cpu
     views = []
     for i in range(len(cams)):
         vg = prepare_view(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
                           gaussians.sh, cams.w2c[i], near=near, far=far, sh_degree=sh_degree)
         if mode == "R":
-            if use_triton:
+            if impl == "numba":
+                views.append(rasterize_r_cpu(vg, cams.K[i], W, H))
+            elif use_triton:
                 from .triton_r import rasterize_r_triton
 
                 views.append(rasterize_r_triton(vg, cams.K[i], W, H))
             else:
                 views.append(rasterize_r(vg, cams.K[i], W, H, opts))
+        elif impl == "numba":
+            views.append(rasterize_v_cpu(vg, cams.K[i], W, H, near, min_slope=median_min_slope))
         elif use_triton:
             from .triton_v import median_v_triton
 
@@ -136,7 +188,7 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     depth_norm = depth_exp / alpha.clamp_min(1e-10)
     n = stack("n_contrib").round().long()
     out = RenderOutput(rgb=rgb.permute(0, 3, 1, 2), alpha=alpha, depth=depth_norm, depth_expected=depth_exp,
-                       depth_expected_norm=depth_norm, n_contrib=n, mode=mode)
+                       depth_expected_norm=depth_norm, n_contrib=n, mode=mode, impl=impl)
     if mode == "V":
         med_t = stack("median_t")
         valid = stack("valid")
