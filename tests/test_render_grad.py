@@ -33,20 +33,21 @@ OUTPUTS = {"R": ["rgb", "alpha", "depth_expected", "depth"],
 CASES = [(m, o) for m in "RV" for o in OUTPUTS[m]]
 
 
+@pytest.mark.parametrize("impl", ["torch", "numba"])
 @pytest.mark.parametrize("mode,output", CASES, ids=[f"{m}-{o}" for m, o in CASES])
-def test_gradcheck_all_parameters(mode, output):
+def test_gradcheck_all_parameters(mode, output, impl):
     params, cam = small_scene()
     params = [p.clone().requires_grad_(True) for p in params]
-    shape = getattr(render(Gaussians(*params), cam, mode=mode), output).shape
+    shape = getattr(render(Gaussians(*params), cam, mode=mode, impl=impl), output).shape
     wts = torch.randn(shape, generator=torch.Generator().manual_seed(1), dtype=DT)
     bg = torch.tensor([0.2, 0.3, 0.1], dtype=DT)
 
     def f(*ps):
-        out = render(Gaussians(*ps), cam, mode=mode, background=bg, median_iters=20)
+        out = render(Gaussians(*ps), cam, mode=mode, background=bg, median_iters=20, impl=impl)
         return (getattr(out, output) * wts).sum()
 
     if mode == "V" and output == "median_t":
-        out = render(Gaussians(*params), cam, mode=mode)
+        out = render(Gaussians(*params), cam, mode=mode, impl=impl)
         assert out.valid.sum() >= 10, "scene must have valid median pixels"
     # every parameter must actually influence the output (a zero gradient would pass gradcheck)
     grads = torch.autograd.grad(f(*params), params, allow_unused=True)

@@ -63,12 +63,16 @@ _DIRS = fixture_dirs()
 _CACHE: dict = {}
 
 
-def rendered(folder: Path, mode: str):
-    key = (str(folder), mode)
+IMPLS = ["torch", "numba"]  # the reference and the compiled CPU kernels, held to the same criteria
+
+
+def rendered(folder: Path, mode: str, impl: str):
+    key = (str(folder), mode, impl)
     if key not in _CACHE:
         g, cam, bg, near, far = load_scene(folder)
         with torch.no_grad():
-            _CACHE[key] = render(g, cam, mode=mode, background=bg, near=near, far=far, impl="torch")
+            _CACHE[key] = render(g, cam, mode=mode, background=bg, near=near, far=far, impl=impl)
+        assert _CACHE[key].impl == impl
     return _CACHE[key]
 
 
@@ -78,11 +82,12 @@ def test_fixtures_are_found():
     assert len(_DIRS) >= 1, f"no render fixtures under {where}"
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
 @pytest.mark.parametrize("folder", _DIRS, ids=[d.name for d in _DIRS])
-def test_rgb_alpha_parity(folder, mode):
+def test_rgb_alpha_parity(folder, mode, impl):
     e = load_expected(folder)
-    out = rendered(folder, mode)
+    out = rendered(folder, mode, impl)
     ok = ~e[f"fragile_{mode}"]
     rgb = out.rgb[0].permute(1, 2, 0).numpy()
     alpha = out.alpha[0].numpy()
@@ -94,10 +99,11 @@ def test_rgb_alpha_parity(folder, mode):
     assert np.isfinite(rgb).all() and np.isfinite(alpha).all()
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("folder", _DIRS, ids=[d.name for d in _DIRS])
-def test_r_expected_depth_parity(folder):
+def test_r_expected_depth_parity(folder, impl):
     e = load_expected(folder)
-    out = rendered(folder, "R")
+    out = rendered(folder, "R", impl)
     ok = ~e["fragile_R"]
     ref = e["depth_R_expected"].astype(np.float64)
     got = out.depth_expected[0].numpy().astype(np.float64)
@@ -111,10 +117,11 @@ def test_r_expected_depth_parity(folder):
         assert reln[solid].max() <= 1e-3
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("folder", _DIRS, ids=[d.name for d in _DIRS])
-def test_v_median_depth_parity(folder):
+def test_v_median_depth_parity(folder, impl):
     e = load_expected(folder)
-    out = rendered(folder, "V")
+    out = rendered(folder, "V", impl)
     fragile = e["fragile_median_V"]
     valid, ref_valid = out.valid[0].numpy(), e["valid_V"]
     agree = (valid == ref_valid)[~fragile].mean()

@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from voxeltto.core import Cameras, Gaussians, intrinsics_matrix, make_w2c, quat_to_rotmat
-from voxeltto.render import reference, render
+from voxeltto.render import cpu, reference, render
+
+IMPLS = ["torch", "numba"]  # the reference and the compiled CPU kernels: every case holds for both
 
 
 def camera(n=1, h=20, w=24, dtype=torch.float32, seed=0):
@@ -44,8 +46,9 @@ def assert_same(a, b, atol=1e-6):
         assert torch.allclose(v, w, atol=atol, rtol=1e-5), f"{k}: max diff {(v - w).abs().max():.3e}"
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
-def test_tile_boxes_are_conservative(mode, monkeypatch):
+def test_tile_boxes_are_conservative(mode, impl, monkeypatch):
     # Big, close, off-screen and camera-straddling Gaussians: tiled lists must give exactly the
     # image of a render where every Gaussian is listed in every tile.
     gs = random_scene(60, seed=1, spread=2.0, zmin=0.2, zmax=5.0)
@@ -53,7 +56,7 @@ def test_tile_boxes_are_conservative(mode, monkeypatch):
     scales[:6] = torch.tensor([1.5, 0.1, 0.8])  # large flat ones, some reaching z = 0
     gs = Gaussians(gs.means, gs.quats, scales, gs.opacities, gs.sh)
     cam = camera()
-    tiled = render(gs, cam, mode=mode, near=0.1)
+    tiled = render(gs, cam, mode=mode, impl=impl, near=0.1)
 
     def full_box(*args, **kw):
         keep = args[3]
@@ -63,45 +66,49 @@ def test_tile_boxes_are_conservative(mode, monkeypatch):
         x1 = torch.where(keep, z + w - 1, z - 1)
         return z, x1, z.clone(), z + h - 1
 
-    monkeypatch.setattr(reference, "box_r" if mode == "R" else "box_v", full_box)
-    dense = render(gs, cam, mode=mode, near=0.1)
+    for module in (reference, cpu):
+        monkeypatch.setattr(module, "box_r" if mode == "R" else "box_v", full_box)
+    dense = render(gs, cam, mode=mode, impl=impl, near=0.1)
     assert_same(tiled, dense)
     assert tiled.alpha.max() > 0.5
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
-def test_chunking_and_views_do_not_change_the_image(mode):
+def test_chunking_and_views_do_not_change_the_image(mode, impl):
     gs = random_scene(50, seed=2)
     cams = camera(n=2)
-    full = render(gs, cams, mode=mode)
-    tiny = render(gs, cams, mode=mode, chunk_elems=300)  # splits tiles into pixel ranges
+    full = render(gs, cams, mode=mode, impl=impl)
+    tiny = render(gs, cams, mode=mode, impl=impl, chunk_elems=300)  # splits tiles into pixel ranges
     assert_same(full, tiny)
     for i in range(2):
-        one = render(gs, cams[i], mode=mode)
+        one = render(gs, cams[i], mode=mode, impl=impl)
         for k, v in maps(one).items():
             assert torch.allclose(v[0], maps(full)[k][i], atol=1e-6)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
-def test_background_and_sh_degree(mode):
+def test_background_and_sh_degree(mode, impl):
     gs = random_scene(30, seed=3)
     cam = camera()
     bg = torch.tensor([0.3, 0.6, 0.9])
-    a = render(gs, cam, mode=mode)
-    b = render(gs, cam, mode=mode, background=bg)
+    a = render(gs, cam, mode=mode, impl=impl)
+    b = render(gs, cam, mode=mode, impl=impl, background=bg)
     expect = a.rgb + (1 - a.alpha)[:, None] * bg[None, :, None, None]
     assert torch.allclose(b.rgb, expect, atol=1e-6)
     # degree 0 equals rendering a copy whose higher bands are zero
-    d0 = render(gs, cam, mode=mode, sh_degree=0)
+    d0 = render(gs, cam, mode=mode, impl=impl, sh_degree=0)
     sh = gs.sh.clone()
     sh[:, 1:] = 0
-    z = render(Gaussians(gs.means, gs.quats, gs.scales, gs.opacities, sh), cam, mode=mode)
+    z = render(Gaussians(gs.means, gs.quats, gs.scales, gs.opacities, sh), cam, mode=mode, impl=impl)
     assert torch.allclose(d0.rgb, z.rgb, atol=1e-6)
     assert not torch.allclose(d0.rgb, a.rgb, atol=1e-3)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
-def test_culled_degenerate_and_nonfinite_inputs(mode):
+def test_culled_degenerate_and_nonfinite_inputs(mode, impl):
     base = random_scene(25, seed=4)
     bad_means = torch.tensor([[0.0, 0.0, -2.0],  # behind the camera
                               [0.1, 0.0, 0.005],  # between camera and near plane
@@ -118,10 +125,10 @@ def test_culled_degenerate_and_nonfinite_inputs(mode):
     sh = torch.zeros(k, 4, 3)
     extra = Gaussians(bad_means, torch.tensor([[1.0, 0, 0, 0]]).expand(k, 4).clone(), scales, opac, sh)
     cam = camera()
-    clean = render(base, cam, mode=mode, far=1e5)
+    clean = render(base, cam, mode=mode, impl=impl, far=1e5)
     params = [torch.cat([getattr(base, f), getattr(extra, f)]).requires_grad_(True)
               for f in ("means", "quats", "scales", "opacities", "sh")]
-    out = render(Gaussians(*params), cam, mode=mode, far=1e5)
+    out = render(Gaussians(*params), cam, mode=mode, impl=impl, far=1e5)
     assert_same(out, clean)
     loss = sum(v.sum() for v in maps(out).values())
     grads = torch.autograd.grad(loss, params)
@@ -130,8 +137,9 @@ def test_culled_degenerate_and_nonfinite_inputs(mode):
         assert (gr[len(base):] == 0).all(), "culled Gaussians get no gradient"
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("mode", ["R", "V"])
-def test_zero_scale_and_zero_quaternion_are_finite(mode):
+def test_zero_scale_and_zero_quaternion_are_finite(mode, impl):
     gs = random_scene(20, seed=5)
     scales = gs.scales.clone()
     scales[0] = 0.0
@@ -140,7 +148,7 @@ def test_zero_scale_and_zero_quaternion_are_finite(mode):
     quats[2] = 0.0  # treated as the identity rotation
     params = [gs.means.clone(), quats, scales, gs.opacities.clone(), gs.sh.clone()]
     params = [p.requires_grad_(True) for p in params]
-    out = render(Gaussians(*params), camera(), mode=mode)
+    out = render(Gaussians(*params), camera(), mode=mode, impl=impl)
     for v in maps(out).values():
         assert torch.isfinite(v).all()
     loss = sum(v.sum() for v in maps(out).values())
@@ -149,7 +157,7 @@ def test_zero_scale_and_zero_quaternion_are_finite(mode):
     # a disc (one zero scale) facing the camera still renders in both modes
     disc = Gaussians(torch.tensor([[0.0, 0.0, 3.0]]), torch.tensor([[1.0, 0, 0, 0]]),
                      torch.tensor([[0.5, 0.5, 0.0]]), torch.tensor([0.9]), torch.zeros(1, 1, 3))
-    d = render(disc, camera(), mode=mode)
+    d = render(disc, camera(), mode=mode, impl=impl)
     assert d.alpha.max() > 0.8
     if mode == "V":
         assert d.valid.any() and torch.allclose(d.median_z[d.valid], torch.tensor(3.0), atol=1e-3)
@@ -170,13 +178,14 @@ def test_bad_arguments_raise():
         render(gs, cam, mode="V", median_iters=-1)
 
 
-def test_v_median_matches_dense_bisection_in_float64():
+@pytest.mark.parametrize("impl", IMPLS)
+def test_v_median_matches_dense_bisection_in_float64(impl):
     # Independent check of the median: float64 bisection (200 halvings) of the full product over
     # all Gaussians, evaluated by brute force per pixel from the covariance inverse.
     gs = random_scene(12, seed=6, dtype=torch.float64, spread=0.6)
     gs = Gaussians(gs.means, gs.quats, gs.scales * 2, gs.opacities.clamp_min(0.5), gs.sh)
     cam = camera(dtype=torch.float64, h=8, w=10)
-    out = render(gs, cam, mode="V", near=0.1)
+    out = render(gs, cam, mode="V", near=0.1, impl=impl)
     assert out.valid.sum() > 10
     d = cam.camera_dirs()[0].reshape(-1, 3)
     A = torch.linalg.inv(gs.covariances())

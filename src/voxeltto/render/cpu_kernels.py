@@ -380,8 +380,8 @@ def v_forward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, near, with
 
 
 @njit(cache=True, parallel=True)
-def v_backward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, median_t, valid, min_slope, grad, width,
-               height, tiles_x, tile, buf):
+def v_backward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, median_t, valid, min_slope, grad,
+               width, height, tiles_x, tile, buf):
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
     median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""

@@ -41,7 +41,7 @@ class ViewGaussians:
 
 
 def _finite_rows(x: Tensor) -> Tensor:
-    return torch.isfinite(x.reshape(x.shape[0], -1)).all(dim=1)
+    return torch.isfinite(x.flatten(1) if x.dim() > 1 else x[:, None]).all(dim=1)
 
 
 def _safe(x: Tensor, ok: Tensor, fill: float = 0.0) -> Tensor:
