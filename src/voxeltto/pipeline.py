@@ -40,7 +40,8 @@ __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "available_presets",
     "evaluate_views",
     "check_preset", "check_weights", "load_backend",
-    "reconstruct", "render_views", "select_views", "view_stem", "write_outputs", "write_reconstruction",
+    "reconstruct", "render_views", "select_views", "unique_stems", "view_stem", "write_outputs",
+    "write_reconstruction",
 ]
 
 
@@ -399,7 +400,7 @@ def write_outputs(rec: Reconstruction, folder: Path, *, report: bool = True, pro
 
     stage = Path(folder)
     t0 = time.perf_counter()
-    stems = _unique_stems(rec.views.names)
+    stems = unique_stems(rec.views.names)
     _write_scene_ply(stage / "scene.ply", rec.gaussians)
     _write_cameras_json(stage / "cameras.json", rec.cameras, list(rec.views.names))
     model = colmap_io.cameras_to_model(rec.cameras.to(dtype=torch.float64), list(rec.views.names))
@@ -433,7 +434,8 @@ def write_outputs(rec: Reconstruction, folder: Path, *, report: bool = True, pro
     return files
 
 
-def _unique_stems(names: list[str]) -> list[str]:
+def unique_stems(names: list[str]) -> list[str]:
+    """:func:`view_stem` of every name, made unique with ``_1``, ``_2`` ... suffixes."""
     seen: dict[str, int] = {}
     out = []
     for n in names:

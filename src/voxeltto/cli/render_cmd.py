@@ -13,6 +13,9 @@ EXAMPLES = """examples:
   # a smooth fly-through video (MP4 with imageio-ffmpeg installed, else GIF)
   voxeltto render --scene out/ --trajectory orbit --frames 90 --out video/
   voxeltto render --scene out/ --trajectory interpolate --fps 30 --out video/
+
+--out must be a new or empty folder, or an earlier render's --out, which is replaced as a whole when
+the render finished; a folder holding anything else is refused and left untouched.
 """
 
 
@@ -28,10 +31,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--renderer", choices=("V", "R"), default="V", help="V (default) or R")
     p.add_argument("--trajectory", choices=("orbit", "interpolate"),
                    help="render a fly-through video around / through the cameras instead")
-    p.add_argument("--frames", type=int, default=60, help="fly-through frames (default 60)")
-    p.add_argument("--fps", type=int, default=24, help="fly-through frame rate (default 24)")
+    p.add_argument("--frames", type=int, default=60, help="fly-through frames, 2..100000 (default 60)")
+    p.add_argument("--fps", type=int, default=24, help="fly-through frame rate, 1..240 (default 24)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder: new, empty, or an earlier render's --out (replaced as a whole)")
     return p
 
 
@@ -39,11 +43,19 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from voxeltto.cli.media import colorize_depth, save_png, write_video
-    from voxeltto.cli.scene_io import load_cameras_file, load_scene
+    from voxeltto.cli.scene_io import check_scene_dir, load_cameras_file, load_scene
     from voxeltto.cli.trajectory import interpolate_trajectory, orbit_trajectory
     from voxeltto.core.errors import InputError
-    from voxeltto.pipeline import render_views, view_stem
+    from voxeltto.io.outdir import check_output_dir, staged_output
+    from voxeltto.pipeline import render_views, unique_stems
 
+    if not 2 <= args.frames <= 100_000:
+        raise InputError(f"--frames must be between 2 and 100000, got {args.frames}")
+    if not 1 <= args.fps <= 240:
+        raise InputError(f"--fps must be between 1 and 240 frames per second, got {args.fps}")
+    check_scene_dir(args.scene)
+    inputs = [args.scene, args.cameras]
+    check_output_dir(args.out, inputs=inputs)  # before rendering anything
     g, scene_cams, scene_names = load_scene(args.scene)
     if args.cameras:
         cams, names = load_cameras_file(args.cameras)
@@ -51,22 +63,19 @@ def run(args: argparse.Namespace) -> int:
         cams, names = scene_cams, scene_names
     else:
         raise InputError(f"{args.scene}: no cameras.json in the scene; pass --cameras FILE")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.trajectory:
-        if args.frames < 2:
-            raise InputError("--frames must be at least 2")
         traj = orbit_trajectory(cams, args.frames) if args.trajectory == "orbit" else \
             interpolate_trajectory(cams, args.frames)
         rgb, _, _ = render_views(g, traj, args.renderer, progress=not args.quiet)
-        path = write_video(out / f"{args.trajectory}.mp4", rgb, fps=args.fps)
-        print(f"wrote {path} ({len(traj)} frames, {traj.height}x{traj.width})")
+        with staged_output(args.out, inputs=inputs) as stage:
+            path = write_video(stage / f"{args.trajectory}.mp4", rgb, fps=args.fps)
+        print(f"wrote {Path(args.out) / path.name} ({len(traj)} frames, {traj.height}x{traj.width})")
         return 0
     rgb, depth, _ = render_views(g, cams, args.renderer, progress=not args.quiet)
-    for i, n in enumerate(names):
-        s = view_stem(n)
-        save_png(out / f"{s}.png", rgb[i])
-        np.save(out / f"{s}_depth.npy", depth[i].numpy().astype(np.float32))
-        save_png(out / f"{s}_depth.png", colorize_depth(depth[i]))
-    print(f"wrote {len(names)} renders (RGB .png, depth .npy/.png) to {out}")
+    with staged_output(args.out, inputs=inputs) as stage:
+        for i, s in enumerate(unique_stems(names)):
+            save_png(stage / f"{s}.png", rgb[i])
+            np.save(stage / f"{s}_depth.npy", depth[i].numpy().astype(np.float32))
+            save_png(stage / f"{s}_depth.png", colorize_depth(depth[i]))
+    print(f"wrote {len(names)} renders (RGB .png, depth .npy/.png) to {args.out}")
     return 0

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from voxeltto.core import Cameras, Gaussians
 
-__all__ = ["is_our_cameras_json", "load_cameras_file", "load_scene", "read_cameras_json", "read_ply",
-           "save_cameras_json", "write_ply"]
+__all__ = ["check_scene_dir", "is_our_cameras_json", "load_cameras_file", "load_scene", "read_cameras_json",
+           "read_ply", "save_cameras_json", "write_ply"]
 
 
 def read_ply(path: str | Path) -> Gaussians:
@@ -87,12 +87,32 @@ def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
     return read_cameras_json(p)
 
 
-def load_scene(scene_dir: str | Path) -> tuple[Gaussians, Cameras | None, list[str]]:
-    """(Gaussians of scene.ply, cameras of cameras.json or None, their names)."""
+def check_scene_dir(scene_dir: str | Path) -> Path:
+    """The --scene folder, checked before anything is computed or written."""
+    from voxeltto.core.errors import InputError
+
     d = Path(scene_dir)
+    if d.is_file():
+        raise InputError(f"--scene {d} is a file; --scene takes the folder that holds scene.ply (the --out "
+                         f"folder of `voxeltto reconstruct`): pass {d.parent}")
     if not d.is_dir():
-        raise FileNotFoundError(f"{d}: no such scene folder; pass the --out folder of `voxeltto reconstruct`")
+        raise InputError(f"--scene {d}: no such scene folder; pass the --out folder of "
+                         "`voxeltto reconstruct`")
+    if not (d / "scene.ply").is_file():
+        raise InputError(f"{d / 'scene.ply'}: no scene file; run `voxeltto reconstruct --out {d}` first")
+    return d
+
+
+def load_scene(scene_dir: str | Path) -> tuple[Gaussians, Cameras | None, list[str]]:
+    """(Gaussians of scene.ply, cameras of cameras.json or None, their names). A scene without
+    Gaussians is refused (nothing to render, view or export)."""
+    from voxeltto.core.errors import InputError
+
+    d = check_scene_dir(scene_dir)
     g = read_ply(d / "scene.ply")
+    if len(g) == 0:
+        raise InputError(f"{d / 'scene.ply'} holds no Gaussians (0 vertices): an empty scene, nothing to "
+                         "render, view or export; reconstruct it again (more views, other weights)")
     cams, names = (None, [])
     if (d / "cameras.json").is_file():
         cams, names = read_cameras_json(d / "cameras.json")

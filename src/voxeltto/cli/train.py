@@ -10,6 +10,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# what Ctrl-C leaves (see voxeltto.cli.main): checkpoints are written atomically as training goes
+INTERRUPTED = "checkpoints written before it are kept; the same command resumes from the last one"
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(

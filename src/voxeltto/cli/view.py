@@ -21,7 +21,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", required=True, metavar="DIR", help="a reconstruct --out folder")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=0, help="port (default: any free one)")
+    p.add_argument("--port", type=int, default=0, help="port 1..65535 (default 0: any free one)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument("--html", metavar="FILE", help="write a self-contained viewer page instead of serving")
     p.add_argument("--screenshot", metavar="PNG", help="save a headless-Chromium still and exit")
@@ -31,11 +31,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.cli.scene_io import load_scene
+    from voxeltto.cli.scene_io import check_scene_dir, load_scene
     from voxeltto.core.errors import InputError
+    from voxeltto.io.outdir import check_output_file
     from voxeltto.viewer import make_server, screenshot, serve_in_thread, write_static_viewer
 
-    g, cams, _ = load_scene(args.scene)
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"--port must be between 0 and 65535 (0: any free port), got {args.port}")
+    scene = check_scene_dir(args.scene)
+    inputs = [scene / "scene.ply", scene / "cameras.json"]
+    if args.html:
+        check_output_file(args.html, inputs=inputs, what="--html", suffixes=(".html",))
+    if args.screenshot:
+        check_output_file(args.screenshot, inputs=inputs, what="--screenshot", suffixes=(".png",))
+    g, cams, _ = load_scene(scene)
     if args.html:
         print(f"wrote {write_static_viewer(args.html, g, cams)}")
         return 0
@@ -54,7 +63,11 @@ def run(args: argparse.Namespace) -> int:
             srv.shutdown()
             srv.server_close()
         return 0
-    srv = make_server(g, cams, host=args.host, port=args.port)
+    try:
+        srv = make_server(g, cams, host=args.host, port=args.port)
+    except OSError as e:  # port taken, privileged, or an address this machine does not have
+        raise InputError(f"cannot serve on {args.host}:{args.port}: {e.strerror or e}; pass another --port "
+                         "(or none: any free one) or --host") from None
     host, port = srv.server_address[:2]
     url = f"http://{host}:{port}/"
     print(f"serving {len(g)} Gaussians at {url} (Ctrl-C to stop)", flush=True)

@@ -13,7 +13,9 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "current_umask"]
+__all__ = ["TMP_TAG", "atomic_path", "atomic_write_bytes", "atomic_write_text", "current_umask"]
+
+TMP_TAG = "tmp"  # temporary files are named .NAME.tmp-PID-XXXX.tmp
 
 
 @contextlib.contextmanager
@@ -21,7 +23,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # the pid lets a later run tell a dead writer's leftover (voxeltto.io.outdir.clean_stale)
+    prefix = f".{path.name}.{TMP_TAG}-{os.getpid()}-"
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

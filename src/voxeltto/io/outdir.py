@@ -156,25 +156,52 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _stale_pid(name: str, kinds: tuple[str, ...]) -> int | None:
+    """The writer's pid in a hidden staging / old / temporary name (``.X.KIND-PID-...``), else None."""
+    if not name.startswith("."):
+        return None
+    for kind in kinds:
+        tail = name.rpartition(f".{kind}-")[2] if f".{kind}-" in name else ""
+        pid = tail.split("-", 1)[0]
+        if pid.isdigit():
+            return int(pid)
+    return None
+
+
 def clean_stale(target: str | Path) -> list[Path]:
-    """Remove the hidden staging / old-output siblings of ``target`` left by runs that died."""
+    """Remove what runs that died left behind: the hidden staging / old-output siblings of
+    ``target`` and, inside an output of ours, hidden staging folders and temporary files."""
+    from voxeltto.io.atomic import TMP_TAG
+
     target = _real(target)
-    removed = []
+    removed: list[Path] = []
+
+    def rm(p: Path) -> None:
+        if p.is_dir() and not p.is_symlink():
+            _make_removable(p)
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                p.unlink()
+        removed.append(p)
+
     parent = target.parent
-    if not parent.is_dir():
-        return removed
-    for kind in (_PARTIAL, _OLD):
-        for p in parent.glob(f".{glob_escape(target.name)}.{kind}-*"):
-            pid = p.name.rsplit(f".{kind}-", 1)[1].split("-", 1)[0]
-            if pid.isdigit() and not _pid_alive(int(pid)) and p.is_dir() and not p.is_symlink():
-                _make_removable(p)
-                shutil.rmtree(p, ignore_errors=True)
-                removed.append(p)
-    if target.is_dir() and (_read_manifest(target) is not None or _legacy(target)):
-        for p in target.glob(".partial-*"):  # staging folders of the pre-swap writer
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p, ignore_errors=True)
-                removed.append(p)
+    if parent.is_dir():
+        for kind in (_PARTIAL, _OLD):
+            for p in parent.glob(f".{glob_escape(target.name)}.{kind}-*"):
+                pid = _stale_pid(p.name, (kind,))
+                if pid is not None and not _pid_alive(pid) and p.is_dir() and not p.is_symlink():
+                    rm(p)
+    ours = target.is_dir() and not target.is_symlink() and (_read_manifest(target) is not None
+                                                            or _legacy(target))
+    if ours:
+        for p in list(target.iterdir()):
+            if p.name.startswith(".partial-") and p.is_dir():  # staging folders of the pre-swap writer
+                rm(p)
+                continue
+            pid = _stale_pid(p.name, (_PARTIAL, _OLD, TMP_TAG))
+            if pid is not None and not _pid_alive(pid):
+                rm(p)
     return removed
 
 
@@ -221,7 +248,8 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
 
 def check_output_file(path: str | Path, *, inputs: Iterable[str | Path | None] = (), what: str = "--out",
                       suffixes: tuple[str, ...] = ()) -> Path:
-    """Validate an output file path before any computation; returns its real path.
+    """Validate an output file path before any computation; returns its real path. ``suffixes``:
+    the usual ones, for the message's example.
 
     An existing file is replaced only when voxeltto wrote it (listed in the manifest of its
     folder); never a folder, an input or a file of the user's.
@@ -233,8 +261,6 @@ def check_output_file(path: str | Path, *, inputs: Iterable[str | Path | None] =
     if target.is_dir():
         hint = f" such as {Path(path) / ('out' + suffixes[0])}" if suffixes else ""
         raise _err(f"{what} {path} is a folder; pass a file path{hint}")
-    if suffixes and target.suffix.lower() not in suffixes:
-        raise _err(f"{what} {path}: the file name must end in {' or '.join(suffixes)}")
     _check_inputs(target, inputs, what, folder=False)
     _check_creatable(target, what)
     if os.path.lexists(target):

@@ -16,6 +16,7 @@ Presets (``TrainConfig.preset(name)``, also written to ``configs/<name>.yaml``):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -138,7 +139,7 @@ class TrainConfig(Config):
 
     def check(self, world_size: int = 1) -> TrainConfig:
         """Raise :class:`ConfigError` naming every problem a config has (before anything runs)."""
-        errs: list[str] = []
+        errs: list[str] = [f"{k} must be a finite number, got {v}" for k, v in _non_finite(self)]
         o, d, r, lo = self.optim, self.data, self.run, self.loss
         if not o.lr > 0:
             errs.append(f"optim.lr must be > 0, got {o.lr}")
@@ -204,6 +205,23 @@ class TrainConfig(Config):
         if errs:
             raise ConfigError("invalid training config:\n  - " + "\n  - ".join(errs))
         return self
+
+
+def _non_finite(x, where: str = "") -> list[tuple[str, float]]:
+    """(dotted key, value) of every NaN / infinite float in a config tree (``optim.lr=inf`` would
+    otherwise fail as a FloatingPointError at the first step)."""
+    import math
+
+    if isinstance(x, float):
+        return [] if math.isfinite(x) else [(where, x)]
+    if dataclasses.is_dataclass(x):
+        return [e for f in dataclasses.fields(x)
+                for e in _non_finite(getattr(x, f.name), f"{where}.{f.name}" if where else f.name)]
+    if isinstance(x, list | tuple):
+        return [e for i, v in enumerate(x) for e in _non_finite(v, f"{where}[{i}]")]
+    if isinstance(x, dict):
+        return [e for k, v in x.items() for e in _non_finite(v, f"{where}.{k}")]
+    return []
 
 
 @register_preset("paper")
