@@ -40,6 +40,9 @@ class VoxelTTOConfig(Config):
     head: HeadConfig = field(default_factory=HeadConfig)
     ref_view_strategy: str = "first"  # the predicted world frame is input view 0
     tto: TTOConfig = field(default_factory=TTOConfig)  # the preset's TTO defaults (lr, rank, ...)
+    # the size the preset runs at: the longest image side, in pixels (a multiple of the patch
+    # size); larger images are scaled down to it with the aspect kept (voxeltto.pipeline.fit_size)
+    process_res: int = 504
 
 
 def _vfm(name: str) -> DA3Config:
@@ -70,7 +73,8 @@ def _tiny() -> VoxelTTOConfig:
     # The posed depth is refined photometrically (procedural scenes: constant brightness holds);
     # the free-space filter stays off (mixed over 14 rooms: AbsRel 3 better, 2 worse by > 1 point)
     tto = TTOConfig(lr=4e-2, rank=16, w_t=0.03, lora_init="gradient", train_A=False, depth_refine=True)
-    return VoxelTTOConfig(vfm=vfm, head=head, tto=tto)
+    # trained at 56x84 (docs/demo_weights.md): 84 px is the longest side it runs at
+    return VoxelTTOConfig(vfm=vfm, head=head, tto=tto, process_res=84)
 
 
 @dataclass
@@ -117,6 +121,9 @@ class VoxelTTO(nn.Module):
                              f"({2 * cfg.vfm.embed_dim})")
         if cfg.head.dpt.patch_size != cfg.vfm.patch_size:
             raise ValueError("head.dpt.patch_size must equal the VFM patch size")
+        if cfg.process_res < 2 * cfg.vfm.patch_size or cfg.process_res % cfg.vfm.patch_size:
+            raise ValueError(f"process_res ({cfg.process_res}) must be a multiple of the patch size "
+                             f"({cfg.vfm.patch_size}), at least 2 patches")
         self.cfg = cfg
         self.vfm = DA3Net(cfg.vfm)
         self.head = VoxelHead(cfg.head)

@@ -34,12 +34,13 @@ import torch
 from torch import Tensor
 
 from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.errors import InputError
 from voxeltto.data.views import Views
 
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "available_presets",
     "evaluate_views",
-    "check_preset", "check_weights", "load_backend",
+    "check_intrinsics", "check_preset", "check_weights", "fit_size", "fit_views", "load_backend",
     "reconstruct", "render_views", "select_views", "unique_stems", "view_stem", "write_outputs",
     "write_reconstruction",
 ]
@@ -211,6 +212,74 @@ def _check_views(views: Views) -> None:
         if bad:
             raise ValueError(f"cameras of view(s) {bad[:5]} contain NaN or infinite values; "
                              "fix the cameras file")
+        check_intrinsics(c, views.names)
+
+
+def check_intrinsics(cams: Cameras, names: list[str]) -> None:
+    """Refuse intrinsics no real camera has, before any work: focal lengths outside 0.05..50 x
+    the longest image side (fields of view of ~1 to ~170 degrees) or a principal point more than
+    one image size outside the image. Raises :class:`InputError` naming the view and the values."""
+    h, w = cams.height, cams.width
+    size = max(h, w)
+    K = cams.K.double()
+    for i in range(len(cams)):
+        fx, fy, cx, cy = (float(K[i, 0, 0]), float(K[i, 1, 1]), float(K[i, 0, 2]), float(K[i, 1, 2]))
+        where = f"camera of {names[i] if i < len(names) else f'view {i}'} ({h}x{w} image)"
+        for n, f in (("fx", fx), ("fy", fy)):
+            if not 0.05 * size <= f <= 50 * size:
+                raise InputError(f"{where}: focal length {n} = {f:g} px is implausible (expected "
+                                 f"{0.05 * size:g}..{50 * size:g} px, fields of view of ~1..170 deg); the "
+                                 "cameras file's intrinsics must be in pixels of these images")
+        if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+            raise InputError(f"{where}: principal point ({cx:g}, {cy:g}) px lies far outside the image; the "
+                             "cameras file's intrinsics must be in pixels of these images")
+
+
+def fit_size(height: int, width: int, long_side: int, patch: int = 14) -> dict[str, Any]:
+    """How images of ``height`` x ``width`` are brought to a model that runs at ``long_side``.
+
+    Larger images are scaled down (one factor for both axes) so their longest side is
+    ``long_side``; smaller ones keep their size (no upscaling). Then each side is cropped, centred,
+    down to a multiple of ``patch`` (at most ``patch - 1`` pixels). Images with a side below 2
+    patches, before or after the scaling, are refused with :class:`InputError`.
+    Returns {"input", "scaled", "size", "scale", "resized", "cropped", "note"}.
+    """
+    if min(height, width) < 2 * patch:
+        raise InputError(f"the images are {height}x{width} pixels: too small, every side needs at least "
+                         f"{2 * patch} pixels (2 patches of {patch}); use larger images")
+    s = min(1.0, long_side / max(height, width))
+    h1, w1 = (height, width) if s == 1.0 else (max(1, round(height * s)), max(1, round(width * s)))
+    if min(h1, w1) < 2 * patch:
+        raise InputError(f"the images are {height}x{width} pixels: scaled to the model's {long_side} px they "
+                         f"would be {h1}x{w1}, a side below {2 * patch} pixels (2 patches); crop them to a "
+                         "less extreme aspect ratio")
+    h2, w2 = h1 // patch * patch, w1 // patch * patch
+    notes = []
+    if s < 1.0:
+        notes.append(f"scaled {height}x{width} -> {h1}x{w1} (x{s:.4g}, aspect kept)")
+    if (h2, w2) != (h1, w1):
+        notes.append(f"centre-cropped {h1}x{w1} -> {h2}x{w2} (sides to multiples of the {patch} px patch)")
+    note = (f"images {height}x{width}: " + ", then ".join(notes) + f"; the model runs at a longest side of "
+            f"at most {long_side} px") if notes else f"images {height}x{width}: used as they are"
+    return {"input": [height, width], "scaled": [h1, w1], "size": [h2, w2], "scale": s,
+            "resized": s < 1.0, "cropped": (h2, w2) != (h1, w1), "long_side": long_side, "note": note}
+
+
+def fit_views(views: Views, backend: Any) -> tuple[Views, dict[str, Any]]:
+    """``views`` at the backend's input size (:func:`fit_size` with its ``process_res`` and patch
+    size; backends without them take the views as they are) and the record of what was done."""
+    long_side = getattr(backend, "process_res", None)
+    patch = getattr(backend, "patch_size", None)
+    if long_side is None or patch is None:
+        return views, {"input": [views.height, views.width], "size": [views.height, views.width],
+                       "resized": False, "cropped": False, "note": "used as given (backend without a size)"}
+    plan = fit_size(views.height, views.width, int(long_side), int(patch))
+    (h1, w1), (h2, w2) = plan["scaled"], plan["size"]
+    if plan["resized"]:
+        views = views.resize(h1, w1)
+    if plan["cropped"]:
+        views = views.crop((h1 - h2) // 2, (w1 - w2) // 2, h2, w2)
+    return views, plan
 
 
 def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
@@ -223,20 +292,19 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     t_all = time.perf_counter()
     views = select_views(views, opt.max_views)
     posed = bool(views.meta.get("has_cameras", False))
+    if posed and len(views) < 2:
+        raise InputError(f"only {len(views)} view with a camera: the given cameras need at least 2 views "
+                         "(test-time optimization aligns the model to them); pass more images, or drop "
+                         "--cameras for an unposed run in the model's frame")
     if backend is None:
         _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
         with timer("load_model"):
             backend = load_backend(opt.preset, opt.weights, opt.device)
-    size = getattr(backend, "process_size", None)
-    if size is not None and size(views.height, views.width) != (views.height, views.width):
-        h, w = size(views.height, views.width)
-        _say(opt.progress, f"resizing {views.height}x{views.width} -> {h}x{w} (the model's input size)")
-        views = views.resize(h, w)
+    views, sizing = fit_views(views, backend)
+    if sizing["resized"] or sizing["cropped"]:
+        _say(opt.progress, sizing["note"])
     images = views.images.to(opt.device)
     tto: dict[str, Any] | None = None
-    if posed and len(views) < 2:
-        _say(opt.progress, "one view with a camera: TTO needs >= 2, skipped")
-        posed = False
     _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
     pred = None
     with timer("predict"):
@@ -288,6 +356,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         "posed": posed,
         "views": list(views.names),
         "size": [views.height, views.width],
+        "sizing": sizing,
         "counts": {"views": len(views), "voxels": int(pred.voxels), "gaussians": len(g)},
         "metrics": {"input views": metrics},
         "timings_s": {},
@@ -597,20 +666,16 @@ class VoxelTTOBackend:
 
     name = "voxeltto"
 
-    def __init__(self, model, device: str = "cpu", process_res: int = 504) -> None:
+    def __init__(self, model, device: str = "cpu", process_res: int | None = None) -> None:
         self.model = model
         self.device = device
-        self.process_res = process_res
+        # the longest image side the model runs at: the preset's (VoxelTTOConfig.process_res)
+        self.process_res = int(process_res or getattr(model.cfg, "process_res", 504))
+        self.patch_size = int(model.cfg.vfm.patch_size)
 
     def process_size(self, height: int, width: int) -> tuple[int, int]:
-        """The model's input size for ``height`` x ``width`` images (DA3: long side <= 504, x14)."""
-        from voxeltto.vfm.preprocess import target_size
-
-        p = self.model.cfg.vfm.patch_size
-        if height % p == 0 and width % p == 0 and max(height, width) <= self.process_res:
-            return height, width
-        _, (w2, h2) = target_size(width, height, self.process_res, "upper_bound_resize", p)
-        return h2, w2
+        """The model's input size for ``height`` x ``width`` images (:func:`fit_size`)."""
+        return tuple(fit_size(height, width, self.process_res, self.patch_size)["size"])
 
     def _prediction(self, out, pose_cams: Cameras | None = None) -> Prediction:
         s = float(out.normalization.s)

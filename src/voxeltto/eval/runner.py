@@ -262,11 +262,10 @@ def load_scene(
     split = select_frames(n, sel, dataset=dataset, scene=scene, seed=seed)
     idx = split.context + split.test
     views = reader.load(scene, idx, load_depth=bool(getattr(reader, "has_depth", False)))
-    size = getattr(backend, "process_size", None)
-    if size is not None:
-        h, w = size(views.height, views.width)
-        if (h, w) != (views.height, views.width):
-            views = views.resize(h, w)
+    if backend is not None:
+        from voxeltto.pipeline import fit_views
+
+        views, _ = fit_views(views, backend)  # the preset's size, aspect kept
     k = len(split.context)
     ctx = views.select(list(range(k)))
     test = views.select(list(range(k, len(idx)))) if split.test else None
