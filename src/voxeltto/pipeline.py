@@ -630,10 +630,13 @@ def load_model_weights(model, weights: str) -> list[str]:
     if p.is_dir() and (p / "weights.safetensors").is_file():  # one training checkpoint
         p = p / "weights.safetensors"
     if p.is_file() and p.suffix == ".safetensors":
+        from voxeltto.core.errors import WeightsError
+        from voxeltto.vfm.checkpoint import pickle_message
+
         try:
             sd = load_file(str(p))
         except Exception as e:
-            raise ValueError(f"{p}: not a readable safetensors file ({e})") from None
+            raise WeightsError(pickle_message(p) or f"{p}: not a readable safetensors file ({e})") from None
         keys = set(sd)
         if keys and all(k.startswith(("vfm.", "head.")) for k in keys):
             _strict_load(model, sd, p, allow_missing=("vfm.", "head."))

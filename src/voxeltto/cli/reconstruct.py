@@ -69,7 +69,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def _friendly(e: ValueError) -> str:
     """Library messages speak Python (skip_unmatched=True); the CLI user needs the flag."""
     msg = str(e).replace("pass skip_unmatched=True", "pass --skip-unmatched").replace(
-        "pass undistort=True", "undistort the images first")
+        "pass undistort=True", "undistort the images first").replace(
+        "pass size_policy='center_crop' (or 'resize') to accept that",
+        "crop the images to one aspect ratio first (the CLI does not crop them for you)")
     if "not a readable image" in msg or "holds no image files" in msg:
         msg += "; pass only image files (.png, .jpg, .tif, ...) with --images, or move the others away"
     return msg

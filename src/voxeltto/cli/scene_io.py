@@ -56,7 +56,13 @@ def is_our_cameras_json(p: Path) -> bool:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError):
         return False
-    return isinstance(data, dict) and data.get("format") == FORMAT_NAME
+    if not isinstance(data, dict) or "format" not in data:
+        return False
+    frames = data.get("frames")
+    nerf = isinstance(frames, list) and bool(frames) and isinstance(frames[0], dict) and \
+        "transform_matrix" in frames[0]
+    # a wrong 'format' is reported by the cameras.json reader, not as a transforms.json problem
+    return data.get("format") == FORMAT_NAME or not nerf
 
 
 def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:

@@ -69,6 +69,8 @@ def _resolve_images(images: str | Path | list) -> tuple[list[Path], Path | None,
     if not files:
         raise ValueError("no image files given")
     for f in files:
+        if f.is_dir():
+            raise ValueError(f"{f} is a folder: pass either one folder of images or image files, not both")
         if not f.is_file():
             raise ValueError(f"{f}: image file does not exist")
     return files, None, False

@@ -110,8 +110,11 @@ def _parse(doc, source: str) -> list[CameraView]:
     if doc.get("format", FORMAT_NAME) != FORMAT_NAME:
         raise ValueError(f"{source}: 'format' is {doc.get('format')!r}, expected {FORMAT_NAME!r}")
     version = doc.get("version", FORMAT_VERSION)
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise ValueError(f"{source}: cameras.json version {version!r} is newer than this reader "
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ValueError(f"{source}: 'version' must be a whole number >= 1 (this reader writes "
+                         f"{FORMAT_VERSION}), got {version!r}")
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{source}: cameras.json version {version} is newer than this reader "
                          f"({FORMAT_VERSION}); upgrade voxeltto")
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{source}: 'frames' must be a non-empty list")

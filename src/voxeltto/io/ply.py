@@ -94,6 +94,13 @@ def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"PLY file {path} does not exist")
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if not head.startswith(b"ply"):
+        raise ValueError(f"{path} is not a readable PLY file: it does not start with 'ply'; pass a 3DGS .ply")
+    end = head.find(b"end_header")
+    if end >= 0 and any(b > 127 for b in head[:end]):
+        raise ValueError(f"{path} is not a readable PLY file: its header holds non-text bytes (corrupted?)")
     try:
         ply = PlyData.read(str(path))
     except Exception as e:

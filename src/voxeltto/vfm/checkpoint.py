@@ -69,6 +69,23 @@ def _download_hint(variant: str | None = None) -> str:
             f"model.safetensors), or pass the path of a model.safetensors file")
 
 
+def pickle_message(path: str | Path) -> str | None:
+    """A message when ``path`` is a PyTorch pickle (.pt/.pth/.bin) rather than safetensors, else None.
+
+    Pickles can run code when loaded, so they are never read; the message says how to convert."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        return None
+    if head.startswith(b"PK\x03\x04") or head[:1] == b"\x80":
+        return (f"{path} is a PyTorch pickle (torch.save), not safetensors; pickles are not accepted "
+                "(loading one can run code): convert it once with `python -c \"import torch, "
+                "safetensors.torch as s; s.save_file(torch.load('IN', weights_only=True), "
+                "'OUT.safetensors')\"` and pass OUT.safetensors")
+    return None
+
+
 def read_safetensors(path: str | Path, dtype: torch.dtype | None = torch.float32) -> dict[str, torch.Tensor]:
     """State dict of a safetensors file with the hub prefix ``model.`` stripped, cast to dtype."""
     from safetensors import SafetensorError
@@ -80,7 +97,8 @@ def read_safetensors(path: str | Path, dtype: torch.dtype | None = torch.float32
     try:
         sd = load_file(str(path))
     except (SafetensorError, OSError) as e:
-        raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
+        msg = pickle_message(path) or f"{path} is not a readable safetensors file: {e}"
+        raise CheckpointError(msg) from None
     if sd and all(k.startswith(HUB_PREFIX) for k in sd):
         sd = {k[len(HUB_PREFIX):]: v for k, v in sd.items()}
     nested = [k for k in sd if k.startswith(("da3.", "da3_metric."))]
