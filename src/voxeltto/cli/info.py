@@ -94,13 +94,23 @@ def _human(n: int) -> str:
     return str(n)
 
 
+def _process_res(preset: str) -> int | None:
+    """The longest image side a model preset runs at (None for a bare VFM preset)."""
+    from voxeltto.model import VoxelTTOConfig
+
+    return VoxelTTOConfig.preset(preset).process_res if preset in VoxelTTOConfig.presets() else None
+
+
 def run(args: argparse.Namespace) -> int:
     rows = parameter_table(args.preset, args.lora_rank)
+    size = _process_res(args.preset)
     if args.json:
-        print(json.dumps({"preset": args.preset, "modules": rows}, indent=2))
+        print(json.dumps({"preset": args.preset, "modules": rows, "process_res": size}, indent=2))
         return 0
     w = max(len(k) for k in rows)
     print(f"preset {args.preset} (counted on the meta device)")
+    if size is not None:
+        print(f"runs at a longest image side of {size} px (larger images are scaled down, aspect kept)")
     print(f"{'module':<{w}}  {'trainable':>14}  {'total':>14}")
     for k, r in rows.items():
         print(f"{k:<{w}}  {r['trainable']:>14,}  {r['total']:>14,}   ({_human(r['total'])})")
