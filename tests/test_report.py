@@ -112,8 +112,8 @@ def test_write_reconstruction_layout_and_report_extra(tmp_path):
              "metrics": {"test": {"PSNR": 31.5}}}
     files = write_reconstruction(rec, tmp_path, progress=False, report_extra=extra)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["cameras.json", "colmap", "conf", "depth", "renders", "report.html", "scene.ply",
-                     "summary.json"]
+    assert names == [".voxeltto-output.json", "cameras.json", "colmap", "conf", "depth", "renders",
+                     "report.html", "scene.ply", "summary.json"]  # the manifest: issue 21
     assert sorted(p.name for p in (tmp_path / "depth").iterdir()) == ["sub__v0.npy", "sub__v0.png",
                                                                       "sub__v1.npy", "sub__v1.png"]
     np.testing.assert_array_equal(np.load(tmp_path / "depth" / "sub__v1.npy"), rec.depth[1].numpy())
