@@ -223,6 +223,17 @@ def test_stale_partial_folders_of_dead_runs_are_removed(good_output, data, capsy
     assert is_complete_output(good_output)
 
 
+def test_old_output_put_back_when_the_two_rename_fallback_died_between_renames(good_output, data, capsys):
+    dead = 2 ** 22 + 12346
+    before = {Path(f).relative_to(good_output): h for f, h in hashes(good_output).items()}
+    old = good_output.parent / f".out.old-{dead}-abc"
+    good_output.rename(old)
+    (good_output.parent / f".out.partial-{dead}-def").mkdir()
+    check_output_dir(good_output)  # what the next run does first
+    assert {Path(f).relative_to(good_output): h for f, h in hashes(good_output).items()} == before
+    assert sorted(p.name for p in good_output.parent.iterdir()) == ["D", "out"]
+
+
 # ------------------------------------------------------------------------------------------------
 # 3. checked before the computation
 # ------------------------------------------------------------------------------------------------

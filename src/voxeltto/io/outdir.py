@@ -186,6 +186,13 @@ def clean_stale(target: str | Path) -> list[Path]:
         removed.append(p)
 
     parent = target.parent
+    if parent.is_dir() and not os.path.lexists(target):
+        # the two-rename fallback died between its renames: the old output goes back in place
+        for p in sorted(parent.glob(f".{glob_escape(target.name)}.{_OLD}-*")):
+            pid = _stale_pid(p.name, (_OLD,))
+            if pid is not None and not _pid_alive(pid) and p.is_dir() and _read_manifest(p) is not None:
+                os.rename(p, target)
+                break
     if parent.is_dir():
         for kind in (_PARTIAL, _OLD):
             for p in parent.glob(f".{glob_escape(target.name)}.{kind}-*"):
