@@ -3,6 +3,14 @@
     .venv/bin/python bench/render.py                  # default grid, CPU reference
     .venv/bin/python bench/render.py --quick          # small grid (a minute)
     .venv/bin/python bench/render.py --device cuda    # + the Triton R kernel side by side
+    .venv/bin/python bench/render.py --head 300000 --res 224 518   # compiled CPU vs reference
+
+``--head N``: a head-like scene instead of uniform noise: N Gaussians lifted from every pixel of
+ray-cast views of procedural room 7 (224 x 224, pixel-footprint scales flattened along the view
+ray, opacities 0.5-0.95, SH degree 2 from the pixel colours), rendered from a held-out camera of
+the same trajectory (intrinsics scaled for each ``--res``). Reference ("torch") and compiled
+("numba") side by side, forward (R expected depth, V with median depth) and forward + backward
+(loss on rgb + depth), one fresh subprocess per row; the compiled rows also with 2 threads.
 
 Each configuration runs in a fresh subprocess (so the CPU peak resident memory is its own) and
 reports CPU time (process time, robust on a shared machine), wall time and peak memory (CUDA:
@@ -37,6 +45,53 @@ def scene(n: int, device: str, seed: int = 0):
     return gs.to(device)
 
 
+def head_scene(n: int, device: str, seed: int = 7):
+    """(Gaussians, render camera at 224 px) lifted from a ray-cast procedural room (cached in /tmp)."""
+    import math
+    from pathlib import Path
+
+    from voxeltto.core import Cameras, Gaussians, rgb_to_sh
+    from voxeltto.core.geometry import backproject_depth
+    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+
+    path = Path("/tmp") / f"voxeltto_bench_head_{seed}_{n}.pt"
+    if not path.is_file():
+        n_lift = math.ceil(n / (224 * 224 * 0.95)) + 1
+        scene = make_scene(seed, "room")
+        cams = make_trajectory(scene, n_lift + 1, "video", 224, 224, seed=seed)
+        lift = [i for i in range(n_lift + 1) if i != n_lift // 2]
+        views = render_views(scene, cams[lift])
+        keep = views.depths > 0
+        pts = backproject_depth(views.depths.clamp_min(1e-3), views.cameras.K, views.cameras.w2c)[keep]
+        rgb = views.images.permute(0, 2, 3, 1)[keep]
+        z = views.depths[keep]
+        fx = views.cameras.K[:, 0, 0][:, None, None].expand_as(views.depths)[keep]
+        g = torch.Generator().manual_seed(seed)
+        sel = torch.randperm(len(pts), generator=g)[:n]
+        pts, rgb, z, fx = pts[sel], rgb[sel], z[sel], fx[sel]
+        foot = (z / fx)[:, None]
+        scales = foot * torch.empty(len(pts), 3).uniform_(0.6, 1.4, generator=g)
+        scales[:, 2] *= 0.2  # flattened (surfels), random orientations
+        sh = torch.zeros(len(pts), 9, 3)
+        sh[:, 0] = rgb_to_sh(rgb)
+        sh[:, 1:] = 0.05 * torch.randn(len(pts), 8, 3, generator=g)
+        gs = Gaussians(pts, torch.randn(len(pts), 4, generator=g), scales,
+                       0.5 + 0.45 * torch.rand(len(pts), generator=g), sh)
+        cam = cams[[n_lift // 2]]
+        torch.save({"g": [gs.means, gs.quats, gs.scales, gs.opacities, gs.sh], "w2c": cam.w2c, "K": cam.K},
+                   path)
+    d = torch.load(path, weights_only=True)
+    return Gaussians(*d["g"]).to(device), Cameras(d["w2c"], d["K"], 224, 224).to(device)
+
+
+def head_camera(cam224, res: int):
+    from voxeltto.core import Cameras
+
+    K = cam224.K.clone()
+    K[:, :2] *= res / 224.0
+    return Cameras(cam224.w2c, K, res, res)
+
+
 def camera(res: int, device: str):
     from voxeltto.core import Cameras, intrinsics_matrix
 
@@ -45,11 +100,15 @@ def camera(res: int, device: str):
     return Cameras(torch.eye(4)[None], K[None], res, res).to(device)
 
 
-def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool) -> dict:
+def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool, head: bool = False) -> dict:
     from voxeltto.render import render
 
-    gs = scene(n, device)
-    cam = camera(res, device)
+    if head:
+        gs, cam224 = head_scene(n, device)
+        cam = head_camera(cam224, res)
+    else:
+        gs = scene(n, device)
+        cam = camera(res, device)
     if backward:
         params = [p.requires_grad_(True) for p in (gs.means, gs.quats, gs.scales, gs.opacities, gs.sh)]
         from voxeltto.core import Gaussians
@@ -68,6 +127,16 @@ def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool)
         step()
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
+    if impl == "numba":  # load the compiled kernels (from numba's on-disk cache after the first run)
+        from voxeltto.core import Gaussians as G_
+
+        tiny = G_(*(t[:50].detach() for t in (gs.means, gs.quats, gs.scales, gs.opacities, gs.sh)))
+        with torch.set_grad_enabled(backward):
+            w = [t.clone().requires_grad_(backward) for t in (tiny.means, tiny.quats, tiny.scales,
+                                                                 tiny.opacities, tiny.sh)]
+            o = render(G_(*w), head_camera(cam, 32) if head else camera(32, device), mode=mode, impl=impl)
+            if backward:
+                (o.rgb.sum() + o.depth.sum()).backward()
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     with PeakMem() as mem, torch.set_grad_enabled(backward):
         out = step()
@@ -75,7 +144,8 @@ def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool)
             torch.cuda.synchronize()
     res_d = {"cpu_s": time.process_time() - t_cpu, "wall_s": time.perf_counter() - t_wall,
              "peak_mb": (torch.cuda.max_memory_allocated() if cuda else mem.peak) / 2**20,
-             "alpha_mean": float(out.alpha.mean()), "n_contrib_mean": float(out.n_contrib.float().mean())}
+             "alpha_mean": float(out.alpha.mean()), "n_contrib_mean": float(out.n_contrib.float().mean()),
+             "impl_ran": out.impl}
     if mode == "V":
         res_d["valid_frac"] = float(out.valid.float().mean())
     return res_d
@@ -90,12 +160,18 @@ def main() -> None:
     ap.add_argument("--ratio", default=None, metavar="N,RES",
                     help="only the V/R goal: R and V alternately --repeat times at N Gaussians, RES px")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--head", type=int, default=None, metavar="N",
+                    help="compiled vs reference on a head-like scene of N Gaussians (see above)")
+    ap.add_argument("--res", type=int, nargs="+", default=[224, 518], help="resolutions for --head")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.one:
-        mode, impl, n, res, bwd = args.one.split(",")
-        print(json.dumps(run_one(mode, impl, int(n), int(res), args.device, bwd == "1")))
+        mode, impl, n, res, bwd, *head = args.one.split(",")
+        print(json.dumps(run_one(mode, impl, int(n), int(res), args.device, bwd == "1", bool(head))))
+        return
+    if args.head:
+        head_table(args)
         return
     if args.ratio:
         n, res = (int(v) for v in args.ratio.split(","))
@@ -155,6 +231,47 @@ def main() -> None:
         from voxeltto.io.atomic import atomic_write_text
 
         atomic_write_text(args.out, json.dumps(rows, indent=1))
+
+
+def head_table(args) -> None:
+    """Compiled (numba) vs reference (torch) on the head-like scene, one subprocess per row."""
+    head_scene(args.head, "cpu")  # build the cached scene once, outside the timed runs
+
+    def one(mode, impl, res, bwd, threads):
+        cmd = [sys.executable, __file__, "--one", f"{mode},{impl},{args.head},{res},{int(bwd)},head",
+               "--threads", str(threads)]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            print(p.stderr[-3000:], file=sys.stderr)
+            raise SystemExit(f"row failed: {cmd}")
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        assert r["impl_ran"] == impl, r
+        print(f"  {mode} {impl:5s} {res}px {'fwd+bwd' if bwd else 'fwd'} {threads} thr: "
+              f"cpu {r['cpu_s']:.3f}s wall {r['wall_s']:.3f}s peak {r['peak_mb']:.0f} MiB", flush=True)
+        return r
+
+    rows = []
+    for res in args.res:
+        for bwd in (False, True):
+            for mode in "RV":
+                ref = one(mode, "torch", res, bwd, 1)
+                c1 = one(mode, "numba", res, bwd, 1)
+                c2 = one(mode, "numba", res, bwd, 2)
+                rows.append((res, bwd, mode, ref, c1, c2))
+    print(f"\nhead-like scene, {args.head} Gaussians; wall seconds; "
+          "speed-up = reference / compiled at 1 thread")
+    print("| res | pass | mode | reference s | compiled s (1 thr) | speed-up | compiled s (2 thr) "
+          "| 2 thr / 1 thr | ref peak MiB | compiled peak MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for res, bwd, mode, ref, c1, c2 in rows:
+        print(f"| {res} | {'fwd+bwd' if bwd else 'fwd'} | {mode} | {ref['wall_s']:.2f} | "
+              f"{c1['wall_s']:.3f} | {ref['wall_s'] / c1['wall_s']:.1f}x | {c2['wall_s']:.3f} | "
+              f"{c1['wall_s'] / c2['wall_s']:.2f}x | {ref['peak_mb']:.0f} | {c1['peak_mb']:.0f} |")
+    if args.out:
+        from voxeltto.io.atomic import atomic_write_text
+
+        atomic_write_text(args.out, json.dumps([{"res": r[0], "backward": r[1], "mode": r[2], "torch": r[3],
+                                                 "numba_1": r[4], "numba_2": r[5]} for r in rows], indent=1))
 
 
 if __name__ == "__main__":

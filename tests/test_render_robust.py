@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from voxeltto.core import Cameras, Gaussians, intrinsics_matrix, make_w2c, quat_to_rotmat
-from voxeltto.render import cpu, reference, render
+from voxeltto.render import cpu_project, reference, render
 
 IMPLS = ["torch", "numba"]  # the reference and the compiled CPU kernels: every case holds for both
 
@@ -54,7 +54,13 @@ def test_tile_boxes_are_conservative(mode, impl, monkeypatch):
     gs = random_scene(60, seed=1, spread=2.0, zmin=0.2, zmax=5.0)
     scales = gs.scales.clone()
     scales[:6] = torch.tensor([1.5, 0.1, 0.8])  # large flat ones, some reaching z = 0
-    gs = Gaussians(gs.means, gs.quats, scales, gs.opacities, gs.sh)
+    means = gs.means.clone()
+    # level with the camera (reaching z = 0), beside, above, below it and just inside the frustum:
+    # V's box is the image unless the frustum test proves the Gaussian invisible
+    means[6:12] = torch.tensor([[1.5, 0.0, 0.15], [-1.5, 0.1, 0.2], [0.0, 1.4, 0.15], [0.1, -1.4, 0.25],
+                                [0.3, 0.2, 0.15], [0.9, 0.0, 0.4]])
+    scales[6:12] = 0.3
+    gs = Gaussians(means, gs.quats, scales, gs.opacities, gs.sh)
     cam = camera()
     tiled = render(gs, cam, mode=mode, impl=impl, near=0.1)
 
@@ -66,8 +72,17 @@ def test_tile_boxes_are_conservative(mode, impl, monkeypatch):
         x1 = torch.where(keep, z + w - 1, z - 1)
         return z, x1, z.clone(), z + h - 1
 
-    for module in (reference, cpu):
-        monkeypatch.setattr(module, "box_r" if mode == "R" else "box_v", full_box)
+    monkeypatch.setattr(reference, "box_r" if mode == "R" else "box_v", full_box)
+    name, o_col = ("prepare_r", 5) if mode == "R" else ("prepare_v", 12)
+    prepare = getattr(cpu_project, name)
+
+    def full_box_compiled(*args):  # every kept Gaussian (opacity > 0 in its packed row) everywhere
+        rows, boxes = prepare(*args)
+        kept = rows[:, o_col] > 0
+        boxes[kept] = [0, cam.width - 1, 0, cam.height - 1]
+        return rows, boxes
+
+    monkeypatch.setattr(cpu_project, name, full_box_compiled)
     dense = render(gs, cam, mode=mode, impl=impl, near=0.1)
     assert_same(tiled, dense)
     assert tiled.alpha.max() > 0.5

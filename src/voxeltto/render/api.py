@@ -150,22 +150,24 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     impl = _resolve_impl(impl, dev)
     use_triton = impl == "triton"
     if impl == "numba":
-        from .cpu import rasterize_r_cpu, rasterize_v_cpu
+        from .cpu import render_view_cpu
     views = []
     for i in range(len(cams)):
+        if impl == "numba":
+            g = gaussians
+            views.append(render_view_cpu(g.means, g.quats, g.scales, g.opacities, g.sh, cams.w2c[i],
+                                         cams.K[i], W, H, mode=mode, near=near, far=far,
+                                         sh_degree=sh_degree, min_slope=median_min_slope))
+            continue
         vg = prepare_view(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
                           gaussians.sh, cams.w2c[i], near=near, far=far, sh_degree=sh_degree)
         if mode == "R":
-            if impl == "numba":
-                views.append(rasterize_r_cpu(vg, cams.K[i], W, H))
-            elif use_triton:
+            if use_triton:
                 from .triton_r import rasterize_r_triton
 
                 views.append(rasterize_r_triton(vg, cams.K[i], W, H))
             else:
                 views.append(rasterize_r(vg, cams.K[i], W, H, opts))
-        elif impl == "numba":
-            views.append(rasterize_v_cpu(vg, cams.K[i], W, H, near, min_slope=median_min_slope))
         elif use_triton:
             from .triton_v import median_v_triton
 

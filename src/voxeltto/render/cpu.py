@@ -1,13 +1,17 @@
-"""Compiled CPU path of both renderers: the numba kernels of :mod:`.cpu_kernels` under autograd.
+"""Compiled CPU path of both renderers: the numba kernels under one autograd function per view.
 
-The per-Gaussian work (sanitising, camera space, SH colour, EWA projection, boxes, tile lists) is
-the reference's own torch code, so its gradients come from autograd as in the reference; only the
-per-pixel work (the (pixel, Gaussian) pairs) is compiled. Each mode is one
-``torch.autograd.Function`` whose backward recomputes the pairs (nothing per pair is saved) and
-returns the gradients of the per-Gaussian inputs of the pixel stage:
+Forward, all compiled: the per-Gaussian stage (:mod:`.cpu_project`: sanitising, culling, camera
+space, SH colour, EWA for R, conservative boxes, tile lists) and the per-pixel stage
+(:mod:`.cpu_kernels`). Backward: the pixel kernels' hand-written backward gives the gradients of
+the packed per-Gaussian quantities the pixels read,
 
-R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
-V: whitening M (N, 3, 3), m0 = M mu (N, 3), opacity (N,), colour (N, 3).
+    R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
+    V: whitening M (N, 3, 3), m0 = M mu (N, 3), opacity (N,), colour (N, 3),
+
+and the torch reference's own per-Gaussian code (:func:`.project.prepare_view`,
+:func:`.project.ewa_project`), recomputed under autograd, carries them to the Gaussians' parameters
+(and to w2c / K where those require grad) by one vector-Jacobian product: the per-Gaussian
+derivatives are the reference's by construction, and only the pixel stage's are hand-written.
 
 The outputs are the reference's flat maps (same keys), so :func:`.api.render` assembles both the
 same way. The V median is solved to convergence in float64 (the reference takes a fixed number of
@@ -20,17 +24,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .project import ViewGaussians, ewa_project
-from .tiles import TILE, box_r, box_v, tile_lists
+from ..core.sh import sh_degree_of
+from .project import ewa_project, prepare_view
+from .tiles import TILE
 
-__all__ = ["rasterize_r_cpu", "rasterize_v_cpu", "set_threads"]
+__all__ = ["render_view_cpu", "set_threads", "AVAILABLE", "IMPORT_ERROR"]
 
 try:  # the kernels compile on first use (cached on disk afterwards)
     import numba
 
     from . import cpu_kernels as _k
+    from . import cpu_project as _p
 except Exception as exc:  # pragma: no cover - exercised when numba is missing or broken
-    _k = None
+    _k = _p = None
     IMPORT_ERROR: Exception | None = exc
 else:
     IMPORT_ERROR = None
@@ -50,90 +56,97 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().cpu().numpy()
 
 
-def _lists_np(boxes: tuple[Tensor, ...], order: Tensor, width: int, height: int):
-    lists = tile_lists(boxes, order, width, height)
-    box = torch.stack(boxes, -1).to(torch.int64)
-    return _np(lists.offsets), _np(lists.gids), _np(box), lists.tiles_x
+class _Config:
+    """The non-tensor arguments of one view (hashable-free plain holder)."""
+
+    def __init__(self, mode, width, height, near, far, degree, min_slope, with_median):
+        self.mode, self.width, self.height = mode, width, height
+        self.near, self.far, self.degree = near, far, degree
+        self.min_slope, self.with_median = min_slope, with_median
 
 
-def _grads(buf: np.ndarray, gids: np.ndarray, n: int, like: Tensor) -> Tensor:
-    out = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
-    return torch.from_numpy(out).to(like.dtype)
-
-
-class _RasterR(torch.autograd.Function):
+class _RenderView(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conic, opacity, color, z, lists, width, height):
-        offsets, gids, box, tiles_x = lists
+    def forward(ctx, means, quats, scales, opacities, sh, w2c, K, cfg: _Config):
         set_threads()
-        out = _k.r_forward(offsets, gids, box, _np(means2d), _np(conic), _np(opacity), _np(color), _np(z),
-                           width, height, tiles_x, TILE)
-        ctx.save_for_backward(means2d, conic, opacity, color, z)
-        ctx.lists, ctx.size = lists, (width, height)
-        return torch.from_numpy(out).to(means2d.dtype)
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        means2d, conic, opacity, color, z = ctx.saved_tensors
-        offsets, gids, box, tiles_x = ctx.lists
-        width, height = ctx.size
-        grad = np.ascontiguousarray(grad_out[:, :5].detach().cpu().numpy(), dtype=np.float64)
-        buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=_np(means2d).dtype)
-        set_threads()
-        _k.r_backward(offsets, gids, box, _np(means2d), _np(conic), _np(opacity), _np(color), _np(z), grad,
-                      width, height, tiles_x, TILE, buf)
-        g = _grads(buf, gids, len(opacity), means2d)
-        return g[:, 0:2], g[:, 2:5], g[:, 5], g[:, 6:9], g[:, 9], None, None, None
-
-
-class _RasterV(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, whiten, m0, opacity, color, lists, kvec, near, with_median, min_slope, width, height):
-        offsets, gids, box, tiles_x = lists
-        set_threads()
-        out = _k.v_forward(offsets, gids, box, _np(whiten), _np(m0), _np(opacity), _np(color), kvec, near,
-                           with_median, width, height, tiles_x, TILE)
-        ctx.save_for_backward(whiten, m0, opacity, color)
-        ctx.lists, ctx.kvec, ctx.size, ctx.min_slope = lists, kvec, (width, height), min_slope
-        ctx.median = (np.ascontiguousarray(out[:, 6]), out[:, 7] > 0.5)
-        return torch.from_numpy(out).to(whiten.dtype)
+        w2c_np = _np(w2c).astype(np.float64)
+        k_np = _np(K).astype(np.float64)
+        args = (_np(means), _np(quats), _np(scales), _np(opacities), _np(sh), cfg.degree, w2c_np, k_np,
+                float(cfg.near), float(cfg.far), cfg.width, cfg.height)
+        tiles_x = (cfg.width + TILE - 1) // TILE
+        if cfg.mode == "R":
+            rows, boxes = _p.prepare_r(*args)
+            offsets, gids = _k.bin_tiles(boxes, rows[:, 10], True, cfg.width, cfg.height, TILE)
+            out = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE)
+            kvec = None
+        else:
+            rows, boxes = _p.prepare_v(*args)
+            offsets, gids = _k.bin_tiles(boxes, rows[:, 0], False, cfg.width, cfg.height, TILE)
+            kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
+            out = _k.v_forward(offsets, gids, boxes, rows, kvec, float(cfg.near), bool(cfg.with_median),
+                               cfg.width, cfg.height, tiles_x, TILE)
+        if any(ctx.needs_input_grad[:7]):
+            ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
+            ctx.state = (cfg, rows, boxes, offsets, gids, kvec, out[:, 6].copy() if cfg.mode == "V" else None,
+                         out[:, 7] > 0.5 if cfg.mode == "V" else None)
+        return torch.from_numpy(out).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
-        whiten, m0, opacity, color = ctx.saved_tensors
-        offsets, gids, box, tiles_x = ctx.lists
-        width, height = ctx.size
-        g_np = grad_out.detach().cpu().numpy()
-        grad = np.ascontiguousarray(np.concatenate([g_np[:, :5], g_np[:, 6:7]], 1), dtype=np.float64)
-        buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=_np(whiten).dtype)
+        inputs = ctx.saved_tensors
+        cfg, rows, boxes, offsets, gids, kvec, median_t, valid = ctx.state
+        tiles_x = (cfg.width + TILE - 1) // TILE
+        g = grad_out.detach().cpu().to(torch.float64).numpy()
         set_threads()
-        median_t, valid = ctx.median
-        _k.v_backward(offsets, gids, box, _np(whiten), _np(m0), _np(opacity), _np(color), ctx.kvec, median_t,
-                      valid, ctx.min_slope, grad, width, height, tiles_x, TILE, buf)
-        g = _grads(buf, gids, len(opacity), whiten)
-        return (g[:, 0:9].reshape(-1, 3, 3), g[:, 9:12], g[:, 12], g[:, 13:16],
-                None, None, None, None, None, None, None)
+        if cfg.mode == "R":
+            grad = np.ascontiguousarray(g[:, :5])
+            buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=np.float64)
+            _k.r_backward(offsets, gids, boxes, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf)
+        else:
+            grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
+            buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
+            _k.v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, float(cfg.min_slope), grad,
+                          cfg.width, cfg.height, tiles_x, TILE, buf)
+        n = inputs[0].shape[0]
+        red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
+        red = torch.from_numpy(red).to(inputs[0].dtype)
+        want = [i for i in range(7) if ctx.needs_input_grad[i]]
+        with torch.enable_grad():
+            ins = [t.detach().requires_grad_(i in want) for i, t in enumerate(inputs)]
+            vg = prepare_view(*ins[:5], ins[5], near=cfg.near, far=cfg.far, sh_degree=cfg.degree)
+            if cfg.mode == "R":
+                means2d, _, conic = ewa_project(vg.mean_c, vg.cov_c, ins[6], cfg.width, cfg.height)
+                outs = [means2d, conic, vg.opacity, vg.color, vg.mean_c[:, 2]]
+                gouts = [red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:9], red[:, 9]]
+            else:
+                outs = [vg.whiten, vg.m0, vg.opacity, vg.color]
+                gouts = [red[:, 0:9].reshape(-1, 3, 3), red[:, 9:12], red[:, 12], red[:, 13:16]]
+            pairs = [(o, go) for o, go in zip(outs, gouts) if o.requires_grad]
+            got = () if not pairs else torch.autograd.grad(
+                [o for o, _ in pairs], [ins[i] for i in want], grad_outputs=[go for _, go in pairs],
+                allow_unused=True)
+        res: list[Tensor | None] = [None] * 8
+        for i, gr in zip(want, got):
+            res[i] = gr if gr is not None else torch.zeros_like(inputs[i])
+        return tuple(res)
 
 
-def rasterize_r_cpu(vg: ViewGaussians, K: Tensor, width: int, height: int) -> dict[str, Tensor]:
-    """R mode, compiled: the flat maps of :func:`.reference.rasterize_r`."""
-    means2d, cov2d, conic = ewa_project(vg.mean_c, vg.cov_c, K, width, height)
-    boxes = box_r(means2d, cov2d, vg.opacity, vg.keep, width, height)
-    order = torch.sort(vg.mean_c[:, 2].detach(), stable=True).indices
-    lists = _lists_np(boxes, order, width, height)
-    out = _RasterR.apply(means2d, conic, vg.opacity, vg.color, vg.mean_c[:, 2], lists, width, height)
-    return {"rgb": out[:, :3], "log_T": out[:, 3], "depth_expected": out[:, 4], "n_contrib": out[:, 5]}
-
-
-def rasterize_v_cpu(vg: ViewGaussians, K: Tensor, width: int, height: int, near: float,
-                    with_median: bool = True, min_slope: float = 1e-6) -> dict[str, Tensor]:
-    """V mode, compiled: the flat maps of :func:`.reference.rasterize_v` (median to convergence)."""
-    boxes = box_v(vg.mean_c, vg.cov_c, vg.opacity, vg.keep, K, width, height)
-    order = torch.arange(len(vg.keep), device=vg.keep.device)
-    lists = _lists_np(boxes, order, width, height)
-    Kd = K.detach().to(torch.float64).cpu()
-    kvec = np.array([Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2]], dtype=np.float64)
-    out = _RasterV.apply(vg.whiten, vg.m0, vg.opacity, vg.color, lists, kvec, float(near), bool(with_median),
-                         float(min_slope), width, height)
-    return {"rgb": out[:, :3], "log_T": out[:, 3], "depth_expected": out[:, 4], "n_contrib": out[:, 5],
-            "median_t": out[:, 6], "valid": out[:, 7] > 0.5}
+def render_view_cpu(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
+                    w2c: Tensor, K: Tensor, width: int, height: int, *, mode: str, near: float, far: float,
+                    sh_degree: int | None, min_slope: float = 1e-6,
+                    with_median: bool = True) -> dict[str, Tensor]:
+    """One view through the compiled kernels: the flat maps of :func:`.reference.rasterize_r` /
+    :func:`.reference.rasterize_v` (rgb without background, log_T, depth_expected, n_contrib; V also
+    median_t and valid). Differentiable in every tensor argument."""
+    stored = sh_degree_of(sh.shape[-2])
+    degree = stored if sh_degree is None else int(sh_degree)
+    if degree > stored:
+        raise ValueError(f"asked for SH degree {degree} but only {stored} is stored")
+    cfg = _Config(mode, int(width), int(height), float(near), float(far), degree, float(min_slope),
+                  bool(with_median))
+    out = _RenderView.apply(means, quats, scales, opacities, sh, w2c, K, cfg)
+    maps = {"rgb": out[:, :3], "log_T": out[:, 3], "depth_expected": out[:, 4], "n_contrib": out[:, 5]}
+    if mode == "V":
+        maps["median_t"] = out[:, 6]
+        maps["valid"] = out[:, 7] > 0.5
+    return maps

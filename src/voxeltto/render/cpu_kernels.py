@@ -14,7 +14,8 @@ cross-product form of ``reference.ray_peaks``), the kept pairs (alpha >= 1/255) 
 convergence rather than a fixed number of steps.
 
 Compositing (both modes), with T_i = prod_{j<i} (1 - a_j) and w_i = a_i T_i over the composited
-prefix (a pair whose inclusive transmittance would drop below T_MIN ends the pixel):
+prefix (a pair whose inclusive transmittance would drop below T_MIN ends the pixel; the products
+are taken directly, in float64, where the reference sums log(1 - a) in float32):
 
     dL/dc_i = w_i g_rgb,   dL/df_i = w_i g_f,
     dL/da_i = T_i (g . f_i) - (sum_{j>i} w_j (g . f_j) + g_logT) / (1 - a_i),
@@ -38,22 +39,109 @@ from numba import njit, prange
 
 from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
 
-__all__ = ["r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries", "N_GRAD_R", "N_GRAD_V"]
+__all__ = ["bin_tiles", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries", "N_GRAD_R",
+           "N_GRAD_V"]
 
 LOG_T_MIN = math.log(T_MIN)
 LOG_HALF = math.log(0.5)
 TAIL_SIGMAS = 12.0  # far end of the median's bracket (as the reference)
-FAR_E2 = 80.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-80): treated as 0
+FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
+NEWTON_TOL = 1e-9  # a Newton step below this (relative) ends the solve: the next one would be ~1e-18
+P_FLOOR = 1e-300  # transmittance products are kept above this (log stays finite)
 MAX_ITERS = 100
 N_GRAD_R = 10
 N_GRAD_V = 16
 
 
 @njit(cache=True, nogil=True)
+def _sort_by_key(ids, key, tmp):
+    """Stable in-place sort of ``ids`` by key[ids] (bottom-up merge sort, insertion sort runs)."""
+    n = len(ids)
+    run = 16
+    for s0 in range(0, n, run):
+        s1 = min(s0 + run, n)
+        for i in range(s0 + 1, s1):
+            v = ids[i]
+            kv = key[v]
+            j = i - 1
+            while j >= s0 and key[ids[j]] > kv:
+                ids[j + 1] = ids[j]
+                j -= 1
+            ids[j + 1] = v
+    width = run
+    in_tmp = False  # which buffer holds the current runs
+    while width < n:
+        src = tmp if in_tmp else ids
+        dst = ids if in_tmp else tmp
+        for lo in range(0, n, 2 * width):
+            mid = min(lo + width, n)
+            hi = min(lo + 2 * width, n)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if key[src[j]] < key[src[i]]:
+                    dst[k] = src[j]
+                    j += 1
+                else:
+                    dst[k] = src[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                dst[k] = src[i]
+                i += 1
+                k += 1
+            while j < hi:
+                dst[k] = src[j]
+                j += 1
+                k += 1
+        in_tmp = not in_tmp
+        width *= 2
+    if in_tmp:
+        ids[:] = tmp[:n]
+
+
+@njit(cache=True, parallel=True)
+def bin_tiles(boxes, sort_key, use_key, width, height, tile):
+    """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the boxes, each list in Gaussian
+    order or, with ``use_key``, stably sorted by sort_key (R: camera z of the means)."""
+    tiles_x = (width + tile - 1) // tile
+    tiles_y = (height + tile - 1) // tile
+    nt = tiles_x * tiles_y
+    counts = np.zeros(nt + 1, np.int64)
+    n = boxes.shape[0]
+    for g in range(n):
+        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+        if x1 < x0 or y1 < y0:
+            continue
+        for ty in range(y0 // tile, y1 // tile + 1):
+            for tx in range(x0 // tile, x1 // tile + 1):
+                counts[ty * tiles_x + tx + 1] += 1
+    for t in range(nt):
+        counts[t + 1] += counts[t]
+    fill = counts[:-1].copy()
+    gids = np.empty(counts[nt], np.int64)
+    for g in range(n):
+        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+        if x1 < x0 or y1 < y0:
+            continue
+        for ty in range(y0 // tile, y1 // tile + 1):
+            for tx in range(x0 // tile, x1 // tile + 1):
+                t = ty * tiles_x + tx
+                gids[fill[t]] = g
+                fill[t] += 1
+    if use_key:
+        for t in prange(nt):
+            seg = gids[counts[t]:counts[t + 1]]
+            if len(seg) > 1:
+                _sort_by_key(seg, sort_key, np.empty(len(seg), np.int64))
+    return counts, gids
+
+
+@njit(cache=True, nogil=True)
 def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
     """CSR of the tile's list entries per pixel (entries keep the list's order).
 
-    Returns (starts (tile*tile + 1,), ents (pairs,)) with global entry indices."""
+    Returns (starts (tile*tile + 1,), ents (pairs,)) with entry indices local to the tile
+    (entry e0 + k of the list is k)."""
     npix = tile * tile
     ox = (t % tiles_x) * tile
     oy = (t // tiles_x) * tile
@@ -71,7 +159,7 @@ def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
     for p in range(npix):
         starts[p + 1] += starts[p]
     fill = starts[:-1].copy()
-    ents = np.empty(starts[npix], np.int64)
+    ents = np.empty(starts[npix], np.int32)
     for e in range(e0, e1):
         g = gids[e]
         x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
@@ -79,7 +167,7 @@ def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
         for y in range(y0, y1 + 1):
             for x in range(x0, x1 + 1):
                 p = (y - oy) * tile + (x - ox)
-                ents[fill[p]] = e
+                ents[fill[p]] = e - e0
                 fill[p] += 1
     return starts, ents
 
@@ -88,14 +176,24 @@ def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
 # R
 # ------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _r_pair(px, py, g, means2d, conic, opacity):
-    """(power, alpha, clamped, skip) of Gaussian g at pixel centre (px, py)."""
-    dx = px - means2d[g, 0]
-    dy = py - means2d[g, 1]
-    power = -0.5 * (conic[g, 0] * dx * dx + conic[g, 2] * dy * dy) - conic[g, 1] * dx * dy
-    if power > 0.0:
+def _local(t, offsets, gids, rows):
+    """The tile's packed rows in list order (cache-local copies)."""
+    e0, e1 = offsets[t], offsets[t + 1]
+    loc = np.empty((e1 - e0, rows.shape[1]))
+    for k in range(e1 - e0):
+        loc[k] = rows[gids[e0 + k]]
+    return loc
+
+
+@njit(cache=True, nogil=True)
+def _r_pair(px, py, k, loc):
+    """(power, alpha, clamped, skip) of local Gaussian k at pixel centre (px, py)."""
+    dx = px - loc[k, 0]
+    dy = py - loc[k, 1]
+    power = -0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) - loc[k, 3] * dx * dy
+    if power > 0.0 or power < loc[k, 6]:
         return power, 0.0, False, True
-    a = opacity[g] * math.exp(power)
+    a = loc[k, 5] * math.exp(power)
     clamped = a > ALPHA_MAX
     if clamped:
         a = ALPHA_MAX
@@ -103,12 +201,15 @@ def _r_pair(px, py, g, means2d, conic, opacity):
 
 
 @njit(cache=True, parallel=True)
-def r_forward(offsets, gids, boxes, means2d, conic, opacity, color, z, width, height, tiles_x, tile):
+def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited."""
     out = np.zeros((width * height, 6))
     n_tiles = len(offsets) - 1
     for t in prange(n_tiles):
+        if offsets[t + 1] == offsets[t]:
+            continue
         starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+        loc = _local(t, offsets, gids, rows)
         ox = (t % tiles_x) * tile
         oy = (t // tiles_x) * tile
         for p in range(tile * tile):
@@ -117,43 +218,46 @@ def r_forward(offsets, gids, boxes, means2d, conic, opacity, color, z, width, he
             if x >= width or y >= height:
                 continue
             px, py = x + 0.5, y + 0.5
-            log_t = 0.0
+            tr = 1.0
             r = gg = b = dep = 0.0
             n = 0
-            for k in range(starts[p], starts[p + 1]):
-                g = gids[ents[k]]
-                power, a, clamped, skip = _r_pair(px, py, g, means2d, conic, opacity)
+            for j in range(starts[p], starts[p + 1]):
+                k = ents[j]
+                power, a, clamped, skip = _r_pair(px, py, k, loc)
                 if skip:
                     continue
-                la = math.log1p(-a)
-                if log_t + la < LOG_T_MIN:
+                nxt = tr * (1.0 - a)
+                if nxt < T_MIN:
                     break
-                w = a * math.exp(log_t)
-                r += w * color[g, 0]
-                gg += w * color[g, 1]
-                b += w * color[g, 2]
-                dep += w * z[g]
-                log_t += la
+                w = a * tr
+                r += w * loc[k, 7]
+                gg += w * loc[k, 8]
+                b += w * loc[k, 9]
+                dep += w * loc[k, 10]
+                tr = nxt
                 n += 1
             i = y * width + x
             out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-            out[i, 3], out[i, 4], out[i, 5] = log_t, dep, n
+            out[i, 3], out[i, 4], out[i, 5] = math.log(tr), dep, n
     return out
 
 
 @njit(cache=True, parallel=True)
-def r_backward(offsets, gids, boxes, means2d, conic, opacity, color, z, grad, width, height, tiles_x, tile,
-               buf):
+def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, buf):
     """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth."""
     n_tiles = len(offsets) - 1
     for t in prange(n_tiles):
+        if offsets[t + 1] == offsets[t]:
+            continue
         starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+        loc = _local(t, offsets, gids, rows)
+        e0 = offsets[t]
         ox = (t % tiles_x) * tile
         oy = (t // tiles_x) * tile
         cap = 0
         for p in range(tile * tile):
             cap = max(cap, starts[p + 1] - starts[p])
-        s_e = np.empty(cap, np.int64)
+        s_k = np.empty(cap, np.int64)
         s_a = np.empty(cap)
         s_t = np.empty(cap)
         s_pw = np.empty(cap)
@@ -168,26 +272,26 @@ def r_backward(offsets, gids, boxes, means2d, conic, opacity, color, z, grad, wi
             if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0:
                 continue
             px, py = x + 0.5, y + 0.5
-            log_t = 0.0
+            tr = 1.0
             m = 0
-            for k in range(starts[p], starts[p + 1]):
-                e = ents[k]
-                power, a, clamped, skip = _r_pair(px, py, gids[e], means2d, conic, opacity)
+            for j in range(starts[p], starts[p + 1]):
+                k = ents[j]
+                power, a, clamped, skip = _r_pair(px, py, k, loc)
                 if skip:
                     continue
-                la = math.log1p(-a)
-                if log_t + la < LOG_T_MIN:
+                nxt = tr * (1.0 - a)
+                if nxt < T_MIN:
                     break
-                s_e[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = e, a, math.exp(log_t), power, clamped
-                log_t += la
+                s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
+                tr = nxt
                 m += 1
             acc = 0.0
             for j in range(m - 1, -1, -1):
-                e = s_e[j]
-                g = gids[e]
+                k = s_k[j]
+                e = e0 + k
                 a, tr = s_a[j], s_t[j]
                 w = a * tr
-                fg = gr * color[g, 0] + gg * color[g, 1] + gb * color[g, 2] + gd * z[g]
+                fg = gr * loc[k, 7] + gg * loc[k, 8] + gb * loc[k, 9] + gd * loc[k, 10]
                 ga = tr * fg - (acc + glt) / (1.0 - a)
                 acc += w * fg
                 buf[e, 6] += w * gr
@@ -198,10 +302,10 @@ def r_backward(offsets, gids, boxes, means2d, conic, opacity, color, z, grad, wi
                     continue
                 buf[e, 5] += ga * math.exp(s_pw[j])
                 gp = ga * a
-                dx = px - means2d[g, 0]
-                dy = py - means2d[g, 1]
-                buf[e, 0] += gp * (conic[g, 0] * dx + conic[g, 1] * dy)
-                buf[e, 1] += gp * (conic[g, 2] * dy + conic[g, 1] * dx)
+                dx = px - loc[k, 0]
+                dy = py - loc[k, 1]
+                buf[e, 0] += gp * (loc[k, 2] * dx + loc[k, 3] * dy)
+                buf[e, 1] += gp * (loc[k, 4] * dy + loc[k, 3] * dx)
                 buf[e, 2] += gp * (-0.5 * dx * dx)
                 buf[e, 3] += gp * (-dx * dy)
                 buf[e, 4] += gp * (-0.5 * dy * dy)
@@ -211,98 +315,115 @@ def r_backward(offsets, gids, boxes, means2d, conic, opacity, color, z, grad, wi
 # V
 # ------------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _v_pair(d0, d1, d2, g, whiten, m0):
-    """(a = M d, q*, t*, prec) of Gaussian g on the unit ray d."""
-    a0 = whiten[g, 0, 0] * d0 + whiten[g, 0, 1] * d1 + whiten[g, 0, 2] * d2
-    a1 = whiten[g, 1, 0] * d0 + whiten[g, 1, 1] * d1 + whiten[g, 1, 2] * d2
-    a2 = whiten[g, 2, 0] * d0 + whiten[g, 2, 1] * d1 + whiten[g, 2, 2] * d2
-    m_0, m_1, m_2 = m0[g, 0], m0[g, 1], m0[g, 2]
-    prec = a0 * a0 + a1 * a1 + a2 * a2
+def _v_pair(d0, d1, d2, k, loc):
+    """(a = M d, c = a x m0) of local Gaussian k on the unit ray d."""
+    a0 = loc[k, 0] * d0 + loc[k, 1] * d1 + loc[k, 2] * d2
+    a1 = loc[k, 3] * d0 + loc[k, 4] * d1 + loc[k, 5] * d2
+    a2 = loc[k, 6] * d0 + loc[k, 7] * d1 + loc[k, 8] * d2
+    m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
     c0 = a1 * m_2 - a2 * m_1
     c1 = a2 * m_0 - a0 * m_2
     c2 = a0 * m_1 - a1 * m_0
-    q = (c0 * c0 + c1 * c1 + c2 * c2) / prec
-    ts = (a0 * m_0 + a1 * m_1 + a2 * m_2) / prec
-    return a0, a1, a2, q, ts, prec
+    return a0, a1, a2, c0, c1, c2
 
 
 @njit(cache=True, nogil=True)
-def _v_list(p, starts, ents, gids, d0, d1, d2, whiten, m0, opacity, s_e, s_a, s_t, s_p, s_q, s_cl, key):
-    """Kept pairs of pixel p, sorted by t* (stable); fills the scratch arrays, returns their count."""
+def _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp):
+    """Kept pairs of pixel p sorted by t* (stable), in sv[:, :m] (rows: local index, alpha, t*,
+    prec, q*, clamped); sc is unsorted scratch of the same shape. Returns m.
+
+    q* = |M d x M mu|^2 / |M d|^2, t* = (M d . M mu) / |M d|^2, precision |M d|^2 (unit d)."""
     m = 0
-    for k in range(starts[p], starts[p + 1]):
-        e = ents[k]
-        g = gids[e]
-        a0, a1, a2, q, ts, prec = _v_pair(d0, d1, d2, g, whiten, m0)
-        a = opacity[g] * math.exp(-0.5 * q)
+    for j in range(starts[p], starts[p + 1]):
+        k = ents[j]
+        a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
+        prec = a0 * a0 + a1 * a1 + a2 * a2
+        cc = c0 * c0 + c1 * c1 + c2 * c2
+        if cc > loc[k, 13] * prec:  # q* > level: alpha < ALPHA_MIN, no exp needed
+            continue
+        q = cc / prec
+        a = loc[k, 12] * math.exp(-0.5 * q)
         clamped = a > ALPHA_MAX
         if clamped:
             a = ALPHA_MAX
         if not (a >= ALPHA_MIN):
             continue
-        s_e[m], s_a[m], s_t[m], s_p[m], s_q[m], s_cl[m] = e, a, ts, prec, q, clamped
-        key[m] = ts
+        sc[0, m], sc[1, m], sc[3, m], sc[4, m], sc[5, m] = k, a, prec, q, 1.0 if clamped else 0.0
+        sc[2, m] = (a0 * loc[k, 9] + a1 * loc[k, 10] + a2 * loc[k, 11]) / prec
+        perm[m] = m
         m += 1
     if m > 1:
-        order = np.argsort(key[:m], kind="mergesort")
-        s_e[:m] = s_e[:m][order]
-        s_a[:m] = s_a[:m][order]
-        s_t[:m] = s_t[:m][order]
-        s_p[:m] = s_p[:m][order]
-        s_q[:m] = s_q[:m][order]
-        s_cl[:m] = s_cl[:m][order]
+        _sort_by_key(perm[:m], sc[2], tmp)
+    for j in range(m):
+        src = perm[j]
+        for r in range(6):
+            sv[r, j] = sc[r, src]
     return m
 
 
 @njit(cache=True, nogil=True)
-def _log_t(t, m, s_a, s_t, s_p, s_la):
-    """log T(t) and d log T / dt of the pixel's kept pairs."""
-    f = 0.0
-    fp = 0.0
+def _products(m, sv, pr):
+    """pr[i] = prod_{j<i} (1 - alpha_j) (i = 0..m), floored at P_FLOOR."""
+    pr[0] = 1.0
     for i in range(m):
-        u = t - s_t[i]
-        e2 = 0.5 * s_p[i] * u * u
-        if e2 > FAR_E2:
-            if u > 0.0:
-                f += s_la[i]
-            continue
-        G = s_a[i] * math.exp(-e2)
-        lg = math.log1p(-G)
-        if u > 0.0:
-            f += s_la[i] - 0.5 * lg
-        else:
-            f += 0.5 * lg
-        fp -= 0.5 * s_p[i] * abs(u) * G / (1.0 - G)
-    return f, fp
+        pr[i + 1] = max(pr[i] * (1.0 - sv[1, i]), P_FLOOR)
 
 
 @njit(cache=True, nogil=True)
-def _median(m, s_a, s_t, s_p, s_la, t_near):
+def _log_t(t, m, sv, pr, reach):
+    """log T(t) and d log T / dt of the pixel's kept pairs (sorted by t*).
+
+    A pair with |t - t*| > its reach sqrt(2 FAR_E2 / prec) has G < exp(-FAR_E2): its factor is
+    1 before its peak and 1 - alpha after it. With ``reach`` the largest of them, only the pairs
+    with t* in [t - reach, t + reach] (two binary searches) are evaluated; the ones before come
+    from the prefix products ``pr``. The factors are multiplied and one log taken."""
+    ts = sv[2, :m]
+    i0 = np.searchsorted(ts, t - reach)
+    i1 = np.searchsorted(ts, t + reach, side="right")
+    prod = pr[i0]
+    fp = 0.0
+    for i in range(i0, i1):
+        u = t - sv[2, i]
+        e2 = 0.5 * sv[3, i] * u * u
+        if e2 > FAR_E2:
+            if u > 0.0:
+                prod *= 1.0 - sv[1, i]
+            continue
+        G = sv[1, i] * math.exp(-e2)
+        sq = math.sqrt(1.0 - G)
+        if u > 0.0:
+            prod *= (1.0 - sv[1, i]) / sq
+        else:
+            prod *= sq
+        fp -= 0.5 * sv[3, i] * abs(u) * G / (1.0 - G)
+    return math.log(max(prod, P_FLOOR)), fp
+
+
+@njit(cache=True, nogil=True)
+def _median(m, sv, pr, t_near):
     """Ray distance where T = 1/2, or -1 when the bracket [t_near, far] does not hold the root."""
-    f_inf = 0.0
+    reach = 0.0
     for i in range(m):
-        f_inf += s_la[i]
-    f_inf -= LOG_HALF
+        reach = max(reach, math.sqrt(2.0 * FAR_E2 / sv[3, i]))
+    f_inf = math.log(pr[m]) - LOG_HALF
     if not (f_inf < 0.0):
         return -1.0
     lo = t_near
-    f_lo = _log_t(lo, m, s_a, s_t, s_p, s_la)[0] - LOG_HALF
+    f_lo = _log_t(lo, m, sv, pr, reach)[0] - LOG_HALF
     if not (f_lo > 0.0):
         return -1.0
     # start at the pair where the step transmittance (alphas in t* order) drops below 1/2
     hi = lo
-    cum = 0.0
     first = 0
     for i in range(m):
-        hi = max(hi, s_t[i] + TAIL_SIGMAS / math.sqrt(s_p[i]))
-        cum += s_la[i]
-        if cum >= LOG_HALF:
+        hi = max(hi, sv[2, i] + TAIL_SIGMAS / math.sqrt(sv[3, i]))
+        if pr[i + 1] >= 0.5:
             first += 1
-    t = s_t[min(first, m - 1)]
+    t = sv[2, min(first, m - 1)]
     if not (lo < t < hi):
         t = 0.5 * (lo + hi)
     for _ in range(MAX_ITERS):
-        f, fp = _log_t(t, m, s_a, s_t, s_p, s_la)
+        f, fp = _log_t(t, m, sv, pr, reach)
         f -= LOG_HALF
         if f > 0.0:
             lo = t
@@ -311,68 +432,72 @@ def _median(m, s_a, s_t, s_p, s_la, t_near):
         else:
             return t
         cand = t - f / min(fp, -1e-300)
-        if not (lo < cand < hi):
+        if lo < cand < hi:
+            # Newton converges quadratically near the root: a step of relative size 1e-9 leaves
+            # an error of order 1e-18 relative, below float64 rounding
+            if abs(cand - t) <= NEWTON_TOL * abs(t):
+                return cand
+        else:
             cand = 0.5 * (lo + hi)
-        if abs(cand - t) <= 1e-15 * abs(t) or hi - lo <= 4e-16 * abs(hi):
-            return cand
+            if hi - lo <= 4e-16 * abs(hi):
+                return cand
         t = cand
     return t
 
 
+@njit(cache=True, nogil=True)
+def _unit_ray(x, y, kvec):
+    r0 = (x + 0.5 - kvec[2]) / kvec[0]
+    r1 = (y + 0.5 - kvec[3]) / kvec[1]
+    nrm = math.sqrt(r0 * r0 + r1 * r1 + 1.0)
+    return r0 / nrm, r1 / nrm, 1.0 / nrm
+
+
+@njit(cache=True, nogil=True)
+def _scratch(starts, tile):
+    cap = 0
+    for p in range(tile * tile):
+        cap = max(cap, starts[p + 1] - starts[p])
+    return (np.empty((6, cap)), np.empty((6, cap)), np.empty(cap, np.int64), np.empty(cap, np.int64),
+            np.empty(cap + 1))
+
+
 @njit(cache=True, parallel=True)
-def v_forward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, near, with_median, width, height,
-              tiles_x, tile):
+def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height, tiles_x, tile):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
     out = np.zeros((width * height, 8))
-    fx, fy, cx, cy = kvec[0], kvec[1], kvec[2], kvec[3]
     n_tiles = len(offsets) - 1
     for t in prange(n_tiles):
+        if offsets[t + 1] == offsets[t]:
+            continue
         starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+        loc = _local(t, offsets, gids, rows)
+        sc, sv, perm, tmp, pr = _scratch(starts, tile)
         ox = (t % tiles_x) * tile
         oy = (t // tiles_x) * tile
-        cap = 0
-        for p in range(tile * tile):
-            cap = max(cap, starts[p + 1] - starts[p])
-        s_e = np.empty(cap, np.int64)
-        s_a = np.empty(cap)
-        s_t = np.empty(cap)
-        s_p = np.empty(cap)
-        s_q = np.empty(cap)
-        s_la = np.empty(cap)
-        s_cl = np.empty(cap, np.bool_)
-        key = np.empty(cap)
         for p in range(tile * tile):
             x = ox + p % tile
             y = oy + p // tile
             if x >= width or y >= height:
                 continue
-            r0 = (x + 0.5 - cx) / fx
-            r1 = (y + 0.5 - cy) / fy
-            nrm = math.sqrt(r0 * r0 + r1 * r1 + 1.0)
-            d0, d1, d2 = r0 / nrm, r1 / nrm, 1.0 / nrm
-            m = _v_list(p, starts, ents, gids, d0, d1, d2, whiten, m0, opacity, s_e, s_a, s_t, s_p, s_q, s_cl,
-                        key)
-            log_t = 0.0
+            d0, d1, d2 = _unit_ray(x, y, kvec)
+            m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
+            _products(m, sv, pr)
             r = gg = b = dep = 0.0
             n = 0
-            for j in range(m):
-                a = s_a[j]
-                la = math.log1p(-a)
-                s_la[j] = la
-                if n == j and log_t + la >= LOG_T_MIN:
-                    g = gids[s_e[j]]
-                    w = a * math.exp(log_t)
-                    r += w * color[g, 0]
-                    gg += w * color[g, 1]
-                    b += w * color[g, 2]
-                    dep += w * s_t[j]
-                    log_t += la
-                    n += 1
+            while n < m and pr[n + 1] >= T_MIN:
+                k = int(sv[0, n])
+                w = sv[1, n] * pr[n]
+                r += w * loc[k, 14]
+                gg += w * loc[k, 15]
+                b += w * loc[k, 16]
+                dep += w * sv[2, n]
+                n += 1
             i = y * width + x
             out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-            out[i, 3], out[i, 4], out[i, 5] = log_t, dep * d2, n
+            out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
             if with_median and m > 0:
-                tm = _median(m, s_a, s_t, s_p, s_la, near / d2)
+                tm = _median(m, sv, pr, near / d2)
                 if tm >= 0.0:
                     out[i, 6] = tm
                     out[i, 7] = 1.0
@@ -380,31 +505,25 @@ def v_forward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, near, with
 
 
 @njit(cache=True, parallel=True)
-def v_backward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, median_t, valid, min_slope, grad,
-               width, height, tiles_x, tile, buf):
+def v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, min_slope, grad, width, height, tiles_x,
+               tile, buf):
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
     median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""
-    fx, fy, cx, cy = kvec[0], kvec[1], kvec[2], kvec[3]
     n_tiles = len(offsets) - 1
     for t in prange(n_tiles):
+        if offsets[t + 1] == offsets[t]:
+            continue
         starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-        ox = (t % tiles_x) * tile
-        oy = (t // tiles_x) * tile
-        cap = 0
-        for p in range(tile * tile):
-            cap = max(cap, starts[p + 1] - starts[p])
-        s_e = np.empty(cap, np.int64)
-        s_a = np.empty(cap)
-        s_t = np.empty(cap)
-        s_p = np.empty(cap)
-        s_q = np.empty(cap)
-        s_cl = np.empty(cap, np.bool_)
-        key = np.empty(cap)
-        s_tr = np.empty(cap)
+        loc = _local(t, offsets, gids, rows)
+        sc, sv, perm, tmp, pr = _scratch(starts, tile)
+        cap = sv.shape[1]
         g_a = np.empty(cap)
         g_t = np.empty(cap)
         g_p = np.empty(cap)
+        e0 = offsets[t]
+        ox = (t % tiles_x) * tile
+        oy = (t // tiles_x) * tile
         for p in range(tile * tile):
             x = ox + p % tile
             y = oy + p // tile
@@ -415,83 +534,74 @@ def v_backward(offsets, gids, boxes, whiten, m0, opacity, color, kvec, median_t,
             gm = grad[i, 5] if valid[i] else 0.0
             if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
                 continue
-            r0 = (x + 0.5 - cx) / fx
-            r1 = (y + 0.5 - cy) / fy
-            nrm = math.sqrt(r0 * r0 + r1 * r1 + 1.0)
-            d0, d1, d2 = r0 / nrm, r1 / nrm, 1.0 / nrm
-            m = _v_list(p, starts, ents, gids, d0, d1, d2, whiten, m0, opacity, s_e, s_a, s_t, s_p, s_q, s_cl,
-                        key)
-            # composited prefix
-            log_t = 0.0
+            d0, d1, d2 = _unit_ray(x, y, kvec)
+            m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
+            _products(m, sv, pr)
             n = 0
-            for j in range(m):
-                la = math.log1p(-s_a[j])
-                if log_t + la < LOG_T_MIN:
-                    break
-                s_tr[j] = math.exp(log_t)
-                log_t += la
+            while n < m and pr[n + 1] >= T_MIN:
                 n += 1
             for j in range(m):
                 g_a[j] = 0.0
                 g_t[j] = 0.0
                 g_p[j] = 0.0
+            # compositing, back to front over the composited prefix
             acc = 0.0
             for j in range(n - 1, -1, -1):
-                e = s_e[j]
-                g = gids[e]
-                a, tr = s_a[j], s_tr[j]
+                k = int(sv[0, j])
+                e = e0 + k
+                a, tr = sv[1, j], pr[j]
                 w = a * tr
-                fg = gr * color[g, 0] + gg * color[g, 1] + gb * color[g, 2] + gd * s_t[j] * d2
+                fg = gr * loc[k, 14] + gg * loc[k, 15] + gb * loc[k, 16] + gd * sv[2, j] * d2
                 g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
                 g_t[j] = w * gd * d2
                 acc += w * fg
                 buf[e, 13] += w * gr
                 buf[e, 14] += w * gg
                 buf[e, 15] += w * gb
+            # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
             if gm != 0.0 and m > 0:
                 tm = median_t[i]
                 dfdt = 0.0
                 for j in range(m):
-                    u = tm - s_t[j]
-                    G = s_a[j] * math.exp(-0.5 * s_p[j] * u * u)
+                    u = tm - sv[2, j]
+                    G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
                     s = -0.5 if u > 0.0 else 0.5
-                    dfdt += s * s_p[j] * u * G / (1.0 - G)
-                k = gm / (-min(dfdt, -min_slope))
+                    dfdt += s * sv[3, j] * u * G / (1.0 - G)
+                kk = gm / (-min(dfdt, -min_slope))
                 for j in range(m):
-                    u = tm - s_t[j]
-                    ex = math.exp(-0.5 * s_p[j] * u * u)
-                    G = s_a[j] * ex
+                    u = tm - sv[2, j]
+                    ex = math.exp(-0.5 * sv[3, j] * u * u)
+                    G = sv[1, j] * ex
                     after = u > 0.0
                     s = -0.5 if after else 0.5
                     inv = 1.0 / (1.0 - G)
                     da = -s * ex * inv
                     if after:
-                        da -= 1.0 / (1.0 - s_a[j])
-                    g_a[j] += k * da
-                    g_p[j] += k * (s * u * u * G * inv * 0.5)
-                    g_t[j] += k * (-s * s_p[j] * u * G * inv)
+                        da -= 1.0 / (1.0 - sv[1, j])
+                    g_a[j] += kk * da
+                    g_p[j] += kk * (s * u * u * G * inv * 0.5)
+                    g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
             for j in range(m):
-                e = s_e[j]
-                g = gids[e]
+                k = int(sv[0, j])
+                e = e0 + k
                 gq = 0.0
-                if not s_cl[j]:
-                    ex = math.exp(-0.5 * s_q[j])
+                if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
+                    ex = math.exp(-0.5 * sv[4, j])
                     buf[e, 12] += g_a[j] * ex
-                    gq = g_a[j] * opacity[g] * ex * -0.5
+                    gq = g_a[j] * loc[k, 12] * ex * -0.5
                 gts, gpr = g_t[j], g_p[j]
                 if gq == 0.0 and gts == 0.0 and gpr == 0.0:
                     continue
-                a0, a1, a2, q, ts, prec = _v_pair(d0, d1, d2, g, whiten, m0)
-                m_0, m_1, m_2 = m0[g, 0], m0[g, 1], m0[g, 2]
-                c0 = a1 * m_2 - a2 * m_1
-                c1 = a2 * m_0 - a0 * m_2
-                c2 = a0 * m_1 - a1 * m_0
-                sdot = a0 * m_0 + a1 * m_1 + a2 * m_2
-                gpp = gpr - gq * q / prec - gts * sdot / (prec * prec)
+                # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0, s = a . m0,
+                # q = |c|^2 / p, t* = s / p: g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
+                a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
+                m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
+                prec = sv[3, j]
+                sdot = sv[2, j] * prec
+                gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
                 gs = gts / prec
                 k2 = 2.0 * gq / prec
                 gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
-                # g_a = 2 a g_p + m g_s + m x g_c ; g_m = a g_s + g_c x a
                 ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
                 ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
                 ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)

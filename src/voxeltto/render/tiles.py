@@ -61,12 +61,16 @@ def box_v(mean_c: Tensor, cov_c: Tensor, opacity: Tensor, keep: Tensor, K: Tenso
     The tangent planes through the centre of the ellipsoid {x: (x-mu)^T (k Sigma)^-1 (x-mu) <= 1}
     are the planes n with n^T (k Sigma - mu mu^T) n = 0; the vertical image line x = c is the
     plane n = (1, 0, -c), which gives a quadratic in c whose roots bound the silhouette. When
-    the ellipsoid reaches the plane z = 0 the silhouette is unbounded: the box is the image.
+    the ellipsoid reaches the plane z = 0 the silhouette is unbounded: the box is the image,
+    unless the ellipsoid's axis-aligned bounding box lies wholly outside one side plane of the
+    view frustum (x = u z through the image's left or right edge, likewise for y, widened by the
+    same pixel margin), e.g. floor and ceiling Gaussians level with the camera: then it is empty.
     Computed in float64 (a handful of numbers per Gaussian).
     """
     dt = torch.float64
     mu = mean_c.to(dt)
-    C = _level(opacity).to(dt)[:, None, None] * cov_c.to(dt) - mu[:, :, None] * mu[:, None, :]
+    lev = _level(opacity).to(dt)
+    C = lev[:, None, None] * cov_c.to(dt) - mu[:, :, None] * mu[:, None, :]
     c33 = C[:, 2, 2]
     bounded = c33 < 0
     c33s = torch.where(bounded, c33, -torch.ones_like(c33))
@@ -87,7 +91,20 @@ def box_v(mean_c: Tensor, cov_c: Tensor, opacity: Tensor, keep: Tensor, K: Tenso
     py1 = torch.where(bounded, K[1, 1] * uy1 + K[1, 2], big)
     x0, x1 = _pixel_range(px0, px1, width)
     y0, y1 = _pixel_range(py0, py1, height)
-    x1 = torch.where(keep, x1, x0 - 1)
+    # unbounded silhouettes: cull when the bounding box is outside a side plane of the frustum
+    ext = (lev[:, None] * torch.diagonal(cov_c.to(dt), dim1=-2, dim2=-1).clamp_min(0)).sqrt()
+    lo_b, hi_b = mu - ext, mu + ext
+    outside = torch.zeros_like(bounded)
+    for axis, size in ((0, width), (1, height)):
+        f, c = K[axis, axis], K[axis, 2]
+        for u, sign in (((size + _MARGIN_PX - c) / f, 1.0), ((-_MARGIN_PX - c) / f, -1.0)):
+            # the half-space beyond this edge: sign (x - u z) > 0; the box is in it when its minimum
+            # of sign (x - u z) over the box corners is positive
+            nx, nz = sign, -sign * u
+            m = torch.minimum(nx * lo_b[:, axis], nx * hi_b[:, axis]) + torch.minimum(nz * lo_b[:, 2],
+                                                                                       nz * hi_b[:, 2])
+            outside = outside | (m > 0)
+    x1 = torch.where(keep & (bounded | ~outside), x1, x0 - 1)
     return x0, x1, y0, y1
 
 
