@@ -239,8 +239,8 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
         raise _err(f"{what} {path} is a file, not a folder; pass a folder path (created if missing)")
     _check_inputs(target, inputs, what, folder=True)
     _check_creatable(target, what)
+    clean_stale(target)
     if target.is_dir():
-        clean_stale(target)
         foreign = _foreign(target)
         if foreign:
             more = ", ..." if len(foreign) == 5 else ""
