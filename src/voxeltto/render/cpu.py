@@ -48,8 +48,11 @@ def set_threads() -> int:
     """Use torch's thread count for the kernels (capped by numba's pool); returns the count used."""
     n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
     numba.set_num_threads(n)
-    numba.set_parallel_chunksize(1)  # one tile per task: long tiles do not hold up a whole chunk
     return n
+
+
+def _tasks() -> int:
+    return 8 * numba.get_num_threads()
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -76,15 +79,15 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes = _p.prepare_r(*args)
-            offsets, gids = _k.bin_tiles(boxes, rows[:, 10], True, cfg.width, cfg.height, TILE)
-            out = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE)
+            offsets, gids = _k.bin_tiles(boxes, rows[:, 10], True, cfg.width, cfg.height, TILE, _tasks())
+            out = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE, _tasks())
             kvec = None
         else:
             rows, boxes = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, rows[:, 0], False, cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, rows[:, 0], False, cfg.width, cfg.height, TILE, _tasks())
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, rows, kvec, float(cfg.near), bool(cfg.with_median),
-                               cfg.width, cfg.height, tiles_x, TILE)
+                               cfg.width, cfg.height, tiles_x, TILE, _tasks())
         if any(ctx.needs_input_grad[:7]):
             ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
             ctx.state = (cfg, rows, boxes, offsets, gids, kvec, out[:, 6].copy() if cfg.mode == "V" else None,
@@ -101,12 +104,13 @@ class _RenderView(torch.autograd.Function):
         if cfg.mode == "R":
             grad = np.ascontiguousarray(g[:, :5])
             buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=np.float64)
-            _k.r_backward(offsets, gids, boxes, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf)
+            _k.r_backward(offsets, gids, boxes, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf,
+                          _tasks())
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
             _k.v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, float(cfg.min_slope), grad,
-                          cfg.width, cfg.height, tiles_x, TILE, buf)
+                          cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
         n = inputs[0].shape[0]
         red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
         red = torch.from_numpy(red).to(inputs[0].dtype)

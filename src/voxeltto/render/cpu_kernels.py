@@ -1,9 +1,11 @@
 """Numba kernels of both renderers for the CPU: the compiled twin of :mod:`.reference`.
 
 Plain ``@njit`` functions on numpy arrays; the autograd glue lives in :mod:`.cpu`. Work is split
-by 16 x 16 tiles (``prange``: one tile is one task, so every tile's arithmetic, and hence the
-result, is the same for any thread count). Inside a tile the Gaussians of its list are scattered to
-the pixels their conservative box covers (the same boxes that bin them into tiles, so nothing the
+by 16 x 16 tiles: ``n_tasks`` prange tasks, task w running tiles w, w + n_tasks, ... (interleaved,
+so every thread gets a share of the costly image regions under numba's static schedule); every
+tile's arithmetic, and hence the result, is the same for any thread count and task count. Inside
+a tile the Gaussians of its list are scattered to the pixels their conservative box covers (the
+same boxes that bin them into tiles, so nothing the
 reference composites is left out), then each pixel runs its own list:
 
 R (3DGS): the list in camera-z order of the means, alpha = o exp(power) of the EWA conic.
@@ -100,7 +102,7 @@ def _sort_by_key(ids, key, tmp):
 
 
 @njit(cache=True, parallel=True)
-def bin_tiles(boxes, sort_key, use_key, width, height, tile):
+def bin_tiles(boxes, sort_key, use_key, width, height, tile, n_tasks):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the boxes, each list in Gaussian
     order or, with ``use_key``, stably sorted by sort_key (R: camera z of the means)."""
     tiles_x = (width + tile - 1) // tile
@@ -129,10 +131,12 @@ def bin_tiles(boxes, sort_key, use_key, width, height, tile):
                 gids[fill[t]] = g
                 fill[t] += 1
     if use_key:
-        for t in prange(nt):
-            seg = gids[counts[t]:counts[t + 1]]
-            if len(seg) > 1:
-                _sort_by_key(seg, sort_key, np.empty(len(seg), np.int64))
+        nw = max(1, min(nt, n_tasks))
+        for w in prange(nw):
+            for t in range(w, nt, nw):
+                seg = gids[counts[t]:counts[t + 1]]
+                if len(seg) > 1:
+                    _sort_by_key(seg, sort_key, np.empty(len(seg), np.int64))
     return counts, gids
 
 
@@ -201,114 +205,118 @@ def _r_pair(px, py, k, loc):
 
 
 @njit(cache=True, parallel=True)
-def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile):
+def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited."""
     out = np.zeros((width * height, 6))
     n_tiles = len(offsets) - 1
-    for t in prange(n_tiles):
-        if offsets[t + 1] == offsets[t]:
-            continue
-        starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-        loc = _local(t, offsets, gids, rows)
-        ox = (t % tiles_x) * tile
-        oy = (t // tiles_x) * tile
-        for p in range(tile * tile):
-            x = ox + p % tile
-            y = oy + p // tile
-            if x >= width or y >= height:
+    nw = max(1, min(n_tiles, n_tasks))
+    for w in prange(nw):
+        for t in range(w, n_tiles, nw):
+            if offsets[t + 1] == offsets[t]:
                 continue
-            px, py = x + 0.5, y + 0.5
-            tr = 1.0
-            r = gg = b = dep = 0.0
-            n = 0
-            for j in range(starts[p], starts[p + 1]):
-                k = ents[j]
-                power, a, clamped, skip = _r_pair(px, py, k, loc)
-                if skip:
+            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+            loc = _local(t, offsets, gids, rows)
+            ox = (t % tiles_x) * tile
+            oy = (t // tiles_x) * tile
+            for p in range(tile * tile):
+                x = ox + p % tile
+                y = oy + p // tile
+                if x >= width or y >= height:
                     continue
-                nxt = tr * (1.0 - a)
-                if nxt < T_MIN:
-                    break
-                w = a * tr
-                r += w * loc[k, 7]
-                gg += w * loc[k, 8]
-                b += w * loc[k, 9]
-                dep += w * loc[k, 10]
-                tr = nxt
-                n += 1
-            i = y * width + x
-            out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-            out[i, 3], out[i, 4], out[i, 5] = math.log(tr), dep, n
+                px, py = x + 0.5, y + 0.5
+                tr = 1.0
+                r = gg = b = dep = 0.0
+                n = 0
+                for j in range(starts[p], starts[p + 1]):
+                    k = ents[j]
+                    power, a, clamped, skip = _r_pair(px, py, k, loc)
+                    if skip:
+                        continue
+                    nxt = tr * (1.0 - a)
+                    if nxt < T_MIN:
+                        break
+                    w = a * tr
+                    r += w * loc[k, 7]
+                    gg += w * loc[k, 8]
+                    b += w * loc[k, 9]
+                    dep += w * loc[k, 10]
+                    tr = nxt
+                    n += 1
+                i = y * width + x
+                out[i, 0], out[i, 1], out[i, 2] = r, gg, b
+                out[i, 3], out[i, 4], out[i, 5] = math.log(tr), dep, n
     return out
 
 
 @njit(cache=True, parallel=True)
-def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, buf):
+def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, buf, n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth."""
     n_tiles = len(offsets) - 1
-    for t in prange(n_tiles):
-        if offsets[t + 1] == offsets[t]:
-            continue
-        starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-        loc = _local(t, offsets, gids, rows)
-        e0 = offsets[t]
-        ox = (t % tiles_x) * tile
-        oy = (t // tiles_x) * tile
-        cap = 0
-        for p in range(tile * tile):
-            cap = max(cap, starts[p + 1] - starts[p])
-        s_k = np.empty(cap, np.int64)
-        s_a = np.empty(cap)
-        s_t = np.empty(cap)
-        s_pw = np.empty(cap)
-        s_cl = np.empty(cap, np.bool_)
-        for p in range(tile * tile):
-            x = ox + p % tile
-            y = oy + p // tile
-            if x >= width or y >= height:
+    nw = max(1, min(n_tiles, n_tasks))
+    for w in prange(nw):
+        for t in range(w, n_tiles, nw):
+            if offsets[t + 1] == offsets[t]:
                 continue
-            i = y * width + x
-            gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
-            if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0:
-                continue
-            px, py = x + 0.5, y + 0.5
-            tr = 1.0
-            m = 0
-            for j in range(starts[p], starts[p + 1]):
-                k = ents[j]
-                power, a, clamped, skip = _r_pair(px, py, k, loc)
-                if skip:
+            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+            loc = _local(t, offsets, gids, rows)
+            e0 = offsets[t]
+            ox = (t % tiles_x) * tile
+            oy = (t // tiles_x) * tile
+            cap = 0
+            for p in range(tile * tile):
+                cap = max(cap, starts[p + 1] - starts[p])
+            s_k = np.empty(cap, np.int64)
+            s_a = np.empty(cap)
+            s_t = np.empty(cap)
+            s_pw = np.empty(cap)
+            s_cl = np.empty(cap, np.bool_)
+            for p in range(tile * tile):
+                x = ox + p % tile
+                y = oy + p // tile
+                if x >= width or y >= height:
                     continue
-                nxt = tr * (1.0 - a)
-                if nxt < T_MIN:
-                    break
-                s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
-                tr = nxt
-                m += 1
-            acc = 0.0
-            for j in range(m - 1, -1, -1):
-                k = s_k[j]
-                e = e0 + k
-                a, tr = s_a[j], s_t[j]
-                w = a * tr
-                fg = gr * loc[k, 7] + gg * loc[k, 8] + gb * loc[k, 9] + gd * loc[k, 10]
-                ga = tr * fg - (acc + glt) / (1.0 - a)
-                acc += w * fg
-                buf[e, 6] += w * gr
-                buf[e, 7] += w * gg
-                buf[e, 8] += w * gb
-                buf[e, 9] += w * gd
-                if s_cl[j]:
+                i = y * width + x
+                gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
+                if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0:
                     continue
-                buf[e, 5] += ga * math.exp(s_pw[j])
-                gp = ga * a
-                dx = px - loc[k, 0]
-                dy = py - loc[k, 1]
-                buf[e, 0] += gp * (loc[k, 2] * dx + loc[k, 3] * dy)
-                buf[e, 1] += gp * (loc[k, 4] * dy + loc[k, 3] * dx)
-                buf[e, 2] += gp * (-0.5 * dx * dx)
-                buf[e, 3] += gp * (-dx * dy)
-                buf[e, 4] += gp * (-0.5 * dy * dy)
+                px, py = x + 0.5, y + 0.5
+                tr = 1.0
+                m = 0
+                for j in range(starts[p], starts[p + 1]):
+                    k = ents[j]
+                    power, a, clamped, skip = _r_pair(px, py, k, loc)
+                    if skip:
+                        continue
+                    nxt = tr * (1.0 - a)
+                    if nxt < T_MIN:
+                        break
+                    s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
+                    tr = nxt
+                    m += 1
+                acc = 0.0
+                for j in range(m - 1, -1, -1):
+                    k = s_k[j]
+                    e = e0 + k
+                    a, tr = s_a[j], s_t[j]
+                    w = a * tr
+                    fg = gr * loc[k, 7] + gg * loc[k, 8] + gb * loc[k, 9] + gd * loc[k, 10]
+                    ga = tr * fg - (acc + glt) / (1.0 - a)
+                    acc += w * fg
+                    buf[e, 6] += w * gr
+                    buf[e, 7] += w * gg
+                    buf[e, 8] += w * gb
+                    buf[e, 9] += w * gd
+                    if s_cl[j]:
+                        continue
+                    buf[e, 5] += ga * math.exp(s_pw[j])
+                    gp = ga * a
+                    dx = px - loc[k, 0]
+                    dy = py - loc[k, 1]
+                    buf[e, 0] += gp * (loc[k, 2] * dx + loc[k, 3] * dy)
+                    buf[e, 1] += gp * (loc[k, 4] * dy + loc[k, 3] * dx)
+                    buf[e, 2] += gp * (-0.5 * dx * dx)
+                    buf[e, 3] += gp * (-dx * dy)
+                    buf[e, 4] += gp * (-0.5 * dy * dy)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -463,160 +471,165 @@ def _scratch(starts, tile):
 
 
 @njit(cache=True, parallel=True)
-def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height, tiles_x, tile):
+def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height, tiles_x, tile,
+              n_tasks):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
     out = np.zeros((width * height, 8))
     n_tiles = len(offsets) - 1
-    for t in prange(n_tiles):
-        if offsets[t + 1] == offsets[t]:
-            continue
-        starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-        loc = _local(t, offsets, gids, rows)
-        sc, sv, perm, tmp, pr = _scratch(starts, tile)
-        ox = (t % tiles_x) * tile
-        oy = (t // tiles_x) * tile
-        for p in range(tile * tile):
-            x = ox + p % tile
-            y = oy + p // tile
-            if x >= width or y >= height:
+    nw = max(1, min(n_tiles, n_tasks))
+    for w in prange(nw):
+        for t in range(w, n_tiles, nw):
+            if offsets[t + 1] == offsets[t]:
                 continue
-            d0, d1, d2 = _unit_ray(x, y, kvec)
-            m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
-            _products(m, sv, pr)
-            r = gg = b = dep = 0.0
-            n = 0
-            while n < m and pr[n + 1] >= T_MIN:
-                k = int(sv[0, n])
-                w = sv[1, n] * pr[n]
-                r += w * loc[k, 14]
-                gg += w * loc[k, 15]
-                b += w * loc[k, 16]
-                dep += w * sv[2, n]
-                n += 1
-            i = y * width + x
-            out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-            out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
-            if with_median and m > 0:
-                tm = _median(m, sv, pr, near / d2)
-                if tm >= 0.0:
-                    out[i, 6] = tm
-                    out[i, 7] = 1.0
+            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+            loc = _local(t, offsets, gids, rows)
+            sc, sv, perm, tmp, pr = _scratch(starts, tile)
+            ox = (t % tiles_x) * tile
+            oy = (t // tiles_x) * tile
+            for p in range(tile * tile):
+                x = ox + p % tile
+                y = oy + p // tile
+                if x >= width or y >= height:
+                    continue
+                d0, d1, d2 = _unit_ray(x, y, kvec)
+                m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
+                _products(m, sv, pr)
+                r = gg = b = dep = 0.0
+                n = 0
+                while n < m and pr[n + 1] >= T_MIN:
+                    k = int(sv[0, n])
+                    w = sv[1, n] * pr[n]
+                    r += w * loc[k, 14]
+                    gg += w * loc[k, 15]
+                    b += w * loc[k, 16]
+                    dep += w * sv[2, n]
+                    n += 1
+                i = y * width + x
+                out[i, 0], out[i, 1], out[i, 2] = r, gg, b
+                out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
+                if with_median and m > 0:
+                    tm = _median(m, sv, pr, near / d2)
+                    if tm >= 0.0:
+                        out[i, 6] = tm
+                        out[i, 7] = 1.0
     return out
 
 
 @njit(cache=True, parallel=True)
 def v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, min_slope, grad, width, height, tiles_x,
-               tile, buf):
+               tile, buf, n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
     median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""
     n_tiles = len(offsets) - 1
-    for t in prange(n_tiles):
-        if offsets[t + 1] == offsets[t]:
-            continue
-        starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-        loc = _local(t, offsets, gids, rows)
-        sc, sv, perm, tmp, pr = _scratch(starts, tile)
-        cap = sv.shape[1]
-        g_a = np.empty(cap)
-        g_t = np.empty(cap)
-        g_p = np.empty(cap)
-        e0 = offsets[t]
-        ox = (t % tiles_x) * tile
-        oy = (t // tiles_x) * tile
-        for p in range(tile * tile):
-            x = ox + p % tile
-            y = oy + p // tile
-            if x >= width or y >= height:
+    nw = max(1, min(n_tiles, n_tasks))
+    for w in prange(nw):
+        for t in range(w, n_tiles, nw):
+            if offsets[t + 1] == offsets[t]:
                 continue
-            i = y * width + x
-            gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
-            gm = grad[i, 5] if valid[i] else 0.0
-            if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
-                continue
-            d0, d1, d2 = _unit_ray(x, y, kvec)
-            m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
-            _products(m, sv, pr)
-            n = 0
-            while n < m and pr[n + 1] >= T_MIN:
-                n += 1
-            for j in range(m):
-                g_a[j] = 0.0
-                g_t[j] = 0.0
-                g_p[j] = 0.0
-            # compositing, back to front over the composited prefix
-            acc = 0.0
-            for j in range(n - 1, -1, -1):
-                k = int(sv[0, j])
-                e = e0 + k
-                a, tr = sv[1, j], pr[j]
-                w = a * tr
-                fg = gr * loc[k, 14] + gg * loc[k, 15] + gb * loc[k, 16] + gd * sv[2, j] * d2
-                g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
-                g_t[j] = w * gd * d2
-                acc += w * fg
-                buf[e, 13] += w * gr
-                buf[e, 14] += w * gg
-                buf[e, 15] += w * gb
-            # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
-            if gm != 0.0 and m > 0:
-                tm = median_t[i]
-                dfdt = 0.0
-                for j in range(m):
-                    u = tm - sv[2, j]
-                    G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
-                    s = -0.5 if u > 0.0 else 0.5
-                    dfdt += s * sv[3, j] * u * G / (1.0 - G)
-                kk = gm / (-min(dfdt, -min_slope))
-                for j in range(m):
-                    u = tm - sv[2, j]
-                    ex = math.exp(-0.5 * sv[3, j] * u * u)
-                    G = sv[1, j] * ex
-                    after = u > 0.0
-                    s = -0.5 if after else 0.5
-                    inv = 1.0 / (1.0 - G)
-                    da = -s * ex * inv
-                    if after:
-                        da -= 1.0 / (1.0 - sv[1, j])
-                    g_a[j] += kk * da
-                    g_p[j] += kk * (s * u * u * G * inv * 0.5)
-                    g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
-            for j in range(m):
-                k = int(sv[0, j])
-                e = e0 + k
-                gq = 0.0
-                if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
-                    ex = math.exp(-0.5 * sv[4, j])
-                    buf[e, 12] += g_a[j] * ex
-                    gq = g_a[j] * loc[k, 12] * ex * -0.5
-                gts, gpr = g_t[j], g_p[j]
-                if gq == 0.0 and gts == 0.0 and gpr == 0.0:
+            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+            loc = _local(t, offsets, gids, rows)
+            sc, sv, perm, tmp, pr = _scratch(starts, tile)
+            cap = sv.shape[1]
+            g_a = np.empty(cap)
+            g_t = np.empty(cap)
+            g_p = np.empty(cap)
+            e0 = offsets[t]
+            ox = (t % tiles_x) * tile
+            oy = (t // tiles_x) * tile
+            for p in range(tile * tile):
+                x = ox + p % tile
+                y = oy + p // tile
+                if x >= width or y >= height:
                     continue
-                # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0, s = a . m0,
-                # q = |c|^2 / p, t* = s / p: g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
-                a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
-                m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
-                prec = sv[3, j]
-                sdot = sv[2, j] * prec
-                gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
-                gs = gts / prec
-                k2 = 2.0 * gq / prec
-                gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
-                ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
-                ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
-                ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
-                buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
-                buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
-                buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
-                buf[e, 0] += ga0 * d0
-                buf[e, 1] += ga0 * d1
-                buf[e, 2] += ga0 * d2
-                buf[e, 3] += ga1 * d0
-                buf[e, 4] += ga1 * d1
-                buf[e, 5] += ga1 * d2
-                buf[e, 6] += ga2 * d0
-                buf[e, 7] += ga2 * d1
-                buf[e, 8] += ga2 * d2
+                i = y * width + x
+                gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
+                gm = grad[i, 5] if valid[i] else 0.0
+                if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
+                    continue
+                d0, d1, d2 = _unit_ray(x, y, kvec)
+                m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
+                _products(m, sv, pr)
+                n = 0
+                while n < m and pr[n + 1] >= T_MIN:
+                    n += 1
+                for j in range(m):
+                    g_a[j] = 0.0
+                    g_t[j] = 0.0
+                    g_p[j] = 0.0
+                # compositing, back to front over the composited prefix
+                acc = 0.0
+                for j in range(n - 1, -1, -1):
+                    k = int(sv[0, j])
+                    e = e0 + k
+                    a, tr = sv[1, j], pr[j]
+                    w = a * tr
+                    fg = gr * loc[k, 14] + gg * loc[k, 15] + gb * loc[k, 16] + gd * sv[2, j] * d2
+                    g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
+                    g_t[j] = w * gd * d2
+                    acc += w * fg
+                    buf[e, 13] += w * gr
+                    buf[e, 14] += w * gg
+                    buf[e, 15] += w * gb
+                # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
+                if gm != 0.0 and m > 0:
+                    tm = median_t[i]
+                    dfdt = 0.0
+                    for j in range(m):
+                        u = tm - sv[2, j]
+                        G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
+                        s = -0.5 if u > 0.0 else 0.5
+                        dfdt += s * sv[3, j] * u * G / (1.0 - G)
+                    kk = gm / (-min(dfdt, -min_slope))
+                    for j in range(m):
+                        u = tm - sv[2, j]
+                        ex = math.exp(-0.5 * sv[3, j] * u * u)
+                        G = sv[1, j] * ex
+                        after = u > 0.0
+                        s = -0.5 if after else 0.5
+                        inv = 1.0 / (1.0 - G)
+                        da = -s * ex * inv
+                        if after:
+                            da -= 1.0 / (1.0 - sv[1, j])
+                        g_a[j] += kk * da
+                        g_p[j] += kk * (s * u * u * G * inv * 0.5)
+                        g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
+                for j in range(m):
+                    k = int(sv[0, j])
+                    e = e0 + k
+                    gq = 0.0
+                    if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
+                        ex = math.exp(-0.5 * sv[4, j])
+                        buf[e, 12] += g_a[j] * ex
+                        gq = g_a[j] * loc[k, 12] * ex * -0.5
+                    gts, gpr = g_t[j], g_p[j]
+                    if gq == 0.0 and gts == 0.0 and gpr == 0.0:
+                        continue
+                    # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0, s = a . m0,
+                    # q = |c|^2 / p, t* = s / p: g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
+                    a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
+                    m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
+                    prec = sv[3, j]
+                    sdot = sv[2, j] * prec
+                    gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
+                    gs = gts / prec
+                    k2 = 2.0 * gq / prec
+                    gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
+                    ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
+                    ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
+                    ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
+                    buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
+                    buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
+                    buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
+                    buf[e, 0] += ga0 * d0
+                    buf[e, 1] += ga0 * d1
+                    buf[e, 2] += ga0 * d2
+                    buf[e, 3] += ga1 * d0
+                    buf[e, 4] += ga1 * d1
+                    buf[e, 5] += ga1 * d2
+                    buf[e, 6] += ga2 * d0
+                    buf[e, 7] += ga2 * d1
+                    buf[e, 8] += ga2 * d2
 
 
 @njit(cache=True, parallel=True)
