@@ -8,6 +8,8 @@ which implementation ``auto`` runs, and the fallback when numba cannot be import
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -109,3 +111,20 @@ def test_empty_and_fully_culled_scenes():
             assert (out.alpha == 0).all() and (out.rgb == 0).all() and (out.n_contrib == 0).all()
             if mode == "V":
                 assert not out.valid.any()
+
+
+def test_rendering_leaves_torch_thread_count_alone():
+    # numba's OpenMP pool start resets libgomp's thread count, which torch shares; in a fresh
+    # process (where the pool starts) the caller's setting must survive the first render
+    import subprocess
+    import sys
+
+    here = str(Path(__file__).parent)
+    code = (f"import torch, sys; sys.path.insert(0, {here!r}); torch.set_num_threads(1)\n"
+            "from test_render_robust import camera, random_scene\n"
+            "from voxeltto.render import render\n"
+            "render(random_scene(20), camera(), mode='V'); render(random_scene(20), camera(), mode='R')\n"
+            "print(torch.get_num_threads())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip().splitlines()[-1] == "1"

@@ -72,4 +72,5 @@ def test_two_rank_gloo_real_model_matches_one_rank(tmp_path):
     assert two == pytest.approx(one.losses, rel=1e-5)
     w1 = load_checkpoint(tmp_path / "one" / "checkpoints").weights
     w2 = load_checkpoint(tmp_path / "two" / "checkpoints").weights
-    assert max(float((w1[k] - w2[k]).abs().max()) for k in w1) < 1e-5
+    worst = sorted(((float((w1[k] - w2[k]).abs().max()), k) for k in w1), reverse=True)[:5]
+    assert worst[0][0] < 1e-5, worst

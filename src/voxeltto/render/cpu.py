@@ -45,9 +45,16 @@ AVAILABLE = _k is not None
 
 
 def set_threads() -> int:
-    """Use torch's thread count for the kernels (capped by numba's pool); returns the count used."""
-    n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    """Use torch's thread count for the kernels (capped by numba's pool); returns the count used.
+
+    Starting numba's pool under its OpenMP layer resets the process's OpenMP thread count (the
+    libgomp that torch uses too) to the pool size; torch's count is put back, so rendering never
+    changes the threads of the user's other torch work."""
+    want = torch.get_num_threads()
+    n = max(1, min(want, numba.config.NUMBA_NUM_THREADS))
     numba.set_num_threads(n)
+    if torch.get_num_threads() != want:
+        torch.set_num_threads(want)
     return n
 
 
