@@ -86,12 +86,13 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes = _p.prepare_r(*args)
-            offsets, gids = _k.bin_tiles(boxes, rows[:, 10], True, cfg.width, cfg.height, TILE, _tasks())
+            order = np.argsort(rows[:, 10], kind="stable")  # camera z of the means, ties by index
+            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
             out = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE, _tasks())
             kvec = None
         else:
             rows, boxes = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, rows[:, 0], False, cfg.width, cfg.height, TILE, _tasks())
+            offsets, gids = _k.bin_tiles(boxes, np.arange(len(rows)), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, rows, kvec, float(cfg.near), bool(cfg.with_median),
                                cfg.width, cfg.height, tiles_x, TILE, _tasks())

@@ -101,16 +101,15 @@ def _sort_by_key(ids, key, tmp):
         ids[:] = tmp[:n]
 
 
-@njit(cache=True, parallel=True)
-def bin_tiles(boxes, sort_key, use_key, width, height, tile, n_tasks):
-    """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the boxes, each list in Gaussian
-    order or, with ``use_key``, stably sorted by sort_key (R: camera z of the means)."""
+@njit(cache=True, nogil=True)
+def bin_tiles(boxes, order, width, height, tile):
+    """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
+    order of ``order`` (all Gaussian ids: R passes them by camera z of the means, V by index)."""
     tiles_x = (width + tile - 1) // tile
     tiles_y = (height + tile - 1) // tile
     nt = tiles_x * tiles_y
     counts = np.zeros(nt + 1, np.int64)
-    n = boxes.shape[0]
-    for g in range(n):
+    for g in range(boxes.shape[0]):
         x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
         if x1 < x0 or y1 < y0:
             continue
@@ -121,7 +120,7 @@ def bin_tiles(boxes, sort_key, use_key, width, height, tile, n_tasks):
         counts[t + 1] += counts[t]
     fill = counts[:-1].copy()
     gids = np.empty(counts[nt], np.int64)
-    for g in range(n):
+    for g in order:
         x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
         if x1 < x0 or y1 < y0:
             continue
@@ -130,13 +129,6 @@ def bin_tiles(boxes, sort_key, use_key, width, height, tile, n_tasks):
                 t = ty * tiles_x + tx
                 gids[fill[t]] = g
                 fill[t] += 1
-    if use_key:
-        nw = max(1, min(nt, n_tasks))
-        for w in prange(nw):
-            for t in range(w, nt, nw):
-                seg = gids[counts[t]:counts[t + 1]]
-                if len(seg) > 1:
-                    _sort_by_key(seg, sort_key, np.empty(len(seg), np.int64))
     return counts, gids
 
 
