@@ -33,7 +33,7 @@ C3 = tuple(float(c) for c in SH_C3)
 MIN_SCALE = 1e-6
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _finite_row(g, means, quats, scales, opacities, sh):
     ok = math.isfinite(opacities[g])
     for j in range(3):
@@ -46,13 +46,13 @@ def _finite_row(g, means, quats, scales, opacities, sh):
     return ok
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _level(o):
     """Mahalanobis radius^2 of the 1/255 contour, enlarged as :func:`.tiles._level` does."""
     return 2.0 * math.log(max(o / ALPHA_MIN, 1.0)) * 1.001 + 1e-3
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _pixel_range(lo, hi, size):
     """Inclusive pixel indices whose centres can lie in [lo, hi] (i1 < i0: empty), as tiles.py."""
     if lo != lo:  # NaN, as torch.nan_to_num(nan=-1e9) in tiles.py
@@ -68,7 +68,7 @@ def _pixel_range(lo, hi, size):
     return i0, i1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s):
     """Camera-space mean mc (3), R_g = R_cam R_q (3x3) and the clamped scales s of Gaussian g,
     written into the caller's scratch arrays (no allocation per Gaussian)."""
@@ -92,7 +92,7 @@ def _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s):
         s[j] = max(abs(scales[g, j]), MIN_SCALE)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _covariance(rg, s, cov):
     for i in range(3):
         for j in range(3):
@@ -100,7 +100,7 @@ def _covariance(rg, s, cov):
                          + rg[i, 2] * rg[j, 2] * s[2] * s[2])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _colour(g, means, sh, degree, center, out, col0):
     """3DGS SH colour towards the mean (max(0, sum sh_k Y_k(d) + 1/2)) into out[g, col0:col0+3]."""
     dx, dy, dz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
@@ -125,14 +125,14 @@ def _colour(g, means, sh, degree, center, out, col0):
         out[g, col0 + c] = max(v, 0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _blocks(n):
     """Contiguous Gaussian ranges, one task each (scratch arrays are allocated per range)."""
     nb = max(1, min(256, n // 1024))
     return nb, (n + nb - 1) // nb
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed V rows (N, 17) float64 and pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0)."""
     n = means.shape[0]
@@ -205,7 +205,7 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     return rows, boxes
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed R rows (N, 11) float64 and pixel boxes (N, 4) int64 (gsplat-classic EWA, as project.py)."""
     n = means.shape[0]
