@@ -170,3 +170,13 @@ def test_bad_camera_parameters():
         ColmapCamera(1, "PINHOLE", 10, 10, [1, 2, 3])
     with pytest.raises(ValueError, match="unknown COLMAP camera model"):
         ColmapCamera(1, "NOPE", 10, 10, [1])
+
+
+@pytest.mark.parametrize("name", ["a\tb.png", "two  spaces.png", "tab\t and  more.jpg"])
+def test_text_round_trip_keeps_whitespace_in_names(tmp_path, name):
+    # issue 21: a tab in a file name became a space after a COLMAP text round trip
+    m = ColmapModel({1: ColmapCamera(1, "PINHOLE", 64, 48, [50.0, 50.0, 32.0, 24.0])},
+                    {1: ColmapImage(1, np.array([1.0, 0, 0, 0]), np.zeros(3), 1, name, np.zeros((0, 2)),
+                                    np.zeros(0, np.int64))})
+    write_model(m, tmp_path, binary=False)
+    assert read_model(tmp_path).images[1].name == name

@@ -221,7 +221,7 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
                 f"{path}:{ln}: image line needs IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {s!r}"
             )
         vals = [_num(x, float, path, ln) for x in t[1:8]]
-        name = " ".join(t[9:])
+        name = s.split(None, 9)[9]  # the rest of the line as written (a tab or double space kept)
         pts = rows[i + 1][1] if i + 1 < len(rows) else ""
         pt = pts.split()
         if len(pt) % 3:
