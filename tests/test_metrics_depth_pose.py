@@ -177,3 +177,47 @@ def test_pose_first_camera_scale_and_units():
         pose_errors(bad, gt)
     with pytest.raises(ValueError, match="align must be"):
         pose_errors(pred, gt, align="icp")
+
+
+def _looking(centres: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """w2c of cameras at ``centres`` looking at ``targets`` (OpenCV axes, world up -y)."""
+    from voxeltto.data.procedural import look_at_w2c
+
+    return look_at_w2c(centres, targets).double()
+
+
+def _degenerate_trajectories():
+    n = 8
+    a = torch.linspace(0, 1.5 * math.pi, n, dtype=torch.float64)
+    orbit_c = torch.stack([3 * torch.cos(a), torch.zeros(n, dtype=torch.float64), 3 * torch.sin(a)], -1)
+    orbit = _looking(orbit_c, torch.zeros(n, 3, dtype=torch.float64))  # planar: centres in y = 0
+    z = torch.linspace(0, 4, n, dtype=torch.float64)
+    walk_c = torch.stack([torch.zeros(n), torch.zeros(n), z], -1).double()
+    look = walk_c + torch.stack([torch.sin(0.3 * z), 0.1 * torch.cos(z), torch.ones(n)], -1)
+    walk = _looking(walk_c, look)  # collinear: a forward walk looking around
+    return {"planar": orbit, "collinear": walk}
+
+
+@pytest.mark.parametrize("kind", ["planar", "collinear"])
+def test_umeyama_on_degenerate_trajectories_uses_the_camera_axes(kind):
+    # issue 18: on orbits and walks the centres alone leave the rotation free (about the line) or
+    # ill-posed; the fit then matches the cameras' axes too and says so
+    from voxeltto.core.geometry import rotation_angle_deg, umeyama
+    from voxeltto.eval.metrics.pose import _umeyama_poses, degeneracy
+
+    gt = _degenerate_trajectories()[kind]
+    assert degeneracy(gt) == kind
+    pred = _random_sim3(5).apply_w2c(gt)
+    g = torch.Generator().manual_seed(1)
+    pred[:, :3, 3] += 1e-3 * torch.randn(len(pred), 3, generator=g, dtype=torch.float64)  # centre noise
+    e = pose_errors(pred, gt, align="umeyama")
+    assert kind in e["align_note"] and "axes" in e["align_note"]
+    assert e["rot_err_deg"]["max"] < 0.5, e["rot_err_deg"]
+    assert e["scale"] == pytest.approx(1 / 2.7, rel=1e-2)
+    if kind == "collinear":
+        # the centres-only fit turns the whole trajectory about the walking line
+        sim = umeyama(camera_centers(pred), camera_centers(gt), with_scale=True)
+        old = rotation_angle_deg(sim.apply_w2c(pred)[:, :3, :3], gt[:, :3, :3])
+        assert float(old.max()) > 5.0
+    # a well-spread trajectory keeps the plain centre fit (evo's)
+    assert _umeyama_poses(_random_sim3().apply_w2c(_trajectory()), _trajectory())[1] == "centres"

@@ -8,7 +8,13 @@ Both trajectories are world-to-camera (M, 4, 4) OpenCV matrices (or :class:`Came
   normalisation, so translation errors are in ground-truth units.
 * ``"umeyama"`` (methods without TTO): the Sim(3) that best maps predicted camera centres onto the
   ground-truth ones (:func:`core.geometry.umeyama`, as evo's ``align=True, correct_scale=True``)
-  is applied to the whole predicted poses, rotations included. Needs >= 3 views.
+  is applied to the whole predicted poses, rotations included. Needs >= 3 views. Centres alone do
+  not fix the rotation when they are (nearly) coplanar or collinear, as on orbits and forward
+  walks: a mirror-free rotation about the plane (or line) fits them as well, so the fit's rotation
+  is arbitrary there. When the ground-truth centres' singular values say so (s3 / s1 < 1e-2:
+  planar; s2 / s1 < 1e-2: collinear), the fit also matches three points per camera along its own
+  axes, c + sigma R^T e_k, with sigma each trajectory's own centre spread (so the offsets scale with
+  the trajectory), which pins the rotation; the result says so (``align_note``).
 * ``"none"``: compared as given.
 
 Translation error = ||c_pred - c_gt|| of the aligned camera centres (ground-truth units).
@@ -30,7 +36,7 @@ from ...core.geometry import (
     umeyama,
 )
 
-__all__ = ["align_poses", "pose_errors"]
+__all__ = ["align_poses", "pose_errors", "degeneracy"]
 
 
 def _as_w2c(name: str, x: Tensor | Cameras) -> Tensor:
@@ -60,17 +66,52 @@ def align_poses(pred: Tensor | Cameras, gt: Tensor | Cameras, align: str = "umey
         if p.shape[0] < 3:
             raise ValueError(f"Umeyama Sim(3) alignment needs >= 3 views, got {p.shape[0]}; "
                              "use align='first_camera'")
-        sim = umeyama(camera_centers(p), camera_centers(g), with_scale=True)
+        sim = _umeyama_poses(p, g)[0]
     else:
         raise ValueError(f"align must be 'first_camera', 'umeyama' or 'none', got {align!r}")
     return sim.apply_w2c(p), sim
+
+
+def degeneracy(w2c: Tensor) -> str | None:
+    """"collinear" / "planar" when the camera centres are (nearly) so, else None (float64)."""
+    c = camera_centers(w2c.double())
+    sv = torch.linalg.svdvals(c - c.mean(0))
+    if float(sv[0]) <= 0:
+        return "coincident"
+    if float(sv[1] / sv[0]) < DEGENERATE_RATIO:
+        return "collinear"
+    if float(sv[2] / sv[0]) < DEGENERATE_RATIO:
+        return "planar"
+    return None
+
+
+DEGENERATE_RATIO = 1e-2
+
+
+def _umeyama_poses(p: Tensor, g: Tensor) -> tuple[Sim3, str]:
+    """Umeyama Sim(3) on the centres, with each camera's axes added when the centres are degenerate."""
+    cp, cg = camera_centers(p), camera_centers(g)
+    kind = degeneracy(g)
+    if kind is None:
+        return umeyama(cp, cg, with_scale=True), "centres"
+    sp = (cp - cp.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
+    sg = (cg - cg.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
+    if float(sp) <= 0 or float(sg) <= 0:
+        raise ValueError("Umeyama alignment: the camera centres all coincide; use align='first_camera'")
+    # world directions of each camera's x, y, z axes: the rows of its rotation
+    ap = cp[:, None, :] + sp * p[:, :3, :3]
+    ag = cg[:, None, :] + sg * g[:, :3, :3]
+    src = torch.cat([cp, ap.reshape(-1, 3)])
+    dst = torch.cat([cg, ag.reshape(-1, 3)])
+    return umeyama(src, dst, with_scale=True), f"centres + camera axes (ground-truth centres {kind})"
 
 
 def pose_errors(pred: Tensor | Cameras, gt: Tensor | Cameras, *, align: str = "umeyama") -> dict:
     """Rotation and translation errors after ``align`` (see the module docstring).
 
     Returns ``rot_err_deg`` and ``trans_err`` as ``{"mean", "max"}`` dicts of floats, the per-view
-    lists ``rot_err_deg_per_view`` / ``trans_err_per_view``, ``align`` and the alignment ``scale``.
+    lists ``rot_err_deg_per_view`` / ``trans_err_per_view``, ``align``, the alignment ``scale`` and,
+    for ``"umeyama"``, ``align_note`` (what the fit used: centres, or centres + camera axes).
     """
     aligned, sim = align_poses(pred, gt, align)
     g = _as_w2c("ground-truth poses", gt).to(aligned.device)
@@ -83,4 +124,6 @@ def pose_errors(pred: Tensor | Cameras, gt: Tensor | Cameras, *, align: str = "u
         "trans_err_per_view": trans.tolist(),
         "align": align,
         "scale": float(sim.s),
+        **({"align_note": _umeyama_poses(_as_w2c("predicted poses", pred).to(g.device), g)[1]}
+           if align == "umeyama" else {}),
     }
