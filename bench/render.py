@@ -163,12 +163,19 @@ def main() -> None:
     ap.add_argument("--head", type=int, default=None, metavar="N",
                     help="compiled vs reference on a head-like scene of N Gaussians (see above)")
     ap.add_argument("--res", type=int, nargs="+", default=[224, 518], help="resolutions for --head")
+    ap.add_argument("--table", default=None, metavar="JSON",
+                    help="print the --head table of a saved --out file")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.one:
         mode, impl, n, res, bwd, *head = args.one.split(",")
         print(json.dumps(run_one(mode, impl, int(n), int(res), args.device, bwd == "1", bool(head))))
+        return
+    if args.table:
+        with open(args.table) as f:
+            rows = json.load(f)
+        print_head_table(args.head or 0, rows)
         return
     if args.head:
         head_table(args)
@@ -233,6 +240,21 @@ def main() -> None:
         atomic_write_text(args.out, json.dumps(rows, indent=1))
 
 
+def print_head_table(n: int, rows: list[dict]) -> None:
+    """The --head table: 1-thread speed-up in CPU (process) time, robust to other load on the box;
+    the 2-thread scaling in wall time (process time adds the threads up)."""
+    print(f"\nhead-like scene, {n} Gaussians; speed-up = reference / compiled, both 1 thread, CPU time")
+    print("| res | pass | mode | reference cpu s | compiled cpu s | speed-up | compiled wall s 1 thr / 2 thr "
+          "| 2 thr speed-up | ref peak MiB | compiled peak MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        ref, c1, c2 = r["torch"], r["numba_1"], r["numba_2"]
+        print(f"| {r['res']} | {'fwd+bwd' if r['backward'] else 'fwd'} | {r['mode']} | {ref['cpu_s']:.2f} | "
+              f"{c1['cpu_s']:.3f} | {ref['cpu_s'] / c1['cpu_s']:.1f}x | "
+              f"{c1['wall_s']:.3f} / {c2['wall_s']:.3f} | "
+              f"{c1['wall_s'] / c2['wall_s']:.2f}x | {ref['peak_mb']:.0f} | {c1['peak_mb']:.0f} |")
+
+
 def head_table(args) -> None:
     """Compiled (numba) vs reference (torch) on the head-like scene, one subprocess per row."""
     head_scene(args.head, "cpu")  # build the cached scene once, outside the timed runs
@@ -258,15 +280,8 @@ def head_table(args) -> None:
                 c1 = one(mode, "numba", res, bwd, 1)
                 c2 = one(mode, "numba", res, bwd, 2)
                 rows.append((res, bwd, mode, ref, c1, c2))
-    print(f"\nhead-like scene, {args.head} Gaussians; wall seconds; "
-          "speed-up = reference / compiled at 1 thread")
-    print("| res | pass | mode | reference s | compiled s (1 thr) | speed-up | compiled s (2 thr) "
-          "| 2 thr / 1 thr | ref peak MiB | compiled peak MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for res, bwd, mode, ref, c1, c2 in rows:
-        print(f"| {res} | {'fwd+bwd' if bwd else 'fwd'} | {mode} | {ref['wall_s']:.2f} | "
-              f"{c1['wall_s']:.3f} | {ref['wall_s'] / c1['wall_s']:.1f}x | {c2['wall_s']:.3f} | "
-              f"{c1['wall_s'] / c2['wall_s']:.2f}x | {ref['peak_mb']:.0f} | {c1['peak_mb']:.0f} |")
+    print_head_table(args.head, [{"res": r[0], "backward": r[1], "mode": r[2], "torch": r[3], "numba_1": r[4],
+                                  "numba_2": r[5]} for r in rows])
     if args.out:
         from voxeltto.io.atomic import atomic_write_text
 
