@@ -182,6 +182,13 @@ def _local(t, offsets, gids, rows):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile):
+    """Pixel lists (:func:`_pixel_lists`) and packed local rows (:func:`_local`) of tile t."""
+    starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+    return starts, ents, _local(t, offsets, gids, rows)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _r_pair(px, py, k, loc):
     """(power, alpha, clamped, skip) of local Gaussian k at pixel centre (px, py)."""
     dx = px - loc[k, 0]
@@ -196,6 +203,35 @@ def _r_pair(px, py, k, loc):
     return power, a, clamped, a < ALPHA_MIN
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _r_scratch(starts, tile):
+    cap = 0
+    for p in range(tile * tile):
+        cap = max(cap, starts[p + 1] - starts[p])
+    return (np.empty(cap, np.int64), np.empty(cap), np.empty(cap), np.empty(cap),
+            np.empty(cap, np.bool_))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _r_prefix(px, py, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl):
+    """The composited pairs of pixel p in list order: local index, alpha, transmittance before it,
+    power, clamped; returns their count and the final transmittance."""
+    tr = 1.0
+    m = 0
+    for j in range(starts[p], starts[p + 1]):
+        k = ents[j]
+        power, a, clamped, skip = _r_pair(px, py, k, loc)
+        if skip:
+            continue
+        nxt = tr * (1.0 - a)
+        if nxt < T_MIN:
+            break
+        s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
+        tr = nxt
+        m += 1
+    return m, tr
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited."""
@@ -206,8 +242,8 @@ def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks)
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-            loc = _local(t, offsets, gids, rows)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
+            s_k, s_a, s_t, s_pw, s_cl = _r_scratch(starts, tile)
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
             for p in range(tile * tile):
@@ -215,25 +251,15 @@ def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks)
                 y = oy + p // tile
                 if x >= width or y >= height:
                     continue
-                px, py = x + 0.5, y + 0.5
-                tr = 1.0
+                n, tr = _r_prefix(x + 0.5, y + 0.5, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl)
                 r = gg = b = dep = 0.0
-                n = 0
-                for j in range(starts[p], starts[p + 1]):
-                    k = ents[j]
-                    power, a, clamped, skip = _r_pair(px, py, k, loc)
-                    if skip:
-                        continue
-                    nxt = tr * (1.0 - a)
-                    if nxt < T_MIN:
-                        break
-                    w = a * tr
+                for j in range(n):
+                    k = s_k[j]
+                    w = s_a[j] * s_t[j]
                     r += w * loc[k, 7]
                     gg += w * loc[k, 8]
                     b += w * loc[k, 9]
                     dep += w * loc[k, 10]
-                    tr = nxt
-                    n += 1
                 i = y * width + x
                 out[i, 0], out[i, 1], out[i, 2] = r, gg, b
                 out[i, 3], out[i, 4], out[i, 5] = math.log(tr), dep, n
@@ -249,19 +275,11 @@ def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, b
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-            loc = _local(t, offsets, gids, rows)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
             e0 = offsets[t]
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
-            cap = 0
-            for p in range(tile * tile):
-                cap = max(cap, starts[p + 1] - starts[p])
-            s_k = np.empty(cap, np.int64)
-            s_a = np.empty(cap)
-            s_t = np.empty(cap)
-            s_pw = np.empty(cap)
-            s_cl = np.empty(cap, np.bool_)
+            s_k, s_a, s_t, s_pw, s_cl = _r_scratch(starts, tile)
             for p in range(tile * tile):
                 x = ox + p % tile
                 y = oy + p // tile
@@ -272,19 +290,7 @@ def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, b
                 if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0:
                     continue
                 px, py = x + 0.5, y + 0.5
-                tr = 1.0
-                m = 0
-                for j in range(starts[p], starts[p + 1]):
-                    k = ents[j]
-                    power, a, clamped, skip = _r_pair(px, py, k, loc)
-                    if skip:
-                        continue
-                    nxt = tr * (1.0 - a)
-                    if nxt < T_MIN:
-                        break
-                    s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
-                    tr = nxt
-                    m += 1
+                m, _ = _r_prefix(px, py, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl)
                 acc = 0.0
                 for j in range(m - 1, -1, -1):
                     k = s_k[j]
@@ -454,6 +460,19 @@ def _unit_ray(x, y, kvec):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr):
+    """Pixel (x, y) (tile pixel p): its unit ray, kept pairs in t* order (sv), transmittance
+    products (pr); returns (d0, d1, d2, kept count m, composited count n)."""
+    d0, d1, d2 = _unit_ray(x, y, kvec)
+    m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
+    _products(m, sv, pr)
+    n = 0
+    while n < m and pr[n + 1] >= T_MIN:
+        n += 1
+    return d0, d1, d2, m, n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _scratch(starts, tile):
     cap = 0
     for p in range(tile * tile):
@@ -473,8 +492,7 @@ def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-            loc = _local(t, offsets, gids, rows)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
             sc, sv, perm, tmp, pr = _scratch(starts, tile)
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
@@ -483,19 +501,15 @@ def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height
                 y = oy + p // tile
                 if x >= width or y >= height:
                     continue
-                d0, d1, d2 = _unit_ray(x, y, kvec)
-                m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
-                _products(m, sv, pr)
+                d0, d1, d2, m, n = _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr)
                 r = gg = b = dep = 0.0
-                n = 0
-                while n < m and pr[n + 1] >= T_MIN:
-                    k = int(sv[0, n])
-                    w = sv[1, n] * pr[n]
+                for j in range(n):
+                    k = int(sv[0, j])
+                    w = sv[1, j] * pr[j]
                     r += w * loc[k, 14]
                     gg += w * loc[k, 15]
                     b += w * loc[k, 16]
-                    dep += w * sv[2, n]
-                    n += 1
+                    dep += w * sv[2, j]
                 i = y * width + x
                 out[i, 0], out[i, 1], out[i, 2] = r, gg, b
                 out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
@@ -519,8 +533,7 @@ def v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, min_slope, gra
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
-            loc = _local(t, offsets, gids, rows)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
             sc, sv, perm, tmp, pr = _scratch(starts, tile)
             cap = sv.shape[1]
             g_a = np.empty(cap)
@@ -539,12 +552,7 @@ def v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, min_slope, gra
                 gm = grad[i, 5] if valid[i] else 0.0
                 if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
                     continue
-                d0, d1, d2 = _unit_ray(x, y, kvec)
-                m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
-                _products(m, sv, pr)
-                n = 0
-                while n < m and pr[n + 1] >= T_MIN:
-                    n += 1
+                d0, d1, d2, m, n = _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr)
                 for j in range(m):
                     g_a[j] = 0.0
                     g_t[j] = 0.0

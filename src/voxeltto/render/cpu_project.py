@@ -132,26 +132,44 @@ def _blocks(n):
     return nb, (n + nb - 1) // nb
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _centre(w2c):
+    """Camera centre -R^T t of a w2c."""
+    center = np.empty(3)
+    for i in range(3):
+        center[i] = -(w2c[0, i] * w2c[0, 3] + w2c[1, i] * w2c[1, 3] + w2c[2, i] * w2c[2, 3])
+    return center
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes):
+    """Clamped opacity of Gaussian g, with mc, rg, s filled (:func:`_gaussian_camera`), or -1 when
+    project.prepare_view culls it (non-finite row, z outside (near, far), opacity below 1/255);
+    its box starts empty either way."""
+    boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, -1, 0, -1
+    if not _finite_row(g, means, quats, scales, opacities, sh):
+        return -1.0
+    o = min(max(opacities[g], 0.0), 1.0)
+    _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
+    if not (mc[2] > near and mc[2] < far and o * 255.0 >= 1.0):
+        return -1.0
+    return o
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed V rows (N, 17) float64 and pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0)."""
     n = means.shape[0]
     rows = np.zeros((n, 17))
     boxes = np.zeros((n, 4), np.int64)
-    center = np.empty(3)
-    for i in range(3):  # camera centre -R^T t
-        center[i] = -(w2c[0, i] * w2c[0, 3] + w2c[1, i] * w2c[1, 3] + w2c[2, i] * w2c[2, 3])
+    center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     nb, step = _blocks(n)
     for blk in prange(nb):
         mc, rg, s, cov = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, -1, 0, -1
-            if not _finite_row(g, means, quats, scales, opacities, sh):
-                continue
-            o = min(max(opacities[g], 0.0), 1.0)
-            _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
-            if not (mc[2] > near and mc[2] < far and o * 255.0 >= 1.0):
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
+            if o < 0.0:
                 continue
             # whitening M = S^-1 R_g^T, m0 = M mu; covariance R_g S^2 R_g^T
             for r in range(3):
@@ -211,21 +229,15 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     n = means.shape[0]
     rows = np.zeros((n, 11))
     boxes = np.zeros((n, 4), np.int64)
-    center = np.empty(3)
-    for i in range(3):
-        center[i] = -(w2c[0, i] * w2c[0, 3] + w2c[1, i] * w2c[1, 3] + w2c[2, i] * w2c[2, 3])
+    center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     nb, step = _blocks(n)
     for blk in prange(nb):
         mc, rg, s, cov = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, -1, 0, -1
-            if not _finite_row(g, means, quats, scales, opacities, sh):
-                continue
-            o = min(max(opacities[g], 0.0), 1.0)
-            _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
-            if not (mc[2] > near and mc[2] < far and o * 255.0 >= 1.0):
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
+            if o < 0.0:
                 continue
             _covariance(rg, s, cov)
             zc = max(mc[2], 1e-6)
