@@ -96,3 +96,19 @@ def test_real_model_unposed_and_posed(photos, tmp_path, capsys):
     cams = read_cameras_json(tmp_path / "p" / "cameras.json").cameras
     np.testing.assert_allclose(cams.w2c[0].numpy(), views.cameras.w2c[0].numpy(), atol=1e-4)
     assert np.load(tmp_path / "p" / "depth" / "im1.npy").shape == (H, W)
+
+
+def test_bundled_tiny_weights_say_what_they_are_for(photos, tmp_path, capsys):
+    # issue 17, item 3: a run on the bundled demo weights names the model for real photos; an
+    # explicit --weights (here random) does not get the line
+    d, _ = photos
+    rc = main(["reconstruct", "--images", str(d), "--preset", "tiny", "--quiet", "--no-report",
+               "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    lines = [ln for ln in err.splitlines() if "demo model trained on synthetic" in ln]
+    assert len(lines) == 1 and "--preset da3-base" in lines[0] and "--weights" in lines[0]
+    rc = main(["reconstruct", "--images", str(d), "--preset", "tiny", "--weights", "random", "--quiet",
+               "--no-report", "--out", str(tmp_path / "r")])
+    assert rc == 0
+    assert "demo model trained on synthetic" not in capsys.readouterr().err

@@ -300,6 +300,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
         with timer("load_model"):
             backend = load_backend(opt.preset, opt.weights, opt.device)
+        if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
+            print(TINY_NOTE, file=sys.stderr)
     views, sizing = fit_views(views, backend)
     if sizing["resized"] or sizing["cropped"]:
         _say(opt.progress, sizing["note"])
@@ -570,6 +572,11 @@ def check_weights(weights: str | None, preset: str | None) -> None:
 
 BUNDLED_WEIGHTS = Path(__file__).resolve().parent / "assets" / "weights"
 DEFAULT_PRESET = "tiny"
+
+
+TINY_NOTE = ("note: the bundled 'tiny' weights are a demo model trained on synthetic procedural scenes at "
+             "56x84; for real photos download a DA3 checkpoint and pass --preset da3-base --weights "
+             "checkpoints/da3-base (README, Weights)")
 
 
 def bundled_weights(preset: str) -> Path:
