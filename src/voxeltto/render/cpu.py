@@ -85,40 +85,42 @@ class _RenderView(torch.autograd.Function):
                 float(cfg.near), float(cfg.far), cfg.width, cfg.height)
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
-            rows, boxes = _p.prepare_r(*args)
+            rows, boxes, conics = _p.prepare_r(*args)
             order = np.argsort(rows[:, 10], kind="stable")  # camera z of the means, ties by index
             offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
-            out = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE, _tasks())
+            out = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x, TILE,
+                               _tasks())
             kvec = None
         else:
-            rows, boxes = _p.prepare_v(*args)
+            rows, boxes, conics = _p.prepare_v(*args)
             offsets, gids = _k.bin_tiles(boxes, np.arange(len(rows)), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
-            out = _k.v_forward(offsets, gids, boxes, rows, kvec, float(cfg.near), bool(cfg.with_median),
-                               cfg.width, cfg.height, tiles_x, TILE, _tasks())
+            out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
+                               bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())
         if any(ctx.needs_input_grad[:7]):
             ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
-            ctx.state = (cfg, rows, boxes, offsets, gids, kvec, out[:, 6].copy() if cfg.mode == "V" else None,
-                         out[:, 7] > 0.5 if cfg.mode == "V" else None)
+            v = cfg.mode == "V"
+            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, out[:, 6].copy() if v else None,
+                         out[:, 7] > 0.5 if v else None)
         return torch.from_numpy(out).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         inputs = ctx.saved_tensors
-        cfg, rows, boxes, offsets, gids, kvec, median_t, valid = ctx.state
+        cfg, rows, boxes, conics, offsets, gids, kvec, median_t, valid = ctx.state
         tiles_x = (cfg.width + TILE - 1) // TILE
         g = grad_out.detach().cpu().to(torch.float64).numpy()
         set_threads()
         if cfg.mode == "R":
             grad = np.ascontiguousarray(g[:, :5])
             buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=np.float64)
-            _k.r_backward(offsets, gids, boxes, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf,
+            _k.r_backward(offsets, gids, boxes, conics, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf,
                           _tasks())
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
-            _k.v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, float(cfg.min_slope), grad,
-                          cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
+            _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
+                          grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
         n = inputs[0].shape[0]
         red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
         red = torch.from_numpy(red).to(inputs[0].dtype)

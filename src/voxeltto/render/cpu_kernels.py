@@ -49,6 +49,7 @@ LOG_HALF = math.log(0.5)
 TAIL_SIGMAS = 12.0  # far end of the median's bracket (as the reference)
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)
+SPAN_EPS_PX = 1e-3  # slack of the per-row silhouette spans (rounding in the quadratic's roots)
 P_FLOOR = 1e-300  # transmittance products are kept above this (log stays finite)
 MAX_ITERS = 100
 N_GRAD_R = 10
@@ -133,8 +134,36 @@ def bin_tiles(boxes, order, width, height, tile):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
-    """CSR of the tile's list entries per pixel (entries keep the list's order).
+def _row_span(g, y, x0, x1, conics, kspan):
+    """Pixels x in [x0, x1] of row y whose centres can lie inside Gaussian g's silhouette conic.
+
+    conics[g] = (flag, a, b, c, d, e, f): inside where a u^2 + 2b uv + c v^2 + 2d u + 2e v + f <= 0,
+    (u, v) = ((px - k2) / k0, (py - k3) / k1) at the pixel centre (px, py). On a row with a > 0 the
+    inside is one interval of u; without a flag or with a <= 0 the row keeps the box's range."""
+    if conics[g, 0] == 0.0:
+        return x0, x1
+    a = conics[g, 1]
+    if not (a > 0.0):
+        return x0, x1
+    v = (y + 0.5 - kspan[3]) / kspan[1]
+    bq = conics[g, 2] * v + conics[g, 4]
+    cq = (conics[g, 3] * v + 2.0 * conics[g, 5]) * v + conics[g, 6]
+    disc = bq * bq - a * cq
+    if disc < 0.0:
+        return x0, x0 - 1
+    r = math.sqrt(disc)
+    lo = ((-bq - r) / a) * kspan[0] + kspan[2]
+    hi = ((-bq + r) / a) * kspan[0] + kspan[2]
+    eps = SPAN_EPS_PX + 1e-9 * max(abs(lo), abs(hi))
+    if not (lo - 0.5 - eps < 2e9 and hi - 0.5 + eps > -2e9):
+        return x0, x0 - 1
+    return max(x0, int(math.ceil(lo - 0.5 - eps))), min(x1, int(math.floor(hi - 0.5 + eps)))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pixel_lists(t, offsets, gids, boxes, conics, kspan, tiles_x, width, height, tile):
+    """CSR of the tile's list entries per pixel (entries keep the list's order): each Gaussian goes
+    to the pixels of its box whose centres its silhouette conic can hold (:func:`_row_span`).
 
     Returns (starts (tile*tile + 1,), ents (pairs,)) with entry indices local to the tile
     (entry e0 + k of the list is k)."""
@@ -145,12 +174,15 @@ def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
     ye = min(oy + tile, height) - 1
     starts = np.zeros(npix + 1, np.int64)
     e0, e1 = offsets[t], offsets[t + 1]
+    span = np.empty((e1 - e0, tile, 2), np.int32)  # per entry and tile row: first, last pixel x
     for e in range(e0, e1):
         g = gids[e]
         x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
         y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
         for y in range(y0, y1 + 1):
-            for x in range(x0, x1 + 1):
+            xa, xb = _row_span(g, y, x0, x1, conics, kspan)
+            span[e - e0, y - oy, 0], span[e - e0, y - oy, 1] = xa, xb
+            for x in range(xa, xb + 1):
                 starts[(y - oy) * tile + (x - ox) + 1] += 1
     for p in range(npix):
         starts[p + 1] += starts[p]
@@ -158,10 +190,9 @@ def _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile):
     ents = np.empty(starts[npix], np.int32)
     for e in range(e0, e1):
         g = gids[e]
-        x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
         y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
         for y in range(y0, y1 + 1):
-            for x in range(x0, x1 + 1):
+            for x in range(span[e - e0, y - oy, 0], span[e - e0, y - oy, 1] + 1):
                 p = (y - oy) * tile + (x - ox)
                 ents[fill[p]] = e - e0
                 fill[p] += 1
@@ -182,9 +213,9 @@ def _local(t, offsets, gids, rows):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile):
+def _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height, tile):
     """Pixel lists (:func:`_pixel_lists`) and packed local rows (:func:`_local`) of tile t."""
-    starts, ents = _pixel_lists(t, offsets, gids, boxes, tiles_x, width, height, tile)
+    starts, ents = _pixel_lists(t, offsets, gids, boxes, conics, kspan, tiles_x, width, height, tile)
     return starts, ents, _local(t, offsets, gids, rows)
 
 
@@ -233,8 +264,9 @@ def _r_prefix(px, py, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks):
+def r_forward(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited."""
+    kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     out = np.zeros((width * height, 6))
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
@@ -242,7 +274,8 @@ def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks)
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
+                                      tile)
             s_k, s_a, s_t, s_pw, s_cl = _r_scratch(starts, tile)
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
@@ -267,15 +300,17 @@ def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def r_backward(offsets, gids, boxes, rows, grad, width, height, tiles_x, tile, buf, n_tasks):
+def r_backward(offsets, gids, boxes, conics, rows, grad, width, height, tiles_x, tile, buf, n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth."""
+    kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
+                                      tile)
             e0 = offsets[t]
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
@@ -482,9 +517,10 @@ def _scratch(starts, tile):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height, tiles_x, tile,
+def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
               n_tasks):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
+    kspan = kvec  # V conics are in normalised image coordinates (z = 1 rays)
     out = np.zeros((width * height, 8))
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
@@ -492,7 +528,8 @@ def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
+                                      tile)
             sc, sv, perm, tmp, pr = _scratch(starts, tile)
             ox = (t % tiles_x) * tile
             oy = (t // tiles_x) * tile
@@ -522,18 +559,20 @@ def v_forward(offsets, gids, boxes, rows, kvec, near, with_median, width, height
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def v_backward(offsets, gids, boxes, rows, kvec, median_t, valid, min_slope, grad, width, height, tiles_x,
-               tile, buf, n_tasks):
+def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_slope, grad, width, height,
+               tiles_x, tile, buf, n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
     median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""
+    kspan = kvec  # V conics are in normalised image coordinates (z = 1 rays)
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
         for t in range(w, n_tiles, nw):
             if offsets[t + 1] == offsets[t]:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, rows, tiles_x, width, height, tile)
+            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
+                                      tile)
             sc, sv, perm, tmp, pr = _scratch(starts, tile)
             cap = sv.shape[1]
             g_a = np.empty(cap)

@@ -156,11 +156,40 @@ def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, 
     return o
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _silhouette_v(g, rows, lev, conics):
+    """The rays d = (u, v, 1) whose q* <= lev: d^T Q d <= 0 with
+    Q = (|m0|^2 - lev) M^T M - (M^T m0)(M^T m0)^T (from |M d x m0|^2 <= lev |M d|^2). Flagged only
+    when the camera centre is outside the contour (|m0|^2 > lev); otherwise the box is used."""
+    m2 = rows[g, 9] ** 2 + rows[g, 10] ** 2 + rows[g, 11] ** 2
+    if not (m2 > lev * (1.0 + 1e-6)):
+        return
+    w = np.zeros(3)
+    G = np.zeros((3, 3))
+    for j in range(3):
+        for i in range(3):
+            w[j] += rows[g, 3 * i + j] * rows[g, 9 + i]
+    for j in range(3):
+        for k in range(3):
+            for i in range(3):
+                G[j, k] += rows[g, 3 * i + j] * rows[g, 3 * i + k]
+    f = m2 - lev
+    conics[g, 0] = 1.0
+    conics[g, 1] = f * G[0, 0] - w[0] * w[0]
+    conics[g, 2] = f * G[0, 1] - w[0] * w[1]
+    conics[g, 3] = f * G[1, 1] - w[1] * w[1]
+    conics[g, 4] = f * G[0, 2] - w[0] * w[2]
+    conics[g, 5] = f * G[1, 2] - w[1] * w[2]
+    conics[g, 6] = f * G[2, 2] - w[2] * w[2]
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
-    """Packed V rows (N, 17) float64 and pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0)."""
+    """Packed V rows (N, 17) float64, pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0) and
+    silhouette conics (N, 7) (:func:`.cpu_kernels._row_span`, normalised image coordinates)."""
     n = means.shape[0]
     rows = np.zeros((n, 17))
+    conics = np.zeros((n, 7))
     boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
@@ -184,6 +213,7 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
             _covariance(rg, s, cov)
             # box of the silhouette of the 1/255 ellipsoid (tiles.box_v): C = lev Sigma - mu mu^T
             lev = _level(o)
+            _silhouette_v(g, rows, lev, conics)
             c11 = lev * cov[0, 0] - mc[0] * mc[0]
             c22 = lev * cov[1, 1] - mc[1] * mc[1]
             c13 = lev * cov[0, 2] - mc[0] * mc[2]
@@ -220,14 +250,16 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
             x0, x1 = _pixel_range(px0, px1, width)
             y0, y1 = _pixel_range(py0, py1, height)
             boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = x0, x1, y0, y1
-    return rows, boxes
+    return rows, boxes, conics
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
-    """Packed R rows (N, 11) float64 and pixel boxes (N, 4) int64 (gsplat-classic EWA, as project.py)."""
+    """Packed R rows (N, 11) float64, pixel boxes (N, 4) int64 and silhouette conics (N, 7) in pixel
+    coordinates (gsplat-classic EWA, as project.py)."""
     n = means.shape[0]
     rows = np.zeros((n, 11))
+    conics = np.zeros((n, 7))
     boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
@@ -258,8 +290,14 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
             _colour(g, means, sh, degree, center, rows, 7)
             rows[g, 10] = mc[2]
             lev = _level(o)
+            # silhouette conic in pixels: 1/2 dx^T conic dx <= lev / 2 (the box's contour)
+            ca, cb, cc = c / det, -b / det, a / det
+            conics[g, 0], conics[g, 1], conics[g, 2], conics[g, 3] = 1.0, 0.5 * ca, 0.5 * cb, 0.5 * cc
+            conics[g, 4] = -0.5 * (ca * mx + cb * my)
+            conics[g, 5] = -0.5 * (cb * mx + cc * my)
+            conics[g, 6] = 0.5 * (ca * mx * mx + 2.0 * cb * mx * my + cc * my * my) - 0.5 * lev
             ex, ey = math.sqrt(lev * max(a, 0.0)), math.sqrt(lev * max(c, 0.0))
             x0, x1 = _pixel_range(mx - ex, mx + ex, width)
             y0, y1 = _pixel_range(my - ey, my + ey, height)
             boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = x0, x1, y0, y1
-    return rows, boxes
+    return rows, boxes, conics
