@@ -199,11 +199,39 @@ def test_failure_at_the_swap_keeps_the_old_output(good_output, data, capsys, mon
     assert sorted(p.name for p in good_output.parent.iterdir()) == ["D", "out"]
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def user_error_without_dac_override(argv, capsys, *words, watch=()):
+    """``user_error`` where permission bits bind: in-process for a normal user; as root (CI), the CLI
+    runs in a subprocess without CAP_DAC_OVERRIDE / CAP_DAC_READ_SEARCH (``setpriv``), so the
+    folders' modes apply to it as to anyone, and it must not have started any work (no
+    "loading model" line: progress is on)."""
+    if os.geteuid() != 0:
+        return user_error(argv, capsys, *words, watch=watch)
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("setpriv") is None:
+        pytest.fail("running as root needs util-linux's setpriv to drop CAP_DAC_OVERRIDE for this test")
+    before = hashes(*watch)
+    cmd = ["setpriv", "--bounding-set", "-dac_override,-dac_read_search", "--", sys.executable, "-m",
+           "voxeltto.cli.main", *[str(a) for a in argv if a != "--quiet"]]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    err = p.stderr
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
+    assert p.returncode == 2, err
+    assert "Traceback" not in err and "loading model" not in err + p.stdout, err
+    assert len(lines) == 1, err
+    for w in words:
+        assert w.lower() in lines[0].lower(), f"{w!r} not in {lines[0]!r}"
+    assert hashes(*watch) == before
+    return lines[0]
+
+
 def test_read_only_subfolder_of_the_old_output_is_found_before_any_work(good_output, data, capsys):
     (good_output / "depth").chmod(0o555)
     try:
-        user_error(recon(data, good_output), capsys, "read-only", "depth", watch=[data, good_output])
+        user_error_without_dac_override(recon(data, good_output), capsys, "read-only", "depth",
+                                        watch=[data, good_output])
     finally:
         (good_output / "depth").chmod(0o755)
 
@@ -251,14 +279,13 @@ def test_out_under_a_file_found_before_any_work(data, tmp_path, capsys, monkeypa
     user_error(recon(data, f / "sub"), capsys, "is a file", watch=[data, f])
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_out_in_a_read_only_folder_found_before_any_work(data, tmp_path, capsys, monkeypatch):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
     monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
     try:
-        user_error(recon(data, ro / "out"), capsys, "not writable", watch=[data, ro])
+        user_error_without_dac_override(recon(data, ro / "out"), capsys, "not writable", watch=[data, ro])
     finally:
         ro.chmod(0o755)
 
