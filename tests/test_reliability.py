@@ -74,13 +74,19 @@ def user_error(argv, capsys, *words, watch=()):
     path in ``watch`` byte-identical before and after."""
     before = hashes(*watch)
     rc, _, err = cli(argv, capsys)
+    line = one_line_user_error(rc, err, words)
+    assert hashes(*watch) == before
+    return line
+
+
+def one_line_user_error(rc: int, err: str, words) -> str:
+    """Exit 2, no traceback, one message line (warnings aside) holding every word; returns it."""
     lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
     assert rc == 2, err
     assert "Traceback" not in err, err
     assert len(lines) == 1, err
     for w in words:
         assert w.lower() in lines[0].lower(), f"{w!r} not in {lines[0]!r}"
-    assert hashes(*watch) == before
     return lines[0]
 
 
@@ -216,15 +222,10 @@ def user_error_without_dac_override(argv, capsys, *words, watch=()):
     cmd = ["setpriv", "--bounding-set", "-dac_override,-dac_read_search", "--", sys.executable, "-m",
            "voxeltto.cli.main", *[str(a) for a in argv if a != "--quiet"]]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    err = p.stderr
-    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
-    assert p.returncode == 2, err
-    assert "Traceback" not in err and "loading model" not in err + p.stdout, err
-    assert len(lines) == 1, err
-    for w in words:
-        assert w.lower() in lines[0].lower(), f"{w!r} not in {lines[0]!r}"
+    assert "loading model" not in p.stderr + p.stdout, p.stderr
+    line = one_line_user_error(p.returncode, p.stderr, words)
     assert hashes(*watch) == before
-    return lines[0]
+    return line
 
 
 def test_read_only_subfolder_of_the_old_output_is_found_before_any_work(good_output, data, capsys):

@@ -67,7 +67,7 @@ def _np(x: Tensor) -> np.ndarray:
 
 
 class _Config:
-    """The non-tensor arguments of one view (hashable-free plain holder)."""
+    """The non-tensor arguments of one view (passed to the autograd function as one object)."""
 
     def __init__(self, mode, width, height, near, far, degree, min_slope, with_median):
         self.mode, self.width, self.height = mode, width, height

@@ -4,9 +4,9 @@ Plain ``@njit`` functions on numpy arrays; the autograd glue lives in :mod:`.cpu
 by 16 x 16 tiles: ``n_tasks`` prange tasks, task w running tiles w, w + n_tasks, ... (interleaved,
 so every thread gets a share of the costly image regions under numba's static schedule); every
 tile's arithmetic, and hence the result, is the same for any thread count and task count. Inside
-a tile the Gaussians of its list are scattered to the pixels their conservative box covers (the
-same boxes that bin them into tiles, so nothing the
-reference composites is left out), then each pixel runs its own list:
+a tile the Gaussians of its list are scattered to the pixels of their conservative box whose
+centres their silhouette conic can hold (the box and conic come from the same 1/255 contour, so
+nothing the reference composites is left out), then each pixel runs its own list:
 
 R (3DGS): the list in camera-z order of the means, alpha = o exp(power) of the EWA conic.
 V (stochastic solid): per pair the exact ray evaluation (q*, t*, precision along the unit ray, the
@@ -39,14 +39,13 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .median import LOG_HALF
 from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .reference import TAIL_SIGMAS
 
 __all__ = ["bin_tiles", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries", "N_GRAD_R",
            "N_GRAD_V"]
 
-LOG_T_MIN = math.log(T_MIN)
-LOG_HALF = math.log(0.5)
-TAIL_SIGMAS = 12.0  # far end of the median's bracket (as the reference)
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)
 SPAN_EPS_PX = 1e-3  # slack of the per-row silhouette spans (rounding in the quadratic's roots)

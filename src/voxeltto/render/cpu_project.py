@@ -188,7 +188,7 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     """Packed V rows (N, 17) float64, pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0) and
     silhouette conics (N, 7) (:func:`.cpu_kernels._row_span`, normalised image coordinates)."""
     n = means.shape[0]
-    rows = np.zeros((n, 17))
+    rows = np.zeros((n, V_COLS))
     conics = np.zeros((n, 7))
     boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
@@ -258,7 +258,7 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     """Packed R rows (N, 11) float64, pixel boxes (N, 4) int64 and silhouette conics (N, 7) in pixel
     coordinates (gsplat-classic EWA, as project.py)."""
     n = means.shape[0]
-    rows = np.zeros((n, 11))
+    rows = np.zeros((n, R_COLS))
     conics = np.zeros((n, 7))
     boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)

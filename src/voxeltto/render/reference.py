@@ -26,7 +26,7 @@ from .tiles import TILE, TileLists, box_r, box_v, tile_lists
 
 __all__ = ["ReferenceOptions", "rasterize_r", "rasterize_v", "plan_chunks", "pixel_chunk"]
 
-_TAIL_SIGMAS = 12.0  # T_i(t* + 12 sigma_t) equals 1 - alpha_i to ~1e-31: the bracket's far end
+TAIL_SIGMAS = 12.0  # T_i(t* + 12 sigma_t) equals 1 - alpha_i to ~1e-31: the bracket's far end
 
 
 @dataclass
@@ -214,7 +214,7 @@ def _chunk_v(dirs: Tensor, gidx: Tensor, whiten: Tensor, m0: Tensor, opacity: Te
         a_v, t_v, p_v = a2[rows], t2[rows], p2[rows]
         with torch.no_grad():
             k_v = kept.reshape(R, nk)[rows]
-            hi = torch.where(k_v, t_v + _TAIL_SIGMAS / p_v.sqrt(), torch.full_like(t_v, -math.inf)).amax(-1)
+            hi = torch.where(k_v, t_v + TAIL_SIGMAS / p_v.sqrt(), torch.full_like(t_v, -math.inf)).amax(-1)
             lo = t_near[rows]
             hi = torch.maximum(hi, lo)
             # Start at the Gaussian where the step transmittance (alphas in t* order) drops below 1/2.
