@@ -7,14 +7,17 @@ that escapes a command is a bug and is reported with its traceback.
 
 The user-facing classes also derive from the builtin a caller would naturally catch
 (``ValueError`` or ``FileNotFoundError``), so code written against the builtins keeps working.
-Most library checks still raise a plain ``ValueError`` with a user-facing message; the CLI treats
-those as user errors too (see :mod:`voxeltto.cli.main`).
+A plain ``ValueError`` / ``TypeError`` / ``RuntimeError`` raised by voxeltto is an internal check
+(a shape or invariant between its own tensors): a bug, not a user mistake.
+
+Warnings the user should see go through one route: ``warnings.warn(msg, VoxelTTOWarning,
+stacklevel=2)``.
 """
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError", "InputError", "OutputError", "UserError", "VoxelTTOError",
-           "WeightsError"]
+__all__ = ["CheckpointError", "ConfigError", "InputError", "InputNotFoundError", "OutputError", "UserError",
+           "VoxelTTOError", "VoxelTTOWarning", "WeightsError"]
 
 
 class VoxelTTOError(Exception):
@@ -27,6 +30,10 @@ class UserError(VoxelTTOError):
 
 class InputError(UserError, ValueError):
     """An input that cannot be used: image, camera or scene file, or a command-line value."""
+
+
+class InputNotFoundError(InputError, FileNotFoundError):
+    """An input file or folder that does not exist (also a ``FileNotFoundError``)."""
 
 
 class OutputError(UserError, ValueError):
@@ -43,3 +50,7 @@ class WeightsError(UserError, FileNotFoundError):
 
 class CheckpointError(UserError, ValueError):
     """A training checkpoint that is missing, unreadable or does not fit the model being trained."""
+
+
+class VoxelTTOWarning(UserWarning):
+    """A warning voxeltto gives the user (something was skipped, ignored or approximated)."""

@@ -16,21 +16,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from voxeltto.core import Cameras
+from voxeltto.core.errors import InputError, InputNotFoundError
 from voxeltto.io.atomic import atomic_path
+from voxeltto.io.images import resize_depth_nearest
 
-__all__ = ["Views", "resize_depth_nearest"]
-
-
-def resize_depth_nearest(depth: Tensor, height: int, width: int) -> Tensor:
-    """(N, H, W) -> (N, height, width) by nearest pixel centre.
-
-    Depth must not be interpolated across edges (that invents floating points), so each output
-    pixel centre takes the input pixel it falls into; invalid (0) stays invalid.
-    """
-    n, h, w = depth.shape
-    ys = ((torch.arange(height, dtype=torch.float64) + 0.5) * (h / height)).floor().long().clamp_(0, h - 1)
-    xs = ((torch.arange(width, dtype=torch.float64) + 0.5) * (w / width)).floor().long().clamp_(0, w - 1)
-    return depth[:, ys.to(depth.device)][:, :, xs.to(depth.device)]
+__all__ = ["Views", "resize_depth_nearest"]  # resize_depth_nearest lives in voxeltto.io.images
 
 
 @dataclass
@@ -198,7 +188,7 @@ class Views:
 
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"no views file at {path}")
+            raise InputNotFoundError(f"no views file at {path}")
         try:
             with safe_open(str(path), framework="pt") as f:
                 header = f.metadata() or {}
@@ -215,8 +205,8 @@ class Views:
                 masks,
             )
         except (KeyError, json.JSONDecodeError, OSError) as e:
-            raise ValueError(f"{path}: not a valid VoxelTTO views file ({e})") from e
+            raise InputError(f"{path}: not a valid VoxelTTO views file ({e})") from e
         except Exception as e:  # safetensors raises its own error types on corrupt headers
             if isinstance(e, ValueError):
-                raise ValueError(f"{path}: not a valid VoxelTTO views file ({e})") from e
-            raise ValueError(f"{path}: not a valid VoxelTTO views file ({type(e).__name__}: {e})") from e
+                raise InputError(f"{path}: not a valid VoxelTTO views file ({e})") from e
+            raise InputError(f"{path}: not a valid VoxelTTO views file ({type(e).__name__}: {e})") from e

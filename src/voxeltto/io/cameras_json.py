@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 
+from voxeltto.core.errors import InputError, InputNotFoundError
+
 from ..core.cameras import Cameras
 from .atomic import atomic_write_text
 
@@ -68,71 +70,71 @@ def _matrix(where: str, name: str, value, rows: int, cols: int) -> torch.Tensor:
     ok = isinstance(value, list) and len(value) == rows and all(
         isinstance(r, list) and len(r) == cols for r in value)
     if not ok:
-        raise ValueError(f"{where}: '{name}' must be a {rows}x{cols} list of lists of numbers")
+        raise InputError(f"{where}: '{name}' must be a {rows}x{cols} list of lists of numbers")
     flat = [x for r in value for x in r]
     if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
-        raise ValueError(f"{where}: '{name}' holds a non-number")
+        raise InputError(f"{where}: '{name}' holds a non-number")
     if not all(math.isfinite(x) for x in flat):
-        raise ValueError(f"{where}: '{name}' holds NaN or infinity")
+        raise InputError(f"{where}: '{name}' holds NaN or infinity")
     return torch.tensor(value, dtype=torch.float64)
 
 
 def _check_w2c(where: str, w2c: torch.Tensor) -> None:
     if not torch.allclose(w2c[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=w2c.dtype), atol=1e-9):
-        raise ValueError(f"{where}: 'w2c' last row must be [0, 0, 0, 1], got {w2c[3].tolist()}")
+        raise InputError(f"{where}: 'w2c' last row must be [0, 0, 0, 1], got {w2c[3].tolist()}")
     R = w2c[:3, :3]
     err = float((R @ R.T - torch.eye(3, dtype=R.dtype)).abs().max())
     if err > _ROT_TOL:
-        raise ValueError(f"{where}: 'w2c' rotation is not orthonormal (max |R R^T - I| = {err:.2e}); "
+        raise InputError(f"{where}: 'w2c' rotation is not orthonormal (max |R R^T - I| = {err:.2e}); "
                          "scale or shear in the pose? write a rigid world-to-camera matrix")
     if float(torch.det(R)) < 0:
-        raise ValueError(f"{where}: 'w2c' rotation has determinant -1 (a reflection); check the axis "
+        raise InputError(f"{where}: 'w2c' rotation has determinant -1 (a reflection); check the axis "
                          "convention (OpenCV: x right, y down, z forward)")
 
 
 def _check_K(where: str, K: torch.Tensor) -> None:
     if K[2].tolist() != [0.0, 0.0, 1.0] or float(K[1, 0]) != 0.0:
-        raise ValueError(f"{where}: 'K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+        raise InputError(f"{where}: 'K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
     if not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0):
-        raise ValueError(f"{where}: 'K' focal lengths must be positive, got fx={float(K[0, 0])} "
+        raise InputError(f"{where}: 'K' focal lengths must be positive, got fx={float(K[0, 0])} "
                          f"fy={float(K[1, 1])}")
 
 
 def _parse(doc, source: str) -> list[CameraView]:
     if not isinstance(doc, dict):
-        raise ValueError(f"{source}: the top level must be a JSON object with a 'frames' list")
+        raise InputError(f"{source}: the top level must be a JSON object with a 'frames' list")
     frames = doc.get("frames")
     if isinstance(frames, list) and frames and isinstance(frames[0], dict) and \
             "transform_matrix" in frames[0]:
-        raise ValueError(f"{source} looks like a nerfstudio / instant-ngp transforms.json (OpenGL "
+        raise InputError(f"{source} looks like a nerfstudio / instant-ngp transforms.json (OpenGL "
                          "camera-to-world 'transform_matrix'); pass it as a transforms.json, "
                          "not a cameras.json")
     if doc.get("format", FORMAT_NAME) != FORMAT_NAME:
-        raise ValueError(f"{source}: 'format' is {doc.get('format')!r}, expected {FORMAT_NAME!r}")
+        raise InputError(f"{source}: 'format' is {doc.get('format')!r}, expected {FORMAT_NAME!r}")
     version = doc.get("version", FORMAT_VERSION)
     if not isinstance(version, int) or isinstance(version, bool) or version < 1:
-        raise ValueError(f"{source}: 'version' must be a whole number >= 1 (this reader writes "
+        raise InputError(f"{source}: 'version' must be a whole number >= 1 (this reader writes "
                          f"{FORMAT_VERSION}), got {version!r}")
     if version > FORMAT_VERSION:
-        raise ValueError(f"{source}: cameras.json version {version} is newer than this reader "
+        raise InputError(f"{source}: cameras.json version {version} is newer than this reader "
                          f"({FORMAT_VERSION}); upgrade voxeltto")
     if not isinstance(frames, list) or not frames:
-        raise ValueError(f"{source}: 'frames' must be a non-empty list")
+        raise InputError(f"{source}: 'frames' must be a non-empty list")
     views = []
     seen: dict[str, int] = {}
     for i, fr in enumerate(frames):
         where = f"{source}, frame {i}"
         if not isinstance(fr, dict):
-            raise ValueError(f"{where}: each frame must be a JSON object")
+            raise InputError(f"{where}: each frame must be a JSON object")
         missing = [k for k in ("file_path", "width", "height", "w2c", "K") if k not in fr]
         if missing:
             hint = " (found 'c2w': this format stores world-to-camera 'w2c')" if "c2w" in fr else ""
-            raise ValueError(f"{where}: missing {missing}{hint}")
+            raise InputError(f"{where}: missing {missing}{hint}")
         fp = fr["file_path"]
         if not isinstance(fp, str) or not fp:
-            raise ValueError(f"{where}: 'file_path' must be a non-empty string")
+            raise InputError(f"{where}: 'file_path' must be a non-empty string")
         if fp in seen:
-            raise ValueError(f"{where}: file_path {fp!r} repeats frame {seen[fp]}")
+            raise InputError(f"{where}: file_path {fp!r} repeats frame {seen[fp]}")
         seen[fp] = i
         size = {}
         for k in ("width", "height"):
@@ -140,7 +142,7 @@ def _parse(doc, source: str) -> list[CameraView]:
             if isinstance(v, float) and v.is_integer():
                 v = int(v)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ValueError(f"{where}: '{k}' must be a positive integer, got {fr[k]!r}")
+                raise InputError(f"{where}: '{k}' must be a positive integer, got {fr[k]!r}")
             size[k] = v
         w2c = _matrix(where, "w2c", fr["w2c"], 4, 4)
         _check_w2c(where, w2c)
@@ -154,11 +156,11 @@ def read_camera_views(path: str | Path) -> list[CameraView]:
     """Every view of a cameras.json (sizes may differ), validated."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"cameras file {path} does not exist")
+        raise InputNotFoundError(f"cameras file {path} does not exist")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from e
+        raise InputError(f"{path} is not valid JSON: {e}") from e
     return _parse(doc, str(path))
 
 
@@ -168,7 +170,7 @@ def read_cameras_json(path: str | Path, *, dtype: torch.dtype = torch.float32) -
     views = read_camera_views(path)
     sizes = sorted({(v.height, v.width) for v in views})
     if len(sizes) > 1:
-        raise ValueError(f"{path}: views have different image sizes {sizes}; Cameras needs one size per set "
+        raise InputError(f"{path}: views have different image sizes {sizes}; Cameras needs one size per set "
                          "(use read_camera_views and group them)")
     cams = Cameras(torch.stack([v.w2c for v in views]).to(dtype), torch.stack([v.K for v in views]).to(dtype),
                    views[0].height, views[0].width)
@@ -195,6 +197,9 @@ def write_cameras_json(path: str | Path, cameras: Cameras, file_paths: list[str]
             raise ValueError(f"extra key {k!r} is reserved")
         doc[k] = v
     doc["frames"] = frames
-    _parse(doc, str(path))
+    try:
+        _parse(doc, str(path))
+    except InputError as e:  # cameras we were given to write are not valid: the caller's bug
+        raise ValueError(f"cannot write {e}") from e
     atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
     return path

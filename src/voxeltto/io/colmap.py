@@ -24,9 +24,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from voxeltto.core import Cameras
+from voxeltto.core.errors import InputError
 from voxeltto.core.geometry import make_w2c, quat_to_rotmat, rotmat_to_quat
 
 from .atomic import atomic_path, atomic_write_text
+from .images import natural_key
 
 __all__ = [
     "CAMERA_MODELS",
@@ -76,17 +78,17 @@ class ColmapCamera:
 
     def __post_init__(self) -> None:
         if self.model not in CAMERA_MODELS:
-            raise ValueError(f"unknown COLMAP camera model {self.model!r}")
+            raise InputError(f"unknown COLMAP camera model {self.model!r}")
         self.params = np.asarray(self.params, dtype=np.float64).reshape(-1)
         n = CAMERA_MODELS[self.model][1]
         if self.params.size != n:
-            raise ValueError(
+            raise InputError(
                 f"COLMAP camera {self.id}: model {self.model} takes {n} parameters, got {self.params.size}"
             )
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"COLMAP camera {self.id}: size {self.width}x{self.height} must be positive")
+            raise InputError(f"COLMAP camera {self.id}: size {self.width}x{self.height} must be positive")
         if not np.isfinite(self.params).all():
-            raise ValueError(f"COLMAP camera {self.id}: non-finite parameters")
+            raise InputError(f"COLMAP camera {self.id}: non-finite parameters")
 
 
 @dataclass
@@ -129,13 +131,13 @@ class ColmapModel:
     def validate(self, where: str = "COLMAP model") -> None:
         for im in self.images.values():
             if im.camera_id not in self.cameras:
-                raise ValueError(
+                raise InputError(
                     f"{where}: image {im.id} ({im.name}) refers to missing camera {im.camera_id}"
                 )
             if not (np.isfinite(im.qvec).all() and np.isfinite(im.tvec).all()):
-                raise ValueError(f"{where}: image {im.id} ({im.name}) has a non-finite pose")
+                raise InputError(f"{where}: image {im.id} ({im.name}) has a non-finite pose")
             if np.linalg.norm(im.qvec) < 1e-8:
-                raise ValueError(f"{where}: image {im.id} ({im.name}) has a zero quaternion")
+                raise InputError(f"{where}: image {im.id} ({im.name}) has a zero quaternion")
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,7 +150,7 @@ def find_model_dir(path: str | Path) -> Path:
     for cand in (path, path / "sparse" / "0", path / "sparse", path / "0", path / "colmap" / "sparse" / "0"):
         if any((cand / f"cameras{e}").is_file() for e in (".bin", ".txt")):
             return cand
-    raise ValueError(f"{path}: no COLMAP model found (looked for cameras.bin/.txt in it and in sparse/0)")
+    raise InputError(f"{path}: no COLMAP model found (looked for cameras.bin/.txt in it and in sparse/0)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -158,7 +160,7 @@ def _lines(path: Path) -> list[tuple[int, str]]:
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a text file ({e})") from e
+        raise InputError(f"{path}: not a text file ({e})") from e
     return [
         (i + 1, ln.strip())
         for i, ln in enumerate(text.splitlines())
@@ -170,9 +172,9 @@ def _num(tok: str, kind, path: Path, line: int):
     try:
         v = kind(tok)
     except ValueError as e:
-        raise ValueError(f"{path}:{line}: expected a number, got {tok!r}") from e
+        raise InputError(f"{path}:{line}: expected a number, got {tok!r}") from e
     if kind is float and not math.isfinite(v):
-        raise ValueError(f"{path}:{line}: non-finite value {tok!r}")
+        raise InputError(f"{path}:{line}: non-finite value {tok!r}")
     return v
 
 
@@ -181,12 +183,12 @@ def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
     for ln, s in _lines(path):
         t = s.split()
         if len(t) < 4:
-            raise ValueError(
+            raise InputError(
                 f"{path}:{ln}: camera line needs CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {s!r}"
             )
         model = t[1]
         if model not in CAMERA_MODELS:
-            raise ValueError(f"{path}:{ln}: unknown camera model {model!r}")
+            raise InputError(f"{path}:{ln}: unknown camera model {model!r}")
         try:
             cam = ColmapCamera(
                 _num(t[0], int, path, ln),
@@ -196,7 +198,7 @@ def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
                 [_num(x, float, path, ln) for x in t[4:]],
             )
         except ValueError as e:
-            raise ValueError(f"{path}:{ln}: {e}") from e
+            raise InputError(f"{path}:{ln}: {e}") from e
         cams[cam.id] = cam
     return cams
 
@@ -206,7 +208,7 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
     try:
         raw = path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a text file ({e})") from e
+        raise InputError(f"{path}: not a text file ({e})") from e
     rows = [(i + 1, r.strip()) for i, r in enumerate(raw) if not r.lstrip().startswith("#")]
     images = {}
     i = 0
@@ -217,7 +219,7 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
             continue
         t = s.split()
         if len(t) < 10:
-            raise ValueError(
+            raise InputError(
                 f"{path}:{ln}: image line needs IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {s!r}"
             )
         vals = [_num(x, float, path, ln) for x in t[1:8]]
@@ -225,7 +227,7 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
         pts = rows[i + 1][1] if i + 1 < len(rows) else ""
         pt = pts.split()
         if len(pt) % 3:
-            raise ValueError(f"{path}:{rows[i + 1][0]}: point line must hold X Y POINT3D_ID triples")
+            raise InputError(f"{path}:{rows[i + 1][0]}: point line must hold X Y POINT3D_ID triples")
         arr = np.array([_num(x, float, path, rows[i + 1][0]) for x in pt], dtype=np.float64).reshape(-1, 3)
         im = ColmapImage(
             _num(t[0], int, path, ln),
@@ -237,7 +239,7 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
             arr[:, 2].astype(np.int64),
         )
         if im.id in images:
-            raise ValueError(f"{path}:{ln}: duplicate image id {im.id}")
+            raise InputError(f"{path}:{ln}: duplicate image id {im.id}")
         images[im.id] = im
         i += 2
     return images
@@ -248,12 +250,12 @@ def _read_points_txt(path: Path) -> ColmapPoints:
     for ln, s in _lines(path):
         t = s.split()
         if len(t) < 8 or (len(t) - 8) % 2:
-            raise ValueError(f"{path}:{ln}: point line needs POINT3D_ID X Y Z R G B ERROR TRACK[] pairs")
+            raise InputError(f"{path}:{ln}: point line needs POINT3D_ID X Y Z R G B ERROR TRACK[] pairs")
         ids.append(_num(t[0], int, path, ln))
         xyz.append([_num(x, float, path, ln) for x in t[1:4]])
         c = [_num(x, int, path, ln) for x in t[4:7]]
         if any(v < 0 or v > 255 for v in c):
-            raise ValueError(f"{path}:{ln}: colour values must be 0..255")
+            raise InputError(f"{path}:{ln}: colour values must be 0..255")
         rgb.append(c)
         err.append(_num(t[7], float, path, ln))
         tracks.append(np.array([_num(x, int, path, ln) for x in t[8:]], dtype=np.int64).reshape(-1, 2))
@@ -326,7 +328,7 @@ class _Reader:
     def read(self, fmt: str):
         n = struct.calcsize("<" + fmt)
         if self.pos + n > len(self.buf):
-            raise ValueError(
+            raise InputError(
                 f"{self.path}: truncated binary file (needed {n} bytes at offset {self.pos}, "
                 f"file has {len(self.buf)})"
             )
@@ -337,14 +339,14 @@ class _Reader:
     def count(self, min_record: int, what: str) -> int:
         (n,) = self.read("Q")
         if n * min_record > len(self.buf) - self.pos:
-            raise ValueError(f"{self.path}: header claims {n} {what}, more than the file can hold (corrupt)")
+            raise InputError(f"{self.path}: header claims {n} {what}, more than the file can hold (corrupt)")
         return n
 
     def array(self, dtype, n: int) -> np.ndarray:
         dt = np.dtype(dtype).newbyteorder("<")
         nb = dt.itemsize * n
         if self.pos + nb > len(self.buf):
-            raise ValueError(f"{self.path}: truncated binary file at offset {self.pos}")
+            raise InputError(f"{self.path}: truncated binary file at offset {self.pos}")
         a = np.frombuffer(self.buf, dtype=dt, count=n, offset=self.pos)
         self.pos += nb
         return a
@@ -352,17 +354,17 @@ class _Reader:
     def cstring(self) -> str:
         end = self.buf.find(b"\x00", self.pos)
         if end < 0:
-            raise ValueError(f"{self.path}: truncated binary file (unterminated image name)")
+            raise InputError(f"{self.path}: truncated binary file (unterminated image name)")
         s = self.buf[self.pos : end]
         self.pos = end + 1
         try:
             return s.decode("utf-8")
         except UnicodeDecodeError as e:
-            raise ValueError(f"{self.path}: image name is not UTF-8 (corrupt file?)") from e
+            raise InputError(f"{self.path}: image name is not UTF-8 (corrupt file?)") from e
 
     def done(self) -> None:
         if self.pos != len(self.buf):
-            raise ValueError(
+            raise InputError(
                 f"{self.path}: {len(self.buf) - self.pos} unexpected trailing bytes (corrupt file?)"
             )
 
@@ -373,13 +375,13 @@ def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
     for _ in range(r.count(24, "cameras")):
         cid, mid, w, h = r.read("iiQQ")
         if mid not in _MODEL_BY_ID:
-            raise ValueError(f"{path}: unknown camera model id {mid} for camera {cid}")
+            raise InputError(f"{path}: unknown camera model id {mid} for camera {cid}")
         model = _MODEL_BY_ID[mid]
         params = r.array(np.float64, CAMERA_MODELS[model][1])
         try:
             cams[cid] = ColmapCamera(cid, model, int(w), int(h), params.copy())
         except ValueError as e:
-            raise ValueError(f"{path}: {e}") from e
+            raise InputError(f"{path}: {e}") from e
     r.done()
     return cams
 
@@ -394,7 +396,7 @@ def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
         rec = r.array(np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")]), n2d)
         q, t = np.array(vals[1:5]), np.array(vals[5:8])
         if not (np.isfinite(q).all() and np.isfinite(t).all()):
-            raise ValueError(f"{path}: image {vals[0]} ({name}) has a non-finite pose")
+            raise InputError(f"{path}: image {vals[0]} ({name}) has a non-finite pose")
         images[vals[0]] = ColmapImage(
             vals[0],
             q,
@@ -471,7 +473,7 @@ def read_model(path: str | Path, *, points: bool = True) -> ColmapModel:
     ext = ".bin" if (d / "cameras.bin").is_file() else ".txt"
     files = {k: d / f"{k}{ext}" for k in ("cameras", "images", "points3D")}
     if not files["images"].is_file():
-        raise ValueError(f"{d}: has cameras{ext} but no images{ext}")
+        raise InputError(f"{d}: has cameras{ext} but no images{ext}")
     try:
         if ext == ".bin":
             cams, ims = _read_cameras_bin(files["cameras"]), _read_images_bin(files["images"])
@@ -488,7 +490,7 @@ def read_model(path: str | Path, *, points: bool = True) -> ColmapModel:
                 else ColmapPoints.empty()
             )
     except (struct.error, OverflowError, MemoryError) as e:
-        raise ValueError(f"{d}: corrupt COLMAP model ({type(e).__name__}: {e})") from e
+        raise InputError(f"{d}: corrupt COLMAP model ({type(e).__name__}: {e})") from e
     model = ColmapModel(cams, ims, pts)
     model.validate(str(d))
     return model
@@ -517,12 +519,12 @@ def colmap_K(cam: ColmapCamera) -> np.ndarray:
     elif cam.model in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
         fx, fy, cx, cy = p[:4]
     else:
-        raise ValueError(
+        raise InputError(
             f"COLMAP camera {cam.id}: model {cam.model} is not supported (fisheye/FOV models "
             f"need a dedicated undistortion; supported: {PINHOLE_MODELS + UNDISTORTABLE})"
         )
     if fx <= 0 or fy <= 0:
-        raise ValueError(f"COLMAP camera {cam.id}: focal lengths must be positive")
+        raise InputError(f"COLMAP camera {cam.id}: focal lengths must be positive")
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
@@ -595,18 +597,16 @@ def model_to_cameras(
     view's distortion coefficients ({} for pinhole). All images must share one size."""
     ims = {im.name: im for im in model.images.values()}
     if names is None:
-        from .images import natural_key
-
         names = sorted(ims, key=natural_key)
     missing = [n for n in names if n not in ims]
     if missing:
-        raise ValueError(f"COLMAP model has no image(s) {missing[:5]}")
+        raise InputError(f"COLMAP model has no image(s) {missing[:5]}")
     if not names:
-        raise ValueError("COLMAP model has no images")
+        raise InputError("COLMAP model has no images")
     cams = [model.cameras[ims[n].camera_id] for n in names]
     sizes = {(c.height, c.width) for c in cams}
     if len(sizes) > 1:
-        raise ValueError(f"COLMAP images use cameras of different sizes {sorted(sizes)}; load them in groups")
+        raise InputError(f"COLMAP images use cameras of different sizes {sorted(sizes)}; load them in groups")
     K = torch.from_numpy(np.stack([colmap_K(c) for c in cams]))
     q = torch.from_numpy(np.stack([ims[n].qvec for n in names]))
     t = torch.from_numpy(np.stack([ims[n].tvec for n in names]))

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from voxeltto.core.errors import InputError
+
 from ..core.gaussians import Gaussians
 from .atomic import atomic_write_bytes
 
@@ -115,7 +117,7 @@ def write_glb_gaussians(path: str | Path, gaussians: Gaussians, *, min_opacity: 
     g = gaussians.detach()
     keep = g.opacities >= min_opacity
     if not bool(keep.any()):
-        raise ValueError(f"no Gaussian has opacity >= {min_opacity}; nothing to export")
+        raise InputError(f"no Gaussian has opacity >= {min_opacity}; nothing to export")
     g = g.select(keep)
     rgba = torch.cat([sh_to_rgb(g.sh[:, 0, :]).clamp(0, 1), g.opacities[:, None]], dim=1)
     return write_glb_points(path, g.means, rgba, opencv_to_gltf=opencv_to_gltf)
@@ -127,12 +129,12 @@ def read_glb_points(path: str | Path, *, opencv_to_gltf: bool = True) -> tuple[n
     path = Path(path)
     data = path.read_bytes()
     if len(data) < 20:
-        raise ValueError(f"{path} is too short to be a GLB file")
+        raise InputError(f"{path} is too short to be a GLB file")
     magic, version, total = struct.unpack_from("<III", data, 0)
     if magic != _MAGIC or version != 2:
-        raise ValueError(f"{path} is not a glTF 2.0 binary (magic {magic:#x}, version {version})")
+        raise InputError(f"{path} is not a glTF 2.0 binary (magic {magic:#x}, version {version})")
     if total != len(data):
-        raise ValueError(f"{path}: header says {total} bytes, file has {len(data)}")
+        raise InputError(f"{path}: header says {total} bytes, file has {len(data)}")
     off = 12
     doc, blob = None, b""
     while off < len(data):
@@ -144,7 +146,7 @@ def read_glb_points(path: str | Path, *, opencv_to_gltf: bool = True) -> tuple[n
             blob = chunk
         off += 8 + length
     if doc is None:
-        raise ValueError(f"{path} has no JSON chunk")
+        raise InputError(f"{path} has no JSON chunk")
     attrs = doc["meshes"][0]["primitives"][0]["attributes"]
 
     def accessor(i: int, dtype, width: int) -> np.ndarray:

@@ -14,8 +14,9 @@ Policy (every loader in VoxelTTO goes through here):
   Pass ``return_alpha=True`` to get the alpha too.
 * EXIF orientation is applied (the image is returned as a viewer shows it).
 * Errors: a missing file, a non-image, a truncated or corrupt file, or one too large to decode
-  raises ``ValueError`` naming the file. Nothing is skipped silently: folder listing ignores
-  only files whose extension is not an image extension and hidden files, and
+  raises :class:`~voxeltto.core.errors.InputError` (a ``ValueError``) naming the file. Nothing is
+  skipped silently: folder listing ignores only files whose extension is not an image extension
+  and hidden files, and
   :func:`load_images` skips unreadable files only with ``skip_unreadable=True`` (and reports them).
 * Differing sizes across views (:func:`load_images`, ``size_policy``): "auto" (default) keeps a
   common size as is, resizes to the most common size when every aspect ratio matches it within
@@ -37,6 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from voxeltto.core.errors import InputError, InputNotFoundError, VoxelTTOWarning
+
 from .atomic import atomic_path
 
 __all__ = [
@@ -49,6 +52,7 @@ __all__ = [
     "list_images",
     "natural_key",
     "ImageTransform",
+    "resize_depth_nearest",
 ]
 
 IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".ppm", ".pgm", ".gif"}
@@ -64,7 +68,7 @@ def list_images(folder: str | Path, *, recursive: bool = False) -> list[Path]:
     """Image files in ``folder`` (by extension, hidden files excluded), naturally sorted."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"{folder}: not a folder")
+        raise InputError(f"{folder}: not a folder")
     it = folder.rglob("*") if recursive else folder.iterdir()
     files = [
         p for p in it if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
@@ -76,9 +80,9 @@ def _open(path: Path):
     from PIL import Image, UnidentifiedImageError
 
     if not path.exists():
-        raise ValueError(f"{path}: image file does not exist")
+        raise InputNotFoundError(f"{path}: image file does not exist")
     if not path.is_file():
-        raise ValueError(f"{path}: not a file")
+        raise InputError(f"{path}: not a file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
@@ -86,15 +90,15 @@ def _open(path: Path):
             im.load()  # force decoding now: truncated data fails here, not later
         return im
     except UnidentifiedImageError as e:
-        raise ValueError(f"{path}: not a readable image (unknown or corrupt format)") from e
+        raise InputError(f"{path}: not a readable image (unknown or corrupt format)") from e
     except PermissionError as e:
-        raise ValueError(f"{path}: cannot read the image file (permission denied)") from e
+        raise InputError(f"{path}: cannot read the image file (permission denied)") from e
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
-        raise ValueError(f"{path}: image too large to decode safely ({e})") from e
+        raise InputError(f"{path}: image too large to decode safely ({e})") from e
     except (OSError, SyntaxError, ValueError, EOFError, IndexError, TypeError) as e:
         # Pillow signals truncated/corrupt data with OSError ("image file is truncated"), SyntaxError
         # (broken headers) and a few others depending on the codec
-        raise ValueError(f"{path}: corrupt or truncated image ({type(e).__name__}: {e})") from e
+        raise InputError(f"{path}: corrupt or truncated image ({type(e).__name__}: {e})") from e
 
 
 def _to_array(im, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -104,7 +108,7 @@ def _to_array(im, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         im = ImageOps.exif_transpose(im)
     except Exception as e:  # a broken EXIF block must not be fatal... but must not be silent either
-        warnings.warn(f"{path}: ignoring unreadable EXIF orientation ({e})", stacklevel=3)
+        warnings.warn(f"{path}: ignoring unreadable EXIF orientation ({e})", VoxelTTOWarning, stacklevel=3)
     mode = im.mode
     alpha = None
     if mode == "P" or mode == "PA":
@@ -137,13 +141,13 @@ def _to_array(im, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         try:
             col = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
         except Exception as e:
-            raise ValueError(f"{path}: unsupported image mode {mode!r}") from e
+            raise InputError(f"{path}: unsupported image mode {mode!r}") from e
     if col.ndim != 3 or col.shape[0] == 0 or col.shape[1] == 0:
-        raise ValueError(f"{path}: decoded to an empty or malformed array {col.shape}")
+        raise InputError(f"{path}: decoded to an empty or malformed array {col.shape}")
     if col.shape[-1] == 1:
         col = np.repeat(col, 3, axis=-1)
     if not np.isfinite(col).all():
-        raise ValueError(f"{path}: image holds non-finite values")
+        raise InputError(f"{path}: image holds non-finite values")
     return np.ascontiguousarray(col), alpha
 
 
@@ -202,9 +206,9 @@ def load_images(
     unreadable file raises.
     """
     if size_policy not in SIZE_POLICIES:
-        raise ValueError(f"size_policy must be one of {SIZE_POLICIES}, got {size_policy!r}")
+        raise InputError(f"size_policy must be one of {SIZE_POLICIES}, got {size_policy!r}")
     if not paths:
-        raise ValueError("no image files given")
+        raise InputError("no image files given")
     imgs, ok_paths, errors = [], [], []
     it = paths
     if progress:
@@ -220,7 +224,7 @@ def load_images(
                 raise
             errors.append(str(e))
     if not imgs:
-        raise ValueError("none of the images could be read: " + "; ".join(errors[:3]))
+        raise InputError("none of the images could be read: " + "; ".join(errors[:3]))
     out, tfs = fit_to_size(imgs, [str(p) for p in ok_paths], size_policy=size_policy, size=size)
     return out, tfs, ok_paths, errors
 
@@ -231,7 +235,7 @@ def fit_to_size(
     """Bring (C, H, W) images of possibly different sizes to one size by ``size_policy``
     (module docstring); returns the stacked images and each one's :class:`ImageTransform`."""
     if size_policy not in SIZE_POLICIES:
-        raise ValueError(f"size_policy must be one of {SIZE_POLICIES}, got {size_policy!r}")
+        raise InputError(f"size_policy must be one of {SIZE_POLICIES}, got {size_policy!r}")
     sizes = [tuple(im.shape[-2:]) for im in imgs]
     common = tuple(size) if size is not None else Counter(sizes).most_common(1)[0][0]
     H, W = int(common[0]), int(common[1])
@@ -239,11 +243,11 @@ def fit_to_size(
     policy = size_policy
     listing = lambda items: ", ".join(f"{p} ({s[0]}x{s[1]})" for p, s in items[:5])  # noqa: E731
     if odd and policy == "error":
-        raise ValueError(f"images differ in size from {H}x{W}: {listing(odd)}")
+        raise InputError(f"images differ in size from {H}x{W}: {listing(odd)}")
     if odd and policy == "auto":
         bad = [(p, s) for p, s in odd if abs((s[1] / s[0]) / (W / H) - 1.0) > 0.01]
         if bad:
-            raise ValueError(
+            raise InputError(
                 f"images have different aspect ratios than {H}x{W}: {listing(bad)}; "
                 "pass size_policy='center_crop' (or 'resize') to accept that"
             )
@@ -274,10 +278,20 @@ def transform_K(K: Tensor, tf: ImageTransform) -> Tensor:
     return S @ K
 
 
+def resize_depth_nearest(depth: Tensor, height: int, width: int) -> Tensor:
+    """(N, H, W) -> (N, height, width) by nearest pixel centre.
+
+    Depth must not be interpolated across edges (that invents floating points), so each output
+    pixel centre takes the input pixel it falls into; invalid (0) stays invalid.
+    """
+    n, h, w = depth.shape
+    ys = ((torch.arange(height, dtype=torch.float64) + 0.5) * (h / height)).floor().long().clamp_(0, h - 1)
+    xs = ((torch.arange(width, dtype=torch.float64) + 0.5) * (w / width)).floor().long().clamp_(0, w - 1)
+    return depth[:, ys.to(depth.device)][:, :, xs.to(depth.device)]
+
+
 def transform_map(x: Tensor, tf: ImageTransform) -> Tensor:
     """A per-pixel map (H, W) (depth, mask) through ``tf`` with nearest pixel centres."""
-    from voxeltto.data.views import resize_depth_nearest
-
     x = x[tf.top : tf.top + tf.crop_h, tf.left : tf.left + tf.crop_w]
     return resize_depth_nearest(x[None], tf.height, tf.width)[0]
 
@@ -331,7 +345,7 @@ def load_depth_png(path: str | Path, scale: float) -> Tensor:
     path = Path(path)
     im = _open(path)
     if not (im.mode.startswith("I;16") or im.mode in ("I", "L")):
-        raise ValueError(f"{path}: depth PNG must be single-channel 16-bit, got mode {im.mode!r}")
+        raise InputError(f"{path}: depth PNG must be single-channel 16-bit, got mode {im.mode!r}")
     a = np.asarray(im).astype(np.float64)
     return torch.from_numpy((a / float(scale)).astype(np.float32))
 

@@ -22,6 +22,7 @@ import torch
 
 from voxeltto.core import Cameras
 from voxeltto.core.cameras import OPENGL_TO_OPENCV
+from voxeltto.core.errors import InputError, InputNotFoundError
 
 from .atomic import atomic_write_text
 from .poses import rigid_pose_4x4
@@ -56,9 +57,9 @@ class NerfstudioFrame:
 
 def _finite_number(v: Any, key: str, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ValueError(f"{where}: '{key}' must be a number, got {v!r}")
+        raise InputError(f"{where}: '{key}' must be a number, got {v!r}")
     if not math.isfinite(float(v)):
-        raise ValueError(f"{where}: '{key}' is not finite")
+        raise InputError(f"{where}: '{key}' is not finite")
     return float(v)
 
 
@@ -72,11 +73,11 @@ def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, 
     if path.is_dir():
         path = path / "transforms.json"
     if not path.is_file():
-        raise ValueError(f"{path}: transforms.json not found")
+        raise InputNotFoundError(f"{path}: transforms.json not found")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
+        raise InputError(f"{path}: not valid JSON ({e})") from e
     return parse_transforms(data, path.parent, str(path))
 
 
@@ -85,42 +86,42 @@ def parse_transforms(
 ) -> tuple[list[NerfstudioFrame], dict[str, Any]]:
     """:func:`read_transforms` on an already parsed JSON object; frames from ``data[key]``."""
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: top level must be a JSON object")
+        raise InputError(f"{path}: top level must be a JSON object")
     frames = data.get(key)
     if not isinstance(frames, list) or not frames:
-        raise ValueError(f"{path}: needs a non-empty '{key}' list")
+        raise InputError(f"{path}: needs a non-empty '{key}' list")
     out = []
     for i, fr in enumerate(frames):
         where = f"{path}: {key}[{i}]"
         if not isinstance(fr, dict):
-            raise ValueError(f"{where}: must be an object")
+            raise InputError(f"{where}: must be an object")
         get = lambda k, fr=fr: fr.get(k, data.get(k))  # noqa: E731 (per-frame value wins)
         fp = fr.get("file_path")
         if not isinstance(fp, str) or not fp:
-            raise ValueError(f"{where}: needs a 'file_path' string")
+            raise InputError(f"{where}: needs a 'file_path' string")
         if "transform_matrix" not in fr:
-            raise ValueError(f"{where}: needs a 'transform_matrix'")
+            raise InputError(f"{where}: needs a 'transform_matrix'")
         c2w_gl = _matrix(fr["transform_matrix"], where)
         model = get("camera_model") or "OPENCV"
         if not isinstance(model, str):
-            raise ValueError(f"{where}: 'camera_model' must be a string")
+            raise InputError(f"{where}: 'camera_model' must be a string")
         if model in _REFUSED:
-            raise ValueError(f"{where}: camera_model {model} is not supported (pinhole/OPENCV only)")
+            raise InputError(f"{where}: camera_model {model} is not supported (pinhole/OPENCV only)")
         if model not in _MODELS:
-            raise ValueError(f"{where}: unknown camera_model {model!r}")
+            raise InputError(f"{where}: unknown camera_model {model!r}")
         vals = {}
         for k in ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x"):
             v = get(k)
             vals[k] = None if v is None else _finite_number(v, k, where)
         if vals["fl_x"] is None and vals["camera_angle_x"] is None:
-            raise ValueError(f"{where}: needs 'fl_x' (or 'camera_angle_x')")
+            raise InputError(f"{where}: needs 'fl_x' (or 'camera_angle_x')")
         if vals["fl_y"] is None:
             vals["fl_y"] = vals["fl_x"]
         for k in ("fl_x", "fl_y", "w", "h"):
             if vals[k] is not None and vals[k] <= 0:
-                raise ValueError(f"{where}: '{k}' must be positive, got {vals[k]}")
+                raise InputError(f"{where}: '{k}' must be positive, got {vals[k]}")
         if vals["camera_angle_x"] is not None and not 0 < vals["camera_angle_x"] < math.pi:
-            raise ValueError(f"{where}: 'camera_angle_x' must be in (0, pi)")
+            raise InputError(f"{where}: 'camera_angle_x' must be in (0, pi)")
         dist = {}
         for k in _DIST_KEYS:
             v = get(k)
@@ -129,7 +130,7 @@ def parse_transforms(
         if model == "PINHOLE":
             dist = {}
         if dist.get("k4", 0.0) != 0.0:
-            raise ValueError(f"{where}: k4 is only meaningful for fisheye models, which are not supported")
+            raise InputError(f"{where}: k4 is only meaningful for fisheye models, which are not supported")
         # the c2w of OpenGL axes -> OpenCV axes: flip the camera's y and z columns
         c2w = c2w_gl @ OPENGL_TO_OPENCV.double().numpy()
         fp_depth = fr.get("depth_file_path")
@@ -167,7 +168,7 @@ def frames_to_cameras(frames: list[NerfstudioFrame], height: int, width: int) ->
         w0 = f.w or width
         h0 = f.h or height
         if abs(w0 / h0 - width / height) > 0.01 * (width / height):
-            raise ValueError(
+            raise InputError(
                 f"{f.file_path}: image is {width}x{height} but transforms say {w0}x{h0} "
                 f"(different aspect ratio)"
             )

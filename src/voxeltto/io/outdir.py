@@ -32,7 +32,9 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from voxeltto import __version__
 from voxeltto.core.errors import OutputError
+from voxeltto.io.atomic import TMP_TAG, atomic_write_text, current_umask
 
 __all__ = ["MANIFEST", "check_output_dir", "check_output_file", "clean_stale", "is_our_output",
            "register_output", "staged_output"]
@@ -171,8 +173,6 @@ def _stale_pid(name: str, kinds: tuple[str, ...]) -> int | None:
 def clean_stale(target: str | Path) -> list[Path]:
     """Remove what runs that died left behind: the hidden staging / old-output siblings of
     ``target`` and, inside an output of ours, hidden staging folders and temporary files."""
-    from voxeltto.io.atomic import TMP_TAG
-
     target = _real(target)
     removed: list[Path] = []
 
@@ -295,17 +295,12 @@ def register_output(path: str | Path) -> None:
 
 
 def _write_manifest(folder: Path, files: list[str]) -> None:
-    from voxeltto import __version__
-    from voxeltto.io.atomic import atomic_write_text
-
     atomic_write_text(folder / MANIFEST, json.dumps(
         {"voxeltto_output": 1, "voxeltto": __version__, "files": files}, indent=1) + "\n")
 
 
 def _fix_modes(root: Path) -> None:
     """mkdtemp makes 0700 folders: give the tree the umask's modes (0755 / 0644 under 022)."""
-    from voxeltto.io.atomic import current_umask
-
     um = current_umask()
     for dirpath, _, filenames in os.walk(root):
         os.chmod(dirpath, 0o777 & ~um)

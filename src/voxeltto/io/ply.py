@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from voxeltto.core.errors import InputError, InputNotFoundError
+
 from ..core.gaussians import Gaussians
 from ..core.sh import sh_degree_of
 from .atomic import atomic_path
@@ -93,20 +95,20 @@ def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:
     """The vertex properties of a PLY file as float64 arrays keyed by name (no activation)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"PLY file {path} does not exist")
+        raise InputNotFoundError(f"PLY file {path} does not exist")
     with open(path, "rb") as f:
         head = f.read(4096)
     if not head.startswith(b"ply"):
-        raise ValueError(f"{path} is not a readable PLY file: it does not start with 'ply'; pass a 3DGS .ply")
+        raise InputError(f"{path} is not a readable PLY file: it does not start with 'ply'; pass a 3DGS .ply")
     end = head.find(b"end_header")
     if end >= 0 and any(b > 127 for b in head[:end]):
-        raise ValueError(f"{path} is not a readable PLY file: its header holds non-text bytes (corrupted?)")
+        raise InputError(f"{path} is not a readable PLY file: its header holds non-text bytes (corrupted?)")
     try:
         ply = PlyData.read(str(path))
     except Exception as e:
-        raise ValueError(f"{path} is not a readable PLY file: {e}") from e
+        raise InputError(f"{path} is not a readable PLY file: {e}") from e
     if "vertex" not in ply:
-        raise ValueError(f"{path} has no 'vertex' element")
+        raise InputError(f"{path} has no 'vertex' element")
     v = ply["vertex"].data
     return {nm: np.asarray(v[nm], dtype=np.float64) for nm in v.dtype.names}
 
@@ -124,13 +126,13 @@ def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=Non
                 "rot_0", "rot_1", "rot_2", "rot_3"]
     missing = [nm for nm in required if nm not in raw]
     if missing:
-        raise ValueError(f"{path} is not a 3DGS PLY: missing properties {missing}")
+        raise InputError(f"{path} is not a 3DGS PLY: missing properties {missing}")
     n_rest = sum(1 for nm in raw if nm.startswith("f_rest_"))
     if n_rest % 3 or (n_rest // 3 + 1) not in (1, 4, 9, 16):
-        raise ValueError(f"{path}: {n_rest} f_rest_* properties is not 3 * ((d+1)^2 - 1) for d in 0..3")
+        raise InputError(f"{path}: {n_rest} f_rest_* properties is not 3 * ((d+1)^2 - 1) for d in 0..3")
     rest_names = [f"f_rest_{i}" for i in range(n_rest)]
     if any(nm not in raw for nm in rest_names):
-        raise ValueError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1}")
+        raise InputError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1}")
     k = n_rest // 3 + 1
     n = len(raw["x"])
 
@@ -147,7 +149,7 @@ def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=Non
     for name, a in (("positions", means), ("SH", sh), ("opacity", logit), ("scales", log_scale),
                     ("rotations", quats)):
         if not np.isfinite(a).all():
-            raise ValueError(f"{path}: {int((~np.isfinite(a)).sum())} non-finite {name} value(s)")
+            raise InputError(f"{path}: {int((~np.isfinite(a)).sum())} non-finite {name} value(s)")
     opac = 1.0 / (1.0 + np.exp(-logit))
 
     def t(a):

@@ -6,6 +6,8 @@ from typing import Any
 
 import numpy as np
 
+from voxeltto.core.errors import InputError
+
 __all__ = ["rigid_pose_4x4"]
 
 
@@ -18,14 +20,14 @@ def rigid_pose_4x4(value: Any, where: str, what: str = "pose") -> np.ndarray:
     try:
         a = np.array(value, dtype=np.float64)
     except (ValueError, TypeError) as e:
-        raise ValueError(f"{where}: {what} is not a numeric matrix") from e
+        raise InputError(f"{where}: {what} is not a numeric matrix") from e
     if a.shape not in ((4, 4), (3, 4)):
-        raise ValueError(f"{where}: {what} must be 4x4 or 3x4, got shape {a.shape}")
+        raise InputError(f"{where}: {what} must be 4x4 or 3x4, got shape {a.shape}")
     if not np.isfinite(a).all():
-        raise ValueError(f"{where}: {what} has non-finite entries")
+        raise InputError(f"{where}: {what} has non-finite entries")
     full = np.eye(4)
     full[: a.shape[0]] = a
     R = full[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: {what} rotation is not a proper rotation (scaled, sheared or mirrored)")
+        raise InputError(f"{where}: {what} rotation is not a proper rotation (scaled, sheared or mirrored)")
     return full

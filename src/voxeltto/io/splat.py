@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError, InputNotFoundError
+
 from ..core.gaussians import Gaussians
 from ..core.sh import SH_C0
 from .atomic import atomic_write_bytes
@@ -68,10 +70,10 @@ def read_splat(path: str | Path) -> Gaussians:
     file's 8-bit quantisation)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f".splat file {path} does not exist")
+        raise InputNotFoundError(f".splat file {path} does not exist")
     data = path.read_bytes()
     if len(data) % SPLAT_DTYPE.itemsize:
-        raise ValueError(f"{path}: {len(data)} bytes is not a whole number of 32-byte splat records")
+        raise InputError(f"{path}: {len(data)} bytes is not a whole number of 32-byte splat records")
     rec = np.frombuffer(data, dtype=SPLAT_DTYPE)
     rgba = rec["rgba"].astype(np.float64) / 255.0
     q = (rec["rot"].astype(np.float64) - 128.0) / 128.0
