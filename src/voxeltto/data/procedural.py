@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from voxeltto.core import Cameras, intrinsics_matrix
+from voxeltto.core.errors import InputError
 
 from .textures import eval_texture, random_texture
 from .views import Views
@@ -168,7 +169,7 @@ def _free(
 def make_scene(seed: int, kind: str = "room") -> Scene:
     """A random scene of ``kind`` ("room", "object" or "outdoor"), deterministic in (seed, kind)."""
     if kind not in SCENE_KINDS:
-        raise ValueError(f"unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
+        raise InputError(f"unknown scene kind {kind!r}; expected one of {SCENE_KINDS}")
     rng = np.random.default_rng([int(seed), SCENE_KINDS.index(kind), 7919])
     prims: list[Primitive] = []
     placed: list[tuple[float, float, float]] = []
@@ -408,11 +409,11 @@ def make_trajectory(
     ``hfov_deg``, principal point jittered by up to 2 % of the image).
     """
     if kind not in TRAJECTORY_KINDS:
-        raise ValueError(f"unknown trajectory kind {kind!r}; expected one of {TRAJECTORY_KINDS}")
+        raise InputError(f"unknown trajectory kind {kind!r}; expected one of {TRAJECTORY_KINDS}")
     if n < 1:
-        raise ValueError(f"need at least one camera, got n={n}")
+        raise InputError(f"need at least one camera, got n={n}")
     if height <= 0 or width <= 0:
-        raise ValueError(f"image size must be positive, got {height}x{width}")
+        raise InputError(f"image size must be positive, got {height}x{width}")
     rng = np.random.default_rng([int(seed), int(scene.seed), TRAJECTORY_KINDS.index(kind), 104729])
     c0 = np.array(scene.cam_center)
     ext = np.array(scene.cam_extent)
@@ -710,7 +711,7 @@ def render_views(
     n = len(cams)
     vb = views_per_batch or (1 if dev.type == "cpu" else n)
     if vb < 1:
-        raise ValueError(f"views_per_batch must be positive, got {views_per_batch}")
+        raise InputError(f"views_per_batch must be positive, got {views_per_batch}")
     images = torch.empty(n, 3, H, W, dtype=torch.float32, device=dev)
     depths = torch.empty(n, H, W, dtype=torch.float32, device=dev)
     it = range(0, n, vb)

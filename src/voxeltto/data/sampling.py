@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from voxeltto.core.config import Config, register_preset
+from voxeltto.core.errors import ConfigError, InputError, VoxelTTOWarning
 
 from .datasets.base import SceneDataset
 from .procedural import SCENE_KINDS, TRAJECTORY_KINDS, make_scene, make_trajectory, render_views
@@ -46,12 +47,12 @@ def sample_frame_indices(
     """``n`` sorted distinct frame indices whose first-to-last distance lies in ``gap`` (clipped
     to what the scene allows; never below n - 1)."""
     if n < 1:
-        raise ValueError(f"need at least one frame, got n={n}")
+        raise ConfigError(f"need at least one frame, got n={n}")
     if num_frames < n:
-        raise ValueError(f"scene has {num_frames} frames, fewer than the {n} requested")
+        raise InputError(f"scene has {num_frames} frames, fewer than the {n} requested")
     gmin, gmax = int(gap[0]), int(gap[1])
     if gmin < 0 or gmax < gmin:
-        raise ValueError(f"frame gap must satisfy 0 <= min <= max, got {gap}")
+        raise ConfigError(f"frame gap must satisfy 0 <= min <= max, got {gap}")
     if n == 1:
         return [int(rng.integers(0, num_frames))]
     lo = max(gmin, n - 1)
@@ -69,7 +70,7 @@ def split_context_target(
 ) -> tuple[list, list]:
     """Context positions spread evenly over 0..n-1 (first and last included) and the targets."""
     if not 1 <= n_context <= n:
-        raise ValueError(f"n_context must be in 1..{n}, got {n_context}")
+        raise ConfigError(f"n_context must be in 1..{n}, got {n_context}")
     if n_context == 1:
         ctx = [0]
     else:
@@ -103,7 +104,7 @@ class ClipSource:
 
     def __post_init__(self) -> None:
         if not (self.weight >= 0 and math.isfinite(self.weight)):
-            raise ValueError(f"source weight must be finite and >= 0, got {self.weight}")
+            raise ConfigError(f"source weight must be finite and >= 0, got {self.weight}")
         self.name = self.name or self.dataset.name
         self.frame_gap = tuple(self.frame_gap or self.dataset.frame_gap)
 
@@ -127,7 +128,7 @@ class ProceduralDataset(SceneDataset):
         seed: int = 0,
     ) -> None:
         if num_scenes < 1 or frames_per_scene < 1:
-            raise ValueError("procedural dataset needs at least one scene and one frame")
+            raise ConfigError("procedural dataset needs at least one scene and one frame")
         self.num_scenes, self.n, self.height, self.width = num_scenes, frames_per_scene, height, width
         self.kinds, self.trajectories, self.seed = tuple(kinds), tuple(trajectories), seed
         nk, nt = len(self.kinds), len(self.trajectories)
@@ -149,7 +150,7 @@ class ProceduralDataset(SceneDataset):
             kind, traj, s = scene.split("-")
             s = int(s)
         except ValueError as e:
-            raise ValueError(f"procedural: bad scene id {scene!r} (expected kind-trajectory-seed)") from e
+            raise InputError(f"procedural: bad scene id {scene!r} (expected kind-trajectory-seed)") from e
         idx = self._pick(self.n, indices, f"procedural/{scene}")
         sc = make_scene(s, kind)
         cams = make_trajectory(sc, self.n, traj, self.height, self.width, seed=s)
@@ -191,16 +192,16 @@ class ClipSampler:
         if isinstance(sources, ClipSource):
             sources = [sources]
         if not sources:
-            raise ValueError("ClipSampler needs at least one source")
+            raise ConfigError("ClipSampler needs at least one source")
         if not 1 <= min_frames <= max_frames:
-            raise ValueError(f"need 1 <= min_frames <= max_frames, got {min_frames}, {max_frames}")
+            raise ConfigError(f"need 1 <= min_frames <= max_frames, got {min_frames}, {max_frames}")
         if crop not in ("center", "random"):
-            raise ValueError(f"crop must be 'center' or 'random', got {crop!r}")
+            raise ConfigError(f"crop must be 'center' or 'random', got {crop!r}")
         if on_error not in ("raise", "resample"):
-            raise ValueError(f"on_error must be 'raise' or 'resample', got {on_error!r}")
+            raise ConfigError(f"on_error must be 'raise' or 'resample', got {on_error!r}")
         w = np.array([s.weight for s in sources], dtype=np.float64)
         if w.sum() <= 0:
-            raise ValueError("source weights sum to zero")
+            raise ConfigError("source weights sum to zero")
         self.sources, self.p = sources, w / w.sum()
         self.min_frames, self.max_frames = min_frames, max_frames
         self.n_context, self.targets_include_context = n_context, targets_include_context
@@ -221,7 +222,7 @@ class ClipSampler:
             el = [(s, src.dataset.num_frames(s)) for s in names]
             el = [(s, n) for s, n in el if n >= self.min_frames]
             if not el:
-                raise ValueError(f"source {src.name}: no scene has >= {self.min_frames} frames")
+                raise InputError(f"source {src.name}: no scene has >= {self.min_frames} frames")
             self._eligible[k] = el
         return self._eligible[k]
 
@@ -234,8 +235,8 @@ class ClipSampler:
                 if self.on_error == "raise":
                     raise
                 self.failures.append(str(e))
-                warnings.warn(f"clip {index}: {e}; drawing another", stacklevel=2)
-        raise ValueError(f"clip {index}: 20 attempts failed; last error: {self.failures[-1]}")
+                warnings.warn(f"clip {index}: {e}; drawing another", VoxelTTOWarning, stacklevel=2)
+        raise InputError(f"clip {index}: 20 attempts failed; last error: {self.failures[-1]}")
 
     def _sample(self, index: int, rng: np.random.Generator) -> Clip:
         k = int(rng.choice(len(self.sources), p=self.p))

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from voxeltto.core.errors import InputError
+
 __all__ = ["TEXTURE_KINDS", "random_texture", "eval_texture", "value_noise"]
 
 TEXTURE_KINDS = ("checker", "stripes", "noise", "gradient", "patch")
@@ -66,7 +68,7 @@ def random_texture(rng: np.random.Generator, kind: str | None = None, scale: flo
     """A random texture spec (plain JSON-able dict). ``scale`` is the typical feature size in metres."""
     kind = kind or str(rng.choice(TEXTURE_KINDS))
     if kind not in TEXTURE_KINDS:
-        raise ValueError(f"unknown texture kind {kind!r}; expected one of {TEXTURE_KINDS}")
+        raise InputError(f"unknown texture kind {kind!r}; expected one of {TEXTURE_KINDS}")
     spec: dict[str, Any] = {
         "kind": kind,
         "c1": _rand_color(rng),

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from voxeltto.core.errors import InputError, InputNotFoundError
 from voxeltto.io.atomic import atomic_path, atomic_write_text
 from voxeltto.io.poses import rigid_pose_4x4
 
@@ -20,11 +21,11 @@ __all__ = ["read_json", "write_json", "save_npy", "load_npy", "check_pose", "rod
 
 def read_json(path: Path) -> Any:
     if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+        raise InputNotFoundError(f"{path}: file not found")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
+        raise InputError(f"{path}: not valid JSON ({e})") from e
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -38,11 +39,11 @@ def save_npy(path: Path, a: np.ndarray) -> None:
 
 def load_npy(path: Path) -> np.ndarray:
     if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+        raise InputNotFoundError(f"{path}: file not found")
     try:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path}: unreadable .npy ({e})") from e
+        raise InputError(f"{path}: unreadable .npy ({e})") from e
 
 
 def check_pose(M: np.ndarray, where: str) -> np.ndarray:

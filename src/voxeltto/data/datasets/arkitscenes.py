@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError, InputNotFoundError
 from voxeltto.io.images import load_depth_png, load_image, save_depth_png, save_image
 
 from ..inputs import assemble_views
@@ -35,41 +36,41 @@ DEPTH_SCALE = 1000.0
 def read_traj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps (T,), w2c (T, 4, 4)) of a .traj file."""
     if not path.is_file():
-        raise ValueError(f"{path}: trajectory file not found")
+        raise InputNotFoundError(f"{path}: trajectory file not found")
     ts, mats = [], []
     for ln, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         tok = line.split()
         if not tok:
             continue
         if len(tok) != 7:
-            raise ValueError(f"{path}:{ln}: expected 7 columns (ts rx ry rz tx ty tz), got {len(tok)}")
+            raise InputError(f"{path}:{ln}: expected 7 columns (ts rx ry rz tx ty tz), got {len(tok)}")
         try:
             v = np.array([float(t) for t in tok])
         except ValueError as e:
-            raise ValueError(f"{path}:{ln}: non-numeric value") from e
+            raise InputError(f"{path}:{ln}: non-numeric value") from e
         if not np.isfinite(v).all():
-            raise ValueError(f"{path}:{ln}: non-finite value")
+            raise InputError(f"{path}:{ln}: non-finite value")
         M = np.eye(4)
         M[:3, :3] = rodrigues(v[1:4])
         M[:3, 3] = v[4:7]
         ts.append(v[0])
         mats.append(M)
     if not ts:
-        raise ValueError(f"{path}: empty trajectory")
+        raise InputError(f"{path}: empty trajectory")
     return np.array(ts), np.stack(mats)
 
 
 def read_pincam(path: Path) -> tuple[int, int, np.ndarray]:
     """(width, height, K) of a .pincam file."""
     if not path.is_file():
-        raise ValueError(f"{path}: intrinsics file not found")
+        raise InputNotFoundError(f"{path}: intrinsics file not found")
     tok = path.read_text(encoding="utf-8", errors="replace").split()
     try:
         v = [float(t) for t in tok]
     except ValueError as e:
-        raise ValueError(f"{path}: non-numeric intrinsics") from e
+        raise InputError(f"{path}: non-numeric intrinsics") from e
     if len(v) != 6 or not np.isfinite(v).all() or min(v[:4]) <= 0:
-        raise ValueError(f"{path}: expected 'w h fx fy cx cy' with positive sizes and focals")
+        raise InputError(f"{path}: expected 'w h fx fy cx cy' with positive sizes and focals")
     w, h, fx, fy, cx, cy = v
     return int(w), int(h), np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
@@ -121,11 +122,11 @@ class ARKitScenes(SceneDataset):
             t = _ts(s, fd)
             j = int(np.argmin(np.abs(ts - t)))
             if abs(ts[j] - t) > self.max_dt:
-                raise ValueError(f"arkitscenes/{scene}: no pose within {self.max_dt}s of frame {s}")
+                raise InputError(f"arkitscenes/{scene}: no pose within {self.max_dt}s of frame {s}")
             img = load_image(fd / "lowres_wide" / f"{s}.png")
             w, h, K = read_pincam(fd / "lowres_wide_intrinsics" / f"{s}.pincam")
             if (h, w) != tuple(img.shape[-2:]):
-                raise ValueError(
+                raise InputError(
                     f"arkitscenes/{scene}: {s}.pincam says {w}x{h}, image is {img.shape[-1]}x{img.shape[-2]}"
                 )
             imgs.append(img)
@@ -134,7 +135,7 @@ class ARKitScenes(SceneDataset):
             if load_depth:
                 d = load_depth_png(fd / "lowres_depth" / f"{s}.png", DEPTH_SCALE)
                 if tuple(d.shape) != (h, w):
-                    raise ValueError(
+                    raise InputError(
                         f"arkitscenes/{scene}: depth {s}.png is {tuple(d.shape)}, image {(h, w)}"
                     )
                 depths.append(d)
@@ -152,7 +153,7 @@ def _ts(stem: str, where: Path) -> float:
     try:
         return float(stem.rsplit("_", 1)[1])
     except (IndexError, ValueError) as e:
-        raise ValueError(f"{where}: frame name {stem!r} is not <video_id>_<timestamp>") from e
+        raise InputError(f"{where}: frame name {stem!r} is not <video_id>_<timestamp>") from e
 
 
 def write_arkitscenes_copy(

@@ -11,6 +11,8 @@ from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import ClassVar
 
+from voxeltto.core.errors import InputError, InputNotFoundError
+
 from ..views import Views
 
 __all__ = ["SceneDataset", "DATASETS", "register_dataset", "get_dataset"]
@@ -25,7 +27,7 @@ def register_dataset(cls: type[SceneDataset]) -> type[SceneDataset]:
 
 def get_dataset(name: str, root: str | Path, **kw) -> SceneDataset:
     if name not in DATASETS:
-        raise ValueError(f"unknown dataset {name!r}; known: {sorted(DATASETS)}")
+        raise InputError(f"unknown dataset {name!r}; known: {sorted(DATASETS)}")
     return DATASETS[name](root, **kw)
 
 
@@ -43,7 +45,7 @@ class SceneDataset(ABC):
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
-            raise ValueError(f"{self.name}: dataset root {self.root} is not a folder")
+            raise InputNotFoundError(f"{self.name}: dataset root {self.root} is not a folder")
 
     @abstractmethod
     def scenes(self) -> list[str]:
@@ -62,7 +64,7 @@ class SceneDataset(ABC):
 
     def _check_scene(self, scene: str) -> None:
         if scene not in self.scenes():
-            raise ValueError(f"{self.name}: no scene {scene!r} under {self.root}")
+            raise InputError(f"{self.name}: no scene {scene!r} under {self.root}")
 
     @staticmethod
     def _pick(n: int, indices: list[int] | None, where: str) -> list[int]:
@@ -71,5 +73,5 @@ class SceneDataset(ABC):
         idx = [int(i) for i in indices]
         bad = [i for i in idx if not 0 <= i < n]
         if bad:
-            raise ValueError(f"{where}: frame indices {bad[:5]} out of range for {n} frames")
+            raise InputError(f"{where}: frame indices {bad[:5]} out of range for {n} frames")
         return idx

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from voxeltto.core.errors import InputError
 from voxeltto.io.images import save_image
 from voxeltto.io.nerfstudio import write_transforms
 
@@ -67,7 +68,7 @@ class DL3DV(SceneDataset):
         for f in self.image_folders:
             if (d / f).is_dir():
                 return f
-        raise ValueError(f"dl3dv: {d} has none of the image folders {self.image_folders}")
+        raise InputError(f"dl3dv: {d} has none of the image folders {self.image_folders}")
 
     def frames(self, scene: str) -> list[str]:
         from voxeltto.io.nerfstudio import read_transforms

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError, InputNotFoundError
 from voxeltto.io.images import load_image, save_image
 
 from ..inputs import assemble_views
@@ -44,7 +45,7 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     P = np.asarray(P, dtype=np.float64)[:3, :4]
     M = P[:, :3]
     if not np.isfinite(P).all() or abs(np.linalg.det(M)) < 1e-12:
-        raise ValueError("projection matrix is singular or non-finite")
+        raise InputError("projection matrix is singular or non-finite")
     if np.linalg.det(M) < 0:  # P is defined up to scale, including its sign
         P, M = -P, -M
     # RQ decomposition via QR of the row-reversed transpose
@@ -91,8 +92,8 @@ class DTU(SceneDataset):
                     with np.load(p, allow_pickle=False) as z:
                         return p, {k: np.asarray(z[k]) for k in z.files}
                 except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-                    raise ValueError(f"{p}: unreadable cameras file ({e})") from e
-        raise ValueError(f"dtu: {d} has no cameras.npz / cameras_sphere.npz")
+                    raise InputError(f"{p}: unreadable cameras file ({e})") from e
+        raise InputError(f"dtu: {d} has no cameras.npz / cameras_sphere.npz")
 
     def load(self, scene: str, indices=None, *, load_depth: bool = True) -> Views:
         stems = self.frames(scene)
@@ -103,14 +104,14 @@ class DTU(SceneDataset):
             k = int(stems[i])
             wm, sm = cams.get(f"world_mat_{k}"), cams.get(f"scale_mat_{k}", np.eye(4))
             if wm is None:
-                raise ValueError(f"{path}: no world_mat_{k} for image {stems[i]}.png")
+                raise InputError(f"{path}: no world_mat_{k} for image {stems[i]}.png")
             if wm.shape not in ((4, 4), (3, 4)) or sm.shape != (4, 4):
-                raise ValueError(f"{path}: world_mat_{k} / scale_mat_{k} have shapes {wm.shape} / {sm.shape}")
+                raise InputError(f"{path}: world_mat_{k} / scale_mat_{k} have shapes {wm.shape} / {sm.shape}")
             P = wm[:3, :4] @ sm if self.normalized else wm[:3, :4]
             try:
                 K, w2c = decompose_projection(P)
             except ValueError as e:
-                raise ValueError(f"{path}: world_mat_{k}: {e}") from e
+                raise InputError(f"{path}: world_mat_{k}: {e}") from e
             K[0, 2] += 0.5
             K[1, 2] += 0.5
             imgs.append(load_image(self.root / scene / "image" / f"{stems[i]}.png"))
@@ -174,7 +175,7 @@ class DTUEvaluation:
                 self.root = cand
                 break
         else:
-            raise ValueError(f"dtu eval: no ObsMask/ folder under {root} (expected the 'MVS Data' layout)")
+            raise InputError(f"dtu eval: no ObsMask/ folder under {root} (expected the 'MVS Data' layout)")
 
     def load(self, scan: int) -> dict:
         """{"points": (P, 3) float64 mm, "obs_mask": bool grid, "bb": (2, 3), "res": float, "plane": (4,)}."""
@@ -183,14 +184,14 @@ class DTUEvaluation:
 
         ply = self.root / "Points" / "stl" / f"stl{scan:03d}_total.ply"
         if not ply.is_file():
-            raise ValueError(f"dtu eval: {ply} not found")
+            raise InputNotFoundError(f"dtu eval: {ply} not found")
         try:
             v = PlyData.read(str(ply))["vertex"]
             pts = np.stack([np.asarray(v["x"]), np.asarray(v["y"]), np.asarray(v["z"])], -1).astype(
                 np.float64
             )
         except Exception as e:  # plyfile raises several types on malformed files
-            raise ValueError(f"{ply}: unreadable PLY ({type(e).__name__}: {e})") from e
+            raise InputError(f"{ply}: unreadable PLY ({type(e).__name__}: {e})") from e
         om = self.root / "ObsMask" / f"ObsMask{scan}_10.mat"
         pl = self.root / "ObsMask" / f"Plane{scan}.mat"
         try:
@@ -203,13 +204,13 @@ class DTUEvaluation:
                 np.asarray(p["P"], np.float64).reshape(-1),
             )
         except FileNotFoundError as e:
-            raise ValueError(f"dtu eval: {e.filename} not found") from e
+            raise InputNotFoundError(f"dtu eval: {e.filename} not found") from e
         except (KeyError, ValueError, TypeError, IndexError, OSError) as e:
-            raise ValueError(
+            raise InputError(
                 f"dtu eval scan {scan}: malformed ObsMask/Plane .mat ({type(e).__name__}: {e})"
             ) from e
         if bb.shape != (2, 3) or plane.shape != (4,) or obs.ndim != 3:
-            raise ValueError(f"dtu eval scan {scan}: BB must be 2x3, P 4 values and ObsMask 3-D")
+            raise InputError(f"dtu eval scan {scan}: BB must be 2x3, P 4 values and ObsMask 3-D")
         return {"points": pts, "obs_mask": obs, "bb": bb, "res": res, "plane": plane}
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError, InputNotFoundError
 from voxeltto.io.images import load_image, natural_key, save_image
 
 from ..inputs import assemble_views
@@ -51,7 +52,7 @@ class Infinigen(SceneDataset):
         self._check_scene(scene)
         d = self._dir(scene, "Image")
         if not d.is_dir():
-            raise ValueError(f"infinigen: {d} missing")
+            raise InputNotFoundError(f"infinigen: {d} missing")
         suffixes = [p.stem[len("Image_") :] for p in d.glob("Image_*.png")]
         return sorted(suffixes, key=natural_key)
 
@@ -64,14 +65,14 @@ class Infinigen(SceneDataset):
             img = load_image(self._dir(scene, "Image") / f"Image_{s}.png")
             cv = self._dir(scene, "camview") / f"camview_{s}.npz"
             if not cv.is_file():
-                raise ValueError(f"infinigen: {cv} missing")
+                raise InputNotFoundError(f"infinigen: {cv} missing")
             try:
                 with np.load(cv, allow_pickle=False) as z:
                     K, T = np.asarray(z["K"], np.float64), z["T"]
             except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-                raise ValueError(f"{cv}: unreadable camview (needs K and T): {e}") from e
+                raise InputError(f"{cv}: unreadable camview (needs K and T): {e}") from e
             if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-                raise ValueError(f"{cv}: K must be a valid 3x3 intrinsics matrix")
+                raise InputError(f"{cv}: K must be a valid 3x3 intrinsics matrix")
             c2w = check_pose(T, str(cv))
             imgs.append(img)
             Ks.append(torch.from_numpy(K))
@@ -96,7 +97,7 @@ def _half_res_depth(d: np.ndarray, hw, path: Path) -> torch.Tensor:
         spread = blk.max(-1) - blk.min(-1)
         out = np.where(spread <= 0.01 * np.abs(out), out, 0.0)
     else:
-        raise ValueError(f"{path}: depth is {d.shape}, expected {(2 * h, 2 * w)} (or {(h, w)})")
+        raise InputError(f"{path}: depth is {d.shape}, expected {(2 * h, 2 * w)} (or {(h, w)})")
     out = np.where(np.isfinite(out) & (out > 0), out, 0.0)
     return torch.from_numpy(out.astype(np.float32))
 

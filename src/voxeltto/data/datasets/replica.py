@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError
 from voxeltto.io.images import load_depth_png, load_image, save_depth_png, save_image
 
 from ..inputs import assemble_views
@@ -46,12 +47,12 @@ class Replica(SceneDataset):
         if cp.is_file():
             data = read_json(cp)
             if not isinstance(data, dict) or not isinstance(data.get("camera"), dict):
-                raise ValueError(f"{cp}: needs a 'camera' object")
+                raise InputError(f"{cp}: needs a 'camera' object")
             for k in cam:
                 if k in data["camera"]:
                     v = data["camera"][k]
                     if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v <= 0:
-                        raise ValueError(f"{cp}: camera '{k}' must be a positive number, got {v!r}")
+                        raise InputError(f"{cp}: camera '{k}' must be a positive number, got {v!r}")
                     cam[k] = float(v)
         self.camera = cam
 
@@ -73,9 +74,9 @@ class Replica(SceneDataset):
             try:
                 v = [float(x) for x in line.split()]
             except ValueError as e:
-                raise ValueError(f"{path}:{ln}: non-numeric value") from e
+                raise InputError(f"{path}:{ln}: non-numeric value") from e
             if len(v) != 16:
-                raise ValueError(f"{path}:{ln}: expected 16 numbers (a 4x4 row-major pose), got {len(v)}")
+                raise InputError(f"{path}:{ln}: expected 16 numbers (a 4x4 row-major pose), got {len(v)}")
             rows.append(check_pose(np.array(v).reshape(4, 4), f"{path}:{ln}"))
         return np.stack(rows) if rows else np.zeros((0, 4, 4))
 
@@ -90,11 +91,11 @@ class Replica(SceneDataset):
         for i in idx:
             n = int(ids[i])
             if n >= len(c2w):
-                raise ValueError(f"replica/{scene}: traj.txt has {len(c2w)} poses, frame {ids[i]} has none")
+                raise InputError(f"replica/{scene}: traj.txt has {len(c2w)} poses, frame {ids[i]} has none")
             img = load_image(res / f"frame{ids[i]}.jpg")
             h, w = img.shape[-2:]
             if (w, h) != (int(c["w"]), int(c["h"])):
-                raise ValueError(
+                raise InputError(
                     f"replica/{scene}: frame{ids[i]}.jpg is {w}x{h}, cam_params say {c['w']}x{c['h']}"
                 )
             imgs.append(img)

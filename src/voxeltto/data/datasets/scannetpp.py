@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from voxeltto.core.errors import InputError
 from voxeltto.io.images import load_depth_png, load_image, natural_key, save_depth_png, save_image
 from voxeltto.io.nerfstudio import frames_to_cameras, parse_transforms, read_transforms, write_transforms
 
@@ -47,7 +48,7 @@ class ScanNetPP(SceneDataset):
     def __init__(self, root, stream: str = "dslr", include_test: bool = True) -> None:
         super().__init__(root)
         if stream not in ("dslr", "iphone"):
-            raise ValueError(f"scannetpp: stream must be 'dslr' or 'iphone', got {stream!r}")
+            raise InputError(f"scannetpp: stream must be 'dslr' or 'iphone', got {stream!r}")
         self.stream = stream
         self.include_test = include_test
         self._cache: dict[str, list] = {}
@@ -55,7 +56,7 @@ class ScanNetPP(SceneDataset):
     def scenes(self) -> list[str]:
         d = self.root / "data"
         if not d.is_dir():
-            raise ValueError(f"scannetpp: {self.root} has no data/ folder")
+            raise InputError(f"scannetpp: {self.root} has no data/ folder")
         sub = "dslr" if self.stream == "dslr" else "iphone"
         return sorted(p.name for p in d.iterdir() if (p / sub).is_dir())
 
@@ -70,7 +71,7 @@ class ScanNetPP(SceneDataset):
                     frames = frames + parse_transforms(data, tf.parent, str(tf), key="test_frames")[0]
             img_dir = next((base / d for d in _IMAGE_DIRS if (base / d).is_dir()), None)
             if img_dir is None:
-                raise ValueError(f"scannetpp: {base} has none of {_IMAGE_DIRS}")
+                raise InputError(f"scannetpp: {base} has none of {_IMAGE_DIRS}")
             for f in frames:
                 f.file_path = img_dir / Path(f.rel_path).name
             frames.sort(key=lambda f: natural_key(f.file_path.name))
@@ -82,7 +83,7 @@ class ScanNetPP(SceneDataset):
             base = self.root / "data" / scene / "iphone"
             meta = read_json(base / "pose_intrinsic_imu.json")
             if not isinstance(meta, dict) or not meta:
-                raise ValueError(f"scannetpp: {base / 'pose_intrinsic_imu.json'} holds no frames")
+                raise InputError(f"scannetpp: {base / 'pose_intrinsic_imu.json'} holds no frames")
             self._cache[scene] = sorted(meta.items(), key=lambda kv: natural_key(kv[0]))
         return self._cache[scene]
 
@@ -130,10 +131,10 @@ class ScanNetPP(SceneDataset):
                 or "intrinsic" not in rec
                 or not ("aligned_pose" in rec or "pose" in rec)
             ):
-                raise ValueError(f"{where}: needs 'intrinsic' and 'aligned_pose'")
+                raise InputError(f"{where}: needs 'intrinsic' and 'aligned_pose'")
             K = np.asarray(rec["intrinsic"], dtype=np.float64)
             if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-                raise ValueError(f"{where}: 'intrinsic' must be a valid 3x3 matrix")
+                raise InputError(f"{where}: 'intrinsic' must be a valid 3x3 matrix")
             c2w = check_pose(rec.get("aligned_pose", rec.get("pose")), where)
             img = load_image(base / "rgb" / f"{name}.jpg")
             dpath = base / "depth" / f"{name}.png"
@@ -176,7 +177,7 @@ def write_scannetpp_copy(
         write_json(tf, data)
         return base
     if stream != "iphone":
-        raise ValueError(f"stream must be 'dslr' or 'iphone', got {stream!r}")
+        raise InputError(f"stream must be 'dslr' or 'iphone', got {stream!r}")
     d = base / "iphone"
     meta = {}
     c2w = to_np(views.cameras.c2w)
