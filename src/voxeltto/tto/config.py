@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
+from typing import Literal
 
 from voxeltto.core.config import Config, register_preset
 
-__all__ = ["TTOConfig"]
+__all__ = ["TTOConfig", "PAPER_CHOICES"]
 
 
 @dataclass
@@ -24,6 +26,11 @@ class TTOConfig(Config):
     brightness constancy, so it is on for the procedural ``tiny`` demo preset and off by default.
     ``free_space`` leaves out of the lift the given views' points that lie in front of a surface
     another given view sees (:func:`voxeltto.tto.refine.free_space_filter`): floaters.
+
+    The ``paper`` preset (``TTOConfig.preset("paper")``, :data:`PAPER_CHOICES`) is the paper's
+    route: trace rotation loss (``rot_loss="chordal"``), SmoothL1 on the normalised w2c
+    translations and on the raw pixel intrinsics, the paper's layer placement, the adapters after
+    the last step, the lift with the adapted predicted cameras and none of the additions above.
     """
 
     steps: int = 20  # Adam steps on the adapters (the paper's budget)
@@ -34,13 +41,28 @@ class TTOConfig(Config):
     # vectors of the first step's loss gradient w.r.t. each adapted qkv weight; no extra pass)
     lora_init: str = "random"
     train_A: bool = True  # False: only the up-projections B are fitted (A stays at its init)
-    blocks: list[int] | None = None  # adapted blocks (None: every block from alt_start)
-    rot_loss: str = "angle"  # "angle" (geodesic, steady gradient near the optimum) or "chordal"
+    blocks: list[int] | None = None  # adapted blocks, 0-based (None: the ``lora_layers`` placement)
+    # Named placement of the adapters when ``blocks`` is None (vfm.lora.lora_block_ids):
+    # "alternating": blocks alt_start..depth-1, the alternating-attention part (13..39, 27 blocks,
+    # for DA3-GIANT); "paper": the paper's "layers 13-40 of 40" read as 1-based, i.e. 0-based
+    # alt_start-1..depth-1 (12..39, 28 blocks): also the last per-view block before the camera tokens
+    lora_layers: Literal["alternating", "paper"] = "alternating"
+    # "angle" (geodesic, steady gradient near the optimum) or "chordal": 1/(2M) sum [3 - tr(R_p^T R_g)],
+    # which is the paper's rotation loss itself (no separate "trace" option: it would be this one)
+    rot_loss: str = "angle"
+    # What L_trans compares, both in the first-camera frame with each set divided by its own mean
+    # norm (the same number for both choices: |t_i| = |c_i| there): "centres" the camera centres
+    # (= the c2w translations); "translations" the w2c translations t_i = -R_i c_i (the paper's text
+    # read as the extrinsics DA3 outputs; rotation errors then enter the translation term too)
+    trans_target: Literal["centres", "translations"] = "centres"
     lambda_pose: float = 1.0
     w_t: float = 1.0  # translation weight inside the pose term
     lambda_K: float = 0.1  # intrinsics term (0 disables it)
     beta_t: float = 0.1  # SmoothL1 transition of the (unit-mean-distance) translations
-    beta_K: float = 0.01  # SmoothL1 transition of the image-size-normalised intrinsics
+    beta_K: float = 0.01  # SmoothL1 transition of the intrinsics (in the units of ``intrinsics_units``)
+    # L_K's units: "normalised" (fx/W, fy/H, cx/W, cy/H: independent of the resolution) or "pixels"
+    # (raw fx, fy, cx, cy, as the paper writes it; the term then grows with the image size)
+    intrinsics_units: Literal["normalised", "pixels"] = "normalised"
     schedule: str = "constant"  # "constant" or "cosine" (to 0.1 lr over the steps)
     keep_best: bool = True  # end on the adapters with the lowest loss seen (Adam at a high lr oscillates)
     early_stop_loss: float = 0.0  # stop once the loss is below this (0: never)
@@ -64,6 +86,11 @@ class TTOConfig(Config):
     def __post_init__(self) -> None:
         from voxeltto.core.config import ConfigError
 
+        hints = typing.get_type_hints(type(self))
+        for name in ("lora_layers", "trans_target", "intrinsics_units"):
+            choices = typing.get_args(hints[name])
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         if self.schedule not in ("constant", "cosine"):
             raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if self.lora_init not in ("random", "gradient"):
@@ -89,6 +116,16 @@ class TTOConfig(Config):
                 raise ConfigError(f"{name} must be odd and >= 1, got {getattr(self, name)}")
 
 
+    def adapted_blocks(self, vfm_cfg) -> list[int]:
+        """0-based indices of the blocks TTO adapts in a VFM of config ``vfm_cfg`` (a DA3Config):
+        ``blocks`` when set, else the ``lora_layers`` placement (:func:`voxeltto.vfm.lora.lora_block_ids`)."""
+        from voxeltto.vfm.lora import lora_block_ids
+
+        if self.blocks is not None:
+            return list(self.blocks)
+        return lora_block_ids(vfm_cfg, self.lora_layers)
+
+
 @register_preset("default")
 def _default() -> TTOConfig:
     return TTOConfig()
@@ -98,3 +135,36 @@ def _default() -> TTOConfig:
 def _test() -> TTOConfig:
     """Tiny random models in tests: more steps, larger steps."""
     return TTOConfig(steps=50, lr=1e-2, progress=False)
+
+
+# The fields the ``paper`` preset fixes to the paper's choice (field -> value; lora_init, train_A,
+# depth_refine and free_space equal the defaults already, pinned so a default change cannot move the
+# paper route); every other field keeps its default and is ours or not stated in the paper
+# (docs/paper_fidelity.md lists them).
+PAPER_CHOICES: dict[str, object] = {
+    "rot_loss": "chordal",  # (1/2M) sum_i (3 - tr(R_p,i^T R_g,i))
+    "trans_target": "translations",  # SmoothL1 on the translations, each set over its own mean norm
+    "beta_t": 1.0,  # "SmoothL1" with no transition stated: the standard (torch default) beta = 1
+    "intrinsics_units": "pixels",  # SmoothL1 on raw (fx, fy, cx, cy)
+    "beta_K": 1.0,  # as beta_t
+    "lora_layers": "paper",  # layers 13-40 of 40 (1-based): 0-based 12..39 for DA3-GIANT
+    "keep_best": False,  # the adapters after the 20 steps
+    "lift_cameras": "predicted",  # the head lifts with the TTO-adapted predicted cameras
+    "scale_fit": "none",  # no depth-scale fit to the given cameras
+    "scale_per_view": False,  # no per-view scale factors
+    "depth_refine": False,  # no photometric depth refinement
+    "free_space": False,  # no free-space filter
+    "lora_init": "random",  # plain LoRA init: random A, zero B
+    "train_A": True,  # both LoRA factors are fitted
+}
+
+
+@register_preset("paper")
+def _paper() -> TTOConfig:
+    """The paper's TTO route: its losses, LoRA placement and lift, none of our additions.
+
+    Not stated in the paper (as far as the notes go) and so left at our defaults: steps 20 is the
+    paper's budget; lr, rank, alpha, the loss weights lambda_pose / w_t / lambda_K, the constant
+    schedule, ref_view_strategy="first" and the seed are ours (docs/paper_fidelity.md).
+    """
+    return TTOConfig(**PAPER_CHOICES)

@@ -220,7 +220,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         res = align_to_user(out, ids if usable is not None else [], usable, [], None, reason)
         return prepare_lift(res, images, usable, cfg)
 
-    adapters = add_lora(net, rank=cfg.rank, blocks=cfg.blocks, alpha=cfg.alpha, seed=cfg.seed)
+    adapters = add_lora(net, rank=cfg.rank, blocks=cfg.adapted_blocks(net.cfg), alpha=cfg.alpha,
+                        seed=cfg.seed)
     for name, p in adapters.named_parameters():
         p.requires_grad_(cfg.train_A or not name.endswith(".A"))
     opt = torch.optim.Adam([p for p in adapters.parameters() if p.requires_grad], lr=cfg.lr)

@@ -30,7 +30,31 @@ from torch import Tensor, nn
 __all__ = ["LoRAQKV", "LoRAAdapters", "add_lora", "remove_lora", "get_adapters", "enable_lora",
            "disable_lora", "reset_lora", "save_adapters", "load_adapters", "lora_param_count",
            "count_lora_params_for", "frozen_prefix", "forward_from_prefix", "gradient_probe",
-           "init_from_gradient_probe"]
+           "init_from_gradient_probe", "LORA_LAYER_POLICIES", "lora_block_ids"]
+
+
+# Named placements of the adapters (``TTOConfig.lora_layers``), resolved per VFM by lora_block_ids.
+LORA_LAYER_POLICIES = ("alternating", "paper")
+
+
+def lora_block_ids(cfg, policy: str = "alternating") -> list[int]:
+    """0-based indices of the blocks a placement policy adapts in a VFM of config ``cfg`` (a DA3Config).
+
+    * ``"alternating"`` (the default of :func:`add_lora`): blocks ``alt_start .. depth - 1``, the
+      alternating-attention part (camera tokens from ``alt_start`` on): 27 blocks (13..39) for the
+      40-block DA3-GIANT, 8 (4..11) for da3-small/base, 16 (8..23) for da3-large.
+    * ``"paper"``: the paper's text, "layers 13-40 of 40", read as 1-based layer numbers: 0-based
+      ``alt_start - 1 .. depth - 1``, i.e. also the last per-view block before the alternating part
+      (where the reference view is chosen): 28 blocks (12..39) for DA3-GIANT; the same rule for any
+      depth (3..11 for da3-small/base, 7..23 for da3-large).
+    """
+    if policy == "alternating":
+        first = cfg.alt_start
+    elif policy == "paper":
+        first = max(cfg.alt_start - 1, 0)
+    else:
+        raise ValueError(f"unknown LoRA layer policy {policy!r}; use one of {LORA_LAYER_POLICIES}")
+    return list(range(first, cfg.depth))
 
 
 class LoRAQKV(nn.Module):
@@ -99,7 +123,8 @@ class LoRAAdapters(nn.Module):
 
 def add_lora(net, rank: int = 8, blocks: list[int] | None = None, alpha: float | None = None,
              seed: int = 0) -> LoRAAdapters:
-    """Attach fresh adapters to ``net`` (a DA3Net); default blocks: every block from alt_start.
+    """Attach fresh adapters to ``net`` (a DA3Net); default blocks: every block from alt_start
+    (:func:`lora_block_ids` names the other placements).
 
     The base network is frozen (requires_grad False). Returns the adapters (float32, on the
     network's device); they are also reachable with :func:`get_adapters`.
@@ -107,7 +132,7 @@ def add_lora(net, rank: int = 8, blocks: list[int] | None = None, alpha: float |
     vit = net.vit
     cfg = net.cfg
     if blocks is None:
-        blocks = list(range(cfg.alt_start, cfg.depth))
+        blocks = lora_block_ids(cfg)  # "alternating": alt_start .. depth - 1
     if not blocks or any(not 0 <= i < cfg.depth for i in blocks):
         raise ValueError(f"LoRA blocks {blocks} must be a non-empty subset of 0..{cfg.depth - 1}")
     if get_adapters(net) is not None:
