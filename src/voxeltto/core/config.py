@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import tempfile
 import types
 import typing
 from collections.abc import Callable
@@ -155,21 +157,42 @@ class Config:
     def from_yaml(cls: type[C], text: str) -> C:
         return cls.from_dict(yaml.safe_load(text) or {})
 
-    def save(self, path: str | Path) -> None:
-        from voxeltto.io.atomic import atomic_write_text
+    def dumps(self, path: str | Path = "config.yaml") -> str:
+        """The text :meth:`save` writes to ``path``: JSON for a ``.json`` suffix, else YAML."""
+        return self.to_json() if Path(path).suffix == ".json" else self.to_yaml()
 
+    def save(self, path: str | Path) -> None:
+        """Write :meth:`dumps` to ``path`` atomically (a temporary file beside it, then a rename).
+
+        core imports nothing from io; this is the small subset of ``voxeltto.io.atomic`` a config
+        needs (the temporary name follows its ``.NAME.tmp-PID-XXXX.tmp`` pattern, so a killed
+        writer's leftover is recognised by ``voxeltto.io.outdir.clean_stale``)."""
         path = Path(path)
-        text = self.to_json() if path.suffix == ".json" else self.to_yaml()
-        atomic_write_text(path, text)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(self.dumps(path))
+                f.flush()
+                os.fsync(f.fileno())
+            umask = os.umask(0o022)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
     @classmethod
     def load(cls: type[C], path: str | Path) -> C:
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"config file not found: {path}")
-        text = path.read_text()
         try:
+            text = path.read_text(encoding="utf-8")
             return cls.from_json(text) if path.suffix == ".json" else cls.from_yaml(text)
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{path}: not a text file ({e})") from None
         except (json.JSONDecodeError, yaml.YAMLError) as e:
             raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {e}") \
                 from None

@@ -201,9 +201,10 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint, missing {missing}")
     try:
-        meta = json.loads((path / META).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path / META}: unreadable ({e})") from None
+        meta = json.loads((path / META).read_text(encoding="utf-8"))
+        step = int(meta["step"])
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path / META}: unreadable ({type(e).__name__}: {e})") from None
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: checkpoint format {meta.get('format')!r}, "
                               f"this version reads {FORMAT}")
@@ -216,7 +217,7 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     except Exception as e:
         raise CheckpointError(f"{path / STATE}: unreadable training state "
                               f"({type(e).__name__}: {e})") from None
-    return Checkpoint(path, int(meta["step"]), weights, state, meta)
+    return Checkpoint(path, step, weights, state, meta)
 
 
 def check_compatible(weights: dict[str, torch.Tensor] | dict[str, list[int]], module: nn.Module,

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from voxeltto.core.errors import UserError
 from voxeltto.data.views import Views
 
 from .config import ConfigError, DataConfig, DatasetSpec
@@ -143,7 +144,7 @@ def _dataset_reader_source(spec: DatasetSpec, i: int) -> ClipSource:
     try:
         ds = get_dataset(spec.kind, spec.path)
         n_scenes = len(ds.scenes())
-    except (ValueError, OSError) as e:
+    except (UserError, OSError) as e:  # a bad folder; anything else is a bug and keeps its traceback
         raise ConfigError(f"data.datasets[{i}] ({spec.kind} at {spec.path}): {e}") from None
     if n_scenes == 0:
         raise ConfigError(f"data.datasets[{i}] ({spec.kind} at {spec.path}): no scenes found")

@@ -10,7 +10,8 @@ Accepted sources for :func:`load_da3`:
 * a hub id such as ``depth-anything/DA3-BASE`` (needs ``huggingface_hub`` and network access,
   or a warm local cache).
 
-Missing files raise :class:`CheckpointError` saying what to download and where to put it.
+Missing or unusable weights raise :class:`~voxeltto.core.errors.WeightsError` saying what to download
+and where to put it.
 """
 
 from __future__ import annotations
@@ -22,19 +23,21 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from voxeltto.core.errors import WeightsError
+from voxeltto.core.errors import ConfigError, WeightsError
 
 from .config import HUB_IDS, DA3Config
 
-__all__ = ["CheckpointError", "LoadReport", "load_state_dict_file", "load_da3", "read_safetensors",
+__all__ = ["LoadReport", "WeightsError", "load_state_dict_file", "load_da3", "read_safetensors",
            "resolve_checkpoint"]
 
 HUB_PREFIX = "model."
 WEIGHT_NAMES = ("model.safetensors", "weights.safetensors")
 
 
-class CheckpointError(WeightsError):
-    """DA3 weights that are missing or do not match the model (a :class:`WeightsError`)."""
+# Deprecated alias: DA3 weights problems are WeightsError (training checkpoints have their own
+# voxeltto.core.errors.CheckpointError). Kept for voxeltto.model, voxeltto.vfm.__init__ and
+# tests/test_vfm_checkpoint.py, which still import this name; drop it once they use WeightsError.
+CheckpointError = WeightsError
 
 
 @dataclass
@@ -93,18 +96,18 @@ def read_safetensors(path: str | Path, dtype: torch.dtype | None = torch.float32
 
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"checkpoint file not found: {path}; {_download_hint()}")
+        raise WeightsError(f"checkpoint file not found: {path}; {_download_hint()}")
     try:
         sd = load_file(str(path))
     except (SafetensorError, OSError) as e:
         msg = pickle_message(path) or f"{path} is not a readable safetensors file: {e}"
-        raise CheckpointError(msg) from None
+        raise WeightsError(msg) from None
     if sd and all(k.startswith(HUB_PREFIX) for k in sd):
         sd = {k[len(HUB_PREFIX):]: v for k, v in sd.items()}
     nested = [k for k in sd if k.startswith(("da3.", "da3_metric."))]
     if nested:
-        raise CheckpointError(f"{path} is a DA3 *nested* checkpoint (keys 'da3.*'/'da3_metric.*'); "
-                              f"use an any-view checkpoint such as DA3-BASE or DA3-GIANT-1.1")
+        raise WeightsError(f"{path} is a DA3 *nested* checkpoint (keys 'da3.*'/'da3_metric.*'); "
+                           f"use an any-view checkpoint such as DA3-BASE or DA3-GIANT-1.1")
     if dtype is not None:
         sd = {k: v.to(dtype) if v.is_floating_point() else v for k, v in sd.items()}
     return sd
@@ -122,7 +125,7 @@ def load_state_dict_file(model: nn.Module, path: str | Path, *, strict: bool = T
                           for k in set(sd) & set(own) if sd[k].shape != own[k].shape),
     )
     if strict and not report.ok:
-        raise CheckpointError(f"{path} does not match the model: {report}")
+        raise WeightsError(f"{path} does not match the model: {report}")
     if report.mismatched:
         bad = {m.split(" ")[0] for m in report.mismatched}
         sd = {k: v for k, v in sd.items() if k not in bad}
@@ -131,14 +134,22 @@ def load_state_dict_file(model: nn.Module, path: str | Path, *, strict: bool = T
 
 
 def _config_from_json(path: Path) -> DA3Config:
-    data = json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise WeightsError(f"{path}: unreadable config.json beside the weights ({e})") from None
+    if not isinstance(data, dict):
+        raise WeightsError(f"{path}: config.json must hold a JSON object")
     if "model_name" in data:  # hub config.json: {"model_name": "da3-base", ...}
         name = data["model_name"]
         if name not in DA3Config.presets():
-            raise CheckpointError(f"{path}: model_name {name!r} is not an any-view DA3 preset "
-                                  f"({DA3Config.presets()})")
+            raise WeightsError(f"{path}: model_name {name!r} is not an any-view DA3 preset "
+                               f"({DA3Config.presets()})")
         return DA3Config.preset(name)
-    return DA3Config.from_dict(data)
+    try:
+        return DA3Config.from_dict(data)
+    except ConfigError as e:
+        raise WeightsError(f"{path}: not a DA3 config.json ({e})") from None
 
 
 def resolve_checkpoint(source: str | Path,
@@ -153,22 +164,22 @@ def resolve_checkpoint(source: str | Path,
             if (p / name).is_file():
                 cfg_path = p / "config.json"
                 return p / name, (_config_from_json(cfg_path) if cfg_path.is_file() else None)
-        raise CheckpointError(f"{p} holds no model.safetensors; {_download_hint()}")
+        raise WeightsError(f"{p} holds no model.safetensors; {_download_hint()}")
     text = str(source)
     if text.count("/") == 1 and not text.startswith((".", "/")):
         try:
             from huggingface_hub import hf_hub_download
         except ImportError:
-            raise CheckpointError(f"{text!r} looks like a hub id but huggingface_hub is not installed "
-                                  f"(pip install huggingface_hub); or {_download_hint()}") from None
+            raise WeightsError(f"{text!r} looks like a hub id but huggingface_hub is not installed "
+                               f"(pip install huggingface_hub); or {_download_hint()}") from None
         try:
             w = hf_hub_download(text, "model.safetensors", cache_dir=cache_dir)
             c = hf_hub_download(text, "config.json", cache_dir=cache_dir)
         except Exception as e:  # offline, unknown repo, gated ...
-            raise CheckpointError(f"could not fetch {text} from the hub ({type(e).__name__}: {e}); "
-                                  f"{_download_hint()}") from None
+            raise WeightsError(f"could not fetch {text} from the hub ({type(e).__name__}: {e}); "
+                               f"{_download_hint()}") from None
         return Path(w), _config_from_json(Path(c))
-    raise CheckpointError(f"checkpoint {source!r} not found; {_download_hint()}")
+    raise WeightsError(f"checkpoint {source!r} not found; {_download_hint()}")
 
 
 def load_da3(source: str | Path, cfg: DA3Config | str | None = None, *, strict: bool = True,
@@ -181,8 +192,8 @@ def load_da3(source: str | Path, cfg: DA3Config | str | None = None, *, strict: 
         cfg = DA3Config.preset(cfg)
     cfg = cfg or found_cfg
     if cfg is None:
-        raise CheckpointError(f"{weights}: no config.json beside it; pass cfg='da3-small' (or another "
-                              f"preset: {DA3Config.presets()})")
+        raise WeightsError(f"{weights}: no config.json beside it; pass cfg='da3-small' (or another "
+                           f"preset: {DA3Config.presets()})")
     net = DA3Net(cfg)
     load_state_dict_file(net, weights, strict=strict, dtype=dtype)
     net.requires_grad_(False)
