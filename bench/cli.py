@@ -58,11 +58,12 @@ def bench_stages(n_views: int, h: int, w: int) -> list[str]:
 
 
 def bench_writes(n_views: int, h: int, w: int, n: int, repeat: int) -> list[str]:
-    from voxeltto.cli.media import colorize_depth, save_png
-    from voxeltto.cli.scene_io import save_cameras_json, write_ply
     from voxeltto.core import Cameras, intrinsics_matrix
     from voxeltto.data.views import Views
     from voxeltto.io import colmap as colmap_io
+    from voxeltto.io.cameras_json import write_cameras_json as save_cameras_json
+    from voxeltto.io.media import colorize_depth, save_png
+    from voxeltto.io.ply import write_ply
     from voxeltto.pipeline import Reconstruction, write_reconstruction
     from voxeltto.report import write_report
 
@@ -117,7 +118,7 @@ def bench_viewer(n: int, repeat: int) -> list[str]:
 
 
 def bench_video(frames: int, h: int, w: int, repeat: int) -> list[str]:
-    from voxeltto.cli import media
+    from voxeltto.io import media
 
     x = torch.rand(frames, 3, h, w)
     root = Path(tempfile.mkdtemp())

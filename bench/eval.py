@@ -33,10 +33,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from voxeltto.data import procedural_views
-    from voxeltto.eval.metrics import depth_metrics, rgb_metrics
-    from voxeltto.eval.metrics.lpips import LPIPSVGG
     from voxeltto.eval.protocols import Setting, reconstruct_setting
     from voxeltto.eval.runner import ModuleTimer, make_backend
+    from voxeltto.metrics import depth_metrics, rgb_metrics
+    from voxeltto.metrics.lpips import LPIPSVGG
     from voxeltto.pipeline import render_views
 
     v = procedural_views(3, n_views=5, height=args.height, width=args.width, kind="room")

@@ -48,8 +48,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    from voxeltto.eval.metrics.chamfer import DTUMask, dtu_chamfer, radius_downsample
     from voxeltto.eval.surface import fuse_rendered_depth
+    from voxeltto.metrics.chamfer import DTUMask, dtu_chamfer, radius_downsample
 
     cams, depth = _views(args.views, args.height, args.width)
     alpha = torch.ones_like(depth)

@@ -28,7 +28,7 @@ from _common import median_time
 def bench_ssim(size: int, repeat: int) -> list[str]:
     from skimage.metrics import structural_similarity
 
-    from voxeltto.eval.metrics import ssim
+    from voxeltto.metrics import ssim
 
     n, h, w = 4, 128 * size, 128 * size
     g = torch.Generator().manual_seed(0)
@@ -48,7 +48,7 @@ def bench_ssim(size: int, repeat: int) -> list[str]:
 
 
 def bench_lpips(size: int, repeat: int) -> list[str]:
-    from voxeltto.eval.metrics import LPIPSVGG
+    from voxeltto.metrics import LPIPSVGG
     chans = [64, 64, 128, 128, 256, 256, 256, 512, 512, 512, 512, 512, 512]
     vgg, cin = [], 3
     g = torch.Generator().manual_seed(0)
@@ -107,7 +107,7 @@ def _ensure_torchvision_layout() -> None:
 
 
 def bench_nn(size: int, repeat: int) -> list[str]:
-    from voxeltto.eval.metrics.chamfer import nearest_distances, radius_downsample
+    from voxeltto.metrics.chamfer import nearest_distances, radius_downsample
 
     rng = np.random.default_rng(0)
     n = 20_000 * size

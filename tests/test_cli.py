@@ -153,7 +153,7 @@ class OracleBackend:
 @pytest.fixture
 def oracle(scene, monkeypatch):
     be = OracleBackend(scene["views"])
-    monkeypatch.setattr(pipeline, "load_backend", lambda preset, weights, device="cpu": be)
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu": be)
     return be
 
 
@@ -165,7 +165,7 @@ def posed_run(scene, tmp_path_factory):
     cams_path = write_transforms(scene["root"] / "transforms.json", gt.cameras, scene["names"])
     be = OracleBackend(gt)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "load_backend", lambda preset, weights, device="cpu": be)
+        mp.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu": be)
         rc = main(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
                    "--tto-steps", "3", "--renderer", "R", "--quiet", "--out", str(out)])
     assert rc == 0
@@ -345,7 +345,7 @@ def test_failed_run_leaves_no_partial_outputs(scene, oracle, tmp_path, capsys, m
     def boom(*a, **k):
         raise ValueError("disk full (simulated)")
 
-    monkeypatch.setattr("voxeltto.cli.media.save_png", boom)
+    monkeypatch.setattr("voxeltto.io.media.save_png", boom)
     rc, _, err = run_cli(argv, capsys)
     assert rc == 2 and "disk full" in err
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

@@ -15,6 +15,7 @@ import torch
 from PIL import Image
 from safetensors.torch import save_file
 
+import voxeltto.build as build
 import voxeltto.pipeline as pipeline
 from voxeltto.cli.main import main
 
@@ -64,7 +65,7 @@ def test_weights_files(tmp_path, capsys):
     with pytest.raises(ValueError, match="does not match this preset"):
         pipeline.load_backend("da3-small", str(tmp_path / "full.safetensors"))
     with pytest.raises(FileNotFoundError, match="bundled weights"):
-        if pipeline.bundled_weights("da3-base").is_file():
+        if build.bundled_weights("da3-base").is_file():
             pytest.skip("da3-base weights are bundled here")
         pipeline.load_backend("da3-base", None)
 

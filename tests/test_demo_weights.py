@@ -104,7 +104,8 @@ def _demo_runs(backend, seed: int, size=(42, 56), tto_steps: int = 3) -> dict[st
 
 @pytest.fixture(scope="module")
 def backends():
-    from voxeltto.pipeline import bundled_weights, load_backend
+    from voxeltto.build import bundled_weights
+    from voxeltto.pipeline import load_backend
 
     if not bundled_weights("tiny").is_file():
         pytest.fail(f"the tiny preset's bundled weights are missing: {bundled_weights('tiny')}")
@@ -115,8 +116,8 @@ def backends():
 def test_bundled_weights_load_whole_model():
     from safetensors.torch import load_file
 
+    from voxeltto.build import bundled_weights
     from voxeltto.model import VoxelTTO
-    from voxeltto.pipeline import bundled_weights
 
     path = bundled_weights("tiny")
     assert path.stat().st_size <= 30 * 2**20

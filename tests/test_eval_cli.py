@@ -24,7 +24,7 @@ N_FRAMES, H, W = 4, 56, 84
 def evaluated(tmp_path_factory):
     from voxeltto.data import procedural_views
     from voxeltto.data.datasets import write_replica_copy
-    from voxeltto.eval.metrics.lpips import LPIPSVGG
+    from voxeltto.metrics.lpips import LPIPSVGG
 
     n = torch.get_num_threads()
     torch.set_num_threads(1)

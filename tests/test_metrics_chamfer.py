@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from voxeltto.eval.metrics import DTUMask, chamfer_distance, depth_to_points, dtu_chamfer, load_dtu_mask
-from voxeltto.eval.metrics.chamfer import nearest_distances, radius_downsample
+from voxeltto.metrics import DTUMask, chamfer_distance, depth_to_points, dtu_chamfer, load_dtu_mask
+from voxeltto.metrics.chamfer import nearest_distances, radius_downsample
 
 
 def _sphere(n: int, radius: float, center=(0.0, 0.0, 0.0), seed: int = 0) -> np.ndarray:

@@ -9,7 +9,7 @@ import torch
 
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import Sim3, camera_centers, make_w2c, quat_to_rotmat
-from voxeltto.eval.metrics import depth_metrics, pose_errors
+from voxeltto.metrics import depth_metrics, pose_errors
 
 
 # ------------------------------------------------------------------------------------------ depth
@@ -203,7 +203,7 @@ def test_umeyama_on_degenerate_trajectories_uses_the_camera_axes(kind):
     # issue 18: on orbits and walks the centres alone leave the rotation free (about the line) or
     # ill-posed; the fit then matches the cameras' axes too and says so
     from voxeltto.core.geometry import rotation_angle_deg, umeyama
-    from voxeltto.eval.metrics.pose import _umeyama_poses, degeneracy
+    from voxeltto.metrics.pose import _umeyama_poses, degeneracy
 
     gt = _degenerate_trajectories()[kind]
     assert degeneracy(gt) == kind

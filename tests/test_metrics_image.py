@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from voxeltto.eval.metrics import psnr, ssim, ssim_loss
-from voxeltto.eval.metrics.image import gaussian_window_1d
+from voxeltto.metrics import psnr, ssim, ssim_loss
+from voxeltto.metrics.image import gaussian_window_1d
 
 skm = pytest.importorskip("skimage.metrics")
 
@@ -123,7 +123,7 @@ def test_psnr_hand_values_and_skimage():
 
 
 def test_rgb_metrics_bundle():
-    from voxeltto.eval.metrics import rgb_metrics
+    from voxeltto.metrics import rgb_metrics
 
     a, b = _pair(4)
     calls = []

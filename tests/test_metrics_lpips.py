@@ -12,8 +12,8 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
-from voxeltto.eval.metrics import LPIPSVGG, LPIPSWeightsMissing, lpips_vgg
-from voxeltto.eval.metrics.lpips import TV_CONV_INDICES
+from voxeltto.metrics import LPIPSVGG, LPIPSWeightsMissing, lpips_vgg
+from voxeltto.metrics.lpips import TV_CONV_INDICES
 
 # torchvision's vgg16().features as (index, kind): conv at TV_CONV_INDICES, a ReLU after each, pools
 _POOLS = {4, 9, 16, 23}

@@ -43,7 +43,7 @@ def fake_render_views(gaussians, cameras, mode="V", *, progress=False):
 
 @pytest.fixture(autouse=True)
 def _fast_render(monkeypatch):
-    monkeypatch.setattr(pipeline, "render_views", fake_render_views)
+    monkeypatch.setattr("voxeltto.pipeline.run.render_views", fake_render_views)
 
 
 def hashes(*paths) -> dict[str, str]:
@@ -168,7 +168,7 @@ def test_out_with_foreign_files_is_refused_before_any_work(data, tmp_path, capsy
     (out / "depth" / "notes.txt").write_text("my notes")
     (out / "renders").mkdir()
     (out / "renders" / "a.png").write_bytes(b"png")
-    monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda *a, **k: pytest.fail("model loaded"))
     user_error(recon(data, out), capsys, "did not write", "depth/notes.txt", "untouched",
                watch=[data, out])
 
@@ -189,7 +189,7 @@ def test_failure_while_writing_keeps_the_old_output_and_leaves_nothing(good_outp
     def boom(*a, **k):
         raise ValueError("disk full (simulated)")
 
-    monkeypatch.setattr("voxeltto.cli.media.save_png", boom)
+    monkeypatch.setattr("voxeltto.io.media.save_png", boom)
     user_error(recon(data, good_output), capsys, "disk full", watch=[data, good_output])
     assert sorted(p.name for p in good_output.parent.iterdir()) == ["D", "out"]
 
@@ -269,14 +269,14 @@ def test_old_output_put_back_when_the_two_rename_fallback_died_between_renames(g
 def test_out_is_a_file_found_before_any_work(data, tmp_path, capsys, monkeypatch):
     f = tmp_path / "afile"
     f.write_text("mine")
-    monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda *a, **k: pytest.fail("model loaded"))
     user_error(recon(data, f), capsys, "is a file", "folder", watch=[data, f])
 
 
 def test_out_under_a_file_found_before_any_work(data, tmp_path, capsys, monkeypatch):
     f = tmp_path / "afile"
     f.write_text("mine")
-    monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda *a, **k: pytest.fail("model loaded"))
     user_error(recon(data, f / "sub"), capsys, "is a file", watch=[data, f])
 
 
@@ -284,7 +284,7 @@ def test_out_in_a_read_only_folder_found_before_any_work(data, tmp_path, capsys,
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o555)
-    monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda *a, **k: pytest.fail("model loaded"))
     try:
         user_error_without_dac_override(recon(data, ro / "out"), capsys, "not writable", watch=[data, ro])
     finally:
@@ -367,9 +367,9 @@ def test_ctrl_c_is_one_line_exit_130_and_nothing_written(data, good_output, tmp_
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    for where in ("reconstruct", "write_outputs"):
+    for where in ("voxeltto.pipeline.reconstruct", "voxeltto.pipeline.outputs.write_outputs"):
         with monkeypatch.context() as m:
-            m.setattr(pipeline, where, interrupted)
+            m.setattr(where, interrupted)
             for out in (tmp_path / "new", good_output):
                 before = hashes(data, out)
                 rc, _, err = cli(recon(data, out), capsys)
@@ -483,7 +483,7 @@ def _set_K(fx=None, cx=None):
                                            (_set_K(cx=-1e6), ("principal point", "outside"))])
 def test_absurd_intrinsics_refused_before_work(data, tmp_path, capsys, monkeypatch, change, words):
     p = _cameras_json(data, frames=change)
-    monkeypatch.setattr(pipeline, "load_backend", lambda *a, **k: pytest.fail("model loaded"))
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda *a, **k: pytest.fail("model loaded"))
     err = user_error(recon(data, tmp_path / "o", "--cameras", p), capsys, *words, watch=[data])
     assert "voxel size" not in err and "voxel grid" not in err
 
@@ -594,7 +594,7 @@ def _no_traceback(fn, path):
 @hypothesis.settings(max_examples=150, deadline=None, derandomize=True)
 @hypothesis.given(data=st.data())
 def test_fuzz_camera_files(tmp_path_factory, data):
-    from voxeltto.cli.scene_io import load_cameras_file
+    from voxeltto.data.inputs import load_cameras_file
 
     d = tmp_path_factory.mktemp("fuzz", numbered=True)
     c2w = np.eye(4).tolist()

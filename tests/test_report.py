@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from voxeltto.cli.media import to_uint8
+from voxeltto.io.media import to_uint8
 from voxeltto.report import build_report, loss_curve_svg, write_report
 
 

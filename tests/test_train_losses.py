@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from voxeltto.eval.metrics.image import ssim
+from voxeltto.metrics.image import ssim
 from voxeltto.train.config import LossConfig, OptimConfig, TrainConfig
 from voxeltto.train.losses import TrainPrediction, align_depth, head_loss, masked_l1
 from voxeltto.train.schedule import build_optimizer, warmup_cosine_lr

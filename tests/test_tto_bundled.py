@@ -16,7 +16,8 @@ SEEDS = (11, 22, 33)  # not the demo's seeds
 
 @pytest.fixture(scope="module")
 def model():
-    from voxeltto.pipeline import bundled_weights, load_backend
+    from voxeltto.build import bundled_weights
+    from voxeltto.pipeline import load_backend
 
     if not bundled_weights("tiny").is_file():
         pytest.fail(f"the tiny preset's bundled weights are missing: {bundled_weights('tiny')}")

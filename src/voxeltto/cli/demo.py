@@ -33,6 +33,8 @@ from pathlib import Path
 
 import torch
 
+from voxeltto.render import RENDER_MODES
+
 EPILOG = """examples:
   voxeltto demo                       # writes demo_out/
   voxeltto demo --out /tmp/d --seed 11 --tto-steps 40
@@ -52,7 +54,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--size", default="56x84",
                    help="image size HxW, multiples of 14 (default: 56x84, the size the bundled tiny VFM was "
                         "trained at; other sizes change its patch grid)")
-    p.add_argument("--renderer", default="V", choices=["V", "R"])
+    p.add_argument("--renderer", default="V", choices=RENDER_MODES)
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
@@ -65,6 +67,8 @@ class GroundTruthDepthBackend:
     """
 
     name = "ground-truth depth and cameras -> voxel head"
+    process_res = None  # the views are used at their size
+    patch_size = None
 
     def __init__(self, model, depths: torch.Tensor, device: str = "cpu") -> None:
         self.model = model
@@ -73,6 +77,9 @@ class GroundTruthDepthBackend:
 
     def predict_cameras(self, images: torch.Tensor):
         return self._cameras
+
+    def predict(self, images: torch.Tensor):
+        raise TypeError("the geometry oracle needs the true cameras: it only runs posed (optimize)")
 
     def prepare(self, cameras) -> GroundTruthDepthBackend:
         self._cameras = cameras
@@ -108,16 +115,10 @@ def _fmt(x) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from voxeltto.build import bundled_weights
     from voxeltto.data.procedural import make_scene, make_trajectory, render_views
     from voxeltto.io.outdir import check_output_dir, staged_output
-    from voxeltto.pipeline import (
-        ReconstructOptions,
-        bundled_weights,
-        evaluate_views,
-        load_backend,
-        reconstruct,
-        write_outputs,
-    )
+    from voxeltto.pipeline import ReconstructOptions, evaluate_views, load_backend, reconstruct, write_outputs
 
     h, w = _parse_size(args.size)
     progress = not args.quiet

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from voxeltto.render import RENDER_MODES
+
 EXAMPLES = """examples:
   # Replica (NICE-SLAM layout), the bundled tiny model, no-TTO and 20-step TTO
   voxeltto eval --dataset replica --root data/Replica --out out/eval-replica
@@ -70,7 +72,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--settings", default="no-tto,tto", help="comma-separated: no-tto, tto, tto@N (default no-tto,tto)"
     )
-    p.add_argument("--renderer", choices=("V", "R"), default="V", help="renderer at evaluation (default V)")
+    p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="renderer at evaluation (default V)")
     p.add_argument(
         "--depth-scale",
         choices=("umeyama", "median"),
@@ -142,10 +144,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from voxeltto.build import check_preset, check_weights
     from voxeltto.core.errors import InputError
     from voxeltto.eval.figures import PlotDependencyMissing
     from voxeltto.eval.runner import EvalOptions, run_eval
-    from voxeltto.pipeline import check_preset, check_weights
 
     if args.combine:
         from voxeltto.eval.tables import merge_runs

@@ -46,18 +46,15 @@ def parameter_table(preset: str, lora_rank: int = 8) -> dict[str, dict[str, int]
     Trainable follows the project's recipe: the VFM is frozen, the head (feature DPT, U-Net,
     decoder) trains, the LoRA adapters train only during TTO (counted as trainable).
     """
-    from voxeltto.pipeline import available_presets, check_preset
+    from voxeltto.build import available_presets, build_model, check_preset
 
     check_preset(preset)
     presets = available_presets()
     rows: dict[str, dict[str, int]] = {}
     with torch.device("meta"):
         if presets[preset] == "model":
-            from voxeltto.model import VoxelTTO, VoxelTTOConfig  # type: ignore[attr-defined]
-
-            model = VoxelTTO(VoxelTTOConfig.preset(preset))
-            vfm = getattr(model, "vfm", None)
-            head = getattr(model, "head", model)
+            model, _ = build_model(preset, "random", seed=None, device="meta")
+            vfm, head = model.vfm, model.head
             groups: dict[str, list[nn.Module]] = {}
             for name, child in head.named_children():
                 if child is vfm:

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from voxeltto.render import RENDER_MODES
+
 EXAMPLES = """examples:
   # unposed photos: cameras are predicted
   voxeltto reconstruct --images photos/ --out out/
@@ -52,7 +54,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="with --cameras: refine the depth photometrically against the given cameras "
                         "after TTO (voxeltto.tto.refine; assumes constant brightness across views); "
                         "auto (default): the preset's choice (on for tiny, off for the DA3 presets)")
-    p.add_argument("--renderer", choices=("V", "R"), default="V",
+    p.add_argument("--renderer", choices=RENDER_MODES, default="V",
                    help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
     p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
@@ -79,7 +81,6 @@ def _friendly(e: ValueError) -> str:
 
 def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
     """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
-    from voxeltto.cli.scene_io import is_our_cameras_json
     from voxeltto.core.errors import InputError
     from voxeltto.data.inputs import load_input
 
@@ -96,57 +97,14 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
     if cameras is not None and not Path(cameras).exists():
         raise InputError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
     try:
-        if cameras is not None and is_our_cameras_json(Path(cameras)):
-            return _load_with_cameras_json(src, Path(cameras), skip_unmatched)
         return load_input(src, cameras, skip_unmatched=skip_unmatched)
     except ValueError as e:
         raise InputError(_friendly(e)) from None
 
 
-def _load_with_cameras_json(images, path: Path, skip_unmatched: bool):
-    """Images + our cameras.json, matched by file name (cameras rescaled to the images' size)."""
-    from voxeltto.core import Cameras
-    from voxeltto.data.inputs import load_image_folder
-    from voxeltto.data.views import Views
-    from voxeltto.io.cameras_json import read_cameras_json
-
-    cf = read_cameras_json(path)
-    cams = cf.cameras
-    views = load_image_folder(images)
-    by_name = {Path(n).name: i for i, n in enumerate(cf.file_paths)}
-    sel, idx, missing = [], [], []
-    for j, n in enumerate(views.names):
-        i = by_name.get(Path(n).name)
-        if i is None:
-            missing.append(n)
-        else:
-            sel.append(j)
-            idx.append(i)
-    unused = sorted(set(cf.file_paths) - {cf.file_paths[i] for i in idx})
-    if (missing or unused) and not skip_unmatched:
-        what = f"no camera for image(s) {missing[:5]}" if missing else f"no image for camera(s) {unused[:5]}"
-        raise ValueError(f"{path}: {what}; pass --skip-unmatched to ignore them")
-    if not sel:
-        raise ValueError(f"{path}: no image matches any camera")
-    h, w = views.height, views.width
-    if (cams.height, cams.width) != (h, w):
-        if abs((w / h) / (cams.width / cams.height) - 1) > 0.01:
-            raise ValueError(f"{path}: cameras are {cams.height}x{cams.width} but the images are {h}x{w} "
-                             "(different aspect ratio)")
-        cams = cams.resize(h, w)
-    c = Cameras(cams.w2c[idx], cams.K[idx], h, w)
-    meta = dict(views.meta, source="cameras_json", has_cameras=True, skipped=missing + unused)
-    return Views(views.images[sel], c, None, [views.names[j] for j in sel], meta)
-
-
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.pipeline import (
-        ReconstructOptions,
-        check_preset,
-        check_weights,
-        reconstruct,
-        write_reconstruction,
-    )
+    from voxeltto.build import check_preset, check_weights
+    from voxeltto.pipeline import ReconstructOptions, reconstruct, write_reconstruction
 
     opt = ReconstructOptions(preset=args.preset, weights=args.weights, tto_steps=args.tto_steps,
                              renderer=args.renderer, max_views=args.max_views, device=args.device,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from voxeltto.render import RENDER_MODES
+
 EXAMPLES = """examples:
   # the scene's own cameras (cameras.json written by reconstruct)
   voxeltto render --scene out/ --out out/renders_again
@@ -28,7 +30,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--scene", required=True, metavar="DIR", help="a reconstruct --out folder")
     p.add_argument("--cameras", metavar="PATH", help="transforms.json, COLMAP model or cameras.json "
                                                      "(default: the scene's cameras.json)")
-    p.add_argument("--renderer", choices=("V", "R"), default="V", help="V (default) or R")
+    p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="V (default) or R")
     p.add_argument("--trajectory", choices=("orbit", "interpolate"),
                    help="render a fly-through video around / through the cameras instead")
     p.add_argument("--frames", type=int, default=60, help="fly-through frames, 2..100000 (default 60)")
@@ -42,12 +44,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from voxeltto.cli.media import colorize_depth, save_png, write_video
-    from voxeltto.cli.scene_io import check_scene_dir, load_cameras_file, load_scene
     from voxeltto.cli.trajectory import interpolate_trajectory, orbit_trajectory
     from voxeltto.core.errors import InputError
+    from voxeltto.data.inputs import load_cameras_file
+    from voxeltto.io.media import colorize_depth, save_png, write_video
     from voxeltto.io.outdir import check_output_dir, staged_output
-    from voxeltto.pipeline import render_views, unique_stems
+    from voxeltto.pipeline import check_scene_dir, load_scene, render_views, unique_stems
 
     if not 2 <= args.frames <= 100_000:
         raise InputError(f"--frames must be between 2 and 100000, got {args.frames}")

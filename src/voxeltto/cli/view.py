@@ -31,9 +31,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.cli.scene_io import check_scene_dir, load_scene
     from voxeltto.core.errors import InputError
     from voxeltto.io.outdir import check_output_file
+    from voxeltto.pipeline import check_scene_dir, load_scene
     from voxeltto.viewer import make_server, screenshot, serve_in_thread, write_static_viewer
 
     if not 0 <= args.port <= 65535:

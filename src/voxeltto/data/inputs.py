@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +22,10 @@ import torch
 from torch import Tensor
 
 from voxeltto.core import Cameras, make_w2c, quat_to_rotmat
+from voxeltto.core.errors import InputError
 from voxeltto.io import colmap as colmap_io
 from voxeltto.io import nerfstudio as ns_io
+from voxeltto.io.cameras_json import FORMAT_NAME, read_cameras_json
 from voxeltto.io.images import (
     fit_to_size,
     list_images,
@@ -42,6 +46,10 @@ __all__ = [
     "assemble_views",
     "placeholder_cameras",
     "detect_cameras_format",
+    "CAMERA_FORMATS",
+    "CameraFormat",
+    "load_cameras_file",
+    "load_cameras_json_views",
     "write_colmap_scene",
     "write_nerfstudio_scene",
 ]
@@ -320,11 +328,19 @@ def load_image_folder(
     )
 
 
+def _is_nerfstudio_frames(data: dict) -> bool:
+    frames = data.get("frames")
+    return isinstance(frames, list) and bool(frames) and isinstance(frames[0], dict) and \
+        "transform_matrix" in frames[0]
+
+
 def detect_cameras_format(path: str | Path) -> str:
-    """ "colmap", "nerfstudio" or "cameras_json" for a --cameras argument."""
+    """The :data:`CAMERA_FORMATS` key of a camera file or folder: "colmap" (a model folder, or a
+    ``cameras.*`` / ``images.*`` file in one), "nerfstudio" (transforms.json, or a folder holding
+    one) or "cameras_json" (ours: told apart from a transforms.json by its ``format`` key)."""
     p = Path(path)
     if not p.exists():
-        raise ValueError(f"{p}: cameras file or folder does not exist")
+        raise InputError(f"{p}: cameras file or folder does not exist")
     if p.is_dir():
         if (p / "transforms.json").is_file():
             return "nerfstudio"
@@ -333,22 +349,23 @@ def detect_cameras_format(path: str | Path) -> str:
             return "colmap"
         except ValueError:
             pass
-        raise ValueError(f"{p}: folder holds neither a COLMAP model nor a transforms.json")
+        raise InputError(f"{p}: folder holds neither a COLMAP model nor a transforms.json")
     if p.suffix.lower() != ".json":
         if p.name.startswith(("cameras.", "images.")) and p.suffix in (".bin", ".txt"):
             return "colmap"
-        raise ValueError(
+        raise InputError(
             f"{p}: unknown cameras format (expected transforms.json, a COLMAP folder or cameras.json)"
         )
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from e
-    if isinstance(data, dict) and data.get("format") == "voxeltto-cameras":
-        return "cameras_json"
-    if isinstance(data, dict) and "frames" in data:
-        return "nerfstudio"
-    return "cameras_json"
+        raise InputError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(data, dict):
+        return "cameras_json"  # its reader says what is wrong
+    if "format" in data:  # ours; a wrong 'format' is reported by the cameras.json reader
+        return "cameras_json" if data["format"] == FORMAT_NAME or not _is_nerfstudio_frames(data) \
+            else "nerfstudio"
+    return "nerfstudio" if "frames" in data else "cameras_json"
 
 
 def load_input(
@@ -362,73 +379,37 @@ def load_input(
     skip_unreadable: bool = False,
     background: float = 1.0,
 ) -> Views:
-    """The CLI's input: images (folder, file or list) and optional cameras (transforms.json, a
-    COLMAP model folder, or our cameras.json)."""
+    """The CLI's input: images (folder, file or list) and optional cameras (any format of
+    :data:`CAMERA_FORMATS`, detected by :func:`detect_cameras_format`)."""
     if cameras is None:
         return load_image_folder(
             images, size_policy=size_policy, size=size, skip_unreadable=skip_unreadable, background=background
         )
-    fmt = detect_cameras_format(cameras)
-    if fmt == "colmap":
-        p = Path(cameras)
-        return load_colmap_views(
-            images,
-            p if p.is_dir() else p.parent,
-            undistort=undistort,
-            size_policy=size_policy,
-            size=size,
-            skip_unmatched=skip_unmatched,
-            background=background,
-        )
-    if fmt == "nerfstudio":
-        return load_nerfstudio_views(
-            cameras,
-            images,
-            undistort=undistort,
-            size_policy=size_policy,
-            size=size,
-            skip_unmatched=skip_unmatched,
-            background=background,
-        )
-    return _load_cameras_json(
-        images,
-        Path(cameras),
-        size_policy=size_policy,
-        size=size,
-        skip_unmatched=skip_unmatched,
-        background=background,
-    )
+    fmt = CAMERA_FORMATS[detect_cameras_format(cameras)]
+    return fmt.load_views(images, cameras, undistort=undistort, size_policy=size_policy, size=size,
+                          skip_unmatched=skip_unmatched, background=background)
 
 
-def _load_cameras_json(images, path: Path, **kw) -> Views:
-    # cameras.json belongs to the io area; use its reader when it exists
-    try:
-        from voxeltto.io import cameras_json  # type: ignore[attr-defined]
-    except ImportError as e:
-        raise ValueError(
-            f"{path}: cameras.json support is not available in this build "
-            "(use transforms.json or a COLMAP model)"
-        ) from e
-    reader = getattr(cameras_json, "read_cameras_json", None) or getattr(cameras_json, "load_cameras", None)
-    if reader is None:
-        raise ValueError(f"{path}: this build's cameras.json module has no reader")
-    result = reader(path)
-    if hasattr(result, "cameras"):  # io.cameras_json.CamerasFile
-        cams, names = result.cameras, list(getattr(result, "file_paths", None) or []) or None
-    else:
-        cams, names = (result if isinstance(result, tuple) else (result, None))[:2]
-    if names is not None:
-        names = [Path(n).name for n in names]
+def load_cameras_json_views(
+    images: str | Path | list,
+    path: str | Path,
+    *,
+    undistort: bool = True,
+    size_policy: str = "auto",
+    size: tuple[int, int] | None = None,
+    skip_unmatched: bool = False,
+    background: float = 1.0,
+) -> Views:
+    """Views of the images a cameras.json (:mod:`voxeltto.io.cameras_json`, pinhole: ``undistort``
+    has nothing to do) names, matched by file name; intrinsics rescaled to the images found."""
+    cf = read_cameras_json(path)
+    cams, names = cf.cameras, [Path(n).name for n in cf.file_paths]
     files, folder, given = _resolve_images(images)
-    if names is None:
-        if len(files) != len(cams):
-            raise ValueError(f"{path}: {len(cams)} cameras but {len(files)} images")
-        names = [f.name for f in files]
-    pairs, skipped = _match(files, folder, list(names), kw.pop("skip_unmatched"), given, str(path))
+    pairs, skipped = _match(files, folder, names, skip_unmatched, given, str(path))
     index = {n: i for i, n in enumerate(names)}
     imgs, Ks, w2cs = [], [], []
     for n, f in pairs:
-        img = load_image(f, background=kw["background"])
+        img = load_image(f, background=background)
         i = index[n]
         imgs.append(img)
         Ks.append(
@@ -442,8 +423,69 @@ def _load_cameras_json(images, path: Path, **kw) -> Views:
         "paths": [str(f) for _, f in pairs],
     }
     return assemble_views(
-        imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=kw["size_policy"], size=kw["size"], meta=meta
+        imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=size_policy, size=size, meta=meta
     )
+
+
+def _colmap_cameras(path: Path) -> tuple[Cameras, list[str]]:
+    model = colmap_io.read_model(path if path.is_dir() else path.parent, points=False)
+    cams, names, dist = colmap_io.model_to_cameras(model)
+    if any(dist):
+        raise InputError(f"{path}: distorted camera models; renders are pinhole, undistort the model first")
+    return cams, names
+
+
+def _nerfstudio_cameras(path: Path) -> tuple[Cameras, list[str]]:
+    frames, _ = ns_io.read_transforms(path)
+    if not frames:
+        raise InputError(f"{path}: no frames")
+    sizes = {(f.h, f.w) for f in frames}
+    if len(sizes) != 1 or None in next(iter(sizes)):
+        raise InputError(f"{path}: every frame needs one common image size (w, h keys) to render without "
+                         "images")
+    h, w = sizes.pop()
+    return ns_io.frames_to_cameras(frames, int(h), int(w)), [f.file_path.name for f in frames]
+
+
+def _cameras_json_cameras(path: Path) -> tuple[Cameras, list[str]]:
+    f = read_cameras_json(path)
+    return f.cameras, list(f.file_paths)
+
+
+@dataclass(frozen=True)
+class CameraFormat:
+    """One camera-file format: ``load_views(images, path, **options)`` -> :class:`Views` (images
+    matched to the file's cameras) and ``read_cameras(path)`` -> (Cameras, names) without images
+    (image sizes from the file)."""
+
+    name: str
+    load_views: Callable[..., Views]
+    read_cameras: Callable[[Path], tuple[Cameras, list[str]]]
+
+
+def _colmap_views(images, path, **kw) -> Views:
+    p = Path(path)
+    return load_colmap_views(images, p if p.is_dir() else p.parent, **kw)
+
+
+def _nerfstudio_views(images, path, **kw) -> Views:
+    return load_nerfstudio_views(path, images, **kw)
+
+
+# The registry of camera files: a new format is one loader + one reader here and a case in
+# detect_cameras_format. The CLI (reconstruct, render), the dataset readers and the evaluation
+# all come through it.
+CAMERA_FORMATS: dict[str, CameraFormat] = {
+    "colmap": CameraFormat("colmap", _colmap_views, _colmap_cameras),
+    "nerfstudio": CameraFormat("nerfstudio", _nerfstudio_views, _nerfstudio_cameras),
+    "cameras_json": CameraFormat("cameras_json", load_cameras_json_views, _cameras_json_cameras),
+}
+
+
+def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
+    """Cameras and view names of any camera file of :data:`CAMERA_FORMATS`, without images."""
+    p = Path(path)
+    return CAMERA_FORMATS[detect_cameras_format(p)].read_cameras(p)
 
 
 def write_colmap_scene(views: Views, root: str | Path, *, binary: bool = True, ext: str = "png") -> Path:

@@ -32,9 +32,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
-
+from voxeltto.build import build_model
+from voxeltto.core.errors import CheckpointError
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.pipeline import VoxelTTOBackend
 
 from . import tables
 
@@ -115,22 +116,13 @@ def backend_from_checkpoint(cfg, checkpoint: str | Path, device: str = "cpu"):
     """The evaluated model of a head training: the config's model (preset + overrides), the frozen
     VFM as training had it (``model.vfm_weights``, or the same seeded random initialisation), the
     head from ``checkpoint`` (a checkpoint folder or its ``weights.safetensors``)."""
-    from voxeltto.model import VoxelTTO, VoxelTTOConfig
-    from voxeltto.pipeline import VoxelTTOBackend, load_model_weights
-
-    torch.manual_seed(cfg.run.seed)  # the trainer seeds the same way before building the model
-    mcfg = VoxelTTOConfig.preset(cfg.model.preset)
-    if cfg.model.overrides:
-        mcfg = mcfg.override(list(cfg.model.overrides))
-    model = VoxelTTO(mcfg)
-    if cfg.model.vfm_weights:
-        from voxeltto.vfm.checkpoint import load_state_dict_file
-
-        load_state_dict_file(model.vfm, Path(cfg.model.vfm_weights), strict=True)
-    left = load_model_weights(model, str(checkpoint))
-    if "head" in left:
-        raise ValueError(f"{checkpoint} holds no head weights")
-    return VoxelTTOBackend(model.to(device).eval(), device)
+    # the trainer seeds the same way before building the model
+    model, untrained = build_model(cfg.model.preset, checkpoint, overrides=cfg.model.overrides,
+                                   seed=cfg.run.seed, vfm_weights=cfg.model.vfm_weights or None,
+                                   device=device)
+    if "head" in untrained:
+        raise CheckpointError(f"{checkpoint} holds no head weights")
+    return VoxelTTOBackend(model, device)
 
 
 def _final_checkpoint(out_dir: Path) -> Path:

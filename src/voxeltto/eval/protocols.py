@@ -13,7 +13,7 @@ One scene's frames are split into *context* views (the model's input) and held-o
 * ``tto`` (``steps`` > 0, or 0 = first-camera alignment only): :meth:`Backend.optimize` against
   the given context cameras; the scene is then in the given cameras' frame and units, so given
   cameras render in place and depth is compared with no scale (``"none"``). Pose errors use the
-  first-camera alignment (:func:`voxeltto.eval.metrics.pose_errors`).
+  first-camera alignment (:func:`voxeltto.metrics.pose_errors`).
 
 Protocols, both rendered at the *given* cameras (mapped as above) with the same renderer:
 
@@ -23,7 +23,7 @@ Protocols, both rendered at the *given* cameras (mapped as above) with the same 
 Per view: PSNR, SSIM, LPIPS-VGG (when its weights load; otherwise ``None`` plus the reason,
 never 0) on the whole image; depth RMSE (x ``rmse_factor``: metres -> cm for metric datasets),
 AbsRel and delta < 1.05 / 1.10 / 1.25 of the rendered depth on valid ground-truth pixels
-(:func:`voxeltto.eval.metrics.depth_metrics`; pixels the render leaves empty count as failures),
+(:func:`voxeltto.metrics.depth_metrics`; pixels the render leaves empty count as failures),
 plus ``coverage`` = fraction of valid ground-truth pixels the render covers.
 """
 
@@ -289,7 +289,7 @@ def reconstruct_setting(
     backend, context: Views, setting: Setting, *, progress: bool = False, depth_scale: str = "umeyama"
 ) -> SceneReconstruction:
     """Reconstruct ``context`` under ``setting`` (see the module docstring)."""
-    from voxeltto.eval.metrics import align_poses, pose_errors
+    from voxeltto.metrics import align_poses, pose_errors
 
     device = getattr(backend, "device", "cpu")
     images = context.images.to(device)
@@ -353,7 +353,7 @@ def protocol_metrics(
     Returns per-view lists under ``per_view`` and means at the top: psnr, ssim, lpips (None when
     no LPIPS network), and with ground-truth depth rmse, abs_rel, delta_*, coverage, depth_scale.
     """
-    from voxeltto.eval.metrics import depth_metrics, rgb_metrics, valid_depth_mask
+    from voxeltto.metrics import depth_metrics, rgb_metrics, valid_depth_mask
 
     cfg = cfg or ProtocolConfig()
     gt = views.images.float().cpu()

@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from voxeltto import pipeline
 from voxeltto.data.views import Views
 
 from . import tables
@@ -118,34 +119,16 @@ class EvalOptions:
 def make_backend(
     preset: str | None, weights: str | None, device: str = "cpu", overrides: list[str] | None = None
 ):
-    """:func:`voxeltto.pipeline.load_backend`, or with ``overrides`` (e.g.
-    ``head.decoder.gaussians_per_voxel=1``) the same model built from the overridden config."""
-    from voxeltto import pipeline
-
-    if not overrides:
-        return pipeline.load_backend(preset, weights, device)
-    from voxeltto.model import VoxelTTO, VoxelTTOConfig
-
-    preset = preset or pipeline.DEFAULT_PRESET
-    pipeline.check_preset(preset)
-    pipeline.check_weights(weights, preset)
-    torch.manual_seed(0)
-    model = VoxelTTO(VoxelTTOConfig.preset(preset).override(list(overrides)))
-    if weights is None:
-        weights = str(pipeline.bundled_weights(preset))
-        if not Path(weights).is_file():
-            raise FileNotFoundError(f"no bundled weights for preset {preset!r}; pass --weights")
-    if weights != "random":
-        for part in pipeline.load_model_weights(model, weights):
-            print(f"warning: {weights} has no weights for the {part}; it stays untrained", file=sys.stderr)
-    return pipeline.VoxelTTOBackend(model.to(device).eval(), device)
+    """:func:`voxeltto.pipeline.load_backend` with config ``overrides`` (e.g.
+    ``head.decoder.gaussians_per_voxel=1``)."""
+    return pipeline.load_backend(preset, weights, device, overrides=overrides or ())
 
 
 def load_lpips(enabled: bool = True, weights: str | None = None, device: str = "cpu"):
     """(LPIPS-VGG network or None, reason it is unavailable or None)."""
     if not enabled:
         return None, "disabled with --no-lpips"
-    from .metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
+    from voxeltto.metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
 
     try:
         return load_lpips_vgg(weights=weights, device=device), None
@@ -263,9 +246,7 @@ def load_scene(
     idx = split.context + split.test
     views = reader.load(scene, idx, load_depth=bool(getattr(reader, "has_depth", False)))
     if backend is not None:
-        from voxeltto.pipeline import fit_views
-
-        views, _ = fit_views(views, backend)  # the preset's size, aspect kept
+        views, _ = pipeline.fit_views(views, backend)  # the preset's size, aspect kept
     k = len(split.context)
     ctx = views.select(list(range(k)))
     test = views.select(list(range(k, len(idx)))) if split.test else None
@@ -397,8 +378,6 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     from tqdm import tqdm
 
     from voxeltto.data.datasets import get_dataset
-    from voxeltto.pipeline import view_stem
-
     opts.validate()
     if opts.figures:
         from .figures import require_matplotlib
@@ -488,7 +467,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             for k, v in br.items():
                 acc[k] = acc.get(k, 0.0) + v
             res["settings"].append(_strip(r))
-        tables.write_json(out / "scenes" / f"{view_stem(scene)}.json", res)
+        tables.write_json(out / "scenes" / f"{pipeline.view_stem(scene)}.json", res)
         scene_results.append(res)
         rows += tables.scene_rows(res, opts.method)
 

@@ -7,7 +7,7 @@ least ``min_alpha`` (0.5; for V this is the median depth's own validity conditio
 and, when the dataset has object masks, when it lies on the object. The cloud is mapped from the
 reader's frame to DTU's world in millimetres (:func:`to_dtu_world`: ``scale_mat`` when the reader
 normalised the cameras, nothing otherwise) and scored by
-:func:`voxeltto.eval.metrics.chamfer.dtu_chamfer` (0.2 mm thinning, ObsMask, ground plane, 20 mm
+:func:`voxeltto.metrics.chamfer.dtu_chamfer` (0.2 mm thinning, ObsMask, ground plane, 20 mm
 cap) against the scan's STL points: accuracy, completeness, overall (mm).
 
 Rendered depth arrives in the given cameras' units: after TTO the scene is in that frame; without
@@ -107,7 +107,7 @@ def fuse_rendered_depth(
     depth: (N, H, W) camera z (0 = no depth); alpha: (N, H, W) rendered alpha; cameras: the N
     cameras the depth was rendered at; masks: optional (N, H, W) bool (True = fuse).
     """
-    from voxeltto.eval.metrics.chamfer import depth_to_points
+    from voxeltto.metrics.chamfer import depth_to_points
 
     n, h, w = depth.shape
     if alpha.shape != depth.shape:
@@ -164,7 +164,7 @@ class DTUSurface:
     """One DTU scan's evaluation data; called with a protocol's rendered depth it returns the
     Chamfer metrics (see the module docstring).
 
-    gt_points: (G, 3) STL points (mm); mask: the scan's :class:`~voxeltto.eval.metrics.chamfer.DTUMask`.
+    gt_points: (G, 3) STL points (mm); mask: the scan's :class:`~voxeltto.metrics.chamfer.DTUMask`.
     """
 
     def __init__(
@@ -184,7 +184,7 @@ class DTUSurface:
     @classmethod
     def load(cls, eval_root: str | Path, scan: int, cfg: SurfaceConfig | None = None) -> DTUSurface:
         from voxeltto.data.datasets.dtu import DTUEvaluation
-        from voxeltto.eval.metrics.chamfer import load_dtu_mask
+        from voxeltto.metrics.chamfer import load_dtu_mask
 
         ev = DTUEvaluation(eval_root)
         data = ev.load(scan)  # STL points (and a check of every file)
@@ -200,7 +200,7 @@ class DTUSurface:
         }
 
     def __call__(self, depth: Tensor, alpha: Tensor, views) -> dict:
-        from voxeltto.eval.metrics.chamfer import dtu_chamfer
+        from voxeltto.metrics.chamfer import dtu_chamfer
 
         cfg = self.cfg
         masks = views.masks if cfg.use_masks else None

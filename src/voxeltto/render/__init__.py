@@ -4,8 +4,9 @@
 (:mod:`.reference`) is the definition; :mod:`.triton_r` is a fused Triton kernel for R.
 """
 
-from .api import RenderOutput, render, triton_available
+from .api import RENDER_MODES, RenderMode, RenderOutput, check_mode, render, triton_available
 from .median import log_transmittance, median_depth
 from .reference import ray_peaks
 
-__all__ = ["RenderOutput", "render", "triton_available", "log_transmittance", "median_depth", "ray_peaks"]
+__all__ = ["RENDER_MODES", "RenderMode", "RenderOutput", "check_mode", "log_transmittance", "median_depth",
+           "ray_peaks", "render", "triton_available"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -13,9 +14,23 @@ from ..core.gaussians import Gaussians
 from .project import prepare_view
 from .reference import ReferenceOptions, rasterize_r, rasterize_v
 
-__all__ = ["RenderOutput", "render", "triton_available", "compiled_cpu_available", "IMPLS"]
+__all__ = ["IMPLS", "RENDER_MODES", "RenderMode", "RenderOutput", "check_mode", "compiled_cpu_available",
+           "render", "triton_available"]
 
 IMPLS = ("auto", "torch", "numba", "triton")
+
+# The two renderers, named once: "V" stochastic-solid volume rendering (median depth), "R" 3DGS
+# rasterization. Every option, flag and config that picks a renderer uses this type.
+RenderMode = Literal["V", "R"]
+RENDER_MODES: tuple[str, ...] = get_args(RenderMode)
+
+
+def check_mode(mode: str, what: str = "mode") -> str:
+    """``mode`` when it names a renderer, else ValueError naming ``what`` (the caller's parameter)."""
+    if mode not in RENDER_MODES:
+        raise ValueError(f"{what} must be one of {', '.join(RENDER_MODES)} (V: stochastic-solid volume "
+                         f"rendering, R: 3DGS rasterization), got {mode!r}")
+    return mode
 
 
 @dataclass
@@ -101,8 +116,7 @@ def _check(gaussians: Gaussians, cameras: Cameras, mode: str, background, near: 
         raise ValueError(f"render expects a core.Gaussians, got {type(gaussians).__name__}")
     if not isinstance(cameras, Cameras):
         raise ValueError(f"render expects a core.Cameras, got {type(cameras).__name__}")
-    if mode not in ("V", "R"):
-        raise ValueError(f"mode must be 'V' or 'R', got {mode!r}")
+    check_mode(mode)
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {', '.join(map(repr, IMPLS))}, got {impl!r}")
     if not (0 < near < far):

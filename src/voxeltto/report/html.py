@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
-from voxeltto.cli.media import colorize_depth, png_bytes
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.media import colorize_depth, png_bytes
 
 __all__ = ["build_report", "loss_curve_svg", "write_report"]
 

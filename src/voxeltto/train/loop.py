@@ -285,7 +285,7 @@ class Trainer:
             return None
         row: dict[str, Any] | None = None
         if self.info.is_main:
-            from voxeltto.eval.metrics.image import psnr
+            from voxeltto.metrics.image import psnr
 
             was = self.task.training
             self.task.eval()

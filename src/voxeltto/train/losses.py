@@ -109,7 +109,7 @@ def head_loss(pred: TrainPrediction, images: Tensor, gt_depth: Tensor | None, cf
     images: (N, 3, H, W) in [0, 1]; gt_depth: (N, H, W) camera z with 0 = missing, or None
     (then the depth term is 0). Computed in float32 when the model ran in bf16/fp16.
     """
-    from voxeltto.eval.metrics.image import ssim_loss
+    from voxeltto.metrics.image import ssim_loss
 
     def f32(x: Tensor) -> Tensor:  # bf16/fp16 outputs of autocast -> float32; float64 stays (gradcheck)
         return x if x.dtype in (torch.float32, torch.float64) else x.float()

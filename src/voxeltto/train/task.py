@@ -12,13 +12,14 @@ written to checkpoints; the VFM stays frozen and in eval mode.
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from voxeltto.build import build_model
 from voxeltto.core.cameras import Cameras
+from voxeltto.core.errors import WeightsError
 from voxeltto.data.views import Views
 
 from .config import ConfigError, LossConfig, ModelSpec
@@ -51,28 +52,17 @@ class VoxelTTOTask(nn.Module):
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, loss: LossConfig, target_views: int = 0) -> VoxelTTOTask:
-        from voxeltto.model import VoxelTTO, VoxelTTOConfig
-
+        if spec.vfm_weights and not Path(spec.vfm_weights).is_file():
+            raise ConfigError(f"model.vfm_weights: no safetensors file at {spec.vfm_weights}")
         try:
-            mcfg = VoxelTTOConfig.preset(spec.preset)
-            if spec.overrides:
-                mcfg = mcfg.override(list(spec.overrides))
-        except ValueError as e:
-            raise ConfigError(f"model.preset/overrides: {e}") from None
-        model = VoxelTTO(mcfg)
+            # not strict on the VFM file: official DA3-GIANT files also hold its GS head, which
+            # VoxelTTO does not build (build_model warns about the ignored keys)
+            model, _ = build_model(spec.preset, "random", overrides=spec.overrides, seed=None,
+                                   vfm_weights=spec.vfm_weights or None, vfm_strict=False)
+        except (ValueError, WeightsError) as e:
+            raise ConfigError(f"model.preset/overrides/vfm_weights: {e}") from None
+        model.train()
         if spec.vfm_weights:
-            from voxeltto.vfm.checkpoint import load_state_dict_file
-
-            p = Path(spec.vfm_weights)
-            if not p.is_file():
-                raise ConfigError(f"model.vfm_weights: no safetensors file at {p}")
-            # not strict: official DA3-GIANT files also hold its GS head, which VoxelTTO does not build
-            rep = load_state_dict_file(model.vfm, p, strict=False)
-            if rep.missing or rep.mismatched:
-                raise ConfigError(f"model.vfm_weights {p} does not fit VFM preset {spec.preset!r}: {rep}")
-            if rep.unexpected:
-                warnings.warn(f"model.vfm_weights {p}: ignoring {len(rep.unexpected)} key(s) the model does "
-                              f"not use, e.g. {rep.unexpected[:3]}", stacklevel=2)
             model.vfm.requires_grad_(False)
         return cls(model, loss.render_mode, vfm_input=spec.vfm_input, target_views=target_views)
 

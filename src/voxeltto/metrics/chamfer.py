@@ -189,7 +189,7 @@ def depth_to_points(depth: Tensor, K: Tensor, w2c: Tensor, mask: Tensor | None =
     with depth <= 0 or non-finite are always dropped); colors: optional (N, 3, H, W).
     Returns points (P, 3) and colours (P, 3) (or None).
     """
-    from ...core.geometry import backproject_depth
+    from voxeltto.core.geometry import backproject_depth
 
     pts = backproject_depth(depth, K, w2c)
     keep = torch.isfinite(depth) & (depth > 0)

@@ -25,8 +25,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ...core.cameras import Cameras
-from ...core.geometry import (
+from voxeltto.core.cameras import Cameras
+from voxeltto.core.geometry import (
     Sim3,
     camera_centers,
     check_finite,

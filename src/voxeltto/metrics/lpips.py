@@ -202,7 +202,7 @@ class LPIPSVGG(nn.Module):
         atomically."""
         from safetensors.torch import save_file
 
-        from ...io.atomic import atomic_path
+        from voxeltto.io.atomic import atomic_path
 
         path = Path(path)
         with atomic_path(path) as tmp:

@@ -121,7 +121,7 @@ def ssim_loss(pred: Tensor, target: Tensor, **kwargs) -> Tensor:
 
 def rgb_metrics(pred: Tensor, target: Tensor, *, lpips_net=None, mask: Tensor | None = None) -> dict:
     """Per-image ``psnr``, ``ssim`` and (when ``lpips_net`` is given, e.g. a loaded
-    :class:`~voxeltto.eval.metrics.lpips.LPIPSVGG`) ``lpips`` as lists of floats, plus their means
+    :class:`~voxeltto.metrics.lpips.LPIPSVGG`) ``lpips`` as lists of floats, plus their means
     under ``mean``. ``mask`` (N, H, W) applies to PSNR only (SSIM and LPIPS see whole images, as
     in the papers). No gradients are kept."""
     with torch.no_grad():

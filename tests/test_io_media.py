@@ -9,10 +9,10 @@ import pytest
 import torch
 from PIL import Image
 
-from voxeltto.cli import media
-from voxeltto.cli.media import colorize_depth, to_uint8, write_video
 from voxeltto.cli.trajectory import focus_point, interpolate_trajectory, look_at_w2c, orbit_trajectory
 from voxeltto.core import Cameras, intrinsics_matrix, rotation_angle_deg
+from voxeltto.io import media
+from voxeltto.io.media import colorize_depth, to_uint8, write_video
 
 
 def ring_cameras(n=6, r=3.0, h=0.5, w=32, hgt=24):

@@ -1,0 +1,142 @@
+"""What a backend is (:class:`Backend`, :class:`Prediction`) and the real one: a
+:class:`~voxeltto.model.VoxelTTO` (built by :func:`voxeltto.build.build_model`) with TTO
+(:mod:`voxeltto.tto`) for the posed route."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from voxeltto.build import DEFAULT_PRESET, build_model, bundled_weights
+from voxeltto.core import Cameras, Gaussians
+from voxeltto.head.normalize import gaussians_to_user
+from voxeltto.tto import run_tto
+from voxeltto.vfm.lora import disable_lora
+
+__all__ = ["Backend", "Prediction", "VoxelTTOBackend", "load_backend"]
+
+
+@dataclass
+class Prediction:
+    """What a backend predicts for N views of size H x W.
+
+    gaussians: the scene; cameras: (N) predicted cameras in the same frame as ``gaussians``;
+    depth: (N, H, W) camera z; conf: (N, H, W) depth confidence (DA3: >= 1); voxels: occupied
+    voxel count; timings_s: optional finer per-stage times (added to the run's); pose_cameras:
+    the cameras the model itself predicts, compared with given cameras for the pose errors (with
+    given cameras the outputs use those, so ``cameras`` would show no error).
+    """
+
+    gaussians: Gaussians
+    cameras: Cameras
+    depth: Tensor
+    conf: Tensor
+    voxels: int
+    timings_s: dict[str, float] = field(default_factory=dict)
+    pose_cameras: Cameras | None = None  # the cameras the model predicts (pose errors); None: cameras
+    tto_log: list[dict] | None = None  # per TTO step: loss, rot_err_deg, trans_err (the TTO's own log)
+    scale_fit: dict | None = None  # the depth-scale fit to the given cameras (voxeltto.tto.scale)
+    depth_refine: dict | None = None  # the photometric depth refinement's report (voxeltto.tto.refine)
+    free_space: dict | None = None  # the free-space filter's report (voxeltto.tto.refine)
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The model as the pipeline uses it: every member :func:`reconstruct` and the evaluation call
+    (:class:`voxeltto.pipeline.backend.VoxelTTOBackend` is the real one; the demo's geometry oracle
+    and the tests' fakes are others).
+
+    ``process_res`` / ``patch_size``: the longest image side the model runs at and its patch size
+    (:func:`fit_size`); ``None`` for a backend that takes the views at their size.
+    """
+
+    name: str
+    process_res: int | None
+    patch_size: int | None
+
+    def predict(self, images: Tensor) -> Prediction:
+        """Unposed: images (N, 3, H, W) in [0, 1] -> prediction in the model's frame."""
+        ...
+
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
+                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
+        """TTO against ``cameras`` for ``steps`` steps (0: alignment only). Returns the
+        prediction in the cameras' frame and units, and the loss of every step.
+        ``depth_refine`` overrides the preset's ``TTOConfig.depth_refine`` (None: keep it)."""
+        ...
+
+    def predict_cameras(self, images: Tensor) -> Cameras:
+        """The cameras the model predicts before TTO (pose errors "before"); may run the whole
+        :meth:`predict`."""
+        ...
+
+
+def load_backend(preset: str | None, weights: str | None, device: str = "cpu", *,
+                 overrides: list[str] | tuple[str, ...] = ()) -> VoxelTTOBackend:
+    """The VoxelTTO model for ``preset`` (default ``tiny``) with ``weights`` (a spec of
+    :mod:`voxeltto.build`; None: the bundled ones) and config ``overrides``. Parts the weights do
+    not cover stay untrained (seeded) and a warning says so."""
+    model, untrained = build_model(preset, weights, overrides=overrides, device=device)
+    if weights == "random":
+        print("warning: --weights random: the model is untrained; outputs are meaningless", file=sys.stderr)
+    else:
+        source = weights or bundled_weights(preset or DEFAULT_PRESET)
+        for part in untrained:
+            print(f"warning: {source} has no weights for the {part}; it stays untrained", file=sys.stderr)
+    return VoxelTTOBackend(model, device)
+
+
+class VoxelTTOBackend:
+    """:class:`Backend` of the real model (:class:`voxeltto.model.VoxelTTO`) and TTO."""
+
+    name = "voxeltto"
+
+    def __init__(self, model, device: str = "cpu", process_res: int | None = None) -> None:
+        self.model = model
+        self.device = device
+        # the longest image side the model runs at: the preset's (VoxelTTOConfig.process_res)
+        self.process_res = int(process_res or model.cfg.process_res)
+        self.patch_size = int(model.cfg.vfm.patch_size)
+
+    def _prediction(self, out, pose_cams: Cameras | None = None) -> Prediction:
+        s = float(out.normalization.s)
+        return Prediction(out.gaussians_user().detach(), out.cameras_user(), (out.depth / s).detach(),
+                          out.vfm.depth_conf[0].detach(), voxels=len(out.voxels),
+                          pose_cameras=pose_cams if pose_cams is not None else out.vfm.cameras(0))
+
+    def predict(self, images: Tensor) -> Prediction:
+        with torch.no_grad():
+            out = self.model(images.to(self.device))
+        return self._prediction(out)
+
+    def predict_cameras(self, images: Tensor) -> Cameras:
+        """The frozen VFM's cameras alone (the "before TTO" poses), without the head."""
+        with torch.no_grad():
+            out, _, _, _ = self.model.run_vfm(images.to(self.device))
+        return out.cameras(0)
+
+    def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
+                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
+        """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
+        head on the adapted prediction; everything in the cameras' frame and units."""
+        images = images.to(self.device)
+        cfg = self.model.cfg.tto.replace(steps=int(steps), progress=progress)
+        if depth_refine is not None:
+            cfg = cfg.replace(depth_refine=bool(depth_refine))
+        res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
+        cams_u, depth_u = res.lift_inputs()
+        cams_h, depth_h = res.head_inputs()
+        with torch.no_grad():
+            feats = [p[0] for p, _ in res.output.feats]
+            h = self.model.head(feats, images, depth_h, res.conf, cams_h)
+        g = gaussians_to_user(h.decoded.gaussians, res.user_to_head).detach()
+        if res.adapters is not None:
+            disable_lora(self.model.vfm)  # this scene's adapters must not shape the next prediction
+        pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
+                          pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit,
+                          depth_refine=res.depth_refine, free_space=res.free_space)
+        return pred, [float(r["loss"]) for r in res.history]

@@ -1,0 +1,372 @@
+"""The reconstruction API behind ``voxeltto reconstruct`` and ``voxeltto demo``.
+
+    views = load_input("photos/", "transforms.json")          # voxeltto.data
+    rec = reconstruct(views, ReconstructOptions(preset="tiny"))
+    write_reconstruction(rec, "out/")                          # voxeltto.pipeline.outputs
+
+Stages: load the model (a :class:`Backend`, :mod:`voxeltto.pipeline.backend`), predict (VFM ->
+head -> Gaussians), TTO when cameras were given, render the input views. Writing the scene folder
+is :mod:`voxeltto.pipeline.outputs`; building the model and finding its weights :mod:`voxeltto.build`.
+
+Frames: without cameras everything is in the model's frame (first camera = identity, DA3's
+scale). With cameras the backend returns Gaussians and cameras in the user's frame and units
+(TTO undoes its normalisation), so test views given by the user render in place. Pose errors
+are those of :func:`voxeltto.metrics.pose_errors` with ``align="first_camera"`` (each
+trajectory in its first camera's frame, unit mean camera-centre distance; errors in the given
+cameras' units), averaged over views.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from voxeltto import __version__
+from voxeltto.build import DEFAULT_PRESET, TINY_NOTE
+from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.config import Config
+from voxeltto.core.errors import ConfigError, InputError
+from voxeltto.data.views import Views
+from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_metrics, ssim
+from voxeltto.render import RenderMode, render
+
+from .backend import Backend, Prediction, load_backend
+
+__all__ = [
+    "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_intrinsics",
+    "evaluate_views", "fit_size", "fit_views", "reconstruct", "render_views", "select_views",
+]
+
+
+@dataclass
+class ReconstructOptions(Config):
+    """How :func:`reconstruct` runs; ``voxeltto reconstruct`` has one flag per field (``--tto-steps``
+    for ``tto_steps``; ``tests/test_layers.py`` holds the two to the same defaults and choices).
+    Invalid values raise :class:`~voxeltto.core.errors.ConfigError` naming the field."""
+
+    preset: str | None = None
+    """Model preset (``voxeltto info``); None: the default preset, ``tiny`` (the bundled demo weights)."""
+    weights: str | None = None
+    """Weights spec (:mod:`voxeltto.build`: file, folder, ``hf:OWNER/NAME``, ``random``); None: bundled."""
+    tto_steps: int = 20
+    """TTO iterations when the views have cameras (0: alignment only)."""
+    renderer: RenderMode = "V"
+    """Renderer of the input-view re-renders: V (stochastic solid) or R (3DGS rasterization)."""
+    max_views: int | None = None
+    """Use at most this many views, evenly spaced (None: all)."""
+    device: str = "cpu"
+    """``cpu`` or ``cuda[:N]``."""
+    progress: bool = True
+    """Progress lines and bars on stderr."""
+    depth_refine: bool | None = None
+    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the preset's choice."""
+
+    def validate(self) -> ReconstructOptions:
+        """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
+        # the types and choices of every field
+        type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        if self.tto_steps < 0:
+            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}")
+        if self.max_views is not None and self.max_views < 1:
+            raise ConfigError(f"max_views must be >= 1, got {self.max_views}")
+        check_device(self.device)
+        return self
+
+
+def check_device(device: str) -> None:
+    """Refuse a device string torch cannot run here (:class:`ConfigError`)."""
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ConfigError(f"device must be cpu or cuda[:N], got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here; use cpu (or "
+                          "install a CUDA build of torch, see README.md)")
+
+
+@dataclass
+class Reconstruction:
+    """A finished run: inputs as used, outputs in the output frame, and the summary."""
+
+    views: Views
+    posed: bool
+    gaussians: Gaussians
+    cameras: Cameras
+    depth: Tensor
+    conf: Tensor
+    renders: Tensor
+    render_depth: Tensor
+    render_alpha: Tensor
+    summary: dict[str, Any]
+
+
+class StageTimer:
+    """Wall time per named stage: ``with timer("vfm"): ...``; repeated names accumulate."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def select_views(views: Views, max_views: int | None) -> Views:
+    """At most ``max_views`` views, evenly spaced in input order (first and last kept)."""
+    if max_views is None or len(views) <= max_views:
+        return views
+    if max_views == 1:
+        return views.select([0])
+    idx = np.unique(np.round(np.linspace(0, len(views) - 1, max_views)).astype(int))
+    return views.select(idx.tolist())
+
+
+def render_views(gaussians: Gaussians, cameras: Cameras, mode: RenderMode = "V", *,
+                 progress: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """RGB (N, 3, H, W), depth (N, H, W) camera z (0 = invalid) and alpha (N, H, W), one view at a
+    time so memory stays bounded by one image."""
+    rgb, depth, alpha = [], [], []
+    with torch.no_grad():
+        for i in tqdm(range(len(cameras)), desc=f"render ({mode})", disable=not progress, leave=False):
+            out = render(gaussians, cameras[i], mode=mode)
+            rgb.append(out.rgb.clamp(0, 1).float().cpu())
+            d = out.depth
+            if out.valid is not None:
+                d = torch.where(out.valid, d, torch.zeros_like(d))
+            depth.append(d.float().cpu())
+            alpha.append(out.alpha.float().cpu())
+    return torch.cat(rgb), torch.cat(depth), torch.cat(alpha)
+
+
+def _pose_cams(p: Prediction) -> Cameras:
+    return p.pose_cameras if p.pose_cameras is not None else p.cameras
+
+
+def _mean_errors(pred: Cameras, gt: Cameras) -> tuple[float, float]:
+    e = pose_errors(pred, gt, align="first_camera")
+    return e["rot_err_deg"]["mean"], e["trans_err"]["mean"]
+
+
+def _check_views(views: Views) -> None:
+    if len(views) == 0:
+        raise InputError("no input views")
+    if not torch.isfinite(views.images).all():
+        raise InputError("input images contain NaN or infinite values")
+    if views.meta.get("has_cameras", True):
+        c = views.cameras
+        bad = [views.names[i] for i in range(len(views))
+               if not (torch.isfinite(c.w2c[i]).all() and torch.isfinite(c.K[i]).all())]
+        if bad:
+            raise InputError(f"cameras of view(s) {bad[:5]} contain NaN or infinite values; "
+                             "fix the cameras file")
+        check_intrinsics(c, views.names)
+
+
+def check_intrinsics(cams: Cameras, names: list[str]) -> None:
+    """Refuse intrinsics no real camera has, before any work: focal lengths outside 0.05..50 x
+    the longest image side (fields of view of ~1 to ~170 degrees) or a principal point more than
+    one image size outside the image. Raises :class:`InputError` naming the view and the values."""
+    h, w = cams.height, cams.width
+    size = max(h, w)
+    K = cams.K.double()
+    for i in range(len(cams)):
+        fx, fy, cx, cy = (float(K[i, 0, 0]), float(K[i, 1, 1]), float(K[i, 0, 2]), float(K[i, 1, 2]))
+        where = f"camera of {names[i] if i < len(names) else f'view {i}'} ({h}x{w} image)"
+        for n, f in (("fx", fx), ("fy", fy)):
+            if not 0.05 * size <= f <= 50 * size:
+                raise InputError(f"{where}: focal length {n} = {f:g} px is implausible (expected "
+                                 f"{0.05 * size:g}..{50 * size:g} px, fields of view of ~1..170 deg); the "
+                                 "cameras file's intrinsics must be in pixels of these images")
+        if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
+            raise InputError(f"{where}: principal point ({cx:g}, {cy:g}) px lies far outside the image; the "
+                             "cameras file's intrinsics must be in pixels of these images")
+
+
+def fit_size(height: int, width: int, long_side: int, patch: int = 14) -> dict[str, Any]:
+    """How images of ``height`` x ``width`` are brought to a model that runs at ``long_side``.
+
+    Larger images are scaled down (one factor for both axes) so their longest side is
+    ``long_side``; smaller ones keep their size (no upscaling). Then each side is cropped, centred,
+    down to a multiple of ``patch`` (at most ``patch - 1`` pixels). Images with a side below 2
+    patches, before or after the scaling, are refused with :class:`InputError`.
+    Returns {"input", "scaled", "size", "scale", "resized", "cropped", "note"}.
+    """
+    if min(height, width) < 2 * patch:
+        raise InputError(f"the images are {height}x{width} pixels: too small, every side needs at least "
+                         f"{2 * patch} pixels (2 patches of {patch}); use larger images")
+    s = min(1.0, long_side / max(height, width))
+    h1, w1 = (height, width) if s == 1.0 else (max(1, round(height * s)), max(1, round(width * s)))
+    if min(h1, w1) < 2 * patch:
+        raise InputError(f"the images are {height}x{width} pixels: scaled to the model's {long_side} px they "
+                         f"would be {h1}x{w1}, a side below {2 * patch} pixels (2 patches); crop them to a "
+                         "less extreme aspect ratio")
+    h2, w2 = h1 // patch * patch, w1 // patch * patch
+    notes = []
+    if s < 1.0:
+        notes.append(f"scaled {height}x{width} -> {h1}x{w1} (x{s:.4g}, aspect kept)")
+    if (h2, w2) != (h1, w1):
+        notes.append(f"centre-cropped {h1}x{w1} -> {h2}x{w2} (sides to multiples of the {patch} px patch)")
+    note = (f"images {height}x{width}: " + ", then ".join(notes) + f"; the model runs at a longest side of "
+            f"at most {long_side} px") if notes else f"images {height}x{width}: used as they are"
+    return {"input": [height, width], "scaled": [h1, w1], "size": [h2, w2], "scale": s,
+            "resized": s < 1.0, "cropped": (h2, w2) != (h1, w1), "long_side": long_side, "note": note}
+
+
+def fit_views(views: Views, backend: Backend) -> tuple[Views, dict[str, Any]]:
+    """``views`` at the backend's input size (:func:`fit_size` with its ``process_res`` and patch
+    size; backends without them take the views as they are) and the record of what was done."""
+    long_side, patch = backend.process_res, backend.patch_size
+    if long_side is None or patch is None:
+        return views, {"input": [views.height, views.width], "size": [views.height, views.width],
+                       "resized": False, "cropped": False, "note": "used as given (backend without a size)"}
+    plan = fit_size(views.height, views.width, int(long_side), int(patch))
+    (h1, w1), (h2, w2) = plan["scaled"], plan["size"]
+    if plan["resized"]:
+        views = views.resize(h1, w1)
+    if plan["cropped"]:
+        views = views.crop((h1 - h2) // 2, (w1 - w2) // 2, h2, w2)
+    return views, plan
+
+
+def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
+                backend: Backend | None = None) -> Reconstruction:
+    """Run the pipeline on ``views``; cameras are used when ``views.meta["has_cameras"]`` is true
+    (as :func:`voxeltto.data.load_input` sets it)."""
+    opt = (options or ReconstructOptions()).validate()
+    _check_views(views)
+    timer = StageTimer()
+    t_all = time.perf_counter()
+    views = select_views(views, opt.max_views)
+    posed = bool(views.meta.get("has_cameras", False))
+    if posed and len(views) < 2:
+        raise InputError(f"only {len(views)} view with a camera: the given cameras need at least 2 views "
+                         "(test-time optimization aligns the model to them); pass more images, or drop "
+                         "--cameras for an unposed run in the model's frame")
+    if backend is None:
+        _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
+        with timer("load_model"):
+            backend = load_backend(opt.preset, opt.weights, opt.device)
+        if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
+            print(TINY_NOTE, file=sys.stderr)
+    views, sizing = fit_views(views, backend)
+    if sizing["resized"] or sizing["cropped"]:
+        _say(opt.progress, sizing["note"])
+    images = views.images.to(opt.device)
+    tto: dict[str, Any] | None = None
+    _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+    pred = None
+    with timer("predict"):
+        if posed:
+            before = backend.predict_cameras(images)  # the head's output is replaced after TTO
+        else:
+            pred = backend.predict(images)
+            before = _pose_cams(pred)
+    if pred is not None:
+        _merge(timer, pred.timings_s, "predict")
+    if posed:
+        gt = views.cameras
+        rot0, tr0 = _mean_errors(before, gt)
+        _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
+        with timer("tto"):
+            pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
+                                            progress=opt.progress, depth_refine=opt.depth_refine)
+        _merge(timer, pred.timings_s, "tto")
+        rot1, tr1 = _mean_errors(_pose_cams(pred), gt)
+        tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
+               "rot_err_deg": {"before": rot0, "after": rot1},
+               "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+        if pred.scale_fit is not None:
+            tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
+        if pred.depth_refine is not None:
+            tto["depth_refine"] = dict(pred.depth_refine)
+        if pred.free_space is not None:
+            tto["free_space_filter"] = dict(pred.free_space)
+        if pred.tto_log:
+            tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
+    assert pred is not None
+    g = pred.gaussians.detach().to("cpu", torch.float32)
+    cams = pred.cameras.to("cpu", torch.float32)
+    _say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
+    with timer("render"):
+        # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
+        renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
+                                               progress=opt.progress)
+    metrics = _input_metrics(renders, views.images.float().cpu())
+    summary: dict[str, Any] = {
+        "voxeltto": __version__,
+        "backend": backend.name,
+        "options": {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"},
+        "frame": "user" if posed else "model",
+        "posed": posed,
+        "views": list(views.names),
+        "size": [views.height, views.width],
+        "sizing": sizing,
+        "counts": {"views": len(views), "voxels": int(pred.voxels), "gaussians": len(g)},
+        "metrics": {"input views": metrics},
+        "timings_s": {},
+    }
+    if tto is not None:
+        summary["tto"] = tto
+    summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
+                            "total": round(time.perf_counter() - t_all, 4)}
+    return Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
+                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary)
+
+
+def _merge(timer: StageTimer, sub: dict[str, float], parent: str) -> None:
+    for k, v in (sub or {}).items():
+        timer.times[f"{parent}.{k}"] = timer.times.get(f"{parent}.{k}", 0.0) + float(v)
+
+
+def _input_metrics(renders: Tensor, images: Tensor) -> dict[str, float]:
+    out = {"PSNR": float(psnr(renders, images, reduction="mean"))}
+    if min(images.shape[-2:]) >= 11:
+        out["SSIM"] = float(ssim(renders, images, reduction="mean"))
+    return out
+
+
+def evaluate_views(rec: Reconstruction, test: Views, *, input_cameras: Cameras | None = None,
+                   renderer: RenderMode = "V",
+                   progress: bool = False) -> tuple[dict[str, float], Tensor, Tensor]:
+    """Render ``test`` views (cameras in the user's frame) from ``rec`` and score them.
+
+    Posed runs are already in the user's frame. An unposed run is in the model's frame: give the
+    user-frame cameras of its input views as ``input_cameras`` and the test cameras are mapped
+    into the model's frame with the first-camera alignment of the input trajectories (the TTO
+    convention), rendered depth mapped back to user units. Returns ({"PSNR", "SSIM", and with
+    ground-truth depth "AbsRel", "delta_1.25"}, renders (T, 3, H, W), depth (T, H, W) user units).
+    """
+    cams, s = test.cameras, 1.0
+    if not rec.posed:
+        if input_cameras is None:
+            raise InputError("an unposed reconstruction is in the model's frame: pass input_cameras "
+                             "(the user-frame cameras of its input views) to place the test views")
+        _, sim = align_poses(rec.cameras, input_cameras, "first_camera")  # model -> user
+        cams = Cameras(sim.inverse().apply_w2c(cams.w2c.double()).float(), cams.K, cams.height, cams.width)
+        s = float(sim.s)
+    renders, depth, _ = render_views(rec.gaussians, cams, renderer, progress=progress)
+    depth = depth * s
+    m = rgb_metrics(renders, test.images.float().cpu())["mean"]
+    out = {"PSNR": float(m["psnr"]), "SSIM": float(m["ssim"])}
+    if test.depths is not None:
+        d = depth_metrics(depth, test.depths.float().cpu())
+        out.update({"AbsRel": float(d["abs_rel"]), "delta_1.25": float(d["delta_1.25"])})
+    return out, renders, depth
+

@@ -1,0 +1,194 @@
+"""The import-layer contract of ``src/voxeltto`` (README, Layout), and the CLI held to the options.
+
+Layers, lowest first; a module may import its own layer and any layer below, never one above. Every
+import counts, at module level or inside a function (a function-local import cannot dodge the
+contract). The root package (``voxeltto.__version__``) is below everything.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import typing
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+# lowest first; modules of one layer may import each other
+LAYERS: list[tuple[str, ...]] = [
+    ("core",),
+    ("io",),
+    ("data",),
+    ("render", "vfm"),
+    ("head",),
+    ("tto",),
+    ("model", "build"),
+    ("metrics",),
+    ("report", "viewer"),
+    ("pipeline",),
+    ("train",),
+    ("eval",),
+    ("cli",),
+]
+# entry points that are commands, whatever package they sit in
+MODULE_LAYER = {"voxeltto.train.__main__": "cli"}
+
+
+def _module_name(path: Path, root: Path) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path, module: str) -> list[tuple[int, str]]:
+    """(line, imported module) of every import in the file, relative imports resolved."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            # "from voxeltto import pipeline": the name may be a module
+            out += [(node.lineno, f"{target}.{a.name}") for a in node.names]
+    return out
+
+
+def layer_of(module: str, package: str, layers: list[tuple[str, ...]],
+             overrides: dict[str, str]) -> int | None:
+    """Index of ``module``'s layer; None for the root package itself, -1 for a module of an
+    unknown sub-package (itself a violation: every module belongs to a layer)."""
+    for name, layer in overrides.items():
+        if module == name or module.startswith(name + "."):
+            return next(i for i, names in enumerate(layers) if layer in names)
+    parts = module.split(".")
+    if parts[0] != package or len(parts) == 1 or parts[1] in ("__version__", "__main__"):
+        return None
+    return next((i for i, names in enumerate(layers) if parts[1] in names), -1)
+
+
+def violations(root: Path, package: str = "voxeltto", layers: list[tuple[str, ...]] = LAYERS,
+               overrides: dict[str, str] | None = None) -> list[str]:
+    """Every import under ``root/package`` that goes to a higher layer, as "file:line: a -> b"."""
+    overrides = MODULE_LAYER if overrides is None else overrides
+    found = []
+    for path in sorted((root / package).rglob("*.py")):
+        module = _module_name(path, root)
+        own = layer_of(module, package, layers, overrides)
+        if own == -1:
+            found.append(f"{path.relative_to(root)}: module {module} belongs to no layer")
+            continue
+        for line, target in _imports(path, module):
+            if not target.startswith(package + "."):
+                continue
+            to = layer_of(target, package, layers, overrides)
+            if own is not None and to is not None and to > own:
+                found.append(f"{path.relative_to(root)}:{line}: {module} -> {target}")
+    return found
+
+
+def test_source_tree_keeps_the_layers():
+    bad = violations(SRC)
+    assert not bad, "upward imports (README, Layout):\n" + "\n".join(bad)
+
+
+def _scratch(tmp_path: Path, files: dict[str, str]) -> Path:
+    for rel, text in files.items():
+        p = tmp_path / "voxeltto" / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    return tmp_path
+
+
+def test_checker_finds_an_upward_import(tmp_path):
+    root = _scratch(tmp_path, {
+        "__init__.py": "__version__ = '0'\n",
+        "core/__init__.py": "",
+        "core/a.py": "from voxeltto import __version__\n",  # the root package: allowed
+        "io/__init__.py": "",
+        "io/b.py": "from voxeltto.core.a import x\n",  # downward: fine
+        "render/__init__.py": "",
+        # upward, hidden in a function
+        "render/c.py": "def f():\n    from voxeltto.pipeline.run import reconstruct\n",
+        "cli/__init__.py": "",
+        "cli/d.py": "from ..core import a\nfrom voxeltto import pipeline\n",  # relative down, root-level name
+        "pipeline/__init__.py": "from ..cli import d\n",  # relative upward
+    })
+    bad = violations(root)
+    assert bad == ["voxeltto/pipeline/__init__.py:1: voxeltto.pipeline -> voxeltto.cli.d",
+                   "voxeltto/render/c.py:2: voxeltto.render.c -> voxeltto.pipeline.run.reconstruct"], bad
+
+
+def test_checker_flags_a_package_outside_every_layer(tmp_path):
+    root = _scratch(tmp_path, {"__init__.py": "", "extras/__init__.py": "import os\n"})
+    assert violations(root) == ["voxeltto/extras/__init__.py: module voxeltto.extras belongs to no layer"]
+
+
+def test_checker_honours_entry_point_overrides(tmp_path):
+    files = {"__init__.py": "", "train/__init__.py": "", "cli/__init__.py": "",
+             "train/__main__.py": "from voxeltto.cli import main\n"}
+    root = _scratch(tmp_path, files)
+    assert violations(root, overrides={}) == ["voxeltto/train/__main__.py:1: voxeltto.train.__main__ -> "
+                                              "voxeltto.cli.main"]
+    assert violations(root) == []
+
+
+# ------------------------------------------------------------------------------------------------
+# the CLI's flags are the library's options
+# ------------------------------------------------------------------------------------------------
+def _subparser(name: str):
+    from voxeltto.cli.main import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    return sub.choices[name]
+
+
+CLI_ONLY = {"reconstruct": {"images", "cameras", "skip_unmatched", "no_report", "quiet", "out", "help"}}
+# flags whose values the CLI spells differently from the option
+SPELLED = {"depth_refine": {"auto": None, "on": True, "off": False}, "progress": None}
+
+
+def test_reconstruct_flags_match_reconstruct_options():
+    from voxeltto.pipeline import ReconstructOptions
+
+    actions = {a.dest: a for a in _subparser("reconstruct")._actions}
+    hints = typing.get_type_hints(ReconstructOptions)
+    for f in dataclasses.fields(ReconstructOptions):
+        if f.name == "progress":  # --quiet
+            assert "quiet" in actions
+            continue
+        assert f.name in actions, f"ReconstructOptions.{f.name} has no --{f.name.replace('_', '-')} flag"
+        a = actions[f.name]
+        if f.name in SPELLED:
+            assert SPELLED[f.name][a.default] == f.default
+            assert set(a.choices) == set(SPELLED[f.name])
+            continue
+        assert a.default == f.default, f"--{f.name}: default {a.default!r} vs option {f.default!r}"
+        if typing.get_origin(hints[f.name]) is typing.Literal:
+            assert tuple(a.choices) == typing.get_args(hints[f.name]), f.name
+    extra = set(actions) - {f.name for f in dataclasses.fields(ReconstructOptions)} - CLI_ONLY["reconstruct"]
+    assert not extra, f"flags without an option: {extra}"
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "render", "demo", "eval"])
+def test_renderer_flags_come_from_render_modes(command):
+    from voxeltto.render import RENDER_MODES
+
+    actions = {a.dest: a for a in _subparser(command)._actions}
+    assert tuple(actions["renderer"].choices) == RENDER_MODES
+
+
+def test_export_choices_come_from_the_registry():
+    from voxeltto.io.exports import EXPORT_FORMATS
+
+    actions = {a.dest: a for a in _subparser("export")._actions}
+    assert tuple(actions["format"].choices) == tuple(EXPORT_FORMATS)
