@@ -83,6 +83,12 @@ class VoxelAccumulator:
     """Streams point chunks into voxel sums so memory follows the voxel count.
 
     acc = VoxelAccumulator(0.002); acc.add(cloud_a); acc.add(cloud_b); voxels = acc.result()
+
+    State (V voxels so far, sorted by :func:`voxel_keys`): keys (V,) int64; sums (V, 7 + C) of
+    [w, w p, w a, w f] in ``accum_dtype``; mins (V,) min w; counts (V,) int64. Each add sorts
+    its own points, segment-reduces them and merges with the state (sort of V + V_window keys),
+    so memory is O(V), not O(points), and long sequences stream window by window
+    (:meth:`add_points` validates each window).
     """
 
     def __init__(self, voxel_size: float, *, accum_dtype: torch.dtype = torch.float64) -> None:
@@ -117,6 +123,57 @@ class VoxelAccumulator:
         sums = torch.segment_reduce(data[order], "sum", lengths=lengths, axis=0, unsafe=True)
         mins = torch.segment_reduce(w.to(dt)[order], "min", lengths=lengths, axis=0, unsafe=True)
         self._merge(uniq, sums, mins, lengths)
+
+    def add_points(self, points: Tensor, colors: Tensor, feats: Tensor, weights: Tensor) -> None:
+        """Validated :meth:`add` for one window of lifted points (the long-sequence entry point).
+
+        points: (P, 3) world, in the frame every window shares (chain the window's Sim(3) first);
+        colors: (P, 3); feats: (P, C); weights: (P,) > 0 (``confidence_to_weight`` of the VFM's
+        confidence). P may be 0. Every window must have the same C, dtype and device as the first;
+        a mismatch raises ``ValueError`` naming the input. Only per-voxel sums are kept, so the
+        window's tensors can be freed as soon as this returns (under ``torch.no_grad``; with
+        autograd the sums keep the window's graph alive).
+
+        The result is exactly :func:`voxelize` of the concatenation of all windows, points that
+        overlapping windows both contain counted twice: sum w, sum w p, sum w a, sum w f are added
+        and min w, count merged per voxel key, in ``accum_dtype`` (float64), so the window order
+        and split change only the float64 summation order (~1e-16 relative, below float32's ulp).
+        """
+        if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be a (P, 3) tensor, got {_shape(points)}")
+        P = points.shape[0]
+        for name, x, want in (("colors", colors, (P, 3)), ("weights", weights, (P,))):
+            if not isinstance(x, Tensor) or tuple(x.shape) != want:
+                raise ValueError(f"{name} must have shape {want} to match points, got {_shape(x)}")
+        if not isinstance(feats, Tensor) or feats.dim() != 2 or feats.shape[0] != P:
+            raise ValueError(f"feats must have shape ({P}, C) to match points, got {_shape(feats)}")
+        for name, x in (("points", points), ("colors", colors), ("feats", feats), ("weights", weights)):
+            if not x.is_floating_point():
+                raise ValueError(f"{name} must be floating point, got {x.dtype}")
+            if x.dtype != points.dtype or x.device != points.device:
+                raise ValueError(f"{name} is {x.dtype} on {x.device}, points are {points.dtype} on "
+                                 f"{points.device}; pass one dtype and device")
+        if self.feat_dim is not None:
+            if feats.shape[1] != self.feat_dim:
+                raise ValueError(f"feats of this window have width {feats.shape[1]}, earlier windows "
+                                 f"{self.feat_dim}: every window must use the same feature width")
+            if points.dtype != self.out_dtype or points.device != self.device:
+                raise ValueError(f"this window is {points.dtype} on {points.device}, earlier windows "
+                                 f"{self.out_dtype} on {self.device}; pass one dtype and device")
+        if P and not bool(torch.isfinite(points).all()):
+            raise ValueError("points contain NaN or inf; drop invalid pixels before accumulating "
+                             "(lift_points does)")
+        self.add(PointCloud(points, colors, feats, weights))
+
+    @property
+    def num_voxels(self) -> int:
+        """Occupied voxels so far (the state's row count)."""
+        return 0 if self.keys is None else int(self.keys.shape[0])
+
+    def state_nbytes(self) -> int:
+        """Bytes held by the running sums: O(voxels), independent of how many points were added."""
+        return sum(int(t.numel() * t.element_size()) for t in (self.keys, self.sums, self.mins, self.counts)
+                   if t is not None)
 
     def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor) -> None:
         if self.keys is None:
@@ -155,6 +212,10 @@ class VoxelAccumulator:
             counts=self.counts,
             voxel_size=self.voxel_size,
         )
+
+
+def _shape(x: object) -> str:
+    return str(tuple(x.shape)) if isinstance(x, Tensor) else type(x).__name__
 
 
 def voxelize(clouds: PointCloud | Iterable[PointCloud], voxel_size: float) -> Voxels:
