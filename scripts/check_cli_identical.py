@@ -29,6 +29,7 @@ TIME_KEYS = {"timings_s", "total_s", "time (s)", "write"}
 NUM_S = re.compile(r"\d+(\.\d+)?( ?s\b|</td>)")
 TQDM = re.compile(r"\d+%\|")  # a progress-bar refresh: how many there are depends on the speed
 LAST_CELL = re.compile(r"\| [0-9.]+ \|$", re.M)  # the demo table's last column is its wall time
+STAGE_TIMES = re.compile(r"^(  .*: .*total )[0-9., a-z_]+$", re.M)  # the demo's "time per stage" lines
 # commands that must fail: exit code compared; a changed message is shown, not counted (issue 20
 # rewords library messages to name parameters)
 ERROR_CASES = {"bad preset", "missing images", "bad cameras", "bad scene"}
@@ -99,6 +100,7 @@ def normalise(data: bytes, name: str, root: str) -> bytes:
     if name.endswith((".html", ".md", ".txt", ".log")) or name in ("stdout", "stderr"):
         text = data.decode("utf-8", "replace").replace(root, "<out>")
         text = "\n".join(seg for seg in re.split(r"[\r\n]", text) if not TQDM.search(seg))
+        text = STAGE_TIMES.sub(r"\1<t>", text)
         return LAST_CELL.sub("| <t> |", NUM_S.sub(r"<t>\2", text)).encode()
     return data
 
@@ -146,9 +148,11 @@ def main() -> int:
         print(f"{tag}  {label}  ({len(b)} items compared)")
         for k in diffs[:8]:
             bad += k in counted
-            print(f"      {k}: {'missing in new' if k not in n else 'missing in base' if k not in b else 'differs'}")
-            if k in b and k in n and (k in ("stdout", "stderr", "rc") or k.endswith((".json", ".md", ".html"))):
-                old, new_ = b[k].decode(errors="replace").splitlines(), n[k].decode(errors="replace").splitlines()
+            what = "missing in new" if k not in n else "missing in base" if k not in b else "differs"
+            print(f"      {k}: {what}")
+            textual = k in ("stdout", "stderr", "rc") or k.endswith((".json", ".md", ".html"))
+            if k in b and k in n and textual:
+                old, new_ = (x[k].decode(errors="replace").splitlines() for x in (b, n))
                 for line in list(difflib.unified_diff(old, new_, lineterm=""))[:12]:
                     print("        " + line)
     print("CLI IDENTICAL" if not bad else f"CLI DIFFERS in {bad} items")

@@ -115,6 +115,12 @@ def splats_from_depth(images, depth, cams: Cameras, sh_rest_seed=0):
 
 class OracleBackend:
     name = "oracle-standin"
+    device = "cpu"
+    process_res = None  # the views are used at their size
+    patch_size = None
+
+    def predict_cameras(self, images):
+        return self.predict(images).cameras
 
     def __init__(self, views):
         self.gt = views
@@ -250,11 +256,11 @@ def test_posed_colmap(scene, oracle, tmp_path, capsys):
     assert not (out / "report.html").exists()
 
 
-@pytest.mark.parametrize(("flag", "want"), [(None, {}), ("on", {"depth_refine": True}),
+@pytest.mark.parametrize(("flag", "want"), [(None, {"depth_refine": None}), ("on", {"depth_refine": True}),
                                           ("off", {"depth_refine": False})])
 def test_depth_refine_flag_reaches_the_backend(scene, oracle, tmp_path, capsys, flag, want):
-    """auto (the default) leaves the preset's choice to the backend: no option is passed at all,
-    so backends without the refinement keep working."""
+    """auto (the default) leaves the preset's choice to the backend: depth_refine=None (every
+    backend takes the option: it is part of the Backend protocol's optimize)."""
     cams_path = write_transforms(tmp_path / "transforms.json", scene["views"].cameras, scene["names"])
     extra = [] if flag is None else ["--depth-refine", flag]
     rc, _, err = run_cli(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
@@ -343,9 +349,9 @@ def test_failed_run_leaves_no_partial_outputs(scene, oracle, tmp_path, capsys, m
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
     def boom(*a, **k):
-        raise ValueError("disk full (simulated)")
+        raise OSError(28, "disk full (simulated)")
 
-    monkeypatch.setattr("voxeltto.io.media.save_png", boom)
+    monkeypatch.setattr("voxeltto.pipeline.outputs.save_png", boom)
     rc, _, err = run_cli(argv, capsys)
     assert rc == 2 and "disk full" in err
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

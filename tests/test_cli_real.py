@@ -18,6 +18,7 @@ from safetensors.torch import save_file
 import voxeltto.build as build
 import voxeltto.pipeline as pipeline
 from voxeltto.cli.main import main
+from voxeltto.core.errors import VoxelTTOWarning, WeightsError
 
 N, H, W = 3, 28, 42
 
@@ -51,8 +52,8 @@ def test_weights_files(tmp_path, capsys):
         torch.testing.assert_close(v, full[k], rtol=0, atol=0)
     head = {k: v.contiguous() for k, v in m.head.state_dict().items()}
     save_file(head, str(tmp_path / "head.safetensors"))
-    be = pipeline.load_backend("tiny", str(tmp_path / "head.safetensors"))
-    assert "no weights for the VFM" in capsys.readouterr().err
+    with pytest.warns(VoxelTTOWarning, match="no weights for the VFM"):
+        be = pipeline.load_backend("tiny", str(tmp_path / "head.safetensors"))
     for k, v in be.model.head.state_dict().items():
         torch.testing.assert_close(v, head[k], rtol=0, atol=0)
     # a training run folder: the latest checkpoint's head weights
@@ -62,7 +63,7 @@ def test_weights_files(tmp_path, capsys):
     be = pipeline.load_backend("tiny", str(tmp_path / "run"))
     for k, v in be.model.head.state_dict().items():
         torch.testing.assert_close(v, head[k], rtol=0, atol=0)
-    with pytest.raises(ValueError, match="does not match this preset"):
+    with pytest.raises(WeightsError, match="does not match this preset"):
         pipeline.load_backend("da3-small", str(tmp_path / "full.safetensors"))
     with pytest.raises(FileNotFoundError, match="bundled weights"):
         if build.bundled_weights("da3-base").is_file():

@@ -158,7 +158,7 @@ def test_corrupt_safetensors_is_a_weights_error(tmp_path):
     _raises(WeightsError, vck.resolve_checkpoint, tmp_path / "nothing-here")
     (tmp_path / "config.json").write_text("{oops")
     _raises(WeightsError, vck.resolve_checkpoint, p, match="config.json")
-    assert vck.CheckpointError is WeightsError  # deprecated alias, not the training CheckpointError
+    assert not hasattr(vck, "CheckpointError")  # DA3 weights problems are WeightsError, one class
 
 
 def test_missing_or_broken_training_checkpoint(tmp_path):

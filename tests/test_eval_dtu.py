@@ -183,6 +183,9 @@ class StandIn:
 
     name = "stand-in"
     device = "cpu"
+    process_res = None  # the views are used at their size
+    patch_size = None
+    device = "cpu"
 
     def __init__(self, world, ctx_idx, world_to_given: Sim3, shift_mm=(0.0, 0.0, 0.0)) -> None:
         g = surface_gaussians(world, ctx_idx)

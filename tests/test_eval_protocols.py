@@ -113,6 +113,8 @@ class OracleBackend:
 
     name = "oracle"
     device = "cpu"
+    process_res = None  # the views are used at their size
+    patch_size = None
 
     def __init__(self, context, frame: Sim3) -> None:
         self.ctx = context

@@ -187,9 +187,9 @@ def test_earlier_output_is_replaced_and_user_file_added_to_it_protects_it(good_o
 def test_failure_while_writing_keeps_the_old_output_and_leaves_nothing(good_output, data, capsys,
                                                                        monkeypatch):
     def boom(*a, **k):
-        raise ValueError("disk full (simulated)")
+        raise OSError(28, "disk full (simulated)")
 
-    monkeypatch.setattr("voxeltto.io.media.save_png", boom)
+    monkeypatch.setattr("voxeltto.pipeline.outputs.save_png", boom)
     user_error(recon(data, good_output), capsys, "disk full", watch=[data, good_output])
     assert sorted(p.name for p in good_output.parent.iterdir()) == ["D", "out"]
 
@@ -198,7 +198,7 @@ def test_failure_at_the_swap_keeps_the_old_output(good_output, data, capsys, mon
     import voxeltto.io.outdir as outdir
 
     def broken(stage, target):
-        raise ValueError("rename failed (simulated)")
+        raise OSError(5, "rename failed (simulated)")
 
     monkeypatch.setattr(outdir, "_swap_in", broken)
     user_error(recon(data, good_output), capsys, "rename failed", watch=[data, good_output])
@@ -655,7 +655,8 @@ def test_fuzz_ply_headers(tmp_path_factory, data):
 # hit the same way.
 CHILD = r"""
 import sys, time, torch
-import voxeltto.pipeline as P
+import voxeltto.pipeline.outputs as PO
+import voxeltto.pipeline.run as P
 import voxeltto.io.outdir as O
 
 HOLD = 0.15
@@ -677,7 +678,7 @@ def wrap(mod, name, phase):
 
 P.render_views = render
 wrap(P, "load_backend", "model")
-wrap(P, "write_outputs", "write")
+wrap(PO, "write_outputs", "write")
 wrap(O, "_write_manifest", "manifest")
 swap = O._swap_in
 def swap_in(stage, target):

@@ -82,9 +82,9 @@ def test_rng_capture_restore_roundtrip():
 def test_check_compatible_names_the_problem():
     m = torch.nn.Linear(4, 3)
     ck.check_compatible({"weight": torch.zeros(3, 4), "bias": torch.zeros(3)}, m)
-    with pytest.raises(ck.CheckpointError, match=r"weight: checkpoint has \[5, 4\], model has \[3, 4\]"):
+    with pytest.raises(ck.CheckpointError, match=r"weight \(5, 4\) vs model \(3, 4\)"):
         ck.check_compatible({"weight": torch.zeros(5, 4), "bias": torch.zeros(3)}, m)
-    with pytest.raises(ck.CheckpointError, match="missing 1"):
+    with pytest.raises(ck.CheckpointError, match="1 missing key"):
         ck.check_compatible({"weight": torch.zeros(3, 4)}, m)
 
 

@@ -11,8 +11,9 @@ import torch
 from safetensors.torch import save_file
 
 from test_vfm_units import random_net, tiny_cfg
+from voxeltto.core.errors import WeightsError
 from voxeltto.vfm import DA3Net
-from voxeltto.vfm.checkpoint import CheckpointError, load_da3, load_state_dict_file, resolve_checkpoint
+from voxeltto.vfm.checkpoint import load_da3, load_state_dict_file, resolve_checkpoint
 
 
 def _sd(net, prefix="", dtype=None):
@@ -48,7 +49,7 @@ def test_hub_folder_layout(tmp_path):
     _, cfg = resolve_checkpoint(tmp_path)
     assert cfg.embed_dim == 384 and cfg.depth == 12
     (tmp_path / "config.json").write_text(json.dumps({"model_name": "da3metric-large"}))
-    with pytest.raises(CheckpointError, match="any-view"):
+    with pytest.raises(WeightsError, match="any-view"):
         resolve_checkpoint(tmp_path)
 
 
@@ -59,7 +60,7 @@ def test_strict_report_names_keys(tmp_path):
     sd["head.extra.weight"] = torch.zeros(3)
     save_file(sd, str(tmp_path / "w.safetensors"))
     dst = DA3Net(tiny_cfg())
-    with pytest.raises(CheckpointError, match=r"1 missing key\(s\): cam_dec.fc_t.bias.*head.extra.weight"):
+    with pytest.raises(WeightsError, match=r"1 missing key\(s\): cam_dec.fc_t.bias.*head.extra.weight"):
         load_state_dict_file(dst, tmp_path / "w.safetensors", strict=True)
     report = load_state_dict_file(dst, tmp_path / "w.safetensors", strict=False)
     assert report.missing == ["cam_dec.fc_t.bias"] and report.unexpected == ["head.extra.weight"]
@@ -68,12 +69,12 @@ def test_strict_report_names_keys(tmp_path):
 
 def test_missing_checkpoint_says_what_to_download(tmp_path):
     hint = r"huggingface-cli download depth-anything/DA3-BASE --local-dir"
-    with pytest.raises(CheckpointError, match=hint):
+    with pytest.raises(WeightsError, match=hint):
         load_da3(tmp_path / "nowhere")
-    with pytest.raises(CheckpointError, match="no model.safetensors"):
+    with pytest.raises(WeightsError, match="no model.safetensors"):
         load_da3(tmp_path)
     (tmp_path / "model.safetensors").write_bytes(b"not a safetensors file")
-    with pytest.raises(CheckpointError, match="safetensors"):
+    with pytest.raises(WeightsError, match="safetensors"):
         load_da3(tmp_path, cfg=tiny_cfg())
 
 
@@ -85,8 +86,8 @@ def test_hub_id_offline_and_not_installed(monkeypatch):
 
     fake.hf_hub_download = fail
     monkeypatch.setitem(sys.modules, "huggingface_hub", fake)
-    with pytest.raises(CheckpointError, match="could not fetch depth-anything/DA3-SMALL.*offline"):
+    with pytest.raises(WeightsError, match="could not fetch depth-anything/DA3-SMALL.*offline"):
         load_da3("depth-anything/DA3-SMALL")
     monkeypatch.setitem(sys.modules, "huggingface_hub", None)  # import fails
-    with pytest.raises(CheckpointError, match="huggingface_hub is not installed"):
+    with pytest.raises(WeightsError, match="huggingface_hub is not installed"):
         load_da3("depth-anything/DA3-SMALL")

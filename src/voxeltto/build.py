@@ -33,8 +33,7 @@ from voxeltto.core.state_dict import load_strict
 from voxeltto.io.checkpoint_dir import WEIGHTS, latest_checkpoint
 from voxeltto.model import VoxelTTO, VoxelTTOConfig
 from voxeltto.vfm import DA3Config
-from voxeltto.vfm.checkpoint import _download_hint as download_hint
-from voxeltto.vfm.checkpoint import load_state_dict_file, pickle_message, resolve_checkpoint
+from voxeltto.vfm.checkpoint import download_hint, load_state_dict_file, pickle_message, resolve_checkpoint
 
 __all__ = [
     "BUNDLED_WEIGHTS", "DEFAULT_PRESET", "TINY_NOTE", "available_presets", "build_model", "bundled_weights",

@@ -140,7 +140,8 @@ class VoxelTTO(nn.Module):
         DA3-GIANT checkpoints carry DA3's own GS head, which VoxelTTO replaces and does not build:
         those ``gs_head.*`` tensors are skipped; any other mismatch raises.
         """
-        from voxeltto.vfm.checkpoint import CheckpointError, read_safetensors, resolve_checkpoint
+        from voxeltto.core.errors import WeightsError
+        from voxeltto.vfm.checkpoint import read_safetensors, resolve_checkpoint
 
         weights, _ = resolve_checkpoint(source)
         sd = read_safetensors(weights)
@@ -150,7 +151,7 @@ class VoxelTTO(nn.Module):
         missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
         shapes = [k for k in set(sd) & set(own) if sd[k].shape != own[k].shape]
         if missing or unexpected or shapes:
-            raise CheckpointError(f"{weights} does not match the VFM: missing {missing[:5]}, unexpected "
+            raise WeightsError(f"{weights} does not match the VFM: missing {missing[:5]}, unexpected "
                                   f"{unexpected[:5]}, shape mismatches {sorted(shapes)[:5]}")
         self.vfm.load_state_dict(sd)
         self.vfm.requires_grad_(False)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import torch
 
+from voxeltto.core.errors import InputError
 from voxeltto.render import RENDER_MODES
 
 EPILOG = """examples:
@@ -104,9 +105,9 @@ def _parse_size(text: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--size must look like 112x168, got {text!r}") from None
+        raise InputError(f"--size must look like 112x168, got {text!r}") from None
     if h <= 0 or w <= 0 or h % 14 or w % 14:
-        raise ValueError(f"--size {text}: both sides must be positive multiples of 14 (the patch size)")
+        raise InputError(f"--size {text}: both sides must be positive multiples of 14 (the patch size)")
     return h, w
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from voxeltto.core.errors import InputError
 from voxeltto.render import RENDER_MODES
 
 EXAMPLES = """examples:
@@ -212,7 +213,7 @@ def _run_ablation(args: argparse.Namespace, opts) -> int:
             else tuple(float(x) for x in args.voxel_sizes.split(",") if x.strip())
         )
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"--voxel-sizes: expected comma-separated numbers, got {args.voxel_sizes!r}"
         ) from None
     base = load_config(args.train_config, list(args.train_override))

@@ -2,12 +2,16 @@
 
 What the user sees when a command does not finish:
 
-* a mistake the user can fix (:class:`voxeltto.core.errors.UserError`, or a ``ValueError`` /
-  ``FileNotFoundError`` with a user-facing message from the library's checks): one line
-  ``voxeltto CMD: error: ...`` on stderr, exit code 2;
+* a mistake the user can fix (:class:`voxeltto.core.errors.UserError`): one line
+  ``voxeltto CMD: error: ...`` on stderr, naming the flag of the parameter the message names
+  (``UserError.param``), exit code 2;
 * Ctrl-C or SIGTERM: one line ``voxeltto CMD: interrupted, nothing written``, exit code 130
   (outputs are staged and swapped in as a whole, so an interrupted run leaves the previous ones);
-* anything else is a bug: the traceback, then a line asking to report it, exit code 1.
+* anything else is a bug, a plain ``ValueError`` included (voxeltto's own checks of its
+  internal state): the traceback, then a line asking to report it, exit code 1.
+
+Warnings (:class:`voxeltto.core.errors.VoxelTTOWarning`, the library's one route) are printed as
+``warning: ...`` lines on stderr, every time.
 """
 
 from __future__ import annotations
@@ -19,9 +23,10 @@ import signal
 import sys
 import threading
 import traceback
+import warnings
 from collections.abc import Iterator
 
-from voxeltto.core.errors import UserError
+from voxeltto.core.errors import UserError, VoxelTTOWarning
 
 # Sub-command modules, in the order ``--help`` lists them.
 COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
@@ -44,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         mod = importlib.import_module(f"voxeltto.cli.{name}")
         p = mod.add_parser(sub)
-        p.set_defaults(_run=mod.run, _interrupted=getattr(mod, "INTERRUPTED", "nothing written"))
+        p.set_defaults(_run=mod.run, _parser=p, _interrupted=getattr(mod, "INTERRUPTED", "nothing written"))
     return parser
 
 
@@ -69,8 +74,33 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 
 def is_user_error(e: BaseException) -> bool:
-    """True for the errors the CLI reports as one line (exit 2)."""
-    return isinstance(e, UserError | ValueError | FileNotFoundError)
+    """True for the errors the CLI reports as one line (exit 2): :class:`UserError` only; a plain
+    ``ValueError`` from voxeltto is an internal check, i.e. a bug (traceback, exit 1)."""
+    return isinstance(e, UserError)
+
+
+def user_message(e: UserError, command: argparse.ArgumentParser | None) -> str:
+    """The one line of a user error: its message, then its remedy as this command's flag (a
+    remedy through a parameter the command has no flag for is left out)."""
+    text = e.message if e.param else str(e)
+    if e.param and command is not None:
+        flag = "--" + e.param.replace("_", "-")
+        action = next((a for a in command._actions if flag in a.option_strings), None)
+        if action is not None:
+            arg = "" if action.nargs == 0 else f" {e.value}"
+            text += f"; pass {flag}{arg}" + (f" {e.why}" if e.why else "")
+    return " ".join(text.split()) or type(e).__name__
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as the CLI prints them: ``warning: <message>`` (voxeltto's) on stderr."""
+    if issubclass(category, VoxelTTOWarning):
+        print(f"warning: {message}", file=sys.stderr)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,16 +110,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     name = f"voxeltto {args.command}"
+    command = getattr(args, "_parser", None)
     try:
-        with _sigterm_as_interrupt():
+        with _sigterm_as_interrupt(), warnings.catch_warnings():
+            warnings.simplefilter("always", VoxelTTOWarning)
+            warnings.showwarning = _show_warning
             return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print(f"\n{name}: interrupted, {args._interrupted}", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as e:
         if is_user_error(e):
-            msg = " ".join(str(e).split()) or type(e).__name__
-            print(f"{name}: error: {msg}", file=sys.stderr)
+            print(f"{name}: error: {user_message(e, command)}", file=sys.stderr)
             return EXIT_USER
         traceback.print_exc()
         print(f"{name}: internal error ({type(e).__name__}): this is a bug in voxeltto, not in your input; "

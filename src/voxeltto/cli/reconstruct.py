@@ -68,17 +68,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _friendly(e: ValueError) -> str:
-    """Library messages speak Python (skip_unmatched=True); the CLI user needs the flag."""
-    msg = str(e).replace("pass skip_unmatched=True", "pass --skip-unmatched").replace(
-        "pass undistort=True", "undistort the images first").replace(
-        "pass size_policy='center_crop' (or 'resize') to accept that",
-        "crop the images to one aspect ratio first (the CLI does not crop them for you)")
-    if "not a readable image" in msg or "holds no image files" in msg:
-        msg += "; pass only image files (.png, .jpg, .tif, ...) with --images, or move the others away"
-    return msg
-
-
 def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool = False):
     """The CLI's input checks on top of :func:`voxeltto.data.inputs.load_input`."""
     from voxeltto.core.errors import InputError
@@ -96,10 +85,7 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
     src = images[0] if len(images) == 1 else list(images)
     if cameras is not None and not Path(cameras).exists():
         raise InputError(f"{cameras}: cameras file or folder does not exist (check the --cameras path)")
-    try:
-        return load_input(src, cameras, skip_unmatched=skip_unmatched)
-    except ValueError as e:
-        raise InputError(_friendly(e)) from None
+    return load_input(src, cameras, skip_unmatched=skip_unmatched)
 
 
 def run(args: argparse.Namespace) -> int:

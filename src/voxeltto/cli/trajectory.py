@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from voxeltto.core import Cameras, make_w2c, quat_to_rotmat, rotmat_to_quat
+from voxeltto.core.errors import InputError
 
 __all__ = ["look_at_w2c", "orbit_trajectory", "interpolate_trajectory", "slerp", "focus_point"]
 
@@ -43,7 +44,7 @@ def orbit_trajectory(cameras: Cameras, n_frames: int = 60, *, center: Tensor | N
     """A full circle around ``center`` (default :func:`focus_point`) at the views' mean distance and
     height, in the plane orthogonal to their mean up vector; intrinsics of the first view."""
     if n_frames < 2:
-        raise ValueError(f"a trajectory needs at least 2 frames, got {n_frames}")
+        raise InputError(f"a trajectory needs at least 2 frames, got {n_frames}")
     cams = cameras.to(dtype=torch.float64)
     ctr = (focus_point(cams) if center is None else center.double())
     down = cams.R[:, 1, :].mean(0)
@@ -79,9 +80,9 @@ def slerp(q0: Tensor, q1: Tensor, t: float) -> Tensor:
 def interpolate_trajectory(cameras: Cameras, n_frames: int = 60) -> Cameras:
     """A path through the views in their order, passing exactly through each one."""
     if len(cameras) < 2:
-        raise ValueError("--trajectory interpolate needs at least 2 cameras")
+        raise InputError("--trajectory interpolate needs at least 2 cameras")
     if n_frames < len(cameras):
-        raise ValueError(f"need at least one frame per camera ({len(cameras)}), got {n_frames}")
+        raise InputError(f"need at least one frame per camera ({len(cameras)}), got {n_frames}")
     cams = cameras.to(dtype=torch.float64)
     q = rotmat_to_quat(cams.R.transpose(-1, -2))  # camera-to-world rotations
     c = cams.centers

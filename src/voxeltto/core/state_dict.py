@@ -23,7 +23,7 @@ __all__ = ["StateDictReport", "compare", "load_strict"]
 @dataclass
 class StateDictReport:
     """Keys of a state dict against a module's: missing (module has, file lacks), unexpected (file
-    has, module lacks), mismatched (both, other shape: ``"key: file [..] vs model [..]"``)."""
+    has, module lacks), mismatched (both, other shape: ``"key (file shape) vs model (model shape)"``)."""
 
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
@@ -34,11 +34,12 @@ class StateDictReport:
         return not (self.missing or self.unexpected or self.mismatched)
 
     def __str__(self) -> str:
-        parts = []
-        for label, keys in (("missing", self.missing), ("unexpected", self.unexpected),
-                            ("wrong-shape", self.mismatched)):
-            if keys:
-                parts.append(f"{len(keys)} {label} (e.g. {keys[:3]})")
+        def head(xs: list[str]) -> str:
+            return ", ".join(xs[:8]) + (f" ... (+{len(xs) - 8})" if len(xs) > 8 else "")
+
+        parts = [f"{len(keys)} {label}: {head(keys)}" for label, keys in (
+            ("missing key(s)", self.missing), ("unexpected key(s)", self.unexpected),
+            ("shape mismatch(es)", self.mismatched)) if keys]
         return "; ".join(parts) or "all keys matched"
 
 
@@ -48,13 +49,13 @@ def compare(have: dict[str, torch.Tensor | list[int]], want: dict[str, torch.Ten
     under a prefix in ``allow_absent_parts`` is not missing when ``have`` holds no key under that
     prefix at all (the part is simply not in the file)."""
     def shape(v):
-        return list(v.shape) if isinstance(v, torch.Tensor) else list(v)
+        return tuple(v.shape) if isinstance(v, torch.Tensor) else tuple(v)
 
     present = {k.split(".", 1)[0] + "." for k in have}
     missing = sorted(k for k in set(want) - set(have)
                      if not (k.startswith(allow_absent_parts) and k.split(".", 1)[0] + "." not in present))
     unexpected = sorted(set(have) - set(want))
-    mismatched = sorted(f"{k}: file {shape(have[k])} vs model {shape(want[k])}"
+    mismatched = sorted(f"{k} {shape(have[k])} vs model {shape(want[k])}"
                         for k in set(have) & set(want) if shape(have[k]) != shape(want[k]))
     return StateDictReport(missing, unexpected, mismatched)
 

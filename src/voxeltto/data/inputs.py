@@ -68,19 +68,19 @@ def _resolve_images(images: str | Path | list) -> tuple[list[Path], Path | None,
         if p.is_dir():
             files = list_images(p)
             if not files:
-                raise ValueError(f"{p}: folder holds no image files")
+                raise InputError(f"{p}: folder holds no image files (.png, .jpg, .tif, ...)")
             return files, p, True
         if p.is_file():
             return [p], p.parent, False
-        raise ValueError(f"{p}: no such file or folder")
+        raise InputError(f"{p}: no such file or folder")
     files = [Path(x) for x in images]
     if not files:
-        raise ValueError("no image files given")
+        raise InputError("no image files given")
     for f in files:
         if f.is_dir():
-            raise ValueError(f"{f} is a folder: pass either one folder of images or image files, not both")
+            raise InputError(f"{f} is a folder: pass either one folder of images or image files, not both")
         if not f.is_file():
-            raise ValueError(f"{f}: image file does not exist")
+            raise InputError(f"{f}: image file does not exist")
     return files, None, False
 
 
@@ -115,7 +115,7 @@ def _scaled_K(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int], w
     (h0, w0), (h, w) = from_hw, to_hw
     if (h0, w0) != (h, w):
         if abs((w / h) / (w0 / h0) - 1.0) > 0.01:
-            raise ValueError(f"{what}: image is {h}x{w} but its camera is {h0}x{w0} (different aspect ratio)")
+            raise InputError(f"{what}: image is {h}x{w} but its camera is {h0}x{w0} (different aspect ratio)")
     S = np.diag([w / w0, h / h0, 1.0])
     return torch.from_numpy(S @ K)
 
@@ -139,23 +139,21 @@ def _match(
             f = cands[0] if len(cands) == 1 else None
         if f is None:
             if folder_given and not skip:
-                raise ValueError(
-                    f"{what}: camera for {n!r} has no image in {folder} "
-                    "(pass skip_unmatched=True to ignore it)"
-                )
+                raise InputError(f"{what}: camera for {n!r} has no image in {folder}",
+                                 param="skip_unmatched", why="to ignore it")
             skipped.append(n)
             continue
         pairs.append((n, f))
         used.add(f)
     extra = [f for f in files if f not in used]
     if extra and not skip:
-        raise ValueError(
-            f"{what}: no camera for image(s) {[str(f) for f in extra[:5]]} "
-            "(pass skip_unmatched=True to ignore them)"
+        raise InputError(
+            f"{what}: no camera for image(s) {[str(f) for f in extra[:5]]}",
+            param="skip_unmatched", why="to ignore them"
         )
     skipped += [str(f) for f in extra]
     if not pairs:
-        raise ValueError(f"{what}: no image matches any camera")
+        raise InputError(f"{what}: no image matches any camera")
     return pairs, skipped
 
 
@@ -185,8 +183,9 @@ def load_colmap_views(
         K = _scaled_K(K0, (cam.height, cam.width), (h, w), str(f))
         if cam.model not in colmap_io.PINHOLE_MODELS:
             if not undistort:
-                raise ValueError(
-                    f"{f}: camera {cam.id} uses distorted model {cam.model}; pass undistort=True"
+                raise InputError(
+                    f"{f}: camera {cam.id} uses distorted model {cam.model}", param="undistort",
+                    why="to undistort the image",
                 )
             img, _ = colmap_io.undistort_image(img, K.numpy(), colmap_io._dist_coeffs(cam))
         imgs.append(img)
@@ -210,12 +209,12 @@ def _load_depth_file(path: Path, depth_scale: float) -> Tensor:
         try:
             d = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as e:
-            raise ValueError(f"{path}: unreadable depth .npy ({e})") from e
+            raise InputError(f"{path}: unreadable depth .npy ({e})") from e
         d = np.asarray(d, dtype=np.float32)
         if d.ndim == 3 and d.shape[-1] == 1:
             d = d[..., 0]
         if d.ndim != 2:
-            raise ValueError(f"{path}: depth must be (H, W), got {d.shape}")
+            raise InputError(f"{path}: depth must be (H, W), got {d.shape}")
         return torch.from_numpy(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).clip(min=0))
     return load_depth_png(path, depth_scale)
 
@@ -254,12 +253,12 @@ def load_nerfstudio_views(
         for fr in frames:
             if not fr.file_path.is_file():
                 if not skip_unmatched:
-                    raise ValueError(f"{transforms}: image {fr.file_path} listed in the file does not exist")
+                    raise InputError(f"{transforms}: image {fr.file_path} listed in the file does not exist")
                 skipped.append(str(fr.file_path))
                 continue
             sel.append((fr, fr.file_path))
         if not sel:
-            raise ValueError(f"{transforms}: none of the listed images exist")
+            raise InputError(f"{transforms}: none of the listed images exist")
     imgs, Ks, w2cs, depths, names = [], [], [], [], []
     for fr, f in sel:
         img = load_image(f, background=background)
@@ -268,7 +267,8 @@ def load_nerfstudio_views(
         K = cam.K[0].double()
         if fr.dist:
             if not undistort:
-                raise ValueError(f"{f}: transforms give distortion {fr.dist}; pass undistort=True")
+                raise InputError(f"{f}: transforms give distortion {fr.dist}", param="undistort",
+                                 why="to undistort the image")
             img, _ = colmap_io.undistort_image(img, K.numpy(), fr.dist)
         imgs.append(img)
         Ks.append(K)
@@ -277,7 +277,7 @@ def load_nerfstudio_views(
         if load_depth and fr.depth_path is not None:
             d = _load_depth_file(fr.depth_path, depth_scale)
             if tuple(d.shape) != (h, w):
-                raise ValueError(f"{fr.depth_path}: depth is {tuple(d.shape)} but its image is {(h, w)}")
+                raise InputError(f"{fr.depth_path}: depth is {tuple(d.shape)} but its image is {(h, w)}")
         depths.append(d)
         names.append(f.name)
     meta = {
@@ -316,7 +316,7 @@ def load_image_folder(
         ok.append(f)
         names.append(f.relative_to(folder).as_posix() if folder is not None else f.name)
     if not imgs:
-        raise ValueError("none of the images could be read: " + "; ".join(errors[:3]))
+        raise InputError("none of the images could be read: " + "; ".join(errors[:3]))
     out, tfs = fit_to_size(imgs, [str(f) for f in ok], size_policy=size_policy, size=size)
     cams = placeholder_cameras(len(out), out.shape[-2], out.shape[-1])
     return Views(

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from voxeltto.build import build_model
-from voxeltto.core.errors import CheckpointError
+from voxeltto.core.errors import CheckpointError, ConfigError
 from voxeltto.io.atomic import atomic_write_text
 from voxeltto.pipeline import VoxelTTOBackend
 
@@ -93,7 +93,7 @@ def ablation_variants(
         return [Variant(f"voxel {float(s):g}", [f"head.voxel.voxel_size={float(s)!r}"]) for s in voxel_sizes]
     if study == "depth_loss":
         return [Variant("full loss"), Variant("no depth loss", [], ["loss.depth=0.0"])]
-    raise ValueError(f"unknown ablation study {study!r}; known: {', '.join(STUDIES)}")
+    raise ConfigError(f"unknown ablation study {study!r}; known: {', '.join(STUDIES)}")
 
 
 def plan_trainings(variants: list[Variant]) -> dict[str, list[Variant]]:
@@ -158,9 +158,9 @@ def run_ablation(
         from voxeltto.train import train as train_fn
     variants = variants if variants is not None else ablation_variants(study)
     if not variants:
-        raise ValueError("no ablation variants")
+        raise ConfigError("no ablation variants")
     if len({v.name for v in variants}) != len(variants):
-        raise ValueError("ablation variant names must be distinct")
+        raise ConfigError("ablation variant names must be distinct")
     eval_options.validate()
     out = Path(out_dir)
     plan = plan_trainings(variants)

@@ -40,6 +40,7 @@ from torch import Tensor
 
 from voxeltto.core import Cameras
 from voxeltto.core.config import Config
+from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import Sim3
 from voxeltto.data.views import Views
 
@@ -114,11 +115,11 @@ class FrameSelection(Config):
 
     def __post_init__(self) -> None:
         if self.strategy not in ("window", "fixed"):
-            raise ValueError(f"frame selection strategy must be 'window' or 'fixed', got {self.strategy!r}")
+            raise ConfigError(f"frame selection strategy must be 'window' or 'fixed', got {self.strategy!r}")
         if self.n_context < 1:
-            raise ValueError(f"frame selection needs n_context >= 1, got {self.n_context}")
+            raise ConfigError(f"frame selection needs n_context >= 1, got {self.n_context}")
         if self.strategy == "window" and self.window < 1:
-            raise ValueError(f"frame selection window must be >= 1 frames, got {self.window}")
+            raise ConfigError(f"frame selection window must be >= 1 frames, got {self.window}")
 
 
 # Per dataset (the window is the dataset's training frame gap maximum, so the context overlaps as
@@ -150,7 +151,7 @@ def frame_selection_for(dataset: str, **overrides: Any) -> FrameSelection:
     kw = {k: v for k, v in overrides.items() if v is not None}
     unknown = set(kw) - {"strategy", "n_context", "n_test", "window", "context_ids", "test_ids"}
     if unknown:
-        raise ValueError(f"unknown frame selection fields {sorted(unknown)}")
+        raise ConfigError(f"unknown frame selection fields {sorted(unknown)}")
     return base.replace(**kw) if kw else base.replace()
 
 
@@ -176,21 +177,23 @@ def select_frames(
     frames than context views.
     """
     if num_frames < sel.n_context:
-        raise ValueError(
+        raise InputError(
             f"{dataset}/{scene}: {num_frames} frames, fewer than the {sel.n_context} context views asked for"
         )
     if sel.strategy == "fixed":
         ctx = [int(i) for i in sel.context_ids[: sel.n_context]]
         tst = [int(i) for i in (sel.test_ids if sel.n_test <= 0 else sel.test_ids[: sel.n_test])]
         if len(ctx) < sel.n_context:
-            raise ValueError(f"fixed frame selection lists {len(ctx)} context ids, {sel.n_context} asked for")
+            raise ConfigError(f"fixed frame selection lists {len(ctx)} context ids, {sel.n_context} "
+                              "asked for")
         bad = [i for i in ctx + tst if not 0 <= i < num_frames]
         if bad:
-            raise ValueError(
+            raise InputError(
                 f"{dataset}/{scene}: fixed frame ids {bad[:5]} out of range for {num_frames} frames"
             )
         if set(ctx) & set(tst):
-            raise ValueError(f"fixed frame selection: ids {sorted(set(ctx) & set(tst))} are context and test")
+            both = sorted(set(ctx) & set(tst))
+            raise ConfigError(f"fixed frame selection: ids {both} are context and test")
         return FrameSplit(sorted(ctx), sorted(tst))
     rng = np.random.default_rng(_scene_seed(dataset, scene, seed))
     span = min(sel.window, num_frames - 1)
@@ -234,16 +237,16 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20) -> list[Setting]:
             try:
                 k = int(n[4:])
             except ValueError:
-                raise ValueError(f"setting {n!r}: expected tto@<steps>") from None
+                raise ConfigError(f"setting {n!r}: expected tto@<steps>") from None
             if k < 0:
-                raise ValueError(f"setting {n!r}: TTO steps must be >= 0")
+                raise ConfigError(f"setting {n!r}: TTO steps must be >= 0")
             out.append(Setting(n, k))
         else:
-            raise ValueError(f"unknown setting {n!r}; use no-tto, tto or tto@<steps>")
+            raise ConfigError(f"unknown setting {n!r}; use no-tto, tto or tto@<steps>")
     if not out:
-        raise ValueError("no evaluation settings given (use e.g. no-tto,tto)")
+        raise ConfigError("no evaluation settings given (use e.g. no-tto,tto)")
     if len({s.name for s in out}) != len(out):
-        raise ValueError(f"duplicate settings in {spec!r}")
+        raise ConfigError(f"duplicate settings in {spec!r}")
     return out
 
 
@@ -261,9 +264,9 @@ class ProtocolConfig(Config):
 
     def __post_init__(self) -> None:
         if self.renderer not in ("V", "R"):
-            raise ValueError(f"renderer must be V or R, got {self.renderer!r}")
+            raise ConfigError(f"renderer must be V or R, got {self.renderer!r}")
         if self.depth_scale not in ("umeyama", "median"):
-            raise ValueError(f"depth_scale must be 'umeyama' or 'median', got {self.depth_scale!r}")
+            raise ConfigError(f"depth_scale must be 'umeyama' or 'median', got {self.depth_scale!r}")
 
 
 @dataclass
@@ -291,13 +294,13 @@ def reconstruct_setting(
     """Reconstruct ``context`` under ``setting`` (see the module docstring)."""
     from voxeltto.metrics import align_poses, pose_errors
 
-    device = getattr(backend, "device", "cpu")
+    device = backend.device
     images = context.images.to(device)
     gt = context.cameras.to(dtype=torch.float64)
     t0 = time.perf_counter()
     if setting.uses_tto:
         if len(context) < 2:
-            raise ValueError("the TTO setting needs >= 2 context views with cameras")
+            raise InputError("the TTO setting needs >= 2 context views with cameras")
         pred, losses = backend.optimize(
             images, context.cameras.to(device), int(setting.tto_steps), progress=progress
         )

@@ -23,8 +23,8 @@ when it is absent.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from voxeltto import pipeline
+from voxeltto.core.errors import ConfigError, InputError, InputNotFoundError, VoxelTTOWarning
 from voxeltto.data.views import Views
 
 from . import tables
@@ -95,17 +96,17 @@ class EvalOptions:
         parse_settings(self.settings, self.tto_steps)
         ProtocolConfig(renderer=self.renderer, depth_scale=self.depth_scale)
         if self.tto_steps < 0:
-            raise ValueError(f"--tto-steps must be >= 0, got {self.tto_steps}")
+            raise ConfigError(f"--tto-steps must be >= 0, got {self.tto_steps}")
         if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
-            raise ValueError(f"--sweep needs TTO iteration counts >= 0, got {self.sweep}")
+            raise ConfigError(f"--sweep needs TTO iteration counts >= 0, got {self.sweep}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(
+            raise ConfigError(
                 "--device cuda was asked for but torch sees no CUDA device here; use --device cpu"
             )
         if not Path(self.root).is_dir():
-            raise FileNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
+            raise InputNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
         if self.dtu_eval_root is not None and not Path(self.dtu_eval_root).is_dir():
-            raise FileNotFoundError(f"--dtu-eval-root {self.dtu_eval_root} is not a folder")
+            raise InputNotFoundError(f"--dtu-eval-root {self.dtu_eval_root} is not a folder")
         from .surface import SurfaceConfig
 
         if self.surface:
@@ -395,11 +396,11 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
     all_scenes = reader.scenes()
     if not all_scenes:
-        raise ValueError(f"{opts.dataset}: no scenes under {opts.root}")
+        raise InputError(f"{opts.dataset}: no scenes under {opts.root}")
     scenes = list(opts.scenes) if opts.scenes else all_scenes
     unknown = [s for s in scenes if s not in all_scenes]
     if unknown:
-        raise ValueError(f"{opts.dataset}: unknown scene(s) {unknown[:5]}; available: {all_scenes[:10]}")
+        raise InputError(f"{opts.dataset}: unknown scene(s) {unknown[:5]}; available: {all_scenes[:10]}")
     sel = frame_selection_for(opts.dataset, n_context=opts.n_context, n_test=opts.n_test, window=opts.window)
     out = Path(out_dir)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
@@ -419,7 +420,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             surface_root = find_dtu_eval_root(opts.root, opts.dtu_eval_root)
         except ValueError as e:
             surface_root_error = str(e)
-            print(f"warning: DTU Chamfer unavailable: {e}", file=sys.stderr)
+            warnings.warn(f"DTU Chamfer unavailable: {e}", VoxelTTOWarning, stacklevel=2)
 
     t_all = time.perf_counter()
     scene_results, rows, loaded = [], [], []
@@ -433,11 +434,11 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             ctx, test, record = load_scene(reader, opts.dataset, scene, sel, opts.seed, backend)
         except ValueError as e:  # e.g. fewer frames than context views: say so, go on
             skipped[scene] = str(e)
-            print(f"warning: {opts.dataset}/{scene} skipped: {e}", file=sys.stderr)
+            warnings.warn(f"{opts.dataset}/{scene} skipped: {e}", VoxelTTOWarning, stacklevel=2)
             continue
         loaded.append((scene, ctx, test))
         if not warmed:  # one-time costs (allocator, lazy init) must not land in the first timing
-            dev = getattr(backend, "device", "cpu")
+            dev = backend.device
             backend.predict(ctx.images.to(dev))
             if any(st.uses_tto for st in settings) and len(ctx) >= 2:  # the first backward's set-up too
                 backend.optimize(ctx.images.to(dev), ctx.cameras.to(dev), 1, progress=False)
@@ -472,7 +473,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         rows += tables.scene_rows(res, opts.method)
 
     if not scene_results:
-        raise ValueError(f"{opts.dataset}: no scene could be evaluated: {skipped}")
+        raise InputError(f"{opts.dataset}: no scene could be evaluated: {skipped}")
     runtime_acc = {st: {k: v / len(scene_results) for k, v in d.items()} for st, d in runtime_acc.items()}
     agg = tables.aggregate_rows(rows)
     files = {

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from voxeltto.core import Cameras
 from voxeltto.core.config import Config
+from voxeltto.core.errors import ConfigError, InputError
 
 __all__ = [
     "SURFACE_KEYS",
@@ -64,16 +65,16 @@ class SurfaceConfig(Config):
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_alpha <= 1.0:
-            raise ValueError(f"surface min_alpha must be in [0, 1], got {self.min_alpha}")
+            raise ConfigError(f"surface min_alpha must be in [0, 1], got {self.min_alpha}")
         if self.stride < 1:
-            raise ValueError(f"surface stride must be >= 1, got {self.stride}")
+            raise ConfigError(f"surface stride must be >= 1, got {self.stride}")
 
 
 def dtu_scan_id(scene: str) -> int:
     """The DTU scan number of a scene folder name (``dtu_scan24`` / ``scan24`` -> 24)."""
     m = re.search(r"(\d+)\D*$", scene)
     if m is None:
-        raise ValueError(f"dtu: scene name {scene!r} holds no scan number (expected e.g. dtu_scan24)")
+        raise InputError(f"dtu: scene name {scene!r} holds no scan number (expected e.g. dtu_scan24)")
     return int(m.group(1))
 
 
@@ -90,7 +91,7 @@ def find_dtu_eval_root(dataset_root: str | Path, explicit: str | Path | None = N
             continue
     where = ", ".join(str(c) for c in cands)
     hint = "" if explicit is not None else "; pass --dtu-eval-root"
-    raise ValueError(f"no DTU evaluation data (ObsMask/, Points/stl/) under {where}{hint}")
+    raise InputError(f"no DTU evaluation data (ObsMask/, Points/stl/) under {where}{hint}")
 
 
 def fuse_rendered_depth(
@@ -140,10 +141,10 @@ def to_dtu_world(points: Tensor | np.ndarray, meta: dict) -> np.ndarray:
     if not meta.get("normalized", False):
         return p
     if "scale_mat" not in meta:
-        raise ValueError("dtu: normalised views without meta['scale_mat']; cannot map them to mm")
+        raise InputError("dtu: normalised views without meta['scale_mat']; cannot map them to mm")
     sm = np.asarray(meta["scale_mat"], dtype=np.float64)
     if sm.shape != (4, 4):
-        raise ValueError(f"dtu: scale_mat must be 4x4, got {sm.shape}")
+        raise InputError(f"dtu: scale_mat must be 4x4, got {sm.shape}")
     return p @ sm[:3, :3].T + sm[:3, 3]
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from voxeltto.core.errors import InputError
 from voxeltto.io.atomic import atomic_write_text
 
 __all__ = [
@@ -91,7 +92,7 @@ def load_aggregate(path: str | Path) -> list[dict]:
     """The rows of an ``aggregate.json`` written by :func:`voxeltto.eval.runner.run_eval`."""
     data = json.loads(Path(path).read_text(encoding="utf-8"))
     if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
-        raise ValueError(f"{path}: not an aggregate.json (no 'rows' list)")
+        raise InputError(f"{path}: not an aggregate.json (no 'rows' list)")
     return data["rows"]
 
 
@@ -294,18 +295,18 @@ def merge_runs(eval_dirs: list[str | Path], out_dir: str | Path, *, title: str |
     for d in eval_dirs:
         p = Path(d) / "aggregate.json"
         if not p.is_file():
-            raise ValueError(f"{d}: no aggregate.json (not a voxeltto eval output folder)")
+            raise InputError(f"{d}: no aggregate.json (not a voxeltto eval output folder)")
         data = json.loads(p.read_text(encoding="utf-8"))
         metas.append(data)
         rows += load_aggregate(p)
     if not metas:
-        raise ValueError("merge_runs: no eval folders given")
+        raise InputError("merge_runs: no eval folders given")
     datasets = {m.get("dataset") for m in metas}
     if len(datasets) > 1:
-        raise ValueError(f"merge_runs: the runs are on different datasets {sorted(map(str, datasets))}")
+        raise InputError(f"merge_runs: the runs are on different datasets {sorted(map(str, datasets))}")
     keys = [(r["method"], r["setting"], r["protocol"]) for r in rows]
     if len(set(keys)) != len(keys):
-        raise ValueError("merge_runs: two runs have the same method and setting; label them with --method")
+        raise InputError("merge_runs: two runs have the same method and setting; label them with --method")
     notes = sorted({m.get("depth_scale_note") or "" for m in metas})
     lp = sorted({m.get("lpips_unavailable") for m in metas if m.get("lpips_unavailable")})
     sn = sorted({m.get("surface_note") for m in metas if m.get("surface_note")})

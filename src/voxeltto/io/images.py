@@ -90,7 +90,8 @@ def _open(path: Path):
             im.load()  # force decoding now: truncated data fails here, not later
         return im
     except UnidentifiedImageError as e:
-        raise InputError(f"{path}: not a readable image (unknown or corrupt format)") from e
+        raise InputError(f"{path}: not a readable image (unknown or corrupt format); pass only image "
+                         "files (.png, .jpg, .tif, ...), or move the others away") from e
     except PermissionError as e:
         raise InputError(f"{path}: cannot read the image file (permission denied)") from e
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
@@ -248,9 +249,9 @@ def fit_to_size(
         bad = [(p, s) for p, s in odd if abs((s[1] / s[0]) / (W / H) - 1.0) > 0.01]
         if bad:
             raise InputError(
-                f"images have different aspect ratios than {H}x{W}: {listing(bad)}; "
-                "pass size_policy='center_crop' (or 'resize') to accept that"
-            )
+                f"images have different aspect ratios than {H}x{W}: {listing(bad)}; crop them to one "
+                "aspect ratio first", param="size_policy", value="center_crop",
+                why="(or 'resize') to accept that")
         policy = "resize"
     out, tfs = [], []
     for im in imgs:

@@ -369,7 +369,8 @@ def staged_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
                   what: str = "--out") -> Iterator[Path]:
     """Yield an empty staging folder; when the block succeeds its content becomes ``path`` as a
     whole (with a manifest of every file), replacing a previous output of ours. On an exception
-    or an interrupt the staging folder is removed and ``path`` is left as it was."""
+    or an interrupt the staging folder is removed and ``path`` is left as it was; an ``OSError``
+    while writing (disk full, permissions) becomes an :class:`OutputError` saying so."""
     target = check_output_dir(path, inputs=inputs, what=what)
     target.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.{_PARTIAL}-{os.getpid()}-", dir=target.parent))
@@ -380,6 +381,9 @@ def staged_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
         _fsync_tree(stage)
         check_output_dir(target, inputs=inputs, what=what)  # nothing foreign appeared meanwhile
         _swap_in(stage, target)
+    except OSError as e:
+        raise OutputError(f"{target}: writing the outputs failed ({e}); the previous content of {target} "
+                          "is unchanged") from e
     finally:
         if os.path.lexists(stage):
             _make_removable(stage)

@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-import sys
+import warnings
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -13,6 +13,7 @@ from torch import Tensor
 
 from voxeltto.build import DEFAULT_PRESET, build_model, bundled_weights
 from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.tto import run_tto
 from voxeltto.vfm.lora import disable_lora
@@ -50,11 +51,12 @@ class Backend(Protocol):
     (:class:`voxeltto.pipeline.backend.VoxelTTOBackend` is the real one; the demo's geometry oracle
     and the tests' fakes are others).
 
-    ``process_res`` / ``patch_size``: the longest image side the model runs at and its patch size
+    ``device``: where its inputs go. ``process_res`` / ``patch_size``: the longest image side the model runs at and its patch size
     (:func:`fit_size`); ``None`` for a backend that takes the views at their size.
     """
 
     name: str
+    device: str
     process_res: int | None
     patch_size: int | None
 
@@ -82,11 +84,13 @@ def load_backend(preset: str | None, weights: str | None, device: str = "cpu", *
     not cover stay untrained (seeded) and a warning says so."""
     model, untrained = build_model(preset, weights, overrides=overrides, device=device)
     if weights == "random":
-        print("warning: --weights random: the model is untrained; outputs are meaningless", file=sys.stderr)
+        warnings.warn("weights 'random': the model is untrained; outputs are meaningless", VoxelTTOWarning,
+                      stacklevel=2)
     else:
         source = weights or bundled_weights(preset or DEFAULT_PRESET)
         for part in untrained:
-            print(f"warning: {source} has no weights for the {part}; it stays untrained", file=sys.stderr)
+            warnings.warn(f"{source} has no weights for the {part}; it stays untrained", VoxelTTOWarning,
+                          stacklevel=2)
     return VoxelTTOBackend(model, device)
 
 

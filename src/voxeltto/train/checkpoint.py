@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from voxeltto.core.errors import CheckpointError
+from voxeltto.core.state_dict import compare
 from voxeltto.io.atomic import atomic_write_text
 
 __all__ = [
@@ -222,18 +223,8 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
 
 def check_compatible(weights: dict[str, torch.Tensor] | dict[str, list[int]], module: nn.Module,
                      *, what: str = "checkpoint") -> None:
-    """Raise :class:`CheckpointError` listing missing, unexpected and mis-shaped entries."""
-    have = {k: list(v.shape) if isinstance(v, torch.Tensor) else list(v) for k, v in weights.items()}
-    want = param_shapes(module.state_dict())
-    missing = sorted(set(want) - set(have))
-    unexpected = sorted(set(have) - set(want))
-    shapes = sorted(k for k in set(want) & set(have) if want[k] != have[k])
-    if missing or unexpected or shapes:
-        lines = []
-        for label, keys in (("missing", missing), ("unexpected", unexpected)):
-            if keys:
-                lines.append(f"{label} {len(keys)}: {keys[:5]}{' ...' if len(keys) > 5 else ''}")
-        for k in shapes[:5]:
-            lines.append(f"{k}: {what} has {have[k]}, model has {want[k]}")
-        raise CheckpointError(f"{what} does not fit the model (different preset or architecture?): "
-                              + "; ".join(lines))
+    """Raise :class:`CheckpointError` listing missing, unexpected and mis-shaped entries
+    (:func:`voxeltto.core.state_dict.compare`)."""
+    report = compare(weights, module.state_dict())
+    if not report.ok:
+        raise CheckpointError(f"{what} does not fit the model (different preset or architecture?): {report}")

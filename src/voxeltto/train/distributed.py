@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from voxeltto.core.errors import ConfigError
+
 __all__ = ["DistInfo", "init_distributed", "shutdown_distributed", "shard", "all_reduce_mean",
            "barrier", "broadcast_object", "all_gather_object"]
 
@@ -50,9 +52,9 @@ def _pick_device(device: str, local_rank: int) -> torch.device:
         return torch.device("cpu")
     if device == "cuda" or (device == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
-            raise ValueError("run.device is 'cuda' but torch sees no CUDA device")
+            raise ConfigError("run.device is 'cuda' but torch sees no CUDA device")
         if local_rank >= torch.cuda.device_count():
-            raise ValueError(f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA devices")
+            raise ConfigError(f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA devices")
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
     return torch.device("cpu")

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from voxeltto.core.cameras import Cameras
+from voxeltto.core.errors import InputError
 from voxeltto.core.geometry import normalize_to_first_camera
 from voxeltto.data.views import Views
 
@@ -62,7 +63,7 @@ def vfm_losses(out, views: Views, cfg: VFMLossConfig, scale: Tensor | None = Non
     true cameras (DA3's median distance); None fits it per clip from the depth.
     """
     if views.depths is None:
-        raise ValueError("VFM mode needs ground-truth depth in every clip")
+        raise InputError("VFM mode needs ground-truth depth in every clip")
     w2c_n, sim = normalize_to_first_camera(views.cameras.w2c.double())
     s_gt = sim.s.to(views.depths)
     gt_cams = Cameras(w2c_n.float(), views.cameras.K, views.height, views.width)
@@ -70,7 +71,7 @@ def vfm_losses(out, views: Views, cfg: VFMLossConfig, scale: Tensor | None = Non
     pred_d = out.depth[0].float()
     m = _valid(gt_d) & _valid(pred_d)
     if not bool(m.any()):
-        raise ValueError("clip has no valid depth pixels")
+        raise InputError("clip has no valid depth pixels")
     if scale is not None:  # conditioned on the true cameras: the scale is fixed by them
         s = scale.to(pred_d).detach()
     else:
@@ -136,7 +137,7 @@ class VFMTask(nn.Module):
 
         ps = self.vfm.cfg.patch_size if hasattr(self.vfm, "cfg") else 14
         if views.height % ps or views.width % ps:
-            raise ValueError(f"VFM mode needs image sizes that are multiples of {ps}, got "
+            raise InputError(f"VFM mode needs image sizes that are multiples of {ps}, got "
                              f"{views.height}x{views.width}")
         x = imagenet_normalize(views.images)[None]
         # a share of clips sees the true cameras so the camera encoder (posed runs, TTO) is trained

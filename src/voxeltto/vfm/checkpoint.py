@@ -17,13 +17,13 @@ and where to put it.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from voxeltto.core.errors import ConfigError, WeightsError
+from voxeltto.core.state_dict import StateDictReport, compare
 
 from .config import HUB_IDS, DA3Config
 
@@ -34,37 +34,12 @@ HUB_PREFIX = "model."
 WEIGHT_NAMES = ("model.safetensors", "weights.safetensors")
 
 
-# Deprecated alias: DA3 weights problems are WeightsError (training checkpoints have their own
-# voxeltto.core.errors.CheckpointError). Kept for voxeltto.model, voxeltto.vfm.__init__ and
-# tests/test_vfm_checkpoint.py, which still import this name; drop it once they use WeightsError.
-CheckpointError = WeightsError
 
 
-@dataclass
-class LoadReport:
-    missing: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-    mismatched: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not (self.missing or self.unexpected or self.mismatched)
-
-    def __str__(self) -> str:
-        def head(xs: list[str]) -> str:
-            return ", ".join(xs[:8]) + (f" ... (+{len(xs) - 8})" if len(xs) > 8 else "")
-
-        parts = []
-        if self.missing:
-            parts.append(f"{len(self.missing)} missing key(s): {head(self.missing)}")
-        if self.unexpected:
-            parts.append(f"{len(self.unexpected)} unexpected key(s): {head(self.unexpected)}")
-        if self.mismatched:
-            parts.append(f"{len(self.mismatched)} shape mismatch(es): {head(self.mismatched)}")
-        return "; ".join(parts) or "all keys matched"
+LoadReport = StateDictReport  # what load_state_dict_file returns
 
 
-def _download_hint(variant: str | None = None) -> str:
+def download_hint(variant: str | None = None) -> str:
     hub = HUB_IDS.get(variant or "", "depth-anything/DA3-BASE")
     name = hub.split("/")[-1].lower()
     return (f"download it with `huggingface-cli download {hub} --local-dir checkpoints/{name}` "
@@ -96,7 +71,7 @@ def read_safetensors(path: str | Path, dtype: torch.dtype | None = torch.float32
 
     path = Path(path)
     if not path.is_file():
-        raise WeightsError(f"checkpoint file not found: {path}; {_download_hint()}")
+        raise WeightsError(f"checkpoint file not found: {path}; {download_hint()}")
     try:
         sd = load_file(str(path))
     except (SafetensorError, OSError) as e:
@@ -117,13 +92,7 @@ def load_state_dict_file(model: nn.Module, path: str | Path, *, strict: bool = T
                          dtype: torch.dtype | None = torch.float32) -> LoadReport:
     """Load a safetensors state dict into ``model``; with ``strict`` any mismatch raises."""
     sd = read_safetensors(path, dtype)
-    own = model.state_dict()
-    report = LoadReport(
-        missing=sorted(set(own) - set(sd)),
-        unexpected=sorted(set(sd) - set(own)),
-        mismatched=sorted(f"{k} {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
-                          for k in set(sd) & set(own) if sd[k].shape != own[k].shape),
-    )
+    report = compare(sd, model.state_dict())
     if strict and not report.ok:
         raise WeightsError(f"{path} does not match the model: {report}")
     if report.mismatched:
@@ -164,22 +133,22 @@ def resolve_checkpoint(source: str | Path,
             if (p / name).is_file():
                 cfg_path = p / "config.json"
                 return p / name, (_config_from_json(cfg_path) if cfg_path.is_file() else None)
-        raise WeightsError(f"{p} holds no model.safetensors; {_download_hint()}")
+        raise WeightsError(f"{p} holds no model.safetensors; {download_hint()}")
     text = str(source)
     if text.count("/") == 1 and not text.startswith((".", "/")):
         try:
             from huggingface_hub import hf_hub_download
         except ImportError:
             raise WeightsError(f"{text!r} looks like a hub id but huggingface_hub is not installed "
-                               f"(pip install huggingface_hub); or {_download_hint()}") from None
+                               f"(pip install huggingface_hub); or {download_hint()}") from None
         try:
             w = hf_hub_download(text, "model.safetensors", cache_dir=cache_dir)
             c = hf_hub_download(text, "config.json", cache_dir=cache_dir)
         except Exception as e:  # offline, unknown repo, gated ...
             raise WeightsError(f"could not fetch {text} from the hub ({type(e).__name__}: {e}); "
-                               f"{_download_hint()}") from None
+                               f"{download_hint()}") from None
         return Path(w), _config_from_json(Path(c))
-    raise WeightsError(f"checkpoint {source!r} not found; {_download_hint()}")
+    raise WeightsError(f"checkpoint {source!r} not found; {download_hint()}")
 
 
 def load_da3(source: str | Path, cfg: DA3Config | str | None = None, *, strict: bool = True,

@@ -12,6 +12,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from voxeltto.core.errors import InputNotFoundError
+
 __all__ = ["find_chromium", "screenshot"]
 
 INSTALL_HINT = "install it with `apt-get install -y chromium` (Debian) or set VOXELTTO_CHROMIUM"
@@ -34,7 +36,7 @@ def screenshot(url: str, out_png: str | Path, *, width: int = 320, height: int =
     """Load ``url`` headless and write a ``width`` x ``height`` PNG to ``out_png``."""
     exe = find_chromium()
     if exe is None:
-        raise FileNotFoundError(f"no Chromium found; {INSTALL_HINT}")
+        raise InputNotFoundError(f"no Chromium found; {INSTALL_HINT}")
     out_png = Path(out_png)
     with tempfile.TemporaryDirectory(prefix="voxeltto-chromium-") as profile:
         cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",

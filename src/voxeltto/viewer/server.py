@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.errors import InputError
 from voxeltto.io.atomic import atomic_write_text
 
 from .pack import FLOATS_PER_SPLAT, pack_gaussians
@@ -23,7 +24,7 @@ def scene_meta(g: Gaussians, camera: Cameras | None = None, *, count: int | None
     """The page's ``scene.json``: splat count, robust centre and radius, optional first camera."""
     m = g.means.detach().to("cpu", torch.float64)
     if len(m) == 0:
-        raise ValueError("the scene has no Gaussians to view")
+        raise InputError("the scene has no Gaussians to view")
     centre = m.median(dim=0).values
     radius = float((m - centre).norm(dim=-1).quantile(0.9)) if len(m) > 1 else 1.0
     meta = {"count": int(count if count is not None else len(m)), "center": centre.tolist(),
@@ -39,7 +40,7 @@ def _payload(g: Gaussians, camera: Cameras | None) -> tuple[dict, bytes]:
     data = pack_gaussians(g)
     n = len(data) // (4 * FLOATS_PER_SPLAT)
     if n == 0:
-        raise ValueError("every Gaussian is fully transparent (opacity < 1/255): nothing to view")
+        raise InputError("every Gaussian is fully transparent (opacity < 1/255): nothing to view")
     return scene_meta(g, camera, count=n), data
 
 
