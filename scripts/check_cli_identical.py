@@ -29,7 +29,7 @@ TIME_KEYS = {"timings_s", "total_s", "time (s)", "write"}
 NUM_S = re.compile(r"\d+(\.\d+)?( ?s\b|</td>)")
 TQDM = re.compile(r"\d+%\|")  # a progress-bar refresh: how many there are depends on the speed
 LAST_CELL = re.compile(r"\| [0-9.]+ \|$", re.M)  # the demo table's last column is its wall time
-STAGE_TIMES = re.compile(r"^(  .*: .*total )[0-9., a-z_]+$", re.M)  # the demo's "time per stage" lines
+STAGE_TIMES = re.compile(r"^(  [^:\n]+: ).*\btotal\b.*$", re.M)  # the demo's "time per stage" lines
 # commands that must fail: exit code compared; a changed message is shown, not counted (issue 20
 # rewords library messages to name parameters)
 ERROR_CASES = {"bad preset", "missing images", "bad cameras", "bad scene"}
@@ -99,7 +99,8 @@ def normalise(data: bytes, name: str, root: str) -> bytes:
             pass
     if name.endswith((".html", ".md", ".txt", ".log")) or name in ("stdout", "stderr"):
         text = data.decode("utf-8", "replace").replace(root, "<out>")
-        text = "\n".join(seg for seg in re.split(r"[\r\n]", text) if not TQDM.search(seg))
+        # progress bars and the blank lines tqdm leaves (as wide as the last bar) depend on the speed
+        text = "\n".join(seg.rstrip() for seg in re.split(r"[\r\n]", text) if not TQDM.search(seg))
         text = STAGE_TIMES.sub(r"\1<t>", text)
         return LAST_CELL.sub("| <t> |", NUM_S.sub(r"<t>\2", text)).encode()
     return data

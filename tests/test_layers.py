@@ -192,3 +192,47 @@ def test_export_choices_come_from_the_registry():
 
     actions = {a.dest: a for a in _subparser("export")._actions}
     assert tuple(actions["format"].choices) == tuple(EXPORT_FORMATS)
+
+
+# EvalOptions field -> (eval flag dest, how the flag's value maps to the field)
+EVAL_FLAGS = {"n_context": "context_views", "n_test": "test_views", "model_overrides": "override",
+              "lpips": "no_lpips", "figures": "no_figures", "progress": "quiet"}
+NEGATED = {"lpips", "figures", "progress"}  # store_true flags that switch the option off
+NOT_FLAGS = {"dataset_kwargs", "surface"}  # set through the dataset/protocol configs, not flags
+EVAL_CLI_ONLY = {"help", "out", "ablation", "train_config", "train_override", "voxel_sizes", "combine"}
+
+
+def test_eval_flags_match_eval_options():
+    from voxeltto.eval.runner import EvalOptions
+
+    actions = {a.dest: a for a in _subparser("eval")._actions}
+    hints = typing.get_type_hints(EvalOptions)
+    seen = set()
+    for f in dataclasses.fields(EvalOptions):
+        if f.name in NOT_FLAGS:
+            continue
+        dest = EVAL_FLAGS.get(f.name, f.name)
+        assert dest in actions, f"EvalOptions.{f.name} has no flag"
+        seen.add(dest)
+        a = actions[dest]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory() \
+            if f.default_factory is not dataclasses.MISSING else None
+        if f.name in NEGATED:
+            assert a.default is False and default is True, f.name
+            continue
+        if f.name not in ("dataset", "root"):  # required unless --combine: no default on either side
+            assert a.default == default, f"--{dest}: default {a.default!r} vs option {default!r}"
+        if typing.get_origin(hints[f.name]) is typing.Literal:
+            assert tuple(a.choices) == typing.get_args(hints[f.name]), f.name
+    extra = set(actions) - seen - EVAL_CLI_ONLY
+    assert not extra, f"flags without an option: {extra}"
+
+
+def test_options_refuse_bad_values_naming_the_field():
+    from voxeltto.core.errors import ConfigError
+    from voxeltto.pipeline import ReconstructOptions
+
+    for kw, word in [({"renderer": "X"}, "renderer"), ({"tto_steps": -1}, "tto_steps"),
+                     ({"max_views": 0}, "max_views"), ({"device": "tpu"}, "device")]:
+        with pytest.raises(ConfigError, match=word):
+            ReconstructOptions(**kw).validate()

@@ -86,7 +86,9 @@ def user_message(e: UserError, command: argparse.ArgumentParser | None) -> str:
     if e.param and command is not None:
         flag = "--" + e.param.replace("_", "-")
         action = next((a for a in command._actions if flag in a.option_strings), None)
-        if action is not None:
+        if action is not None and e.value is None:
+            text += f" ({flag})"
+        elif action is not None:
             arg = "" if action.nargs == 0 else f" {e.value}"
             text += f"; pass {flag}{arg}" + (f" {e.why}" if e.why else "")
     return " ".join(text.split()) or type(e).__name__

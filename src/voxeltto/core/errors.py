@@ -27,20 +27,21 @@ class VoxelTTOError(Exception):
 class UserError(VoxelTTOError):
     """A mistake the user can fix; the message says what to change. CLI: one line, exit code 2.
 
-    A remedy that is a parameter is given apart from the message: ``param`` (e.g.
-    ``"skip_unmatched"``), the ``value`` that helps and ``why`` (e.g. "to ignore them"). The text
-    of the error (``str``) then ends "; pass skip_unmatched=True to ignore them"; the CLI instead
-    names its flag (":func:`voxeltto.cli.main.user_message`": "; pass --skip-unmatched to ignore
-    them") or, without such a flag, leaves the remedy out. Library messages speak of parameters and
+    The parameter at fault or the remedy is given apart from the message: ``param`` (e.g.
+    ``"skip_unmatched"``), optionally the ``value`` that helps and ``why`` (e.g. "to ignore
+    them"). The text of the error (``str``) then ends "; pass skip_unmatched=True to ignore them";
+    the CLI instead names its flag (:func:`voxeltto.cli.main.user_message`: "; pass
+    --skip-unmatched to ignore them", or "(--tto-steps)" when no value is suggested) or, without
+    such a flag, leaves the remedy out. Library messages speak of parameters and
     the CLI never rewrites them."""
 
-    def __init__(self, message: str = "", *, param: str | None = None, value: object = True,
+    def __init__(self, message: str = "", *, param: str | None = None, value: object = None,
                  why: str = "") -> None:
         super().__init__(message)
         self.message, self.param, self.value, self.why = message, param, value, why
 
     def __str__(self) -> str:
-        if self.param is None:
+        if self.param is None or self.value is None:
             return self.message
         return f"{self.message}; pass {self.param}={self.value!r}" + (f" {self.why}" if self.why else "")
 

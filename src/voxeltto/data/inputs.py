@@ -140,7 +140,7 @@ def _match(
         if f is None:
             if folder_given and not skip:
                 raise InputError(f"{what}: camera for {n!r} has no image in {folder}",
-                                 param="skip_unmatched", why="to ignore it")
+                                 param="skip_unmatched", value=True, why="to ignore it")
             skipped.append(n)
             continue
         pairs.append((n, f))
@@ -149,7 +149,7 @@ def _match(
     if extra and not skip:
         raise InputError(
             f"{what}: no camera for image(s) {[str(f) for f in extra[:5]]}",
-            param="skip_unmatched", why="to ignore them"
+            param="skip_unmatched", value=True, why="to ignore them"
         )
     skipped += [str(f) for f in extra]
     if not pairs:
@@ -184,7 +184,7 @@ def load_colmap_views(
         if cam.model not in colmap_io.PINHOLE_MODELS:
             if not undistort:
                 raise InputError(
-                    f"{f}: camera {cam.id} uses distorted model {cam.model}", param="undistort",
+                    f"{f}: camera {cam.id} uses distorted model {cam.model}", param="undistort", value=True,
                     why="to undistort the image",
                 )
             img, _ = colmap_io.undistort_image(img, K.numpy(), colmap_io._dist_coeffs(cam))
@@ -267,7 +267,7 @@ def load_nerfstudio_views(
         K = cam.K[0].double()
         if fr.dist:
             if not undistort:
-                raise InputError(f"{f}: transforms give distortion {fr.dist}", param="undistort",
+                raise InputError(f"{f}: transforms give distortion {fr.dist}", param="undistort", value=True,
                                  why="to undistort the image")
             img, _ = colmap_io.undistort_image(img, K.numpy(), fr.dist)
         imgs.append(img)

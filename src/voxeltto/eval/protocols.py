@@ -32,7 +32,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,6 +43,7 @@ from voxeltto.core.config import Config
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import Sim3
 from voxeltto.data.views import Views
+from voxeltto.render import RENDER_MODES, RenderMode
 
 __all__ = [
     "FrameSelection",
@@ -255,16 +256,16 @@ class ProtocolConfig(Config):
     """renderer: V or R at evaluation; depth_scale: the no-TTO depth scale policy (``umeyama`` or
     ``median``; after TTO it is always ``none``); min/max_depth: the valid ground-truth range."""
 
-    renderer: str = "V"
-    depth_scale: str = "umeyama"
+    renderer: RenderMode = "V"
+    depth_scale: Literal["umeyama", "median"] = "umeyama"
     min_depth: float = 0.0
     max_depth: float | None = None
     rmse_factor: float = 1.0
     depth_unit: str = "gt units"
 
     def __post_init__(self) -> None:
-        if self.renderer not in ("V", "R"):
-            raise ConfigError(f"renderer must be V or R, got {self.renderer!r}")
+        if self.renderer not in RENDER_MODES:
+            raise ConfigError(f"renderer must be one of {RENDER_MODES}, got {self.renderer!r}")
         if self.depth_scale not in ("umeyama", "median"):
             raise ConfigError(f"depth_scale must be 'umeyama' or 'median', got {self.depth_scale!r}")
 

@@ -29,16 +29,22 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from voxeltto import pipeline
+from voxeltto.core.config import Config
 from voxeltto.core.errors import ConfigError, InputError, InputNotFoundError, VoxelTTOWarning
+from voxeltto.data.datasets import get_dataset
 from voxeltto.data.views import Views
+from voxeltto.io.atomic import atomic_write_text
+from voxeltto.render import RenderMode
 
 from . import tables
+from .figures import plot_runtime, plot_tto_sweep, require_matplotlib
 from .protocols import (
     DEPTH_UNITS,
     FrameSelection,
@@ -49,6 +55,7 @@ from .protocols import (
     parse_settings,
     select_frames,
 )
+from .surface import SurfaceConfig, dtu_surface_for_scene, find_dtu_eval_root
 
 __all__ = [
     "EvalOptions",
@@ -63,19 +70,21 @@ __all__ = [
 
 
 @dataclass
-class EvalOptions:
-    """What ``voxeltto eval`` exposes (see its ``--help``)."""
+class EvalOptions(Config):
+    """How :func:`run_eval` runs; ``voxeltto eval`` has one flag per field (``tests/test_layers.py``
+    holds the two to the same defaults and choices). Invalid values raise :class:`ConfigError`
+    naming the field."""
 
     dataset: str
     root: str
     scenes: list[str] | None = None  # None: every scene of the dataset
     preset: str | None = None
-    weights: str | None = None  # as ``voxeltto reconstruct --weights`` ("random": untrained)
+    weights: str | None = None  # a weights spec of voxeltto.build ("random": untrained)
     model_overrides: list[str] = field(default_factory=list)  # dotted VoxelTTOConfig overrides
-    settings: str = "no-tto,tto"
+    settings: str = "no-tto,tto"  # comma-separated: no-tto, tto, tto@<steps>
     tto_steps: int = 20
-    renderer: str = "V"
-    depth_scale: str = "umeyama"
+    renderer: RenderMode = "V"
+    depth_scale: Literal["umeyama", "median"] = "umeyama"  # the no-TTO depth scale policy
     n_context: int | None = None  # None: the dataset's FRAME_SELECTION
     n_test: int | None = None
     window: int | None = None
@@ -93,22 +102,20 @@ class EvalOptions:
     surface: dict[str, Any] = field(default_factory=dict)  # eval.surface.SurfaceConfig fields
 
     def validate(self) -> EvalOptions:
+        """``self`` when every field is valid, else :class:`ConfigError` / :class:`InputError`."""
+        type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})  # types
         parse_settings(self.settings, self.tto_steps)
         ProtocolConfig(renderer=self.renderer, depth_scale=self.depth_scale)
         if self.tto_steps < 0:
-            raise ConfigError(f"--tto-steps must be >= 0, got {self.tto_steps}")
+            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
         if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
-            raise ConfigError(f"--sweep needs TTO iteration counts >= 0, got {self.sweep}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(
-                "--device cuda was asked for but torch sees no CUDA device here; use --device cpu"
-            )
+            raise ConfigError(f"sweep needs TTO iteration counts >= 0, got {self.sweep}", param="sweep")
+        pipeline.check_device(self.device)
         if not Path(self.root).is_dir():
-            raise InputNotFoundError(f"dataset root {self.root} is not a folder (check --root)")
+            raise InputNotFoundError(f"dataset root {self.root} is not a folder", param="root")
         if self.dtu_eval_root is not None and not Path(self.dtu_eval_root).is_dir():
-            raise InputNotFoundError(f"--dtu-eval-root {self.dtu_eval_root} is not a folder")
-        from .surface import SurfaceConfig
-
+            raise InputNotFoundError(f"dtu_eval_root {self.dtu_eval_root} is not a folder",
+                                     param="dtu_eval_root")
         if self.surface:
             SurfaceConfig.from_dict(dict(self.surface))  # unknown or bad fields fail here
         return self
@@ -355,8 +362,6 @@ def _depth_note(settings: list[Setting], depth_scale: str, unit: str) -> str:
 
 def _surface_note(status: dict[str, dict], cfg, eval_root, failures: list[str] = ()) -> str:
     """How the DTU Chamfer was computed, and which scenes (or rows) have none and why."""
-    from .surface import SurfaceConfig
-
     cfg = cfg or SurfaceConfig()
     bad = {s: d["reason"] for s, d in status.items() if not d.get("available")}
     if status and len(bad) == len(status) and len(set(bad.values())) == 1:
@@ -373,26 +378,81 @@ def _surface_note(status: dict[str, dict], cfg, eval_root, failures: list[str] =
     return text
 
 
+@dataclass
+class _Run:
+    """What one evaluation run is set up with (:func:`_prepare`)."""
+
+    opts: EvalOptions
+    settings: list[Setting]
+    cfg: ProtocolConfig
+    unit: str
+    reader: Any
+    scenes: list[str]
+    sel: Any
+    backend: Any
+    lpips_net: Any
+    lpips_reason: str | None
+    timer: ModuleTimer
+    surface_cfg: SurfaceConfig | None = None
+    surface_root: Path | None = None
+    surface_root_error: str | None = None
+
+
+@dataclass
+class _Results:
+    """What the scene loop produced (:func:`_evaluate_scenes`)."""
+
+    scene_results: list[dict] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+    loaded: list[tuple] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+    surface_status: dict[str, dict] = field(default_factory=dict)
+    surface_failures: list[str] = field(default_factory=list)
+    runtime: dict[str, dict[str, float]] = field(default_factory=dict)  # setting -> module -> s/scene
+
+
 def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     """Evaluate ``opts.dataset`` and write every output into ``out_dir`` (see the module docstring).
     Returns the ``eval.json`` summary."""
-    from tqdm import tqdm
+    t_all = time.perf_counter()
+    run = _prepare(opts, backend)
+    out = Path(out_dir)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    res = _evaluate_scenes(run, out)
+    files, notes = _write_tables(run, res, out)
+    summary = {
+        "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "progress"},
+        "settings": [dataclasses.asdict(s) for s in run.settings],
+        "frame_selection": run.sel.to_dict(),
+        "protocol": run.cfg.to_dict(),
+        "lpips": {"available": run.lpips_net is not None, "reason": run.lpips_reason},
+        "surface": None
+        if run.surface_cfg is None
+        else {
+            "eval_root": None if run.surface_root is None else str(run.surface_root),
+            "config": run.surface_cfg.to_dict(),
+            "scenes": res.surface_status,
+            "note": notes["surface"],
+        },
+        "scenes": [r["scene"] for r in res.scene_results],
+        "skipped": res.skipped,
+        "files": files,
+        "seconds": time.perf_counter() - t_all,
+    }
+    tables.write_json(out / "eval.json", summary)
+    return summary
 
-    from voxeltto.data.datasets import get_dataset
+
+def _prepare(opts: EvalOptions, backend) -> _Run:
+    """Check the options, open the dataset, choose its scenes and build the model: everything that
+    can fail before hours of evaluation."""
     opts.validate()
     if opts.figures:
-        from .figures import require_matplotlib
-
         require_matplotlib()  # fail before hours of evaluation, not after
     settings = parse_settings(opts.settings, opts.tto_steps)
     rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
-    cfg = ProtocolConfig(
-        renderer=opts.renderer,
-        depth_scale=opts.depth_scale,
-        max_depth=opts.max_depth,
-        rmse_factor=rmse_factor,
-        depth_unit=unit,
-    )
+    cfg = ProtocolConfig(renderer=opts.renderer, depth_scale=opts.depth_scale, max_depth=opts.max_depth,
+                         rmse_factor=rmse_factor, depth_unit=unit)
     reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
     all_scenes = reader.scenes()
     if not all_scenes:
@@ -402,80 +462,79 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
     if unknown:
         raise InputError(f"{opts.dataset}: unknown scene(s) {unknown[:5]}; available: {all_scenes[:10]}")
     sel = frame_selection_for(opts.dataset, n_context=opts.n_context, n_test=opts.n_test, window=opts.window)
-    out = Path(out_dir)
-    (out / "scenes").mkdir(parents=True, exist_ok=True)
     if backend is None:
         backend = make_backend(opts.preset, opts.weights, opts.device, opts.model_overrides)
-    lpips_net, lpips_reason = load_lpips(
-        opts.lpips, opts.lpips_weights, opts.device if opts.device else "cpu"
-    )
-    model = getattr(backend, "model", None)
+    lpips_net, lpips_reason = load_lpips(opts.lpips, opts.lpips_weights, opts.device or "cpu")
+    model = getattr(backend, "model", None)  # module timings need the real model; fakes have none
     timer = ModuleTimer.for_model(model) if model is not None else ModuleTimer({})
-    surface_cfg = surface_root = surface_root_error = None
+    run = _Run(opts, settings, cfg, unit, reader, scenes, sel, backend, lpips_net, lpips_reason, timer)
     if opts.dataset == "dtu":
-        from .surface import SurfaceConfig, find_dtu_eval_root
-
-        surface_cfg = SurfaceConfig.from_dict(dict(opts.surface)) if opts.surface else SurfaceConfig()
+        run.surface_cfg = SurfaceConfig.from_dict(dict(opts.surface)) if opts.surface else SurfaceConfig()
         try:
-            surface_root = find_dtu_eval_root(opts.root, opts.dtu_eval_root)
+            run.surface_root = find_dtu_eval_root(opts.root, opts.dtu_eval_root)
         except ValueError as e:
-            surface_root_error = str(e)
+            run.surface_root_error = str(e)
             warnings.warn(f"DTU Chamfer unavailable: {e}", VoxelTTOWarning, stacklevel=2)
+    return run
 
-    t_all = time.perf_counter()
-    scene_results, rows, loaded = [], [], []
-    skipped: dict[str, str] = {}
-    surface_status: dict[str, dict] = {}
-    surface_failures: list[str] = []
-    runtime_acc: dict[str, dict[str, float]] = {}
+
+def _evaluate_scenes(run: _Run, out: Path) -> _Results:
+    """Every setting on every scene; one ``scenes/<scene>.json`` each. Scenes that cannot be split
+    as asked are skipped with a warning; none left is an :class:`InputError`."""
+    opts, backend = run.opts, run.backend
+    res = _Results()
     warmed = False
-    for scene in tqdm(scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
+    for scene in tqdm(run.scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
         try:
-            ctx, test, record = load_scene(reader, opts.dataset, scene, sel, opts.seed, backend)
+            ctx, test, record = load_scene(run.reader, opts.dataset, scene, run.sel, opts.seed, backend)
         except ValueError as e:  # e.g. fewer frames than context views: say so, go on
-            skipped[scene] = str(e)
+            res.skipped[scene] = str(e)
             warnings.warn(f"{opts.dataset}/{scene} skipped: {e}", VoxelTTOWarning, stacklevel=2)
             continue
-        loaded.append((scene, ctx, test))
+        res.loaded.append((scene, ctx, test))
         if not warmed:  # one-time costs (allocator, lazy init) must not land in the first timing
             dev = backend.device
             backend.predict(ctx.images.to(dev))
-            if any(st.uses_tto for st in settings) and len(ctx) >= 2:  # the first backward's set-up too
+            if any(st.uses_tto for st in run.settings) and len(ctx) >= 2:  # the first backward's set-up too
                 backend.optimize(ctx.images.to(dev), ctx.cameras.to(dev), 1, progress=False)
             warmed = True
-        res = {"scene": scene, "split": record, "settings": []}
+        one = {"scene": scene, "split": record, "settings": []}
         surface = None
-        if surface_cfg is not None:
-            from .surface import dtu_surface_for_scene
-
-            surface = dtu_surface_for_scene(surface_root, surface_root_error, scene, surface_cfg)
-            res["surface"] = surface.info()
-            surface_status[scene] = res["surface"]
-        for st in settings:
-            with timer.active():
-                r = evaluate_scene(
-                    backend, ctx, test, st, cfg, lpips_net=lpips_net, progress=False, surface=surface
-                )
-            mods = timer.take()
+        if run.surface_cfg is not None:
+            surface = dtu_surface_for_scene(run.surface_root, run.surface_root_error, scene, run.surface_cfg)
+            one["surface"] = surface.info()
+            res.surface_status[scene] = one["surface"]
+        for st in run.settings:
+            with run.timer.active():
+                r = evaluate_scene(backend, ctx, test, st, run.cfg, lpips_net=run.lpips_net, progress=False,
+                                   surface=surface)
+            mods = run.timer.take()
             for proto in ("input", "test"):  # e.g. nothing rendered inside the scan's box
                 sm = (r.get(proto) or {}).get("surface")
-                if sm is not None and not sm["available"] and res["surface"]["available"]:
-                    surface_failures.append(f"{scene} {st.name} {proto}: {sm['reason']}")
+                if sm is not None and not sm["available"] and one["surface"]["available"]:
+                    res.surface_failures.append(f"{scene} {st.name} {proto}: {sm['reason']}")
             render_s = sum(v for k, v in r["timings_s"].items() if k.startswith("render_"))
             br = runtime_breakdown(mods, r["timings_s"]["reconstruct"], render_s, st.uses_tto)
             r["timings_s"]["modules"] = br
-            acc = runtime_acc.setdefault(st.name, {})
+            acc = res.runtime.setdefault(st.name, {})
             for k, v in br.items():
                 acc[k] = acc.get(k, 0.0) + v
-            res["settings"].append(_strip(r))
-        tables.write_json(out / "scenes" / f"{pipeline.view_stem(scene)}.json", res)
-        scene_results.append(res)
-        rows += tables.scene_rows(res, opts.method)
+            one["settings"].append(_strip(r))
+        tables.write_json(out / "scenes" / f"{pipeline.view_stem(scene)}.json", one)
+        res.scene_results.append(one)
+        res.rows += tables.scene_rows(one, opts.method)
+    if not res.scene_results:
+        raise InputError(f"{opts.dataset}: no scene could be evaluated: {res.skipped}")
+    n = len(res.scene_results)
+    res.runtime = {st: {k: v / n for k, v in d.items()} for st, d in res.runtime.items()}
+    return res
 
-    if not scene_results:
-        raise InputError(f"{opts.dataset}: no scene could be evaluated: {skipped}")
-    runtime_acc = {st: {k: v / len(scene_results) for k, v in d.items()} for st, d in runtime_acc.items()}
-    agg = tables.aggregate_rows(rows)
+
+def _write_tables(run: _Run, res: _Results, out: Path) -> tuple[dict[str, str], dict[str, str | None]]:
+    """per_scene.csv, aggregate.csv/json, runtime.json, the sweep, the figures and tables.md.
+    Returns ({what: file}, {"depth": note, "surface": note})."""
+    opts, unit = run.opts, run.unit
+    agg = tables.aggregate_rows(res.rows)
     files = {
         "per_scene_csv": "per_scene.csv",
         "aggregate_csv": "aggregate.csv",
@@ -484,93 +543,52 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         "runtime": "runtime.json",
         "scenes": "scenes",
     }
-    tables.write_csv(out / "per_scene.csv", rows)
+    tables.write_csv(out / "per_scene.csv", res.rows)
     tables.write_csv(out / "aggregate.csv", agg)
-    short_reason = None if lpips_reason is None else lpips_reason.splitlines()[0]
+    short_reason = None if run.lpips_reason is None else run.lpips_reason.splitlines()[0]
     depth_note = (
-        _depth_note(settings, opts.depth_scale, unit)
-        if getattr(reader, "has_depth", False)
+        _depth_note(run.settings, opts.depth_scale, unit)
+        if getattr(run.reader, "has_depth", False)
         else f"{opts.dataset} has no ground-truth depth: RGB metrics only."
     )
     surface_note = (
-        _surface_note(surface_status, surface_cfg, surface_root, surface_failures)
-        if surface_cfg is not None
+        _surface_note(res.surface_status, run.surface_cfg, run.surface_root, res.surface_failures)
+        if run.surface_cfg is not None
         else None
     )
-    tables.write_json(
-        out / "aggregate.json",
-        {
-            "rows": agg,
-            "dataset": opts.dataset,
-            "depth_unit": unit,
-            "depth_scale_note": depth_note,
-            "lpips_unavailable": short_reason,
-            "surface_note": surface_note,
-        },
-    )
-    tables.write_json(
-        out / "runtime.json",
-        {"seconds_per_scene": runtime_acc, "device": opts.device, "scenes": len(scene_results)},
-    )
+    tables.write_json(out / "aggregate.json", {
+        "rows": agg,
+        "dataset": opts.dataset,
+        "depth_unit": unit,
+        "depth_scale_note": depth_note,
+        "lpips_unavailable": short_reason,
+        "surface_note": surface_note,
+    })
+    runtime = {"seconds_per_scene": res.runtime, "device": opts.device, "scenes": len(res.scene_results)}
+    tables.write_json(out / "runtime.json", runtime)
     sweep = None
     if opts.sweep:
-        sweep = tto_sweep(
-            backend, loaded, list(opts.sweep), cfg, lpips_net=lpips_net, lpips_reason=lpips_reason
-        )
+        sweep = tto_sweep(run.backend, res.loaded, list(opts.sweep), run.cfg, lpips_net=run.lpips_net,
+                          lpips_reason=run.lpips_reason)
         tables.write_json(out / "sweep.json", sweep)
-        from voxeltto.io.atomic import atomic_write_text
-
         atomic_write_text(out / "sweep.csv", _sweep_csv(sweep))
         files.update(sweep_json="sweep.json", sweep_csv="sweep.csv")
     if opts.figures:
-        from .figures import plot_runtime, plot_tto_sweep
-
-        plot_runtime(
-            runtime_acc,
-            out / "figures" / "runtime.png",
-            title=f"{opts.method} on {opts.dataset}: seconds per module ({opts.device})",
-        )
+        plot_runtime(res.runtime, out / "figures" / "runtime.png",
+                     title=f"{opts.method} on {opts.dataset}: seconds per module ({opts.device})")
         files["runtime_figure"] = "figures/runtime.png"
         if sweep is not None:
             plot_tto_sweep(sweep, out / "figures" / "tto_sweep.png", title=f"{opts.method} on {opts.dataset}")
             files["sweep_figure"] = "figures/tto_sweep.png"
+    sel = run.sel
     notes = [
         f"Frame selection: {sel.strategy}, {sel.n_context} context / "
         f"{'all listed' if sel.n_test <= 0 else sel.n_test} test views"
         + (f" in a {sel.window}-frame window" if sel.strategy == "window" else "")
         + f", seed {opts.seed}. Renderer: {opts.renderer}."
     ]
-    md = tables.markdown_tables(
-        agg,
-        title=f"{opts.method} on {opts.dataset}",
-        depth_unit=unit,
-        depth_scale_note=depth_note,
-        lpips_note=short_reason,
-        per_scene=rows,
-        notes=notes,
-        surface_note=surface_note,
-    )
-    from voxeltto.io.atomic import atomic_write_text
-
+    md = tables.markdown_tables(agg, title=f"{opts.method} on {opts.dataset}", depth_unit=unit,
+                                depth_scale_note=depth_note, lpips_note=short_reason, per_scene=res.rows,
+                                notes=notes, surface_note=surface_note)
     atomic_write_text(out / "tables.md", md)
-    summary = {
-        "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "progress"},
-        "settings": [dataclasses.asdict(s) for s in settings],
-        "frame_selection": sel.to_dict(),
-        "protocol": cfg.to_dict(),
-        "lpips": {"available": lpips_net is not None, "reason": lpips_reason},
-        "surface": None
-        if surface_cfg is None
-        else {
-            "eval_root": None if surface_root is None else str(surface_root),
-            "config": surface_cfg.to_dict(),
-            "scenes": surface_status,
-            "note": surface_note,
-        },
-        "scenes": [r["scene"] for r in scene_results],
-        "skipped": skipped,
-        "files": files,
-        "seconds": time.perf_counter() - t_all,
-    }
-    tables.write_json(out / "eval.json", summary)
-    return summary
+    return files, {"depth": depth_note, "surface": surface_note}

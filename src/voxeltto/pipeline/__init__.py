@@ -17,6 +17,7 @@ from .run import (
     Reconstruction,
     ReconstructOptions,
     StageTimer,
+    check_device,
     check_intrinsics,
     evaluate_views,
     fit_size,
@@ -28,7 +29,7 @@ from .run import (
 
 __all__ = [
     "Backend", "Prediction", "ReconstructOptions", "Reconstruction", "StageTimer", "VoxelTTOBackend",
-    "check_intrinsics", "check_scene_dir", "evaluate_views", "fit_size", "fit_views", "load_backend",
-    "load_scene", "reconstruct", "render_views", "select_views", "unique_stems", "view_stem", "write_outputs",
-    "write_reconstruction",
+    "check_device", "check_intrinsics", "check_scene_dir", "evaluate_views", "fit_size", "fit_views",
+    "load_backend", "load_scene", "reconstruct", "render_views", "select_views", "unique_stems", "view_stem",
+    "write_outputs", "write_reconstruction",
 ]

@@ -51,8 +51,9 @@ class Backend(Protocol):
     (:class:`voxeltto.pipeline.backend.VoxelTTOBackend` is the real one; the demo's geometry oracle
     and the tests' fakes are others).
 
-    ``device``: where its inputs go. ``process_res`` / ``patch_size``: the longest image side the model runs at and its patch size
-    (:func:`fit_size`); ``None`` for a backend that takes the views at their size.
+    ``device``: where its inputs go. ``process_res`` / ``patch_size``: the longest image side the
+    model runs at and its patch size (:func:`~voxeltto.pipeline.run.fit_size`); ``None`` for a
+    backend that takes the views at their size.
     """
 
     name: str

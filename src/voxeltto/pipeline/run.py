@@ -43,7 +43,8 @@ from voxeltto.render import RenderMode, render
 from .backend import Backend, Prediction, load_backend
 
 __all__ = [
-    "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_intrinsics",
+    "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
+    "check_intrinsics",
     "evaluate_views", "fit_size", "fit_views", "reconstruct", "render_views", "select_views",
 ]
 
@@ -76,9 +77,9 @@ class ReconstructOptions(Config):
         # the types and choices of every field
         type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
         if self.tto_steps < 0:
-            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}")
+            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
         if self.max_views is not None and self.max_views < 1:
-            raise ConfigError(f"max_views must be >= 1, got {self.max_views}")
+            raise ConfigError(f"max_views must be >= 1, got {self.max_views}", param="max_views")
         check_device(self.device)
         return self
 
@@ -86,10 +87,10 @@ class ReconstructOptions(Config):
 def check_device(device: str) -> None:
     """Refuse a device string torch cannot run here (:class:`ConfigError`)."""
     if device != "cpu" and not device.startswith("cuda"):
-        raise ConfigError(f"device must be cpu or cuda[:N], got {device!r}")
+        raise ConfigError(f"device must be cpu or cuda[:N], got {device!r}", param="device")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here; use cpu (or "
-                          "install a CUDA build of torch, see README.md)")
+                          "install a CUDA build of torch, see README.md)", param="device")
 
 
 @dataclass

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from voxeltto.core.config import Config, ConfigError, register_preset
+from voxeltto.render import RenderMode
 
 __all__ = [
     "ConfigError", "LossConfig", "OptimConfig", "DatasetSpec", "DataConfig", "ModelSpec", "RunConfig",
@@ -37,7 +38,7 @@ class LossConfig(Config):
     rgb: float = 0.9             # rendered RGB vs the image, L1
     ssim: float = 1.0            # 1 - SSIM(rendered RGB, image)
     align_mode: Literal["scale", "scale_shift", "none"] = "scale"
-    render_mode: Literal["V", "R"] = "V"
+    render_mode: RenderMode = "V"
 
 
 @dataclass

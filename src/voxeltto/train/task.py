@@ -21,6 +21,7 @@ from voxeltto.build import build_model
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.errors import WeightsError
 from voxeltto.data.views import Views
+from voxeltto.render import RENDER_MODES, render
 
 from .config import ConfigError, LossConfig, ModelSpec
 from .losses import TrainPrediction
@@ -34,8 +35,8 @@ class VoxelTTOTask(nn.Module):
     def __init__(self, model: nn.Module, render_mode: str = "V", *, near: float = 0.01,
                  vfm_input: str = "cameras", target_views: int = 0):
         super().__init__()
-        if render_mode not in ("V", "R"):
-            raise ConfigError(f"loss.render_mode must be 'V' or 'R', got {render_mode!r}")
+        if render_mode not in RENDER_MODES:
+            raise ConfigError(f"loss.render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
         if vfm_input not in ("cameras", "unposed"):
             raise ConfigError(f"model.vfm_input must be 'cameras' or 'unposed', got {vfm_input!r}")
         self.model = model
@@ -91,8 +92,6 @@ class VoxelTTOTask(nn.Module):
     def forward(self, views: Views) -> TrainPrediction:
         """Renders every view of the clip; with ``target_views`` the model sees only the context
         views, so the held-out ones supervise novel-view rendering (no VFM depth there: NaN)."""
-        from voxeltto.render import render
-
         ctx, tgt = self.split(len(views))
         inputs = views.select(ctx) if tgt else views
         if getattr(self, "_ckpt", False) and self.training:
