@@ -1,12 +1,7 @@
 """Checkpoints: trainable weights as safetensors + a training-state file, written atomically.
 
-Layout under ``<out_dir>/checkpoints/``::
-
-    step_00001000/
-        weights.safetensors   trainable module only (the head; the frozen VFM is not copied)
-        state.pt              optimizer, scheduler, step, RNG states of every rank, data position
-        meta.json             format, step, model spec, parameter shapes, world size, config
-    latest                    name of the newest complete checkpoint
+The folder layout (``<out_dir>/checkpoints/step_<N>/{weights.safetensors, state.pt, meta.json}`` and a
+``latest`` pointer) is stated and read in :mod:`voxeltto.io.checkpoint_dir`.
 
 A checkpoint folder is built under a temporary name and renamed into place only when every file
 is written and fsynced, so a kill leaves either the previous checkpoints or the new one, never a
@@ -31,6 +26,7 @@ from torch import nn
 from voxeltto.core.errors import CheckpointError
 from voxeltto.core.state_dict import compare
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.checkpoint_dir import LATEST, META, STATE, WEIGHTS, latest_checkpoint, list_checkpoints
 
 __all__ = [
     "FORMAT", "Checkpoint", "CheckpointError", "capture_rng", "restore_rng", "save_checkpoint",
@@ -39,7 +35,7 @@ __all__ = [
 ]
 
 FORMAT = 1
-WEIGHTS, STATE, META, LATEST = "weights.safetensors", "state.pt", "meta.json", "latest"
+# the folder layout is read in voxeltto.io.checkpoint_dir (the weights resolver needs it too)
 
 
 @dataclass
@@ -147,31 +143,6 @@ def save_checkpoint(root: str | Path, step: int, weights: dict[str, torch.Tensor
     if keep_last is not None:
         prune_checkpoints(root, keep_last)
     return final
-
-
-def list_checkpoints(root: str | Path) -> list[Path]:
-    """Complete checkpoint folders under ``root``, oldest first."""
-    root = Path(root)
-    if not root.is_dir():
-        return []
-    out = []
-    for p in root.iterdir():
-        if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit() and \
-                all((p / f).is_file() for f in (WEIGHTS, STATE, META)):
-            out.append(p)
-    return sorted(out, key=lambda p: int(p.name[5:]))
-
-
-def latest_checkpoint(root: str | Path) -> Path | None:
-    """The newest complete checkpoint under ``root`` (``latest`` if it is valid, else a scan)."""
-    root = Path(root)
-    ptr = root / LATEST
-    if ptr.is_file():
-        cand = root / ptr.read_text().strip()
-        if cand.is_dir() and all((cand / f).is_file() for f in (WEIGHTS, STATE, META)):
-            return cand
-    found = list_checkpoints(root)
-    return found[-1] if found else None
 
 
 def prune_checkpoints(root: str | Path, keep_last: int) -> list[Path]:
