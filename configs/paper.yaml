@@ -5,6 +5,7 @@ model:
   overrides: []
   init: null
   vfm_weights: checkpoints/da3-giant-1.1/model.safetensors
+  vfm_input: unposed
 loss:
   depth: 0.25
   align: 0.25

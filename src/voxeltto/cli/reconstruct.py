@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from voxeltto.pipeline.backend import ROUTES
 from voxeltto.render import RENDER_MODES
 
 EXAMPLES = """examples:
@@ -14,6 +15,8 @@ EXAMPLES = """examples:
   # posed: nerfstudio transforms.json, a COLMAP model folder, or our cameras.json (runs TTO)
   voxeltto reconstruct --images photos/ --cameras photos/transforms.json --out out/
   voxeltto reconstruct --images photos/ --cameras colmap/sparse/0 --tto-steps 50 --out out/
+  # the paper's route: its TTO losses and LoRA placement, lift with the adapted predicted cameras
+  voxeltto reconstruct --images photos/ --cameras photos/transforms.json --route paper --out out/
   # explicit files, trained weights of another preset, the 3DGS rasterizer, GPU
   voxeltto reconstruct --images a.jpg b.jpg c.jpg --preset da3-small --weights runs/small/model.safetensors \\
       --renderer R --device cuda --out out/
@@ -54,6 +57,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="with --cameras: refine the depth photometrically against the given cameras "
                         "after TTO (voxeltto.tto.refine; assumes constant brightness across views); "
                         "auto (default): the preset's choice (on for tiny, off for the DA3 presets)")
+    p.add_argument("--route", choices=ROUTES, default="default",
+                   help="with --cameras: default (this project's TTO settings for the preset: the given "
+                        "cameras lift the depth after a scale fit) or paper (the paper's TTO losses, LoRA "
+                        "placement and lift with the adapted predicted cameras; docs/paper_fidelity.md)")
     p.add_argument("--renderer", choices=RENDER_MODES, default="V",
                    help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
     p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
@@ -96,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
                              renderer=args.renderer, max_views=args.max_views, device=args.device,
                              progress=not args.quiet,
                              depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
-                             ).validate()
+                             route=args.route).validate()
     from voxeltto.io.outdir import check_output_dir
 
     inputs = [*args.images, args.cameras, None if args.weights in (None, "random") else args.weights]
@@ -113,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
              f"in {s['timings_s'].get('total', 0):.1f} s ({s['frame']} frame)"]
     if "tto" in s:
         t = s["tto"]
-        lines.append(f"TTO {t['steps']} steps: rotation error {t['rot_err_deg']['before']:.3f} -> "
+        route = "" if s["route"] == "default" else f" ({s['route']} route)"
+        lines.append(f"TTO {t['steps']} steps{route}: rotation error {t['rot_err_deg']['before']:.3f} -> "
                      f"{t['rot_err_deg']['after']:.3f} deg, translation error "
                      f"{t['trans_err']['before']:.4f} -> {t['trans_err']['after']:.4f}")
     m = s["metrics"]["input views"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Literal, Protocol, get_args, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -16,9 +16,15 @@ from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.tto import run_tto
+from voxeltto.tto.config import PAPER_CHOICES
 from voxeltto.vfm.lora import disable_lora
 
-__all__ = ["Backend", "Prediction", "VoxelTTOBackend", "load_backend"]
+__all__ = ["ROUTES", "Backend", "Prediction", "Route", "VoxelTTOBackend", "load_backend"]
+
+# The posed route: "default" (this project's TTO settings per preset: given-camera lift, scale fit,
+# ...) or "paper" (every TTO choice the paper's; docs/paper_fidelity.md)
+Route = Literal["default", "paper"]
+ROUTES: tuple[str, ...] = get_args(Route)
 
 
 @dataclass
@@ -43,6 +49,7 @@ class Prediction:
     scale_fit: dict | None = None  # the depth-scale fit to the given cameras (voxeltto.tto.scale)
     depth_refine: dict | None = None  # the photometric depth refinement's report (voxeltto.tto.refine)
     free_space: dict | None = None  # the free-space filter's report (voxeltto.tto.refine)
+    tto_choices: dict | None = None  # the route-defining TTO settings that ran (PAPER_CHOICES' fields)
 
 
 @runtime_checkable
@@ -79,10 +86,11 @@ class Backend(Protocol):
 
 
 def load_backend(preset: str | None, weights: str | None, device: str = "cpu", *,
-                 overrides: list[str] | tuple[str, ...] = ()) -> VoxelTTOBackend:
+                 overrides: list[str] | tuple[str, ...] = (), route: Route = "default") -> VoxelTTOBackend:
     """The VoxelTTO model for ``preset`` (default ``tiny``) with ``weights`` (a spec of
-    :mod:`voxeltto.build`; None: the bundled ones) and config ``overrides``. Parts the weights do
-    not cover stay untrained (seeded) and a warning says so."""
+    :mod:`voxeltto.build`; None: the bundled ones), config ``overrides`` and the posed ``route``
+    (``"paper"``: TTO with :data:`~voxeltto.tto.config.PAPER_CHOICES`). Parts the weights do not
+    cover stay untrained (seeded) and a warning says so."""
     model, untrained = build_model(preset, weights, overrides=overrides, device=device)
     if weights == "random":
         warnings.warn("weights 'random': the model is untrained; outputs are meaningless", VoxelTTOWarning,
@@ -92,7 +100,7 @@ def load_backend(preset: str | None, weights: str | None, device: str = "cpu", *
         for part in untrained:
             warnings.warn(f"{source} has no weights for the {part}; it stays untrained", VoxelTTOWarning,
                           stacklevel=2)
-    return VoxelTTOBackend(model, device)
+    return VoxelTTOBackend(model, device, route=route)
 
 
 class VoxelTTOBackend:
@@ -100,9 +108,14 @@ class VoxelTTOBackend:
 
     name = "voxeltto"
 
-    def __init__(self, model, device: str = "cpu", process_res: int | None = None) -> None:
+    def __init__(self, model, device: str = "cpu", process_res: int | None = None, *,
+                 route: Route = "default") -> None:
         self.model = model
         self.device = device
+        # the TTO settings of the posed route: the preset's own, or the paper's choices over them
+        # (voxeltto.tto.config.PAPER_CHOICES; the preset keeps what the paper does not state)
+        self.route = route
+        self.tto = model.cfg.tto if route == "default" else model.cfg.tto.replace(**PAPER_CHOICES)
         # the longest image side the model runs at: the preset's (VoxelTTOConfig.process_res)
         self.process_res = int(process_res or model.cfg.process_res)
         self.patch_size = int(model.cfg.vfm.patch_size)
@@ -129,7 +142,7 @@ class VoxelTTOBackend:
         """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
         head on the adapted prediction; everything in the cameras' frame and units."""
         images = images.to(self.device)
-        cfg = self.model.cfg.tto.replace(steps=int(steps), progress=progress)
+        cfg = self.tto.replace(steps=int(steps), progress=progress)
         if depth_refine is not None:
             cfg = cfg.replace(depth_refine=bool(depth_refine))
         res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
@@ -143,5 +156,6 @@ class VoxelTTOBackend:
             disable_lora(self.model.vfm)  # this scene's adapters must not shape the next prediction
         pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
                           pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit,
-                          depth_refine=res.depth_refine, free_space=res.free_space)
+                          depth_refine=res.depth_refine, free_space=res.free_space,
+                          tto_choices={k: getattr(cfg, k) for k in PAPER_CHOICES})
         return pred, [float(r["loss"]) for r in res.history]

@@ -40,7 +40,7 @@ from voxeltto.data.views import Views
 from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_metrics, ssim
 from voxeltto.render import RenderMode, render
 
-from .backend import Backend, Prediction, load_backend
+from .backend import Backend, Prediction, Route, load_backend
 
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
@@ -70,7 +70,10 @@ class ReconstructOptions(Config):
     progress: bool = True
     """Progress lines and bars on stderr."""
     depth_refine: bool | None = None
-    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the preset's choice."""
+    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the route's choice."""
+    route: Route = "default"
+    """Posed route: ``default`` (the preset's TTO settings) or ``paper`` (the paper's TTO and lift,
+    ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md)."""
 
     def validate(self) -> ReconstructOptions:
         """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
@@ -263,7 +266,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     if backend is None:
         _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
         with timer("load_model"):
-            backend = load_backend(opt.preset, opt.weights, opt.device)
+            backend = load_backend(opt.preset, opt.weights, opt.device, route=opt.route)
         if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
             print(TINY_NOTE, file=sys.stderr)
     views, sizing = fit_views(views, backend)
@@ -293,6 +296,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
                "rot_err_deg": {"before": rot0, "after": rot1},
                "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
+        if pred.tto_choices is not None:
+            tto["choices"] = dict(pred.tto_choices)
         if pred.scale_fit is not None:
             tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
         if pred.depth_refine is not None:
@@ -316,6 +321,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         "options": {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"},
         "frame": "user" if posed else "model",
         "posed": posed,
+        "route": opt.route,
         "views": list(views.names),
         "size": [views.height, views.width],
         "sizing": sizing,

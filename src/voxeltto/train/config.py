@@ -230,8 +230,10 @@ def _paper() -> TrainConfig:
     datasets = [DatasetSpec(kind=k, path=f"data/{k}", weight=1.0)
                 for k in ("dl3dv", "scannetpp", "arkitscenes", "infinigen")]
     return TrainConfig(
+        # the paper trains the head on the unconstrained VFM: no camera tokens; the head lifts its
+        # depth with its predicted cameras, aligned to the clip's (docs/paper_fidelity.md)
         model=ModelSpec(kind="voxeltto", preset="da3-giant",
-                        vfm_weights="checkpoints/da3-giant-1.1/model.safetensors"),
+                        vfm_weights="checkpoints/da3-giant-1.1/model.safetensors", vfm_input="unposed"),
         optim=OptimConfig(lr=3e-6, min_lr=1e-8, warmup_steps=2000, steps=30000),
         data=DataConfig(datasets=datasets, batch_size=8, min_frames=3, max_frames=16, height=224,
                         width=448, workers=4),

@@ -1,0 +1,101 @@
+"""``reconstruct --route paper``: the paper's route end to end, and what it changes.
+
+Per deviation of issue 18 that the route covers, a check that it does what the paper says: the head
+lifts with the TTO-adapted *predicted* cameras (the default lifts with the given ones), the TTO
+settings that ran are PAPER_CHOICES (losses, LoRA placement, no keep_best, no scale fit / refine /
+filter), summary.json says which route ran, and the paper's training feeds the head from the
+unconstrained VFM.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from voxeltto.cli.main import main
+from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+from voxeltto.pipeline import ReconstructOptions, load_backend, reconstruct
+from voxeltto.tto.config import PAPER_CHOICES
+
+SEED = 77  # an unseen procedural room
+
+
+@pytest.fixture(scope="module")
+def posed():
+    scene = make_scene(SEED, "room")
+    views = render_views(scene, make_trajectory(scene, 6, "video", 56, 84, seed=SEED))
+    views.meta["has_cameras"] = True
+    return views
+
+
+@pytest.fixture(scope="module")
+def runs(posed):
+    out = {}
+    for route in ("default", "paper"):
+        backend = load_backend("tiny", None, route=route)
+        opt = ReconstructOptions(preset="tiny", tto_steps=3, renderer="R", progress=False, route=route)
+        out[route] = (backend, reconstruct(posed, opt, backend=backend))
+    return out
+
+
+def test_paper_route_runs_the_paper_choices(runs):
+    backend, rec = runs["paper"]
+    for k, v in PAPER_CHOICES.items():
+        assert getattr(backend.tto, k) == v, k
+    choices = rec.summary["tto"]["choices"]
+    assert choices["lift_cameras"] == "predicted" and choices["scale_fit"] == "none"
+    assert choices["keep_best"] is False and choices["lora_layers"] == "paper"
+    assert choices["rot_loss"] == "chordal" and choices["trans_target"] == "translations"
+    assert rec.summary["route"] == "paper"
+    d_backend, d_rec = runs["default"]
+    assert d_rec.summary["route"] == "default"
+    assert d_rec.summary["tto"]["choices"]["lift_cameras"] == d_backend.model.cfg.tto.lift_cameras == "given"
+    # the preset keeps what the paper does not state (lr, rank, ...)
+    for k in ("lr", "rank", "lambda_pose", "lambda_K"):
+        assert getattr(backend.tto, k) == getattr(d_backend.tto, k), k
+
+
+def test_paper_route_lifts_with_the_adapted_predicted_cameras(posed, runs):
+    from voxeltto.metrics import pose_errors
+
+    given = posed.cameras
+    _, d_rec = runs["default"]
+    _, p_rec = runs["paper"]
+    # default: the scene is built from (and its cameras are) the user's cameras, although the
+    # adapted prediction still has a pose error
+    assert torch.allclose(d_rec.cameras.w2c.double(), given.w2c.double(), atol=1e-5)
+    assert d_rec.summary["tto"]["rot_err_deg"]["after"] > 0.01
+    # paper: the scene's cameras are the adapted prediction itself, aligned to the user's frame:
+    # exactly the cameras whose error the summary reports after TTO
+    e = pose_errors(p_rec.cameras, given, align="first_camera")
+    assert e["rot_err_deg"]["mean"] == pytest.approx(p_rec.summary["tto"]["rot_err_deg"]["after"], abs=1e-4)
+    assert e["trans_err"]["mean"] == pytest.approx(p_rec.summary["tto"]["trans_err"]["after"], abs=1e-5)
+    assert e["rot_err_deg"]["mean"] > 0.01  # not the given cameras
+
+
+def test_cli_route_flag_and_summary(posed, tmp_path, capsys):
+    from voxeltto.data.inputs import write_nerfstudio_scene
+
+    tj = write_nerfstudio_scene(posed, tmp_path / "in", depth=False)
+    rc = main(["reconstruct", "--images", str(tmp_path / "in" / "images"), "--cameras", str(tj),
+               "--route", "paper", "--tto-steps", "2", "--renderer", "R", "--no-report", "--quiet",
+               "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "TTO 2 steps (paper route)" in out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["route"] == "paper" and summary["options"]["route"] == "paper"
+    assert summary["tto"]["choices"]["lift_cameras"] == "predicted"
+
+
+def test_paper_training_feeds_the_unconstrained_vfm():
+    from pathlib import Path
+
+    from voxeltto.train.config import TrainConfig
+
+    cfg = TrainConfig.preset("paper")
+    assert cfg.model.vfm_input == "unposed"
+    yaml = TrainConfig.load(Path(__file__).resolve().parents[1] / "configs" / "paper.yaml")
+    assert yaml == cfg
