@@ -159,7 +159,7 @@ class OracleBackend:
 @pytest.fixture
 def oracle(scene, monkeypatch):
     be = OracleBackend(scene["views"])
-    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu": be)
+    monkeypatch.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu", **kw: be)
     return be
 
 
@@ -171,7 +171,7 @@ def posed_run(scene, tmp_path_factory):
     cams_path = write_transforms(scene["root"] / "transforms.json", gt.cameras, scene["names"])
     be = OracleBackend(gt)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu": be)
+        mp.setattr("voxeltto.pipeline.run.load_backend", lambda preset, weights, device="cpu", **kw: be)
         rc = main(["reconstruct", "--images", str(scene["images"]), "--cameras", str(cams_path),
                    "--tto-steps", "3", "--renderer", "R", "--quiet", "--out", str(out)])
     assert rc == 0
