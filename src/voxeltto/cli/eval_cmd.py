@@ -15,6 +15,8 @@ EXAMPLES = """examples:
   voxeltto eval --dataset scannetpp --root data/scannetpp --scenes 0a5c013435 \\
       --weights runs/paper/checkpoints/step_00030000 --preset da3-giant --tto-steps 50 \\
       --sweep 0,5,10,20,50 --out out/eval-scannetpp
+  # the paper's protocol: its TTO route, one first-camera alignment, "w/o TTO" rows, 518 px
+  voxeltto eval --dataset replica --root data/Replica --protocol paper --out out/eval-replica-paper
   # DTU (IDR layout) with the Chamfer surface metric: official ObsMask/ + Points/stl/ data
   voxeltto eval --dataset dtu --root data/DTU --dtu-eval-root "data/SampleSet/MVS Data" --out out/eval-dtu
 
@@ -41,6 +43,7 @@ def _ints(text: str) -> list[int]:
 
 def add_parser(sub) -> argparse.ArgumentParser:
     from voxeltto.data.datasets import DATASETS
+    from voxeltto.eval.protocols import PAPER_PROCESS_RES, PROTOCOLS
 
     p = sub.add_parser(
         "eval",
@@ -74,6 +77,21 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "--settings", default="no-tto,tto", help="comma-separated: no-tto, tto, tto@N (default no-tto,tto)"
     )
     p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="renderer at evaluation (default V)")
+    p.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="default",
+        help="default (ours) or paper: the paper's TTO route (PAPER_CHOICES), one first-camera pose "
+        "alignment for every row, 'w/o TTO' = the frozen VFM's prediction, the depth-loss ablation "
+        f"without both depth terms, {PAPER_PROCESS_RES} px (docs/evaluation.md)",
+    )
+    p.add_argument(
+        "--process-res",
+        type=int,
+        metavar="PX",
+        help=f"longest image side the model runs at (default: the preset's; {PAPER_PROCESS_RES} under "
+        "--protocol paper); the runtime chart is measured at it",
+    )
     p.add_argument(
         "--depth-scale",
         choices=("umeyama", "median"),
@@ -184,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         method=args.method,
         progress=not args.quiet,
         dtu_eval_root=args.dtu_eval_root,
+        protocol=args.protocol,
+        process_res=args.process_res,
     )
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)
@@ -222,7 +242,7 @@ def _run_ablation(args: argparse.Namespace, opts) -> int:
         base,
         opts,
         args.out,
-        variants=ablation_variants(args.ablation, voxel_sizes=sizes),
+        variants=ablation_variants(args.ablation, voxel_sizes=sizes, protocol=opts.protocol),
         progress=not args.quiet,
     )
     print(

@@ -13,7 +13,9 @@ Studies (:func:`ablation_variants`):
 * ``voxel_size``: ``head.voxel.voxel_size`` = 0.0015, 0.002, 0.003, 0.005 (the paper's values, in
   the head's normalised units; pass others for small test models);
 * ``depth_loss``: the full loss vs ``loss.depth=0`` (the rendered-depth L1 term off; the VFM depth
-  alignment term stays, so only ground-truth depth supervision is removed).
+  alignment term stays, so only ground-truth depth supervision is removed). Under the ``paper``
+  protocol the variant is the paper's "w/o L_depth": ``loss.depth=0`` and ``loss.align=0``, since
+  the paper's L_depth is both terms (issue 18, item 5).
 
 Each distinct training (model overrides + training overrides) runs once under
 ``<out>/train/<name>`` (resumable: an existing final checkpoint is reused by the trainer's
@@ -76,8 +78,10 @@ def ablation_variants(
     *,
     voxel_sizes: tuple[float, ...] | list[float] = PAPER_VOXEL_SIZES,
     gaussians_per_voxel: tuple[int, ...] = (1, 2, 4),
+    protocol: str = "default",
 ) -> list[Variant]:
-    """The variants of ``study`` (see the module docstring)."""
+    """The variants of ``study`` (see the module docstring); ``protocol`` ``paper`` makes the
+    depth-loss variant drop both depth terms (L1 to ground truth and the alignment to the VFM)."""
     if study == "gaussians_per_voxel":
         return [
             Variant(
@@ -92,6 +96,8 @@ def ablation_variants(
     if study == "voxel_size":
         return [Variant(f"voxel {float(s):g}", [f"head.voxel.voxel_size={float(s)!r}"]) for s in voxel_sizes]
     if study == "depth_loss":
+        if protocol == "paper":
+            return [Variant("full loss"), Variant("no depth loss", [], ["loss.depth=0.0", "loss.align=0.0"])]
         return [Variant("full loss"), Variant("no depth loss", [], ["loss.depth=0.0"])]
     raise ConfigError(f"unknown ablation study {study!r}; known: {', '.join(STUDIES)}")
 
@@ -152,11 +158,12 @@ def run_ablation(
     :func:`voxeltto.train.train`. Returns the ``ablation.json`` content.
     """
     from .protocols import parse_settings
-    from .runner import _depth_note, run_eval
+    from .runner import _depth_note, model_overrides_for, run_eval
 
     if train_fn is None:
         from voxeltto.train import train as train_fn
-    variants = variants if variants is not None else ablation_variants(study)
+    variants = variants if variants is not None else ablation_variants(
+        study, protocol=getattr(eval_options, "protocol", "default"))
     if not variants:
         raise ConfigError("no ablation variants")
     if len({v.name for v in variants}) != len(variants):
@@ -180,14 +187,19 @@ def run_ablation(
             "model_overrides": list(cfg.model.overrides),
             "train_overrides": list(group[0].train_overrides),
         }
+        # the evaluated model: the training's model plus, under the paper protocol, the paper's TTO
+        # route and size (eval.runner.model_overrides_for; training does not use them)
+        eval_cfg = cfg.replace(model=cfg.model.replace(
+            overrides=list(cfg.model.overrides) + model_overrides_for(
+                dataclasses.replace(eval_options, model_overrides=[]))))
         for v in group:
-            backend = backend_from_checkpoint(cfg, ckpt, eval_options.device)
+            backend = backend_from_checkpoint(eval_cfg, ckpt, eval_options.device)
             opts = dataclasses.replace(
                 eval_options,
                 preset=cfg.model.preset,
                 weights=str(ckpt),
                 model_overrides=list(cfg.model.overrides),
-                renderer=v.eval_renderer,
+                renderer=v.eval_renderer,  # run_eval adds the protocol's own overrides to these
                 method=v.name,
                 figures=False,
                 sweep=None,
@@ -213,9 +225,10 @@ def run_ablation(
         title=f"Ablation: {study}",
         depth_unit=_unit(eval_options.dataset),
         depth_scale_note=_depth_note(
-            parse_settings(eval_options.settings, eval_options.tto_steps),
+            parse_settings(eval_options.settings, eval_options.tto_steps, eval_options.protocol),
             eval_options.depth_scale,
             _unit(eval_options.dataset),
+            "first_camera" if eval_options.protocol == "paper" else "umeyama",
         ),
         lpips_note=_lpips_note(out, variants),
     )

@@ -20,6 +20,18 @@ Protocols, both rendered at the *given* cameras (mapped as above) with the same 
 * ``input``: the context views themselves (reconstruction fidelity);
 * ``test``: the held-out views (novel-view synthesis).
 
+Protocols of the whole evaluation (:data:`PROTOCOLS`, ``voxeltto eval --protocol``):
+
+* ``default``: as above; the no-TTO pose table row and its mapping use Umeyama Sim(3), the TTO rows
+  the first camera.
+* ``paper``: the paper's route and tables. The model's TTO config gets
+  :data:`voxeltto.tto.config.PAPER_CHOICES` (:func:`paper_overrides`); every row, "w/o TTO" and
+  TTO alike, uses ONE alignment, the one the paper states: both camera sets in their first
+  camera's frame with translations over their own mean norm (``align="first_camera"``, the TTO
+  frame; :data:`PAPER_ALIGN_NOTE`); the no-TTO setting is called "w/o TTO" and is the frozen
+  VFM's prediction (``tto_steps`` None, never "0 TTO steps"), also at iteration 0 of the sweep;
+  the model runs at a longest side of :data:`PAPER_PROCESS_RES` = 518 px (the paper's 518^2).
+
 Per view: PSNR, SSIM, LPIPS-VGG (when its weights load; otherwise ``None`` plus the reason,
 never 0) on the whole image; depth RMSE (x ``rmse_factor``: metres -> cm for metric datasets),
 AbsRel and delta < 1.05 / 1.10 / 1.25 of the rendered depth on valid ground-truth pixels
@@ -30,6 +42,7 @@ plus ``coverage`` = fraction of valid ground-truth pixels the render covers.
 from __future__ import annotations
 
 import time
+import typing
 import zlib
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -46,6 +59,15 @@ from voxeltto.data.views import Views
 from voxeltto.render import RENDER_MODES, RenderMode
 
 __all__ = [
+    "PROTOCOLS",
+    "EvalProtocol",
+    "PAPER_PROCESS_RES",
+    "PAPER_ALIGN_NOTE",
+    "DEFAULT_ALIGN_NOTE",
+    "WITHOUT_TTO",
+    "TNT_DEPTH_NOTE",
+    "paper_overrides",
+    "paper_mismatches",
     "FrameSelection",
     "FrameSplit",
     "FRAME_SELECTION",
@@ -62,6 +84,55 @@ __all__ = [
     "DTU_CONTEXT_IDS",
     "DTU_TEST_IDS",
 ]
+
+# The evaluation protocols: ``default`` (ours) and ``paper`` (the paper's alignment, "w/o TTO" rows,
+# 518 px and the paper's TTO route); see the module docstring and docs/evaluation.md.
+EvalProtocol = Literal["default", "paper"]
+PROTOCOLS: tuple[str, ...] = typing.get_args(EvalProtocol)
+# The paper states its runtime at 518^2 (issue 18, item 5); DA3's own default is 504.
+PAPER_PROCESS_RES = 518
+# The name of the no-TTO setting under ``paper``: the frozen VFM's prediction (no LoRA step, no
+# TTO alignment of the scene), as the paper's "w/o TTO" rows.
+WITHOUT_TTO = "w/o TTO"
+PAPER_ALIGN_NOTE = (
+    "every row (w/o TTO and TTO) uses one alignment, the paper's: the predicted and the given "
+    "context cameras are each expressed relative to their first camera (first camera = identity) "
+    "with translations divided by their own mean norm, and the prediction is mapped into the given "
+    "world by undoing the given set's normalisation (issue 6 item 1, issue 9: 'after the paper's "
+    "alignment (first camera, scale)'); the w/o TTO row's depth is scaled by that alignment's scale"
+)
+DEFAULT_ALIGN_NOTE = (
+    "no-tto: Umeyama Sim(3) of the predicted to the given context camera centres (with points along "
+    "each camera's axes when the centres are planar or collinear; first camera below 3 views); TTO "
+    "rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
+    "--protocol paper uses the first-camera one for both"
+)
+TNT_DEPTH_NOTE = (
+    "Tanks and Temples has no depth maps, so its depth rows are n/a. Its ground truth is a laser "
+    "scan (FARO) point cloud per scene with the transform into the COLMAP frame "
+    "(<scene>.ply, <scene>_trans.txt, <scene>_COLMAP_SfM.log); the paper could have had depth by "
+    "rendering that scan, aligned into the cameras' frame, into each test camera (z-buffered "
+    "points, holes left invalid). The reader here reads the 3DGS tandt_db layout (images + COLMAP "
+    "model), which holds no scan, so no depth is computed: RGB metrics only."
+)
+
+
+def paper_overrides() -> list[str]:
+    """:data:`voxeltto.tto.config.PAPER_CHOICES` as dotted model overrides (``tto.<field>=<value>``)."""
+    from voxeltto.tto.config import PAPER_CHOICES
+
+    def text(v: object) -> str:
+        return ("true" if v else "false") if isinstance(v, bool) else str(v)
+
+    return [f"tto.{k}={text(v)}" for k, v in PAPER_CHOICES.items()]
+
+
+def paper_mismatches(tto_cfg) -> dict[str, tuple[object, object]]:
+    """{field: (value, paper's value)} where a TTOConfig differs from PAPER_CHOICES."""
+    from voxeltto.tto.config import PAPER_CHOICES
+
+    return {k: (getattr(tto_cfg, k), v) for k, v in PAPER_CHOICES.items() if getattr(tto_cfg, k) != v}
+
 
 # The sparse-view DTU split of pixelNeRF / RegNeRF (Niemeyer et al. 2022): context views are
 # taken in this order, test views are these 25 frames.
@@ -222,16 +293,20 @@ class Setting:
         return self.tto_steps is not None
 
 
-def parse_settings(spec: str | list[str], tto_steps: int = 20) -> list[Setting]:
-    """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps."""
+def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "default") -> list[Setting]:
+    """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps. Under the
+    ``paper`` protocol ``no-tto`` is named :data:`WITHOUT_TTO` ("w/o TTO"), the frozen VFM's
+    prediction (``tto_steps`` None)."""
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}", param="protocol")
     names = spec.split(",") if isinstance(spec, str) else list(spec)
     out: list[Setting] = []
     for raw in names:
         n = raw.strip()
         if not n:
             continue
-        if n == "no-tto":
-            out.append(Setting("no-tto", None))
+        if n in ("no-tto", WITHOUT_TTO):
+            out.append(Setting(WITHOUT_TTO if protocol == "paper" else "no-tto", None))
         elif n == "tto":
             out.append(Setting(f"tto@{int(tto_steps)}", int(tto_steps)))
         elif n.startswith("tto@"):
@@ -253,11 +328,14 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20) -> list[Setting]:
 
 @dataclass
 class ProtocolConfig(Config):
-    """renderer: V or R at evaluation; depth_scale: the no-TTO depth scale policy (``umeyama`` or
-    ``median``; after TTO it is always ``none``); min/max_depth: the valid ground-truth range."""
+    """renderer: V or R at evaluation; depth_scale: the no-TTO depth scale policy (``umeyama``: the
+    pose alignment's scale, whichever alignment that is, or ``median``; after TTO it is always
+    ``none``); no_tto_align: the no-TTO pose alignment (``umeyama``, or ``first_camera`` as the
+    TTO rows and the paper); min/max_depth: the valid ground-truth range."""
 
     renderer: RenderMode = "V"
     depth_scale: Literal["umeyama", "median"] = "umeyama"
+    no_tto_align: Literal["umeyama", "first_camera"] = "umeyama"
     min_depth: float = 0.0
     max_depth: float | None = None
     rmse_factor: float = 1.0
@@ -268,6 +346,8 @@ class ProtocolConfig(Config):
             raise ConfigError(f"renderer must be one of {RENDER_MODES}, got {self.renderer!r}")
         if self.depth_scale not in ("umeyama", "median"):
             raise ConfigError(f"depth_scale must be 'umeyama' or 'median', got {self.depth_scale!r}")
+        if self.no_tto_align not in ("umeyama", "first_camera"):
+            raise ConfigError(f"no_tto_align must be 'umeyama' or 'first_camera', got {self.no_tto_align!r}")
 
 
 @dataclass
@@ -290,9 +370,11 @@ def _sync() -> None:
 
 
 def reconstruct_setting(
-    backend, context: Views, setting: Setting, *, progress: bool = False, depth_scale: str = "umeyama"
+    backend, context: Views, setting: Setting, *, progress: bool = False, depth_scale: str = "umeyama",
+    align: str = "umeyama",
 ) -> SceneReconstruction:
-    """Reconstruct ``context`` under ``setting`` (see the module docstring)."""
+    """Reconstruct ``context`` under ``setting`` (see the module docstring). ``align``: the no-TTO
+    alignment (``umeyama``; ``first_camera`` as the TTO rows, the ``paper`` protocol)."""
     from voxeltto.metrics import align_poses, pose_errors
 
     device = backend.device
@@ -321,7 +403,7 @@ def reconstruct_setting(
     else:
         pred = backend.predict(images)
         _sync()
-        align = "umeyama" if len(context) >= 3 else "first_camera"
+        align = align if align == "first_camera" or len(context) >= 3 else "first_camera"
         cams = pred.cameras.to("cpu", torch.float64)  # the frame the Gaussians are in
         _, pred_to_gt = align_poses(cams, gt, align)
         pose = pose_errors(cams, gt, align=align)
@@ -330,7 +412,7 @@ def reconstruct_setting(
             pred.gaussians,
             pred_to_gt.inverse(),
             pose,
-            depth_scale if depth_scale == "median" else "umeyama",
+            depth_scale if depth_scale == "median" else ("umeyama" if align == "umeyama" else "first_camera"),
             scale,
             {"reconstruct": time.perf_counter() - t0},
         )
@@ -431,7 +513,8 @@ def evaluate_scene(
     ``surface`` and its ``chamfer_*`` values next to the image metrics."""
     from voxeltto.pipeline import render_views
 
-    rec = reconstruct_setting(backend, context, setting, progress=progress, depth_scale=cfg.depth_scale)
+    rec = reconstruct_setting(backend, context, setting, progress=progress, depth_scale=cfg.depth_scale,
+                              align=cfg.no_tto_align)
     # rendered on the backend's device (render_views returns CPU tensors)
     g = rec.gaussians.detach().to(dtype=torch.float32)
     res: dict[str, Any] = {

@@ -14,6 +14,11 @@ setting evaluated (:func:`protocols.evaluate_scene`). Written into ``out_dir`` (
 * with ``sweep`` iterations: ``sweep.json`` / ``sweep.csv`` + ``figures/tto_sweep.png``;
 * ``eval.json``: options, LPIPS status, frame selection and the list of files.
 
+``protocol="paper"`` (``voxeltto eval --protocol paper``) evaluates the paper's route with the
+paper's protocol (:mod:`eval.protocols`): PAPER_CHOICES as model overrides, one first-camera
+alignment for every row, a "w/o TTO" row that is the frozen VFM's prediction (also the sweep's
+iteration 0), and a longest side of 518 px (``process_res``).
+
 DTU (``dataset="dtu"``) adds the surface metric of :mod:`eval.surface` to every protocol: DTU
 Chamfer accuracy / completeness / overall (mm) of the fused rendered depth, with the official
 evaluation data from ``dtu_eval_root`` or found beside the scenes; ``None`` (n/a) plus the reason
@@ -46,12 +51,20 @@ from voxeltto.render import RenderMode
 from . import tables
 from .figures import plot_runtime, plot_tto_sweep, require_matplotlib
 from .protocols import (
+    DEFAULT_ALIGN_NOTE,
     DEPTH_UNITS,
+    PAPER_ALIGN_NOTE,
+    PAPER_PROCESS_RES,
+    TNT_DEPTH_NOTE,
+    WITHOUT_TTO,
+    EvalProtocol,
     FrameSelection,
     ProtocolConfig,
     Setting,
     evaluate_scene,
     frame_selection_for,
+    paper_mismatches,
+    paper_overrides,
     parse_settings,
     select_frames,
 )
@@ -100,12 +113,25 @@ class EvalOptions(Config):
     dataset_kwargs: dict[str, Any] = field(default_factory=dict)
     dtu_eval_root: str | None = None  # DTU "MVS Data" (ObsMask/, Points/stl/); None: beside the scenes
     surface: dict[str, Any] = field(default_factory=dict)  # eval.surface.SurfaceConfig fields
+    protocol: EvalProtocol = "default"
+    """``default`` (ours) or ``paper``: the paper's route and tables. Under ``paper`` the model's TTO
+    config gets :data:`voxeltto.tto.config.PAPER_CHOICES` (model overrides, before
+    ``model_overrides``), every pose row (w/o TTO and TTO) uses the paper's first-camera alignment,
+    the no-TTO setting is the "w/o TTO" row (the frozen VFM's prediction, also the sweep's 0), the
+    depth-loss ablation drops the L1 and the alignment terms, and ``process_res`` defaults to 518."""
+    process_res: int | None = None
+    """Longest image side the model runs at, in pixels (a multiple of the patch size; smaller images
+    are not upscaled); None: the preset's (504 for the DA3 presets, 84 for ``tiny``), or 518 under
+    ``protocol="paper"``. The runtime chart is measured at this size."""
 
     def validate(self) -> EvalOptions:
         """``self`` when every field is valid, else :class:`ConfigError` / :class:`InputError`."""
         type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})  # types
-        parse_settings(self.settings, self.tto_steps)
+        parse_settings(self.settings, self.tto_steps, self.protocol)
         ProtocolConfig(renderer=self.renderer, depth_scale=self.depth_scale)
+        if self.process_res is not None and self.process_res < 28:
+            raise ConfigError(f"process_res must be >= 28 px (2 patches), got {self.process_res}",
+                              param="process_res")
         if self.tto_steps < 0:
             raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
         if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
@@ -130,6 +156,25 @@ def make_backend(
     """:func:`voxeltto.pipeline.load_backend` with config ``overrides`` (e.g.
     ``head.decoder.gaussians_per_voxel=1``)."""
     return pipeline.load_backend(preset, weights, device, overrides=overrides or ())
+
+
+def effective_process_res(opts: EvalOptions) -> int | None:
+    """The longest side the evaluation runs at: ``opts.process_res``, 518 under ``paper``, or None
+    (the model's own)."""
+    if opts.process_res is not None:
+        return int(opts.process_res)
+    return PAPER_PROCESS_RES if opts.protocol == "paper" else None
+
+
+def model_overrides_for(opts: EvalOptions) -> list[str]:
+    """The model overrides the evaluated model is built with: under ``paper`` PAPER_CHOICES
+    (``tto.*``) first, then ``process_res`` when it is set (:func:`effective_process_res`), then the
+    user's ``model_overrides`` (which therefore win; ``eval.json`` lists them all)."""
+    out = paper_overrides() if opts.protocol == "paper" else []
+    res = effective_process_res(opts)
+    if res is not None:
+        out.append(f"process_res={res}")
+    return out + list(opts.model_overrides)
 
 
 def load_lpips(enabled: bool = True, weights: str | None = None, device: str = "cpu"):
@@ -245,16 +290,27 @@ def runtime_breakdown(
 # ------------------------------------------------------------------------------------------------
 # scenes
 # ------------------------------------------------------------------------------------------------
+@dataclass
+class _Sized:
+    """What :func:`pipeline.fit_views` reads of a backend: its longest side and patch size."""
+
+    process_res: int | None
+    patch_size: int | None
+
+
 def load_scene(
-    reader, dataset: str, scene: str, sel: FrameSelection, seed: int, backend=None
+    reader, dataset: str, scene: str, sel: FrameSelection, seed: int, backend=None,
+    long_side: int | None = None,
 ) -> tuple[Views, Views | None, dict]:
-    """(context views, test views or None, split record) at the backend's input size."""
+    """(context views, test views or None, split record) at the backend's input size, or at a
+    longest side of ``long_side`` (with the backend's patch size) when given."""
     n = reader.num_frames(scene)
     split = select_frames(n, sel, dataset=dataset, scene=scene, seed=seed)
     idx = split.context + split.test
     views = reader.load(scene, idx, load_depth=bool(getattr(reader, "has_depth", False)))
     if backend is not None:
-        views, _ = pipeline.fit_views(views, backend)  # the preset's size, aspect kept
+        sized = backend if long_side is None else _Sized(int(long_side), getattr(backend, "patch_size", 14))
+        views, _ = pipeline.fit_views(views, sized)  # the preset's size (or long_side), aspect kept
     k = len(split.context)
     ctx = views.select(list(range(k)))
     test = views.select(list(range(k, len(idx)))) if split.test else None
@@ -288,12 +344,15 @@ def tto_sweep(
     lpips_net=None,
     lpips_reason: str | None = None,
     progress: bool = False,
+    zero: Literal["tto@0", "w/o TTO"] = "tto@0",
 ) -> dict:
     """Test-view LPIPS and AbsRel (mean over scenes) after 0..K TTO iterations.
 
     Each count is a fresh TTO run (seeded LoRA initialisation, deterministic Adam), i.e. the
-    state after that many steps of one run. Scenes without test views use their input views
-    (``protocol`` says which was used).
+    state after that many steps of one run. Iteration 0 is ``zero``: ``"tto@0"`` the TTO route
+    with no step (alignment, lift and fits only) or ``"w/o TTO"`` the frozen VFM's prediction (the
+    paper's "w/o TTO", aligned as ``cfg.no_tto_align`` says; the ``paper`` protocol). Scenes
+    without test views use their input views (``protocol`` says which was used).
     """
     its = sorted({int(k) for k in iterations})
     proto = "test" if all(t is not None and len(t) for _, _, t in scenes) else "input"
@@ -305,7 +364,7 @@ def tto_sweep(
                 backend,
                 ctx,
                 test if proto == "test" else None,
-                Setting(f"tto@{k}", k),
+                Setting(WITHOUT_TTO, None) if k == 0 and zero == WITHOUT_TTO else Setting(f"tto@{k}", k),
                 cfg,
                 lpips_net=lpips_net,
                 progress=progress,
@@ -324,6 +383,9 @@ def tto_sweep(
 
     return {
         "iterations": its,
+        "zero": None if 0 not in its else (
+            "w/o TTO: the frozen VFM's prediction (no TTO)" if zero == WITHOUT_TTO
+            else "tto@0: the TTO route with 0 steps (alignment, lift and fits, no LoRA step)"),
         "protocol": proto,
         "lpips": mean("lpips"),
         "abs_rel": mean("abs_rel"),
@@ -344,19 +406,22 @@ def _sweep_csv(sweep: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _depth_note(settings: list[Setting], depth_scale: str, unit: str) -> str:
+def _depth_note(settings: list[Setting], depth_scale: str, unit: str, align: str = "umeyama") -> str:
     parts = []
     if any(s.uses_tto for s in settings):
         parts.append("TTO settings: none (TTO puts the scene in the given cameras' units)")
-    if any(not s.uses_tto for s in settings):
-        parts.append(
-            "no-tto: "
-            + (
-                "Umeyama Sim(3) scale of the predicted to the given context camera centres"
-                if depth_scale == "umeyama"
-                else "median scaling, median(gt) / median(pred) over all views of the protocol"
-            )
-        )
+    for s in settings:
+        if s.uses_tto:
+            continue
+        if depth_scale == "median":
+            how = "median scaling, median(gt) / median(pred) over all views of the protocol"
+        elif align == "first_camera":
+            how = ("the first-camera alignment's scale (the given over the predicted mean camera-centre "
+                   "distance in the first camera's frame)")
+        else:
+            how = "Umeyama Sim(3) scale of the predicted to the given context camera centres"
+        parts.append(f"{s.name}: {how}")
+        break
     return "; ".join(parts) + f". Depth metrics on valid ground-truth pixels; RMSE in {unit}."
 
 
@@ -424,7 +489,15 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
         "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "progress"},
         "settings": [dataclasses.asdict(s) for s in run.settings],
         "frame_selection": run.sel.to_dict(),
-        "protocol": run.cfg.to_dict(),
+        "protocol": {
+            **run.cfg.to_dict(),
+            "name": opts.protocol,
+            "process_res": effective_process_res(opts),
+            "model_overrides": model_overrides_for(opts),
+            "pose_alignment": notes["align"],
+            "without_tto": f"{WITHOUT_TTO}: the frozen VFM's prediction (no TTO step)"
+            if opts.protocol == "paper" else "no-tto: the frozen VFM's prediction (no TTO step)",
+        },
         "lpips": {"available": run.lpips_net is not None, "reason": run.lpips_reason},
         "surface": None
         if run.surface_cfg is None
@@ -449,10 +522,11 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     opts.validate()
     if opts.figures:
         require_matplotlib()  # fail before hours of evaluation, not after
-    settings = parse_settings(opts.settings, opts.tto_steps)
+    settings = parse_settings(opts.settings, opts.tto_steps, opts.protocol)
     rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
     cfg = ProtocolConfig(renderer=opts.renderer, depth_scale=opts.depth_scale, max_depth=opts.max_depth,
-                         rmse_factor=rmse_factor, depth_unit=unit)
+                         rmse_factor=rmse_factor, depth_unit=unit,
+                         no_tto_align="first_camera" if opts.protocol == "paper" else "umeyama")
     reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
     all_scenes = reader.scenes()
     if not all_scenes:
@@ -463,7 +537,14 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
         raise InputError(f"{opts.dataset}: unknown scene(s) {unknown[:5]}; available: {all_scenes[:10]}")
     sel = frame_selection_for(opts.dataset, n_context=opts.n_context, n_test=opts.n_test, window=opts.window)
     if backend is None:
-        backend = make_backend(opts.preset, opts.weights, opts.device, opts.model_overrides)
+        backend = make_backend(opts.preset, opts.weights, opts.device, model_overrides_for(opts))
+    elif opts.protocol == "paper":  # a backend built elsewhere must be on the paper's route
+        tto_cfg = getattr(getattr(getattr(backend, "model", None), "cfg", None), "tto", None)
+        bad = paper_mismatches(tto_cfg) if tto_cfg is not None else {}
+        if bad:
+            raise ConfigError("protocol 'paper': the backend's TTO config is not the paper's in "
+                              + ", ".join(f"{k}={v!r} (paper: {p!r})" for k, (v, p) in bad.items())
+                              + "; build it with eval.runner.model_overrides_for(opts)", param="protocol")
     lpips_net, lpips_reason = load_lpips(opts.lpips, opts.lpips_weights, opts.device or "cpu")
     model = getattr(backend, "model", None)  # module timings need the real model; fakes have none
     timer = ModuleTimer.for_model(model) if model is not None else ModuleTimer({})
@@ -486,7 +567,8 @@ def _evaluate_scenes(run: _Run, out: Path) -> _Results:
     warmed = False
     for scene in tqdm(run.scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
         try:
-            ctx, test, record = load_scene(run.reader, opts.dataset, scene, run.sel, opts.seed, backend)
+            ctx, test, record = load_scene(run.reader, opts.dataset, scene, run.sel, opts.seed, backend,
+                                           effective_process_res(opts))
         except ValueError as e:  # e.g. fewer frames than context views: say so, go on
             res.skipped[scene] = str(e)
             warnings.warn(f"{opts.dataset}/{scene} skipped: {e}", VoxelTTOWarning, stacklevel=2)
@@ -532,7 +614,7 @@ def _evaluate_scenes(run: _Run, out: Path) -> _Results:
 
 def _write_tables(run: _Run, res: _Results, out: Path) -> tuple[dict[str, str], dict[str, str | None]]:
     """per_scene.csv, aggregate.csv/json, runtime.json, the sweep, the figures and tables.md.
-    Returns ({what: file}, {"depth": note, "surface": note})."""
+    Returns ({what: file}, {"depth": note, "surface": note, "align": note})."""
     opts, unit = run.opts, run.unit
     agg = tables.aggregate_rows(res.rows)
     files = {
@@ -546,11 +628,13 @@ def _write_tables(run: _Run, res: _Results, out: Path) -> tuple[dict[str, str], 
     tables.write_csv(out / "per_scene.csv", res.rows)
     tables.write_csv(out / "aggregate.csv", agg)
     short_reason = None if run.lpips_reason is None else run.lpips_reason.splitlines()[0]
-    depth_note = (
-        _depth_note(run.settings, opts.depth_scale, unit)
-        if getattr(run.reader, "has_depth", False)
-        else f"{opts.dataset} has no ground-truth depth: RGB metrics only."
-    )
+    if getattr(run.reader, "has_depth", False):
+        depth_note = _depth_note(run.settings, opts.depth_scale, unit, run.cfg.no_tto_align)
+    elif opts.dataset == "tanks_temples":
+        depth_note = TNT_DEPTH_NOTE
+    else:
+        depth_note = f"{opts.dataset} has no ground-truth depth: RGB metrics only."
+    align_note = PAPER_ALIGN_NOTE if run.cfg.no_tto_align == "first_camera" else DEFAULT_ALIGN_NOTE
     surface_note = (
         _surface_note(res.surface_status, run.surface_cfg, run.surface_root, res.surface_failures)
         if run.surface_cfg is not None
@@ -564,12 +648,16 @@ def _write_tables(run: _Run, res: _Results, out: Path) -> tuple[dict[str, str], 
         "lpips_unavailable": short_reason,
         "surface_note": surface_note,
     })
-    runtime = {"seconds_per_scene": res.runtime, "device": opts.device, "scenes": len(res.scene_results)}
+    sizes = sorted({tuple(r["split"]["size"]) for r in res.scene_results})
+    res_px = effective_process_res(opts) or getattr(run.backend, "process_res", None)
+    runtime = {"seconds_per_scene": res.runtime, "device": opts.device, "scenes": len(res.scene_results),
+               "process_res": res_px, "sizes": [list(x) for x in sizes]}
     tables.write_json(out / "runtime.json", runtime)
     sweep = None
     if opts.sweep:
         sweep = tto_sweep(run.backend, res.loaded, list(opts.sweep), run.cfg, lpips_net=run.lpips_net,
-                          lpips_reason=run.lpips_reason)
+                          lpips_reason=run.lpips_reason,
+                          zero=WITHOUT_TTO if opts.protocol == "paper" else "tto@0")
         tables.write_json(out / "sweep.json", sweep)
         atomic_write_text(out / "sweep.csv", _sweep_csv(sweep))
         files.update(sweep_json="sweep.json", sweep_csv="sweep.csv")
@@ -585,10 +673,18 @@ def _write_tables(run: _Run, res: _Results, out: Path) -> tuple[dict[str, str], 
         f"Frame selection: {sel.strategy}, {sel.n_context} context / "
         f"{'all listed' if sel.n_test <= 0 else sel.n_test} test views"
         + (f" in a {sel.window}-frame window" if sel.strategy == "window" else "")
-        + f", seed {opts.seed}. Renderer: {opts.renderer}."
+        + f", seed {opts.seed}. Renderer: {opts.renderer}.",
+        f"Protocol: {opts.protocol}"
+        + (" (the paper's: PAPER_CHOICES TTO route, one first-camera alignment, w/o TTO = the frozen "
+           "VFM's prediction, 518 px)" if opts.protocol == "paper" else "")
+        + f". Pose alignment: {align_note}.",
+        f"Runtime: images at a longest side of {res_px} px (ran at {', '.join(f'{h}x{w}' for h, w in sizes)}"
+        + "; smaller images are not upscaled)"
+        + (". The paper states 518²; non-square images keep their aspect."
+           if opts.protocol == "paper" else "."),
     ]
     md = tables.markdown_tables(agg, title=f"{opts.method} on {opts.dataset}", depth_unit=unit,
                                 depth_scale_note=depth_note, lpips_note=short_reason, per_scene=res.rows,
                                 notes=notes, surface_note=surface_note)
     atomic_write_text(out / "tables.md", md)
-    return files, {"depth": depth_note, "surface": surface_note}
+    return files, {"depth": depth_note, "surface": surface_note, "align": align_note}

@@ -119,6 +119,7 @@ def scene_rows(scene_result: dict, method: str) -> list[dict]:
                 if met.key in m:
                     row[met.key] = m[met.key]
             if pose:
+                row["pose_align"] = pose.get("align")
                 row["rot_err_deg_mean"] = pose["rot_err_deg"]["mean"]
                 row["rot_err_deg_max"] = pose["rot_err_deg"]["max"]
                 row["trans_err_mean"] = pose["trans_err"]["mean"]
@@ -147,6 +148,9 @@ def aggregate_rows(rows: list[dict]) -> list[dict]:
             "views": sum(int(r["views"]) for r in rs),
             "depth_scale": rs[0]["depth_scale"],
         }
+        aligns = sorted({str(r["pose_align"]) for r in rs if r.get("pose_align")})
+        if aligns:
+            agg["pose_align"] = "/".join(aligns)
         surf = [m.key for m in SURFACE_METRICS if any(m.key in r for r in rs)]
         for key in [m.key for m in METRICS] + list(POSE_METRICS) + surf:
             vals = [_num(r.get(key)) for r in rs]
@@ -245,13 +249,13 @@ def markdown_tables(
         lines += [
             "## Context camera poses",
             "",
-            "| Method | Setting | Rot. err. mean (°) ↓ | Rot. err. max (°) ↓ | Trans. err. mean ↓ | "
-            "Trans. err. max ↓ |",
-            "|---|---|---:|---:|---:|---:|",
+            "| Method | Setting | Alignment | Rot. err. mean (°) ↓ | Rot. err. max (°) ↓ | "
+            "Trans. err. mean ↓ | Trans. err. max ↓ |",
+            "|---|---|---|---:|---:|---:|---:|",
         ]
         for r in pose:
             lines.append(
-                f"| {r['method']} | {r['setting']} | "
+                f"| {r['method']} | {r['setting']} | {r.get('pose_align') or 'n/a'} | "
                 + " | ".join(format_value(r.get(k), 3 if k.startswith("rot") else 4) for k in POSE_METRICS)
                 + " |"
             )
