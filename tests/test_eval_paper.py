@@ -62,6 +62,7 @@ def test_paper_protocol_builds_the_paper_tto_config(replica_root):
         run = _prepare(_opts(replica_root, protocol="paper"), None)
     cfg = run.backend.model.cfg
     assert {k: getattr(cfg.tto, k) for k in PAPER_CHOICES} == PAPER_CHOICES
+    assert {k: getattr(run.backend.tto, k) for k in PAPER_CHOICES} == PAPER_CHOICES  # what optimize runs
     assert cfg.tto.lift_cameras == "predicted" and cfg.tto.scale_fit == "none"
     # the paper's size: the model and the backend run at 518
     assert cfg.process_res == PAPER_PROCESS_RES == 518 and run.backend.process_res == 518
@@ -87,6 +88,8 @@ def test_paper_protocol_refuses_a_backend_off_the_paper_route(replica_root):
         be = load_backend("tiny", "random", "cpu")
     with pytest.raises(ConfigError, match="lift_cameras"):
         _prepare(_opts(replica_root, protocol="paper"), be)
+    with pytest.warns(Warning):  # the reconstruct route's paper backend is on the paper's route
+        _prepare(_opts(replica_root, protocol="paper"), load_backend("tiny", "random", "cpu", route="paper"))
 
 
 def test_settings_under_paper_name_the_frozen_prediction():

@@ -539,7 +539,9 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     if backend is None:
         backend = make_backend(opts.preset, opts.weights, opts.device, model_overrides_for(opts))
     elif opts.protocol == "paper":  # a backend built elsewhere must be on the paper's route
-        tto_cfg = getattr(getattr(getattr(backend, "model", None), "cfg", None), "tto", None)
+        # the TTO settings the backend runs (VoxelTTOBackend.tto: its route's), else its model's
+        tto_cfg = getattr(backend, "tto", None) or getattr(
+            getattr(getattr(backend, "model", None), "cfg", None), "tto", None)
         bad = paper_mismatches(tto_cfg) if tto_cfg is not None else {}
         if bad:
             raise ConfigError("protocol 'paper': the backend's TTO config is not the paper's in "
