@@ -239,9 +239,10 @@ def test_tanks_temples_depth_rows_are_na_with_the_reason(tmp_path):
 def test_cli_protocol_flag(replica_root, tmp_path):
     from voxeltto.cli.main import main
 
-    rc = main(["eval", "--dataset", "replica", "--root", str(replica_root), "--preset", "tiny", "--weights",
-               "random", "--protocol", "paper", "--settings", "no-tto", "--context-views", "3", "--test-views",
-               "1", "--renderer", "R", "--no-lpips", "--no-figures", "--quiet", "--out", str(tmp_path / "o")])
+    rc = main(["eval", "--dataset", "replica", "--root", str(replica_root), "--preset", "tiny",
+               "--weights", "random", "--protocol", "paper", "--settings", "no-tto", "--context-views", "3",
+               "--test-views", "1", "--renderer", "R", "--no-lpips", "--no-figures", "--quiet",
+               "--out", str(tmp_path / "o")])
     assert rc == 0
     summary = json.loads((tmp_path / "o" / "eval.json").read_text())
     assert summary["protocol"]["name"] == "paper" and summary["settings"][0]["name"] == WITHOUT_TTO
