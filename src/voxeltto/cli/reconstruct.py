@@ -64,6 +64,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--renderer", choices=RENDER_MODES, default="V",
                    help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
     p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
+    p.add_argument("--window", type=int, metavar="K",
+                   help="views per VFM pass: more views run in windows of K fused into one voxel grid "
+                        "(default: windows of 32 when there are more than 32 views; 0: never)")
+    p.add_argument("--overlap", type=int, default=8, metavar="O",
+                   help="views shared by consecutive windows, 1..K-1 (default 8)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     p.add_argument("--skip-unmatched", action="store_true",
                    help="ignore images without a camera (and cameras without an image) instead of failing")
@@ -103,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
                              renderer=args.renderer, max_views=args.max_views, device=args.device,
                              progress=not args.quiet,
                              depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
-                             route=args.route).validate()
+                             route=args.route, window=args.window, overlap=args.overlap).validate()
     from voxeltto.io.outdir import check_output_dir
 
     inputs = [*args.images, args.cameras, None if args.weights in (None, "random") else args.weights]

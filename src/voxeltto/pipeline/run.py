@@ -41,6 +41,7 @@ from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_
 from voxeltto.render import RenderMode, render
 
 from .backend import Backend, Prediction, Route, load_backend
+from .windows import DEFAULT_MAX_VOXELS, DEFAULT_WINDOW, plan_windows, predict_windows
 
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
@@ -71,6 +72,12 @@ class ReconstructOptions(Config):
     """Progress lines and bars on stderr."""
     depth_refine: bool | None = None
     """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the route's choice."""
+    window: int | None = None
+    """Views per VFM pass: more views run in windows fused into one voxel grid
+    (:mod:`voxeltto.pipeline.windows`); None: windows of 32 when there are more than 32 views; 0:
+    never (one pass over all views, memory quadratic in them)."""
+    overlap: int = 8
+    """Views shared by consecutive windows (their overlap places each window in the first one's frame)."""
     route: Route = "default"
     """Posed route: ``default`` (the preset's TTO settings) or ``paper`` (the paper's TTO and lift,
     ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md)."""
@@ -84,6 +91,8 @@ class ReconstructOptions(Config):
         if self.max_views is not None and self.max_views < 1:
             raise ConfigError(f"max_views must be >= 1, got {self.max_views}", param="max_views")
         check_device(self.device)
+        if self.window is not None and self.window != 0:
+            plan_windows(self.window + 1, self.window, self.overlap)  # window >= 2, 1 <= overlap < window
         return self
 
 
@@ -274,17 +283,30 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         _say(opt.progress, sizing["note"])
     images = views.images.to(opt.device)
     tto: dict[str, Any] | None = None
-    _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+    window = DEFAULT_WINDOW if opt.window is None else opt.window
+    windowed: dict[str, Any] | None = None
     pred = None
-    with timer("predict"):
+    if window and len(views) > window:
+        wins = plan_windows(len(views), window, opt.overlap)
+        _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
+                           f"windows of {window} ({opt.overlap} overlapping) ...")
+        with timer("windows"):
+            pred, windowed = predict_windows(backend, images, wins, views.cameras if posed else None,
+                                             steps=opt.tto_steps, depth_refine=opt.depth_refine,
+                                             progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS)
         if posed:
-            before = backend.predict_cameras(images)  # the head's output is replaced after TTO
-        else:
-            pred = backend.predict(images)
-            before = _pose_cams(pred)
-    if pred is not None:
-        _merge(timer, pred.timings_s, "predict")
-    if posed:
+            tto = _windowed_tto(windowed, opt.tto_steps)
+    else:
+        _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+        with timer("predict"):
+            if posed:
+                before = backend.predict_cameras(images)  # the head's output is replaced after TTO
+            else:
+                pred = backend.predict(images)
+                before = _pose_cams(pred)
+        if pred is not None:
+            _merge(timer, pred.timings_s, "predict")
+    if posed and windowed is None:
         gt = views.cameras
         rot0, tr0 = _mean_errors(before, gt)
         _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
@@ -331,10 +353,28 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     }
     if tto is not None:
         summary["tto"] = tto
+    if windowed is not None:
+        summary["windows"] = windowed
     summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
                             "total": round(time.perf_counter() - t_all, 4)}
     return Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
                           pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary)
+
+
+def _windowed_tto(windowed: dict[str, Any], steps: int) -> dict[str, Any]:
+    """The summary's TTO block of a windowed posed run: per window its own TTO; the errors before
+    and after are the means over windows (weighted by the views each lifted) of its first and last
+    step, each window in its first camera's frame."""
+    ws = windowed["windows"]
+    n = sum(w["lifted"] for w in ws)
+
+    def mean(key: str, i: int) -> float | None:
+        vals = [(w["tto"][key][i], w["lifted"]) for w in ws if key in w.get("tto", {})]
+        return sum(v * k for v, k in vals) / n if vals and n else None
+
+    return {"steps": int(steps), "loss": [], "align": "first_camera, per window",
+            "rot_err_deg": {"before": mean("rot_err_deg", 0), "after": mean("rot_err_deg", -1)},
+            "trans_err": {"before": mean("trans_err", 0), "after": mean("trans_err", -1)}}
 
 
 def _merge(timer: StageTimer, sub: dict[str, float], parent: str) -> None:

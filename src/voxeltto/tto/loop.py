@@ -82,11 +82,12 @@ class TTOResult:
             return self.cameras_lift, self.depth_lift
         return self.cameras_user, self.depth_user
 
-    def head_inputs(self) -> tuple[Cameras, Tensor]:
-        """:meth:`lift_inputs` in the head's frame (``user_to_head`` applied), NaN (not lifted)
-        outside ``lift_mask``."""
+    def head_inputs(self, user_to_head: Sim3 | None = None) -> tuple[Cameras, Tensor]:
+        """:meth:`lift_inputs` in the head's frame (``user_to_head`` applied; another frame can be
+        given, e.g. that of a longer sequence this run is a window of), NaN (not lifted) outside
+        ``lift_mask``."""
         cams, depth = self.lift_inputs()
-        u2h = self.user_to_head
+        u2h = self.user_to_head if user_to_head is None else user_to_head
         if self.lift_mask is not None:
             depth = torch.where(self.lift_mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
         return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
