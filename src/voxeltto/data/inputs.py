@@ -390,18 +390,11 @@ def load_input(
                           skip_unmatched=skip_unmatched, background=background)
 
 
-def load_cameras_json_views(
-    images: str | Path | list,
-    path: str | Path,
-    *,
-    undistort: bool = True,
-    size_policy: str = "auto",
-    size: tuple[int, int] | None = None,
-    skip_unmatched: bool = False,
-    background: float = 1.0,
-) -> Views:
-    """Views of the images a cameras.json (:mod:`voxeltto.io.cameras_json`, pinhole: ``undistort``
-    has nothing to do) names, matched by file name; intrinsics rescaled to the images found."""
+def load_cameras_json_views(images: str | Path | list, path: str | Path, *, skip_unmatched: bool = False,
+                            size_policy: str = "auto", size: tuple[int, int] | None = None,
+                            background: float = 1.0) -> Views:
+    """Views of the images a cameras.json (:mod:`voxeltto.io.cameras_json`: pinhole cameras, so
+    nothing to undistort) names, matched by file name; intrinsics rescaled to the images found."""
     cf = read_cameras_json(path)
     cams, names = cf.cameras, [Path(n).name for n in cf.file_paths]
     files, folder, given = _resolve_images(images)
@@ -472,13 +465,17 @@ def _nerfstudio_views(images, path, **kw) -> Views:
     return load_nerfstudio_views(path, images, **kw)
 
 
+def _cameras_json_views(images, path, *, undistort: bool = True, **kw) -> Views:
+    return load_cameras_json_views(images, path, **kw)  # pinhole: nothing to undistort
+
+
 # The registry of camera files: a new format is one loader + one reader here and a case in
 # detect_cameras_format. The CLI (reconstruct, render), the dataset readers and the evaluation
 # all come through it.
 CAMERA_FORMATS: dict[str, CameraFormat] = {
     "colmap": CameraFormat("colmap", _colmap_views, _colmap_cameras),
     "nerfstudio": CameraFormat("nerfstudio", _nerfstudio_views, _nerfstudio_cameras),
-    "cameras_json": CameraFormat("cameras_json", load_cameras_json_views, _cameras_json_cameras),
+    "cameras_json": CameraFormat("cameras_json", _cameras_json_views, _cameras_json_cameras),
 }
 
 
