@@ -114,8 +114,9 @@ def test_sixty_views_windowed_through_the_cli(tmp_path, capsys):
     views = render_views(scene, make_trajectory(scene, 60, "video", 28, 42, seed=SEED + 1))
     tj = write_nerfstudio_scene(views, tmp_path / "in", depth=False)
     for posed, out in ((False, tmp_path / "unposed"), (True, tmp_path / "posed")):
-        argv = ["reconstruct", "--images", str(tmp_path / "in" / "images"), "--window", "16", "--overlap", "4",
-                "--tto-steps", "1", "--renderer", "R", "--no-report", "--quiet", "--out", str(out)]
+        argv = ["reconstruct", "--images", str(tmp_path / "in" / "images"), "--window", "16",
+                "--overlap", "4", "--tto-steps", "1", "--renderer", "R", "--no-report", "--quiet",
+                "--out", str(out)]
         if posed:
             argv += ["--cameras", str(tj)]
         assert main(argv) == 0, capsys.readouterr().err
