@@ -213,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
         summary = run_eval(opts, args.out)
     except PlotDependencyMissing as e:
         raise InputError(str(e)) from None
+    if summary is None:  # a torchrun rank other than 0: rank 0 writes and reports
+        return 0
     lp = summary["lpips"]
     print(
         f"evaluated {len(summary['scenes'])} scene(s) of {args.dataset} -> {args.out}/tables.md"

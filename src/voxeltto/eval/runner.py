@@ -47,6 +47,7 @@ from voxeltto.data.datasets import get_dataset
 from voxeltto.data.views import Views
 from voxeltto.io.atomic import atomic_write_text
 from voxeltto.render import RenderMode
+from voxeltto.train.distributed import DistInfo, all_gather_object, init_distributed, shutdown_distributed
 
 from . import tables
 from .figures import plot_runtime, plot_tto_sweep, require_matplotlib
@@ -476,14 +477,32 @@ class _Results:
     runtime: dict[str, dict[str, float]] = field(default_factory=dict)  # setting -> module -> s/scene
 
 
-def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
+def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict | None:
     """Evaluate ``opts.dataset`` and write every output into ``out_dir`` (see the module docstring).
-    Returns the ``eval.json`` summary."""
+    Returns the ``eval.json`` summary.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1: gloo on the CPU, NCCL on GPUs) the scenes are spread
+    over the ranks (scene i on rank i mod world), each rank writes its ``scenes/<scene>.json``, the
+    results are gathered on rank 0, which writes the tables exactly as one process would (same
+    rows in the same order); the other ranks return None. ``out_dir`` must be shared by the ranks.
+    """
+    info = init_distributed(opts.device if opts.device in ("cpu", "cuda") else "auto")
+    try:
+        return _run_eval(opts, Path(out_dir), backend, info)
+    finally:
+        shutdown_distributed(info)
+
+
+def _run_eval(opts: EvalOptions, out: Path, backend, info: DistInfo) -> dict | None:
     t_all = time.perf_counter()
+    if info.enabled and opts.sweep:
+        raise ConfigError("the TTO sweep runs in one process: drop sweep (--sweep) under torchrun",
+                          param="sweep")
     run = _prepare(opts, backend)
-    out = Path(out_dir)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
-    res = _evaluate_scenes(run, out)
+    res = _gather(run, _evaluate_scenes(run, out, info), info)
+    if not info.is_main:
+        return None
     files, notes = _write_tables(run, res, out)
     summary = {
         "options": {k: v for k, v in dataclasses.asdict(opts).items() if k != "progress"},
@@ -508,6 +527,7 @@ def run_eval(opts: EvalOptions, out_dir: str | Path, *, backend=None) -> dict:
             "note": notes["surface"],
         },
         "scenes": [r["scene"] for r in res.scene_results],
+        "ranks": info.world_size,  # torchrun processes the scenes were spread over
         "skipped": res.skipped,
         "files": files,
         "seconds": time.perf_counter() - t_all,
@@ -561,13 +581,14 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     return run
 
 
-def _evaluate_scenes(run: _Run, out: Path) -> _Results:
-    """Every setting on every scene; one ``scenes/<scene>.json`` each. Scenes that cannot be split
-    as asked are skipped with a warning; none left is an :class:`InputError`."""
+def _evaluate_scenes(run: _Run, out: Path, info: DistInfo) -> _Results:
+    """Every setting on this rank's scenes; one ``scenes/<scene>.json`` each. Scenes that cannot be
+    split as asked are skipped with a warning. ``runtime`` holds sums over the scenes here."""
     opts, backend = run.opts, run.backend
     res = _Results()
     warmed = False
-    for scene in tqdm(run.scenes, desc=f"eval {opts.dataset}", disable=not opts.progress):
+    mine = run.scenes[info.rank::info.world_size]
+    for scene in tqdm(mine, desc=f"eval {opts.dataset}", disable=not opts.progress or not info.is_main):
         try:
             ctx, test, record = load_scene(run.reader, opts.dataset, scene, run.sel, opts.seed, backend,
                                            effective_process_res(opts))
@@ -607,8 +628,30 @@ def _evaluate_scenes(run: _Run, out: Path) -> _Results:
         tables.write_json(out / "scenes" / f"{pipeline.view_stem(scene)}.json", one)
         res.scene_results.append(one)
         res.rows += tables.scene_rows(one, opts.method)
+    return res
+
+
+def _gather(run: _Run, res: _Results, info: DistInfo) -> _Results:
+    """All ranks' results in the scenes' order (a no-op in one process), runtime as means."""
+    if info.enabled:
+        parts = all_gather_object((res.scene_results, res.skipped, res.surface_status, res.surface_failures,
+                                   res.runtime), info)
+        order = {s: i for i, s in enumerate(run.scenes)}
+        merged = _Results(loaded=res.loaded)
+        merged.scene_results = sorted((r for p in parts for r in p[0]), key=lambda r: order[r["scene"]])
+        merged.skipped = {s: why for s, why in sorted(((s, w) for p in parts for s, w in p[1].items()),
+                                                       key=lambda x: order[x[0]])}
+        merged.surface_status = {s: v for p in parts for s, v in p[2].items()}
+        merged.surface_failures = [f for p in parts for f in p[3]]
+        for p in parts:
+            for st, d in p[4].items():
+                acc = merged.runtime.setdefault(st, {})
+                for k, v in d.items():
+                    acc[k] = acc.get(k, 0.0) + v
+        merged.rows = [row for one in merged.scene_results for row in tables.scene_rows(one, run.opts.method)]
+        res = merged
     if not res.scene_results:
-        raise InputError(f"{opts.dataset}: no scene could be evaluated: {res.skipped}")
+        raise InputError(f"{run.opts.dataset}: no scene could be evaluated: {res.skipped}")
     n = len(res.scene_results)
     res.runtime = {st: {k: v / n for k, v in d.items()} for st, d in res.runtime.items()}
     return res
