@@ -141,6 +141,7 @@ class VoxelTTO(nn.Module):
         those ``gs_head.*`` tensors are skipped; any other mismatch raises.
         """
         from voxeltto.core.errors import WeightsError
+        from voxeltto.core.state_dict import compare
         from voxeltto.vfm.checkpoint import read_safetensors, resolve_checkpoint
 
         weights, _ = resolve_checkpoint(source)
@@ -148,11 +149,9 @@ class VoxelTTO(nn.Module):
         own = self.vfm.state_dict()
         if not any(k.startswith("gs_head.") for k in own):
             sd = {k: v for k, v in sd.items() if not k.startswith("gs_head.")}
-        missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
-        shapes = [k for k in set(sd) & set(own) if sd[k].shape != own[k].shape]
-        if missing or unexpected or shapes:
-            raise WeightsError(f"{weights} does not match the VFM: missing {missing[:5]}, unexpected "
-                                  f"{unexpected[:5]}, shape mismatches {sorted(shapes)[:5]}")
+        report = compare(sd, own)
+        if not report.ok:
+            raise WeightsError(f"{weights} does not match the VFM: {report}")
         self.vfm.load_state_dict(sd)
         self.vfm.requires_grad_(False)
 
