@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, get_args, runtime_checkable
@@ -16,7 +17,7 @@ from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.tto import run_tto
-from voxeltto.tto.config import PAPER_CHOICES
+from voxeltto.tto.config import PAPER_CHOICES, TTOConfig
 from voxeltto.vfm.lora import disable_lora
 
 __all__ = ["ROUTES", "Backend", "Prediction", "Route", "VoxelTTOBackend", "load_backend"]
@@ -85,6 +86,12 @@ class Backend(Protocol):
         ...
 
 
+def say(progress: bool, msg: str) -> None:
+    """One progress line on stderr (the pipeline's stage messages), when ``progress``."""
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
 def load_backend(preset: str | None, weights: str | None, device: str = "cpu", *,
                  overrides: list[str] | tuple[str, ...] = (), route: Route = "default") -> VoxelTTOBackend:
     """The VoxelTTO model for ``preset`` (default ``tiny``) with ``weights`` (a spec of
@@ -120,6 +127,12 @@ class VoxelTTOBackend:
         self.process_res = int(process_res or model.cfg.process_res)
         self.patch_size = int(model.cfg.vfm.patch_size)
 
+    def tto_config(self, steps: int, *, progress: bool = True, depth_refine: bool | None = None) -> TTOConfig:
+        """The route's TTO settings for one run: ``steps`` steps, ``depth_refine`` overriding the
+        route's choice unless None."""
+        cfg = self.tto.replace(steps=int(steps), progress=progress)
+        return cfg if depth_refine is None else cfg.replace(depth_refine=bool(depth_refine))
+
     def _prediction(self, out, pose_cams: Cameras | None = None) -> Prediction:
         s = float(out.normalization.s)
         return Prediction(out.gaussians_user().detach(), out.cameras_user(), (out.depth / s).detach(),
@@ -142,9 +155,7 @@ class VoxelTTOBackend:
         """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
         head on the adapted prediction; everything in the cameras' frame and units."""
         images = images.to(self.device)
-        cfg = self.tto.replace(steps=int(steps), progress=progress)
-        if depth_refine is not None:
-            cfg = cfg.replace(depth_refine=bool(depth_refine))
+        cfg = self.tto_config(steps, progress=progress, depth_refine=depth_refine)
         res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
         cams_u, depth_u = res.lift_inputs()
         cams_h, depth_h = res.head_inputs()

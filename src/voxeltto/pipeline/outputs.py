@@ -30,7 +30,8 @@ from voxeltto.io.outdir import staged_output
 from voxeltto.io.ply import read_ply, write_ply
 from voxeltto.report import write_report
 
-from .run import Reconstruction, _say
+from .backend import say
+from .run import Reconstruction
 
 __all__ = ["check_scene_dir", "load_scene", "unique_stems", "view_stem", "write_outputs",
            "write_reconstruction"]
@@ -76,7 +77,7 @@ def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bo
     folder and swapped in as a whole (:func:`voxeltto.io.outdir.staged_output`): on failure or an
     interrupt the previous output stays as it was. Returns {what: path}.
     """
-    _say(progress, f"writing outputs to {out_dir} ...")
+    say(progress, f"writing outputs to {out_dir} ...")
     with staged_output(out_dir, inputs=inputs) as stage:
         files = write_outputs(rec, stage, report=report, progress=progress, report_extra=report_extra)
     out = Path(out_dir)

@@ -40,7 +40,7 @@ from voxeltto.data.views import Views
 from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_metrics, ssim
 from voxeltto.render import RenderMode, render
 
-from .backend import Backend, Prediction, Route, load_backend
+from .backend import Backend, Prediction, Route, load_backend, say
 from .windows import DEFAULT_MAX_VOXELS, DEFAULT_WINDOW, plan_windows, predict_windows
 
 __all__ = [
@@ -134,11 +134,6 @@ class StageTimer:
             yield
         finally:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
-
-
-def _say(progress: bool, msg: str) -> None:
-    if progress:
-        print(msg, file=sys.stderr, flush=True)
 
 
 def select_views(views: Views, max_views: int | None) -> Views:
@@ -273,14 +268,14 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
                          "(test-time optimization aligns the model to them); pass more images, or drop "
                          "--cameras for an unposed run in the model's frame")
     if backend is None:
-        _say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
+        say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
         with timer("load_model"):
             backend = load_backend(opt.preset, opt.weights, opt.device, route=opt.route)
         if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
             print(TINY_NOTE, file=sys.stderr)
     views, sizing = fit_views(views, backend)
     if sizing["resized"] or sizing["cropped"]:
-        _say(opt.progress, sizing["note"])
+        say(opt.progress, sizing["note"])
     images = views.images.to(opt.device)
     tto: dict[str, Any] | None = None
     window = DEFAULT_WINDOW if opt.window is None else opt.window
@@ -288,7 +283,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     pred = None
     if window and len(views) > window:
         wins = plan_windows(len(views), window, opt.overlap)
-        _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
+        say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
                            f"windows of {window} ({opt.overlap} overlapping) ...")
         with timer("windows"):
             pred, windowed = predict_windows(backend, images, wins, views.cameras if posed else None,
@@ -297,7 +292,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         if posed:
             tto = _windowed_tto(windowed, opt.tto_steps)
     else:
-        _say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
+        say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
         with timer("predict"):
             if posed:
                 before = backend.predict_cameras(images)  # the head's output is replaced after TTO
@@ -309,7 +304,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     if posed and windowed is None:
         gt = views.cameras
         rot0, tr0 = _mean_errors(before, gt)
-        _say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
+        say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
         with timer("tto"):
             pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
                                             progress=opt.progress, depth_refine=opt.depth_refine)
@@ -331,7 +326,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     assert pred is not None
     g = pred.gaussians.detach().to("cpu", torch.float32)
     cams = pred.cameras.to("cpu", torch.float32)
-    _say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
+    say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
     with timer("render"):
         # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
         renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,

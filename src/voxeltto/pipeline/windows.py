@@ -28,7 +28,6 @@ Frames.
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import Any
 
@@ -46,7 +45,7 @@ from voxeltto.tto import run_tto
 from voxeltto.tto.align import first_camera_frame
 from voxeltto.vfm.lora import disable_lora
 
-from .backend import Prediction, VoxelTTOBackend
+from .backend import Prediction, VoxelTTOBackend, say
 
 __all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "plan_windows", "predict_windows"]
 
@@ -67,11 +66,6 @@ def plan_windows(n: int, window: int, overlap: int) -> list[list[int]]:
     step = window - overlap
     starts = list(range(0, n - window, step)) + [n - window]
     return [list(range(s, s + window)) for s in starts]
-
-
-def _say(progress: bool, msg: str) -> None:
-    if progress:
-        print(msg, file=sys.stderr, flush=True)
 
 
 def _overlap_pairs(d_src: Tensor, c_src: Tensor, cams_src: Cameras, d_dst: Tensor, c_dst: Tensor,
@@ -126,6 +120,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         if k > 0 and not old:
             raise InputError(f"window {k} shares no view with the earlier ones; use an overlap >= 1")
         imgs = images[idx].to(dev)
+        loc_new = [idx.index(i) for i in new]  # where this window's newly placed views sit in it
         entry: dict[str, Any] = {"views": [idx[0], idx[-1]], "lifted": len(new)}
         if cameras is None:
             with torch.no_grad():
@@ -149,16 +144,14 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
             lift_cams = cams
             feats_vfm = [p[0] for p, _ in out.feats]
         else:
-            cfg = backend.tto.replace(steps=int(steps), progress=False)
-            if depth_refine is not None:
-                cfg = cfg.replace(depth_refine=bool(depth_refine))
+            cfg = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
             sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
             res = run_tto(model.vfm, imgs, sub, cfg=cfg)
             lift_cams, depth = res.head_inputs(user_to_head=u2h)
             conf = res.conf
             out = res.output
             feats_vfm = [p[0] for p, _ in out.feats]
-            pose_w2c[idx] = res.cameras_user.w2c.float().cpu()
+            pose_w2c[new] = res.cameras_user.w2c[loc_new].float().cpu()  # from the window that lifts it
             h = res.history
             entry["tto"] = {"steps": int(steps)}
             if h:  # first and last step
@@ -167,7 +160,6 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
                         entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
         with torch.no_grad():
             pixel_feats = model.head.feature_dpt(feats_vfm, imgs)
-            loc_new = [idx.index(i) for i in new]
             for a in range(0, len(loc_new), vcfg.chunk_views):  # as lift_and_voxelize does
                 c = loc_new[a:a + vcfg.chunk_views]
                 acc.add(lift_points(depth[c], conf[c], imgs[c], pixel_feats[c], lift_cams[c],
@@ -183,7 +175,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         entry["seconds"] = round(time.perf_counter() - t0, 4)
         report.append(entry)
         note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
-        _say(progress, f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} lifted{note}")
+        say(progress, f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} lifted{note}")
     voxels = acc.result()
     if len(voxels) == 0:
         raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
