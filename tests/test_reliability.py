@@ -650,19 +650,22 @@ def test_fuzz_ply_headers(tmp_path_factory, data):
 # kill tests: SIGKILL in every phase of a reconstruct into a folder holding a previous output
 # ------------------------------------------------------------------------------------------------
 # The child runs the real CLI with the renderer stubbed (as above) and prints a marker when it
-# enters each phase, holding it open 0.15 s so that a kill at a random moment after the marker
-# lands inside it; the swap windows (between the exchange and the removal of the old output) are
+# enters each phase, holding it open 0.15 s (the phase it is to be killed in: until the kill
+# arrives) so that a kill at a random moment after the marker lands inside it; the swap windows (between the exchange and the removal of the old output) are
 # hit the same way.
 CHILD = r"""
-import sys, time, torch
+import os, sys, time, torch
 import voxeltto.pipeline.outputs as PO
 import voxeltto.pipeline.run as P
 import voxeltto.io.outdir as O
 
 HOLD = 0.15
+KILL_PHASE = os.environ.get("KILL_PHASE")
 def mark(name):
     print("PHASE " + name, file=sys.stderr, flush=True)
-    time.sleep(HOLD)
+    # the phase to be killed in is held until the kill arrives, however late the parent reads the
+    # marker (two children run at once: one may be read only after the other was killed)
+    time.sleep(60 if name == KILL_PHASE else HOLD)
 
 def render(g, cams, mode="V", *, progress=False):
     mark("render")
@@ -730,7 +733,7 @@ def test_sigkill_in_every_phase_leaves_the_old_or_the_new_output(data, good_outp
             base.mkdir()
             out = base / "out"
             shutil.copytree(good_output, out)
-            p = _spawn(recon(data, out), env)
+            p = _spawn(recon(data, out), {**env, "KILL_PHASE": phase})
             jobs.append((p, phase, delay, out))
         for p, phase, delay, out in jobs:
             rc = _kill_at(p, phase, delay)
