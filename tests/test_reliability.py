@@ -651,7 +651,8 @@ def test_fuzz_ply_headers(tmp_path_factory, data):
 # ------------------------------------------------------------------------------------------------
 # The child runs the real CLI with the renderer stubbed (as above) and prints a marker when it
 # enters each phase, holding it open 0.15 s (the phase it is to be killed in: until the kill
-# arrives) so that a kill at a random moment after the marker lands inside it; the swap windows (between the exchange and the removal of the old output) are
+# arrives) so that a kill at a random moment after the marker lands inside it; the swap
+# windows (between the exchange and the removal of the old output) are
 # hit the same way.
 CHILD = r"""
 import os, sys, time, torch
