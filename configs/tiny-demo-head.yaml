@@ -1,6 +1,8 @@
-# Demo weights, last stage (issue 11): the tiny preset's voxel head trained on procedural rooms with
-# the VFM frozen, fed as the posed demo run feeds it (vfm_input: unposed = the VFM without cameras,
-# its depth scale fitted to the clip's cameras, lifted with them); see scripts/train_demo_weights.sh.
+# Demo weights, head stage (issue 17): the tiny preset's voxel head trained with the VFM frozen and
+# fed as the paper feeds it (vfm_input: unposed = the VFM without cameras, its depth scale fitted
+# to the clip's cameras, lifted with them), at the 112 px the preset runs at, with novel-view
+# supervision (data.target_views held out of the input, rendered from their true cameras for the
+# loss); the paper's loss weights. See scripts/train_demo_weights.sh and docs/demo_weights.md.
 mode: head
 model:
   kind: voxeltto
@@ -16,50 +18,41 @@ loss:
   ssim: 1.0
   align_mode: scale
   render_mode: V
-vfm_loss:
-  depth: 1.0
-  depth_grad: 0.5
-  camera: 1.0
-  ray: 0.5
+  depth_norm: mean  # outdoor clips (tens of metres) must not swamp rooms in the depth terms
 optim:
-  lr: 0.003
+  lr: 0.001
   min_lr: 1.0e-05
-  warmup_steps: 20
-  steps: 500
-  betas:
-  - 0.9
-  - 0.999
-  eps: 1.0e-08
-  weight_decay: 0.0
+  warmup_steps: 40
+  steps: 800
   grad_clip: 1.0
-  accum_steps: 1
 data:
-  datasets:
+  datasets:  # two thirds shaded (shadows, highlights, exposure), one third flat
   - kind: procedural
-    path: null
+    scenes: [room, object, outdoor]
+    style: shaded
+    weight: 2.0
+  - kind: procedural
+    scenes: [room, object, outdoor]
+    style: flat
     weight: 1.0
-    scenes:
-    - room
   batch_size: 1
-  min_frames: 4
-  max_frames: 5
-  height: 56
-  width: 84
-  val_clips: 2
-  val_frames: 4
+  min_frames: 6
+  max_frames: 8
+  height: 112
+  width: 112
+  val_clips: 6
+  val_frames: 8
   seed: 0
   workers: 0
-  target_views: 1  # one view per clip held out of the input, rendered for the loss
+  target_views: 2  # two views per clip held out of the input, rendered for the loss
 run:
   out_dir: runs/tiny-demo-head
   seed: 0
   device: auto
   bf16: true
-  grad_checkpointing: false
   log_every: 10
-  val_every: 250
-  ckpt_every: 50
+  val_every: 100
+  ckpt_every: 100
   keep_last: 2
   resume: auto
-  tensorboard: false
   progress: true

@@ -157,3 +157,57 @@ def test_batched_views_render_identically():
     img_diff = (a.images - b.images).abs().amax(1) > 1e-5
     dep_diff = (a.depths - b.depths).abs() > 1e-5 * a.depths.clamp_min(1)
     assert img_diff.float().mean() < 0.005 and dep_diff.float().mean() < 0.005
+
+
+# --- the shaded style: shadows, highlights, exposure --------------------------------------------
+def _ground_and_blocker(with_blocker=True):
+    from voxeltto.data.procedural import Primitive, Scene
+
+    eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    grey = {"kind": "checker", "c1": [0.5] * 3, "c2": [0.5] * 3, "scale": 1.0, "angle": 0.0, "seed": 1,
+            "detail": 0.0}
+    prims = [Primitive("plane", [0.0, 0.0, 0.0], eye, [5.0, 0.0, 5.0], grey)]
+    if with_blocker:
+        prims.append(Primitive("box", [0.0, 1.0, 0.0], eye, [0.5, 0.1, 0.5], grey))
+    return Scene("object", 3, prims, [([0.0, 1.0, 0.0], [0.6, 0.6, 0.6])], [0.2, 0.2, 0.2], None,
+                 None, [0.0, 2.0, 3.0], [0.1, 0.1, 0.1], [0.0, 0.0, 0.0], (2.0, 3.0))
+
+
+def test_shaded_casts_shadows_by_hand():
+    """A point on the ground under a box, light straight above: flat = albedo (ambient + light),
+    shaded = albedo * ambient only; a point outside the box's shadow is lit in both."""
+    from voxeltto.data.procedural import _gloss, _shade
+
+    sc = _ground_and_blocker()
+    albedo = torch.full((2, 3), 0.5)
+    n = torch.tensor([[0.0, 1.0, 0.0]] * 2)
+    p = torch.tensor([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])  # under the box / in the open
+    view = torch.nn.functional.normalize(torch.tensor([[0.3, 1.0, 0.2]] * 2), dim=1)
+    flat = _shade(sc, albedo, n, p)
+    shaded = _shade(sc, albedo, n, p, view, (0.0, 10.0))  # no highlight: shadows only
+    torch.testing.assert_close(flat, torch.full((2, 3), 0.5 * (0.2 + 0.6)))
+    torch.testing.assert_close(shaded[0], torch.full((3,), 0.5 * 0.2))  # in the box's shadow
+    torch.testing.assert_close(shaded[1], flat[1])
+    # highlights are view-dependent: the mirror direction of the light is brightest
+    gl = (0.5, 20.0)
+    up = torch.tensor([[0.0, 1.0, 0.0]])
+    side = torch.nn.functional.normalize(torch.tensor([[1.0, 0.3, 0.0]]), dim=1)
+    open_p, n1, a1 = p[1:], n[1:], albedo[1:]
+    at_mirror = _shade(sc, a1, n1, open_p, up, gl)
+    off_mirror = _shade(sc, a1, n1, open_p, side, gl)
+    torch.testing.assert_close(at_mirror - flat[1:], torch.full((1, 3), 0.5 * 0.6))  # strength x light
+    assert float((off_mirror - flat[1:]).max()) < 0.05
+    s, e = _gloss(sc, 1)
+    assert 0.0 <= s <= 0.6 and 4.0 <= e <= 80.0
+
+
+def test_shaded_views_are_deterministic_and_keep_depth():
+    flat = procedural_views(5, n_views=3, height=28, width=42, kind="outdoor")
+    a = procedural_views(5, n_views=3, height=28, width=42, kind="outdoor", style="shaded")
+    b = procedural_views(5, n_views=3, height=28, width=42, kind="outdoor", style="shaded")
+    torch.testing.assert_close(a.images, b.images, rtol=0, atol=0)
+    torch.testing.assert_close(a.depths, flat.depths, rtol=0, atol=0)  # geometry is the same scene
+    assert a.meta["style"] == "shaded" and flat.meta["style"] == "flat"
+    assert float((a.images - flat.images).abs().max()) > 0.05  # shadows / highlights / exposure
+    with pytest.raises(ValueError, match="style"):
+        procedural_views(5, n_views=2, height=28, width=42, style="glossy")

@@ -21,7 +21,11 @@ def test_demo_runs_and_the_geometry_oracle_renders_test_views(tmp_path, capsys):
     oracle = rows["geometry oracle"]
     assert oracle["test PSNR"] > 16.0
     assert oracle["test AbsRel"] < 0.15
-    assert oracle["input PSNR"] > 25.0
+    # its own input views: the prior's Gaussians are half a pixel footprint wide (the tiny preset's
+    # footprint units), which softens single-pixel detail at this 42x56 (measured 23.9 dB; above 25 with
+    # the old frame-unit voxels, 0.2 footprints wide, which left holes at 224 px instead)
+    assert oracle["input PSNR"] > 22.0
+    assert oracle["input PSNR"] > oracle["test PSNR"]
     # TTO ran against the given cameras and reports before/after errors
     posed = rows["posed + TTO"]
     assert posed["rot err before (deg)"] is not None and posed["rot err after (deg)"] is not None

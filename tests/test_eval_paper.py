@@ -70,7 +70,7 @@ def test_paper_protocol_builds_the_paper_tto_config(replica_root):
     # the default protocol keeps the preset's route (the tiny preset differs from the paper's)
     with pytest.warns(Warning):
         base = _prepare(_opts(replica_root), None)
-    assert base.backend.model.cfg.tto.lift_cameras == "given" and base.backend.model.cfg.process_res == 84
+    assert base.backend.model.cfg.tto.lift_cameras == "given" and base.backend.model.cfg.process_res == 112
     assert base.cfg.no_tto_align == "umeyama"
     # a user override still wins, and the result says so through eval.json's model_overrides
     opts = _opts(replica_root, protocol="paper", model_overrides=["tto.keep_best=true"], process_res=56)
@@ -209,8 +209,8 @@ def test_paper_size_is_518(tmp_path):
     sel = frame_selection_for("replica", n_context=2, n_test=1)
     _, _, rec = load_scene(get_dataset("replica", str(tmp_path)), "replica", "r", sel, 0, be, 518)
     assert rec["size"] == [336, 518]  # 392x588 -> 345x518 -> cropped to multiples of 14
-    _, _, rec84 = load_scene(get_dataset("replica", str(tmp_path)), "replica", "r", sel, 0, be)
-    assert max(rec84["size"]) == 84  # without it: the preset's size
+    _, _, rec_preset = load_scene(get_dataset("replica", str(tmp_path)), "replica", "r", sel, 0, be)
+    assert max(rec_preset["size"]) == 112  # without it: the preset's size
 
 
 def test_depth_loss_ablation_drops_both_terms_under_paper():

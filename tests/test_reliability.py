@@ -395,18 +395,18 @@ def test_internal_error_shows_the_traceback_and_asks_to_report(data, tmp_path, c
 # ------------------------------------------------------------------------------------------------
 # 5. sizes
 # ------------------------------------------------------------------------------------------------
-def test_tiny_preset_scales_64x96_to_its_56x84_and_says_so(tmp_path, capsys):
+def test_tiny_preset_scales_168x224_to_its_84x112_and_says_so(tmp_path, capsys):
     from voxeltto.data import procedural_views
 
-    v = procedural_views(6, n_views=2, height=64, width=96, kind="room")
+    v = procedural_views(6, n_views=2, height=168, width=224, kind="room")
     save_images(tmp_path / "D" / "images", v.images)
     out = tmp_path / "out"
     rc, _, err = cli([*RECON[:-2], "--images", tmp_path / "D" / "images", "--out", out], capsys)
     assert rc == 0, err
-    assert "64x96 -> 56x84" in err and "aspect kept" in err
+    assert "168x224 -> 84x112" in err and "aspect kept" in err  # x0.5: 112 px, the preset's longest side
     s = json.loads((out / "summary.json").read_text())
-    assert s["size"] == [56, 84] and s["sizing"]["input"] == [64, 96] and s["sizing"]["resized"]
-    assert np.load(out / "depth" / "f0.npy").shape == (56, 84)
+    assert s["size"] == [84, 112] and s["sizing"]["input"] == [168, 224] and s["sizing"]["resized"]
+    assert np.load(out / "depth" / "f0.npy").shape == (84, 112)
 
 
 @pytest.mark.parametrize("hw", [(1, 1), (2, 96), (20, 84)])
@@ -436,7 +436,7 @@ def test_not_multiple_of_14_is_centre_cropped_and_recorded(tmp_path, capsys):
 def test_presets_state_their_size():
     from voxeltto.model import VoxelTTOConfig
 
-    assert VoxelTTOConfig.preset("tiny").process_res == 84
+    assert VoxelTTOConfig.preset("tiny").process_res == 112
     assert VoxelTTOConfig.preset("da3-base").process_res == 504
 
 

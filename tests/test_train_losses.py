@@ -193,3 +193,23 @@ def test_head_loss_accepts_bf16_predictions_and_computes_in_float32():
     t16, _ = head_loss(pred16, images, gt, LossConfig())
     assert t16.dtype == torch.float32
     assert float(t16) == pytest.approx(float(t32), rel=2e-2)
+
+
+def test_depth_norm_mean_divides_both_depth_terms_by_the_mean_gt_depth():
+    images, gt = _clip()
+    depth = gt.clone() + 0.3
+    depth[gt == 0] = 5.0
+    vfm = 0.5 * (depth - 0.3)
+    vfm[gt == 0] = 0.0
+    pred = TrainPrediction(rgb=images, depth=depth, vfm_depth=vfm)
+    _, raw = head_loss(pred, images, gt, LossConfig())
+    _, normed = head_loss(pred, images, gt, LossConfig(depth_norm="mean"))
+    mean_gt = gt[gt > 0].mean()  # the clip's mean valid ground-truth depth
+    assert torch.allclose(normed["depth"], 0.3 / mean_gt)  # |D - D_gt| = 0.3 everywhere valid
+    assert torch.allclose(normed["align"], raw["align"] / mean_gt)
+    # a clip and the same clip in 10x larger units give the same normalised loss
+    pred10 = TrainPrediction(rgb=images, depth=10 * depth, vfm_depth=10 * vfm)
+    _, big = head_loss(pred10, images, 10 * gt, LossConfig(depth_norm="mean"))
+    assert torch.allclose(big["depth"], normed["depth"]) and torch.allclose(big["align"], normed["align"])
+    _, big_raw = head_loss(pred10, images, 10 * gt, LossConfig())
+    assert torch.allclose(big_raw["depth"], 10 * raw["depth"])

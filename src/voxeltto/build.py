@@ -45,9 +45,9 @@ BUNDLED_WEIGHTS = Path(__file__).resolve().parent / "assets" / "weights"
 DEFAULT_PRESET = "tiny"
 HUB_SCHEME = "hf:"
 
-TINY_NOTE = ("note: the bundled 'tiny' weights are a demo model trained on synthetic procedural scenes at "
-             "56x84; for real photos download a DA3 checkpoint and pass --preset da3-base --weights "
-             "checkpoints/da3-base (README, Weights)")
+TINY_NOTE = ("note: the bundled 'tiny' weights are a demo model trained on synthetic procedural scenes "
+             "(it runs at 112 px); for real photos download a DA3 checkpoint and pass --preset da3-base "
+             "--weights checkpoints/da3-base (README, Weights)")
 
 def available_presets() -> dict[str, str]:
     """{preset: "model" | "vfm"}: the assembled-model presets and the bare VFM presets."""

@@ -65,7 +65,12 @@ def _tiny() -> VoxelTTOConfig:
                     rope_start=2, out_layers=[0, 1, 2, 3], head_features=16,
                     head_out_channels=[8, 16, 32, 32], cam_enc_heads=2, cam_enc_depth=1)
     head = HeadConfig.preset("tiny")
-    head.voxel.voxel_size = 0.02
+    # voxels and Gaussian sizes in pixel footprints (z / f): one voxel per footprint, an untrained
+    # Gaussian 0.5 footprint wide, the same at any resolution and in any frame (training, posed,
+    # unposed). Measured with true depth into the head at 224 px (procedural room 1234, 8 -> 8 views):
+    # 26.6 dB against 21.9 dB for the old fixed 0.02 frame units (docs/demo_weights.md)
+    head.voxel.size_unit, head.voxel.voxel_size = "footprint", 1.0
+    head.decoder.scale_unit, head.decoder.scale_prior_voxels = "footprint", 0.5
     # a 32-wide network moves little per Adam step at DA3's lr: lr, rank and translation weight
     # from a sweep of the bundled weights' 20-step TTO on unseen rooms (docs/demo_weights.md);
     # A from the first gradient and held fixed (only B fitted): over 50 rooms, 20 steps lower the
@@ -73,8 +78,10 @@ def _tiny() -> VoxelTTOConfig:
     # The posed depth is refined photometrically (procedural scenes: constant brightness holds);
     # the free-space filter stays off (mixed over 14 rooms: AbsRel 3 better, 2 worse by > 1 point)
     tto = TTOConfig(lr=4e-2, rank=16, w_t=0.03, lora_init="gradient", train_A=False, depth_refine=True)
-    # trained at 56x84 (docs/demo_weights.md): 84 px is the longest side it runs at
-    return VoxelTTOConfig(vfm=vfm, head=head, tto=tto, process_res=84)
+    # the VFM was trained at 56x84 (docs/demo_weights.md); its depth at 112 px is within a few
+    # AbsRel points of 84 px, and the head (trained at 112 px) gains ~1 dB at 224 px test views
+    # over 84 px inputs: 112 px is the longest side the preset runs at
+    return VoxelTTOConfig(vfm=vfm, head=head, tto=tto, process_res=112)
 
 
 @dataclass

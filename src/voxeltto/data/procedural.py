@@ -6,8 +6,12 @@ against all rays), so clips can be generated on the fly.
 
 World frame: metres, +y up, ground/floor at y = 0. Cameras are OpenCV world-to-camera as
 everywhere else. Depth is exact camera z of the first hit; sky pixels get depth 0 (invalid).
-Shading is Lambertian (directional lights + one point light + ambient, no shadows and no
-specular), so a surface point has the same colour in every view.
+Shading (``style``): ``"flat"`` (default) is Lambertian (directional lights + one point light +
+ambient, no shadows and no specular), so a surface point has the same colour in every view;
+``"shaded"`` adds cast shadows (a shadow ray per light; rooms' walls do not block their
+directional lights, which stand for light through windows), Blinn-Phong highlights of a
+per-primitive strength and sharpness (view-dependent colour) and a per-view exposure gain in
+[0.8, 1.25] (auto-exposure), the departures from constant brightness that photographs have.
 
     views = procedural_views(seed=0, n_views=8, height=224, width=448, kind="room")
 """
@@ -43,6 +47,7 @@ __all__ = [
 
 SCENE_KINDS = ("room", "object", "outdoor")
 TRAJECTORY_KINDS = ("orbit", "walk", "video")
+STYLES = ("flat", "shaded")
 PRIMITIVE_KINDS = ("box", "sphere", "cylinder", "plane", "room")
 GENERATOR_VERSION = 1  # bump when scenes or rendering change (invalidates disk caches)
 _EPS = 1e-4
@@ -579,23 +584,71 @@ def _texture_for(prim: Primitive, face: Tensor, uv: Tensor) -> Tensor:
     return out
 
 
-def _shade(scene: Scene, albedo: Tensor, n: Tensor, p: Tensor) -> Tensor:
+def _occluded(scene: Scene, p: Tensor, n: Tensor, d: Tensor, max_t: Tensor | None, skip_room: bool) -> Tensor:
+    """(M,) bool: the shadow rays from p (offset along n) in unit directions d hit a primitive
+    closer than ``max_t`` (None: any distance)."""
+    o = p + n * 1e-3
+    hit = torch.zeros_like(d[:, 0], dtype=torch.bool)
+    for prim in scene.primitives:
+        if skip_room and prim.kind == "room":
+            continue
+        R = torch.tensor(prim.rot, dtype=torch.float32, device=d.device)
+        c = torch.tensor(prim.center, dtype=torch.float32, device=d.device)
+        size = torch.tensor(prim.size, dtype=torch.float32, device=d.device)
+        t = _intersect(prim.kind, size, (o - c) @ R, d @ R)
+        hit |= torch.isfinite(t) if max_t is None else (t < max_t)
+    return hit
+
+
+def _gloss(scene: Scene, k: int) -> tuple[float, float]:
+    """(strength, exponent) of primitive k's highlight, fixed by the scene seed and k."""
+    r = np.random.default_rng([int(scene.seed) & 0x7FFFFFFF, 7919, k])
+    if scene.primitives[k].kind == "room" or r.random() < 0.35:
+        return float(r.uniform(0.0, 0.08)), float(r.uniform(4, 12))  # matte
+    return float(r.uniform(0.15, 0.6)), float(r.uniform(12, 80))
+
+
+def _shade(scene: Scene, albedo: Tensor, n: Tensor, p: Tensor, view: Tensor | None = None,
+           gloss: tuple[float, float] | None = None) -> Tensor:
+    """Lambertian (+ with ``view`` (M, 3) unit directions towards the eye: cast shadows and a
+    Blinn-Phong highlight of ``gloss`` = (strength, exponent))."""
     dev = albedo.device
+    shaded = view is not None
     light = torch.tensor(scene.ambient, dtype=torch.float32, device=dev).expand_as(albedo).clone()
+    spec = torch.zeros_like(albedo)
+
+    def add(dl: Tensor, col: Tensor, scale: Tensor, vis: Tensor | None) -> None:
+        nonlocal light, spec
+        lam = (n * dl).sum(1, keepdim=True).clamp_min(0) * scale
+        if vis is not None:
+            lam = lam * vis[:, None]
+        light = light + lam * col
+        if shaded and gloss is not None and gloss[0] > 0:
+            h = dl + view
+            h = h / h.norm(dim=1, keepdim=True).clamp_min(1e-6)
+            sp = (n * h).sum(1, keepdim=True).clamp_min(0) ** gloss[1] * gloss[0] * scale
+            sp = sp * ((n * dl).sum(1, keepdim=True) > 0)
+            if vis is not None:
+                sp = sp * vis[:, None]
+            spec = spec + sp * col
+
     for dvec, col in scene.lights:
-        dl = torch.tensor(dvec, dtype=torch.float32, device=dev)
-        light += (n @ dl).clamp_min(0)[:, None] * torch.tensor(col, dtype=torch.float32, device=dev)
+        dl = torch.tensor(dvec, dtype=torch.float32, device=dev).expand_as(n)
+        dl = dl / dl.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        vis = None
+        if shaded:
+            vis = (~_occluded(scene, p, n, dl, None, skip_room=scene.kind == "room")).float()
+        add(dl, torch.tensor(col, dtype=torch.float32, device=dev), torch.ones_like(n[:, :1]), vis)
     if scene.point_light is not None:
         pos, col, rad = scene.point_light
         v = torch.tensor(pos, dtype=torch.float32, device=dev) - p
         dist = v.norm(dim=1, keepdim=True).clamp_min(1e-6)
         fall = 1.0 / (1.0 + (dist / rad) ** 2)
-        light += (
-            ((n * v).sum(1, keepdim=True) / dist).clamp_min(0)
-            * fall
-            * torch.tensor(col, dtype=torch.float32, device=dev)
-        )
-    return (albedo * light).clamp(0.0, 1.0)
+        vis = None
+        if shaded:
+            vis = (~_occluded(scene, p, n, v / dist, dist[:, 0] - 2e-3, skip_room=False)).float()
+        add(v / dist, torch.tensor(col, dtype=torch.float32, device=dev), fall, vis)
+    return (albedo * light + spec).clamp(0.0, 1.0)
 
 
 def _bounding_radius(prim: Primitive) -> float:
@@ -642,10 +695,15 @@ def _visible_primitives(scene: Scene, cam: Cameras) -> list[Primitive]:
 
 
 def render_rays(
-    scene: Scene, o: Tensor, d: Tensor, prims: list[Primitive] | None = None
+    scene: Scene, o: Tensor, d: Tensor, prims: list[Primitive] | None = None, *, style: str = "flat"
 ) -> tuple[Tensor, Tensor]:
     """Colour (M, 3) and hit distance (M,) (inf = sky) of world rays with origins o (M, 3) -- or
-    one shared origin (1, 3), as for a pinhole camera -- and unit directions d (M, 3)."""
+    one shared origin (1, 3), as for a pinhole camera -- and unit directions d (M, 3).
+    ``style``: see the module doc (the per-view exposure of ``"shaded"`` is applied by
+    :func:`render_views`)."""
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+    index = {id(p): k for k, p in enumerate(scene.primitives)}
     dev = d.device
     prims = scene.primitives if prims is None else prims
     shared = o.shape[0] == 1
@@ -675,7 +733,10 @@ def render_rays(
         nl, uv, face = _surface(prim, size, pl, dl)
         nw = nl @ R.T
         albedo = _texture_for(prim, face, uv)
-        rgb[m] = _shade(scene, albedo, nw, om + tm * dm)
+        if style == "shaded":
+            rgb[m] = _shade(scene, albedo, nw, om + tm * dm, -dm, _gloss(scene, index.get(id(prim), k)))
+        else:
+            rgb[m] = _shade(scene, albedo, nw, om + tm * dm)
     sky = ~torch.isfinite(t_best)
     if bool(sky.any()):
         if scene.sky is None:
@@ -695,6 +756,7 @@ def render_views(
     device: str | torch.device | None = None,
     progress: bool = False,
     views_per_batch: int | None = None,
+    style: str = "flat",
 ) -> Views:
     """Ray-cast every view of ``cameras``: RGB in [0, 1] and exact camera-z depth (0 on sky).
 
@@ -702,7 +764,11 @@ def render_views(
     point whose depth is stored). ``views_per_batch`` views are cast together (default: 1 on
     CPU, where one view already fills the cores, and all on other devices); a batch tests the
     union of its views' visible primitives, so the result does not depend on the batching.
+    ``style``: ``"flat"`` or ``"shaded"`` (module doc); shaded views get an exposure gain drawn
+    from the scene seed and the view index.
     """
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
     if not isinstance(cameras, Cameras):
         raise ValueError(f"cameras must be a Cameras, got {type(cameras).__name__}")
     dev = torch.device(device) if device is not None else cameras.device
@@ -732,15 +798,21 @@ def render_views(
             o = c2w[:, None, :3, 3].expand(-1, H * W, -1).reshape(-1, 3)
             seen = [{id(p) for p in _visible_primitives(scene, cam[[k]])} for k in range(len(sel))]
             prims = [p for p in scene.primitives if any(id(p) in s_ for s_ in seen)]
-        rgb, t = render_rays(scene, o, d, prims)
+        rgb, t = render_rays(scene, o, d, prims, style=style)
         z = torch.where(torch.isfinite(t), t * d_cam.reshape(-1, 3)[:, 2], torch.zeros_like(t))
-        images[sel] = rgb.reshape(len(sel), H, W, 3).permute(0, 3, 1, 2)
+        img = rgb.reshape(len(sel), H, W, 3).permute(0, 3, 1, 2)
+        if style == "shaded":
+            gain = torch.tensor([np.random.default_rng([int(scene.seed) & 0x7FFFFFFF, 104729, i]).uniform(
+                math.log(0.8), math.log(1.25)) for i in sel], dtype=torch.float32, device=dev).exp()
+            img = (img * gain.view(-1, 1, 1, 1)).clamp(0.0, 1.0)
+        images[sel] = img
         depths[sel] = z.reshape(len(sel), H, W)
     meta = {
         "dataset": "procedural",
         "scene_kind": scene.kind,
         "seed": scene.seed,
         "generator_version": GENERATOR_VERSION,
+        "style": style,
     }
     return Views(images, cameras.to(device=dev), depths, [f"frame_{i:05d}" for i in range(n)], meta)
 
@@ -755,8 +827,10 @@ def procedural_views(
     *,
     cache_dir: str | Path | None = None,
     device: str | torch.device | None = None,
+    style: str = "flat",
 ) -> Views:
-    """Scene ``make_scene(seed, kind)`` rendered along ``make_trajectory(..., trajectory)``.
+    """Scene ``make_scene(seed, kind)`` rendered along ``make_trajectory(..., trajectory)`` in
+    ``style`` (module doc).
 
     With ``cache_dir`` the result is stored there (safetensors) and read back on the next call
     with the same arguments.
@@ -765,13 +839,13 @@ def procedural_views(
     if cache_dir is not None:
         path = Path(cache_dir) / (
             f"procedural_v{GENERATOR_VERSION}_{kind}_{trajectory}_s{seed}_n{n_views}_"
-            f"{height}x{width}.safetensors"
+            f"{height}x{width}{'' if style == 'flat' else '_' + style}.safetensors"
         )
         if path.is_file():
             return Views.load(path).to(device)
     scene = make_scene(seed, kind)
     cams = make_trajectory(scene, n_views, trajectory, height, width, seed=seed)
-    views = render_views(scene, cams, device=device)
+    views = render_views(scene, cams, device=device, style=style)
     views.meta["trajectory"] = trajectory
     if path is not None:
         views.save(path)

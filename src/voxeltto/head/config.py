@@ -31,11 +31,24 @@ class FeatureDPTConfig(Config):
 
 @dataclass
 class VoxelConfig(Config):
-    """Lifting and voxelisation; lengths are in the normalised scene units (see head.normalize)."""
+    """Lifting and voxelisation; lengths are in the normalised scene units (see head.normalize).
+
+    ``size_unit``: ``"frame"`` (the paper's: ``voxel_size`` is a length in the normalised frame)
+    or ``"footprint"`` (``voxel_size`` is a multiple of the input views' median pixel footprint
+    z / sqrt(fx fy), so the grid follows the image resolution and is the same in every frame:
+    training, posed and unposed runs alike).
+    """
 
     voxel_size: float = 0.002
     conf_percentile: float | None = None  # drop each view's least confident pixels first
     chunk_views: int = 4
+    size_unit: str = "frame"
+
+    def __post_init__(self) -> None:
+        if self.size_unit not in ("frame", "footprint"):
+            raise ConfigError(f"voxel.size_unit must be 'frame' or 'footprint', got {self.size_unit!r}")
+        if not self.voxel_size > 0:
+            raise ConfigError(f"voxel.voxel_size must be positive, got {self.voxel_size}")
 
 
 @dataclass
@@ -47,7 +60,12 @@ class UNetConfig(Config):
 
 @dataclass
 class DecoderConfig(Config):
-    """Self-splitting decoder: every voxel -> ``gaussians_per_voxel`` Gaussians."""
+    """Self-splitting decoder: every voxel -> ``gaussians_per_voxel`` Gaussians.
+
+    ``scale_unit``: the length the ``scale_*_voxels`` bounds and prior are counted in: ``"voxel"``
+    (the voxel size) or ``"footprint"`` (each voxel's mean pixel footprint u_v, so an untrained
+    Gaussian covers the same fraction of a pixel at any resolution and voxel size).
+    """
 
     gaussians_per_voxel: int = 2
     hidden: int = 64
@@ -58,8 +76,11 @@ class DecoderConfig(Config):
     scale_prior_voxels: float = 1.0  # the untrained head's scale
     opacity_prior: float = 0.9  # the untrained head's opacity
     split_spread_voxels: float = 0.25  # fixed offsets that tell the n children apart at init
+    scale_unit: str = "voxel"
 
     def __post_init__(self) -> None:
+        if self.scale_unit not in ("voxel", "footprint"):
+            raise ConfigError(f"decoder.scale_unit must be 'voxel' or 'footprint', got {self.scale_unit!r}")
         if self.gaussians_per_voxel not in (1, 2, 4):
             raise ConfigError(f"gaussians_per_voxel must be 1, 2 or 4, got {self.gaussians_per_voxel}")
         if not 0 <= self.sh_degree <= 3:

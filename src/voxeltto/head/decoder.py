@@ -6,7 +6,8 @@ outputs exactly its prior and already renders the lifted colour point cloud:
 * geometry -> per child: centre offset, rotation, scale, opacity.
   centre = x_v + B s tanh(o + atanh(p_k / B)) (|offset| <= B voxels per axis, prior p_k: small
   fixed offsets that tell the children apart, so they can diverge under training);
-  scale = s (lo + (hi - lo) sigmoid(r + b)) (bounded; prior about one voxel);
+  scale = u (lo + (hi - lo) sigmoid(r + b)) (bounded; u = the voxel size s, or with
+  ``scale_unit="footprint"`` the voxel's mean pixel footprint u_v; prior ``scale_prior_voxels`` u);
   opacity = sigmoid(r + logit(prior)); rotation = normalise((1, 0, 0, 0) + r).
 * appearance -> SH of degree d; the DC band starts at the voxel's mean colour a_v.
 
@@ -73,10 +74,19 @@ class SelfSplittingDecoder(nn.Module):
         self.scale_bias = math.log((p - lo) / (hi - p))
         self.opacity_bias = math.log(cfg.opacity_prior / (1 - cfg.opacity_prior))
 
-    def forward(self, feats: Tensor, centers: Tensor, colors: Tensor, voxel_size: float) -> DecodedGaussians:
-        """feats: (V, C); centers x_v: (V, 3); colors a_v: (V, 3) in [0, 1]; voxel_size s."""
+    def forward(self, feats: Tensor, centers: Tensor, colors: Tensor, voxel_size: float,
+                footprint: Tensor | None = None) -> DecodedGaussians:
+        """feats: (V, C); centers x_v: (V, 3); colors a_v: (V, 3) in [0, 1]; voxel_size s;
+        footprint u_v: (V,) mean pixel footprints (needed with ``scale_unit="footprint"``)."""
         cfg = self.cfg
         V, n, s = feats.shape[0], cfg.gaussians_per_voxel, float(voxel_size)
+        if cfg.scale_unit == "footprint":
+            if footprint is None or footprint.shape != (V,):
+                raise ValueError("decoder.scale_unit='footprint' needs each voxel's pixel footprint (V,): "
+                                 "voxelize points lifted by lift_points")
+            unit = footprint.detach().to(feats)[:, None, None]
+        else:
+            unit = s
         g = self.geometry(feats).view(V, n, _GEOM)
         off, q, sc, op = g[..., :3], g[..., 3:7], g[..., 7:10], g[..., 10]
         B = cfg.offset_voxels
@@ -84,7 +94,7 @@ class SelfSplittingDecoder(nn.Module):
         quats = q + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
         quats = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         lo, hi = cfg.scale_min_voxels, cfg.scale_max_voxels
-        scales = s * (lo + (hi - lo) * torch.sigmoid(sc + self.scale_bias))
+        scales = unit * (lo + (hi - lo) * torch.sigmoid(sc + self.scale_bias))
         opac = torch.sigmoid(op + self.opacity_bias)
         sh = self.appearance(feats).view(V, n, self.k, 3)
         dc = rgb_to_sh(colors)[:, None, None, :]

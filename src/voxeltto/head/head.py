@@ -12,6 +12,7 @@ from voxeltto.core.cameras import Cameras
 from .config import HeadConfig
 from .decoder import DecodedGaussians, SelfSplittingDecoder
 from .feature_dpt import FeatureDPT
+from .lift import pixel_footprint
 from .sparse import SparseTensor
 from .unet import SparseUNet
 from .voxelize import Voxels, lift_and_voxelize
@@ -44,11 +45,23 @@ class VoxelHead(nn.Module):
         self.unet = SparseUNet(cfg.dpt.feature_dim + 7, cfg.unet)
         self.decoder = SelfSplittingDecoder(cfg.unet.channels[0], cfg.decoder)
 
+    def resolve_voxel_size(self, depth: Tensor, cameras: Cameras) -> float:
+        """The voxel edge in the frame of ``depth`` / ``cameras``: ``voxel.voxel_size`` itself, or with
+        ``voxel.size_unit="footprint"`` that many times the median pixel footprint of the valid pixels."""
+        c = self.cfg.voxel
+        if c.size_unit == "frame":
+            return float(c.voxel_size)
+        fp = pixel_footprint(depth.detach(), cameras.K.to(depth))
+        ok = torch.isfinite(fp) & (fp > 0)
+        if not bool(ok.any()):
+            raise ValueError("no valid pixels to lift (all depths non-finite or non-positive)")
+        return float(c.voxel_size * fp[ok].median())
+
     def voxelize(self, pixel_feats: Tensor, images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
                  voxel_size: float | None = None) -> Voxels:
         c = self.cfg.voxel
-        return lift_and_voxelize(depth, conf, images, pixel_feats, cameras,
-                                 c.voxel_size if voxel_size is None else voxel_size,
+        vs = self.resolve_voxel_size(depth, cameras) if voxel_size is None else voxel_size
+        return lift_and_voxelize(depth, conf, images, pixel_feats, cameras, vs,
                                  chunk_views=c.chunk_views, conf_percentile=c.conf_percentile)
 
     def refine(self, voxels: Voxels) -> Tensor:
@@ -58,7 +71,7 @@ class VoxelHead(nn.Module):
         return self.unet(x).feats
 
     def decode(self, feats: Tensor, voxels: Voxels) -> DecodedGaussians:
-        return self.decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size)
+        return self.decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size, voxels.footprint)
 
     def forward(self, feats: list[Tensor], images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
                 voxel_size: float | None = None) -> HeadOutput:

@@ -15,19 +15,22 @@ from torch import Tensor
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import backproject_depth, check_shape
 
-__all__ = ["PointCloud", "confidence_to_weight", "lift_points", "percentile_mask"]
+__all__ = ["PointCloud", "confidence_to_weight", "lift_points", "percentile_mask", "pixel_footprint"]
 
 MIN_WEIGHT = 1e-6
 
 
 @dataclass
 class PointCloud:
-    """P lifted pixels. points (P, 3) world; colors (P, 3) in [0, 1]; feats (P, C); weights (P,) in (0, 1]."""
+    """P lifted pixels. points (P, 3) world; colors (P, 3) in [0, 1]; feats (P, C); weights (P,) in (0, 1];
+    footprints (P,) or None: each pixel's footprint, the world length one pixel spans at its depth
+    (z / sqrt(fx fy), same units as points), which :class:`~voxeltto.head.voxelize.Voxels` averages."""
 
     points: Tensor
     colors: Tensor
     feats: Tensor
     weights: Tensor
+    footprints: Tensor | None = None
 
     def __len__(self) -> int:
         return self.points.shape[0]
@@ -51,6 +54,12 @@ def percentile_mask(conf: Tensor, percentile: float) -> Tensor:
     return conf > thr.view(n, 1, 1)
 
 
+def pixel_footprint(depth: Tensor, K: Tensor) -> Tensor:
+    """(N, H, W) world length of one pixel at each pixel's depth: ``z / sqrt(fx fy)`` (K: (N, 3, 3))."""
+    f = (K[:, 0, 0] * K[:, 1, 1]).clamp_min(1e-12).sqrt().to(depth)
+    return depth / f.view(-1, 1, 1)
+
+
 def lift_points(
     depth: Tensor,
     conf: Tensor,
@@ -67,7 +76,8 @@ def lift_points(
     images: (N, 3, H, W) in [0, 1]; feats: (N, C, H, W); cameras: N cameras of size H x W;
     conf_percentile: drop each view's pixels below this confidence percentile;
     mask: optional (N, H, W) bool of pixels to keep. Pixels with non-finite or non-positive
-    depth are always dropped. Points are ordered view-major, then row-major.
+    depth are always dropped. Points are ordered view-major, then row-major. Every point carries
+    its pixel footprint (:func:`pixel_footprint`, detached: a unit, not a quantity to train).
     """
     check_shape("depth", depth, None, None, None)
     if depth.dim() != 3:
@@ -99,4 +109,5 @@ def lift_points(
         colors=images.permute(0, 2, 3, 1).reshape(-1, 3)[idx],
         feats=feats.permute(0, 2, 3, 1).reshape(-1, feats.shape[1])[idx],
         weights=confidence_to_weight(conf).reshape(-1)[idx],
+        footprints=pixel_footprint(depth.detach(), cameras.K).reshape(-1)[idx],
     )

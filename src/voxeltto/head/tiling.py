@@ -353,11 +353,12 @@ def decode_chunked(decoder: SelfSplittingDecoder, feats: Tensor, voxels: Voxels,
     (rows v n .. v n + n - 1 of voxel v) as one call. feats: (V, C) U-Net output."""
     V = feats.shape[0]
     if max_voxels is None or V <= max_voxels:
-        return decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size)
+        return decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size, voxels.footprint)
     if max_voxels < 1:
         raise ValueError(f"max_voxels must be positive, got {max_voxels}")
     parts = [(a, decoder(feats[a:a + max_voxels], voxels.centers[a:a + max_voxels],
-                         voxels.colors[a:a + max_voxels], voxels.voxel_size))
+                         voxels.colors[a:a + max_voxels], voxels.voxel_size,
+                         None if voxels.footprint is None else voxels.footprint[a:a + max_voxels]))
              for a in range(0, V, max_voxels)]
     return DecodedGaussians(
         Gaussians.cat([p.gaussians for _, p in parts]),

@@ -4,7 +4,9 @@ For every occupied voxel v (grid index floor(p / voxel_size)):
 
 * x_v = sum(w p) / sum(w)  (the weighted mean point, not the voxel centre),
 * a_v, f_v: the same weighted means of colour and feature,
-* k_v = min of w over its points (a voxel is as trustworthy as its worst pixel).
+* k_v = min of w over its points (a voxel is as trustworthy as its worst pixel),
+* u_v = sum(w u) / sum(w): the weighted mean pixel footprint u = z / sqrt(fx fy) of its points
+  (the world length a pixel of the views that made the voxel spans; when the clouds carry it).
 
 This differs on purpose from VolSplat (unweighted mean) and AnySplat (softmax of a learned
 logit): the VFM's own confidence decides, and it stays differentiable in p, a, f and w (the
@@ -40,7 +42,8 @@ class Voxels:
 
     coords: (V, 3) int64 grid index; centers: (V, 3) weighted mean point x_v; colors: (V, 3);
     feats: (V, C); conf: (V,) min point weight k_v; weight_sum: (V,) sum of weights;
-    counts: (V,) int64 points per voxel; voxel_size: edge length in the same units as centers.
+    counts: (V,) int64 points per voxel; voxel_size: edge length in the same units as centers;
+    footprint: (V,) weighted mean pixel footprint u_v (same units), or None when the points had none.
     """
 
     coords: Tensor
@@ -51,6 +54,7 @@ class Voxels:
     weight_sum: Tensor
     counts: Tensor
     voxel_size: float
+    footprint: Tensor | None = None
 
     def __len__(self) -> int:
         return self.coords.shape[0]
@@ -100,16 +104,23 @@ class VoxelAccumulator:
         self.sums: Tensor | None = None  # (V, 1 + 3 + 3 + C): sum w, sum w p, sum w a, sum w f
         self.mins: Tensor | None = None
         self.counts: Tensor | None = None
+        self.fps: Tensor | None = None  # (V,) sum w u (pixel footprints), when the clouds carry them
+        self.has_fp: bool | None = None
         self.out_dtype: torch.dtype | None = None
         self.feat_dim: int | None = None
         self.device: torch.device | None = None
 
     def add(self, cloud: PointCloud) -> None:
         p, a, f, w = cloud.points, cloud.colors, cloud.feats, cloud.weights
+        has_fp = cloud.footprints is not None
         if self.feat_dim is None:
             self.feat_dim, self.out_dtype, self.device = f.shape[1], p.dtype, p.device
+            self.has_fp = has_fp
         elif f.shape[1] != self.feat_dim:
             raise ValueError(f"feature width changed between chunks: {self.feat_dim} -> {f.shape[1]}")
+        elif has_fp != self.has_fp:
+            raise ValueError("some chunks carry pixel footprints and some do not: "
+                             "lift every chunk the same way")
         if len(cloud) == 0:
             return
         if bool((w <= 0).any()):
@@ -122,17 +133,23 @@ class VoxelAccumulator:
         uniq, order, lengths = _segments(keys)
         sums = torch.segment_reduce(data[order], "sum", lengths=lengths, axis=0, unsafe=True)
         mins = torch.segment_reduce(w.to(dt)[order], "min", lengths=lengths, axis=0, unsafe=True)
-        self._merge(uniq, sums, mins, lengths)
+        fps = None
+        if has_fp:
+            fps = torch.segment_reduce((w.to(dt) * cloud.footprints.detach().to(dt))[order], "sum",
+                                       lengths=lengths, axis=0, unsafe=True)
+        self._merge(uniq, sums, mins, lengths, fps)
 
-    def add_points(self, points: Tensor, colors: Tensor, feats: Tensor, weights: Tensor) -> None:
+    def add_points(self, points: Tensor, colors: Tensor, feats: Tensor, weights: Tensor,
+                   footprints: Tensor | None = None) -> None:
         """Validated :meth:`add` for one window of lifted points (the long-sequence entry point).
 
         points: (P, 3) world, in the frame every window shares (chain the window's Sim(3) first);
         colors: (P, 3); feats: (P, C); weights: (P,) > 0 (``confidence_to_weight`` of the VFM's
-        confidence). P may be 0. Every window must have the same C, dtype and device as the first;
-        a mismatch raises ``ValueError`` naming the input. Only per-voxel sums are kept, so the
-        window's tensors can be freed as soon as this returns (under ``torch.no_grad``; with
-        autograd the sums keep the window's graph alive).
+        confidence); footprints: optional (P,) pixel footprints (every window or none). P may be
+        0. Every window must have the same C, dtype and device as the first; a mismatch raises
+        ``ValueError`` naming the input. Only per-voxel sums are kept, so the window's tensors
+        can be freed as soon as this returns (under ``torch.no_grad``; with autograd the sums keep
+        the window's graph alive).
 
         The result is exactly :func:`voxelize` of the concatenation of all windows, points that
         overlapping windows both contain counted twice: sum w, sum w p, sum w a, sum w f are added
@@ -142,7 +159,10 @@ class VoxelAccumulator:
         if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be a (P, 3) tensor, got {_shape(points)}")
         P = points.shape[0]
-        for name, x, want in (("colors", colors, (P, 3)), ("weights", weights, (P,))):
+        checks = [("colors", colors, (P, 3)), ("weights", weights, (P,))]
+        if footprints is not None:
+            checks.append(("footprints", footprints, (P,)))
+        for name, x, want in checks:
             if not isinstance(x, Tensor) or tuple(x.shape) != want:
                 raise ValueError(f"{name} must have shape {want} to match points, got {_shape(x)}")
         if not isinstance(feats, Tensor) or feats.dim() != 2 or feats.shape[0] != P:
@@ -163,7 +183,7 @@ class VoxelAccumulator:
         if P and not bool(torch.isfinite(points).all()):
             raise ValueError("points contain NaN or inf; drop invalid pixels before accumulating "
                              "(lift_points does)")
-        self.add(PointCloud(points, colors, feats, weights))
+        self.add(PointCloud(points, colors, feats, weights, footprints))
 
     @property
     def num_voxels(self) -> int:
@@ -172,12 +192,12 @@ class VoxelAccumulator:
 
     def state_nbytes(self) -> int:
         """Bytes held by the running sums: O(voxels), independent of how many points were added."""
-        return sum(int(t.numel() * t.element_size()) for t in (self.keys, self.sums, self.mins, self.counts)
-                   if t is not None)
+        return sum(int(t.numel() * t.element_size())
+                   for t in (self.keys, self.sums, self.mins, self.counts, self.fps) if t is not None)
 
-    def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor) -> None:
+    def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor, fps: Tensor | None) -> None:
         if self.keys is None:
-            self.keys, self.sums, self.mins, self.counts = keys, sums, mins, counts
+            self.keys, self.sums, self.mins, self.counts, self.fps = keys, sums, mins, counts, fps
             return
         allk = torch.cat([self.keys, keys])
         uniq, order, lengths = _segments(allk)
@@ -188,6 +208,9 @@ class VoxelAccumulator:
         inv = torch.repeat_interleave(torch.arange(len(uniq), device=allk.device), lengths)
         cnt = torch.zeros(len(uniq), dtype=torch.long, device=allk.device)
         self.counts = cnt.index_add_(0, inv, torch.cat([self.counts, counts])[order])
+        if fps is not None:
+            self.fps = torch.segment_reduce(torch.cat([self.fps, fps])[order], "sum", lengths=lengths,
+                                            axis=0, unsafe=True)
         self.keys = uniq
 
     def result(self) -> Voxels:
@@ -199,7 +222,7 @@ class VoxelAccumulator:
                 return torch.zeros(*shape, dtype=dtype, device=self.device)
 
             return Voxels(z(0, 3, dtype=torch.long), z(0, 3), z(0, 3), z(0, self.feat_dim), z(0), z(0),
-                          z(0, dtype=torch.long), self.voxel_size)
+                          z(0, dtype=torch.long), self.voxel_size, z(0) if self.has_fp else None)
         s = self.sums
         wsum = s[:, :1]
         return Voxels(
@@ -211,6 +234,7 @@ class VoxelAccumulator:
             weight_sum=wsum[:, 0].to(out),
             counts=self.counts,
             voxel_size=self.voxel_size,
+            footprint=None if self.fps is None else (self.fps / wsum[:, 0]).to(out),
         )
 
 

@@ -107,7 +107,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     pose_w2c = torch.zeros(n, 4, 4)  # posed: the adapted prediction per view (pose errors)
     placed = torch.zeros(n, dtype=torch.bool)
     vcfg = model.head.cfg.voxel
-    acc = VoxelAccumulator(vcfg.voxel_size)
+    acc: VoxelAccumulator | None = None  # its voxel size comes from the first window (size_unit="footprint")
     u2h = None
     if cameras is not None:  # the TTO frame of all given cameras, computed as run_tto computes it
         _, _, g = first_camera_frame(cameras.w2c.detach().double())
@@ -158,6 +158,8 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
                 for key in ("loss", "rot_err_deg", "trans_err"):
                     if key in h[0]:
                         entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
+        if acc is None:
+            acc = VoxelAccumulator(model.head.resolve_voxel_size(depth[loc_new], lift_cams[loc_new]))
         with torch.no_grad():
             pixel_feats = model.head.feature_dpt(feats_vfm, imgs)
             for a in range(0, len(loc_new), vcfg.chunk_views):  # as lift_and_voxelize does

@@ -39,6 +39,9 @@ class LossConfig(Config):
     ssim: float = 1.0            # 1 - SSIM(rendered RGB, image)
     align_mode: Literal["scale", "scale_shift", "none"] = "scale"
     render_mode: RenderMode = "V"
+    # "none": depth L1s in the clip's units (the paper's form); "mean": both depth terms divided by
+    # the clip's mean valid ground-truth depth, so clips of metres and of tens of metres weigh alike
+    depth_norm: Literal["none", "mean"] = "none"
 
 
 @dataclass
@@ -71,12 +74,14 @@ class DatasetSpec(Config):
     ``*.safetensors`` files written by :meth:`voxeltto.data.views.Views.save`, one scene each;
     ``toy``: the toy task's images. Other kinds are read through ``voxeltto.data`` readers.
     ``scenes``: procedural only, the scene kinds to draw from (default all: room, object,
-    outdoor, picked by the clip seed)."""
+    outdoor, picked by the clip seed); ``style``: procedural only, ``flat`` or ``shaded`` (shadows,
+    highlights, exposure changes: :mod:`voxeltto.data.procedural`)."""
 
     kind: str = "procedural"
     path: str | None = None
     weight: float = 1.0
     scenes: list[str] | None = None
+    style: str = "flat"
 
 
 @dataclass

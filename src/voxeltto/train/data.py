@@ -67,8 +67,13 @@ class ToySource(ClipSource):
 class ProceduralSource(ClipSource):
     name = "procedural"
 
-    def __init__(self, cache_dir: str | None = None, scenes: list[str] | None = None):
+    def __init__(self, cache_dir: str | None = None, scenes: list[str] | None = None, style: str = "flat"):
         from voxeltto.data import procedural_views  # noqa: F401 (fail early if missing)
+        from voxeltto.data.procedural import STYLES
+
+        if style not in STYLES:
+            raise ConfigError(f"procedural style {style!r}: expected one of {list(STYLES)}")
+        self.style = style
 
         self.cache_dir = cache_dir
         self.scenes = tuple(scenes) if scenes else _SCENE_KINDS
@@ -81,7 +86,7 @@ class ProceduralSource(ClipSource):
 
         kind = self.scenes[seed % len(self.scenes)]
         return procedural_views(seed, n_frames, height, width, kind=kind, trajectory="video",
-                                cache_dir=self.cache_dir)
+                                cache_dir=self.cache_dir, style=self.style)
 
 
 class ViewsFolderSource(ClipSource):
@@ -122,7 +127,7 @@ def build_sources(cfg: DataConfig) -> list[ClipSource]:
         elif spec.kind == "procedural":
             if spec.path is not None:  # optional disk cache
                 Path(spec.path).mkdir(parents=True, exist_ok=True)
-            out.append(ProceduralSource(spec.path, spec.scenes))
+            out.append(ProceduralSource(spec.path, spec.scenes, spec.style))
         elif spec.kind == "views":
             _check_readable_dir(spec, i)
             out.append(ViewsFolderSource(spec.path))

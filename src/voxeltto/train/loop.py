@@ -290,7 +290,7 @@ class Trainer:
             was = self.task.training
             self.task.eval()
             rng = torch.get_rng_state()
-            losses, psnrs, grids = [], [], []
+            losses, psnrs, tgt_psnrs, grids = [], [], [], []
             part_sums: dict[str, float] = {}
             for ref in val_plan(self.cfg.data):
                 loss, parts, pred, views = self._clip_loss(self.task, ref, -1)
@@ -299,6 +299,11 @@ class Trainer:
                     part_sums[k] = part_sums.get(k, 0.0) + float(v)
                 if isinstance(pred, TrainPrediction):
                     psnrs.append(float(psnr(pred.rgb.float(), views.images, reduction="mean")))
+                    split = getattr(self.task, "split", None)
+                    tgt = split(len(views))[1] if split is not None else []
+                    if tgt:  # the held-out views alone: novel-view quality
+                        tgt_psnrs.append(float(psnr(pred.rgb[tgt].float(), views.images[tgt],
+                                                    reduction="mean")))
                     dep = depth_to_rgb(pred.depth.float(), pred.valid_mask())
                     grids += [views.images, pred.rgb.float(), dep]
             torch.set_rng_state(rng)
@@ -308,6 +313,8 @@ class Trainer:
             if psnrs:
                 row["psnr"] = sum(psnrs) / len(psnrs)
                 save_image_grid(self.p.out_dir / "val" / f"step_{self.step:08d}.png", grids)
+            if tgt_psnrs:
+                row["psnr_target"] = sum(tgt_psnrs) / len(tgt_psnrs)
             if log is not None:
                 log.write(row)
         barrier(self.info)

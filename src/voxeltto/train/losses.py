@@ -19,6 +19,10 @@ depth by a per-view least-squares fit over the valid pixels, computed without gr
 
 The term is then the masked mean of ``|D - target|``. It therefore asks the rendered depth to
 have the VFM's *shape* (relative depth) while the ground-truth term fixes its scale.
+
+Depth units. With ``depth_norm="mean"`` both depth terms are divided by the clip's mean valid
+ground-truth depth (a constant, no gradient), so an outdoor clip of tens of metres and a room of
+a few metres weigh alike; ``"none"`` (default, the paper's form) keeps the clip's units.
 """
 
 from __future__ import annotations
@@ -124,6 +128,11 @@ def head_loss(pred: TrainPrediction, images: Tensor, gt_depth: Tensor | None, cf
                          f"got {tuple(depth.shape)}")
     valid = pred.valid_mask() & torch.isfinite(depth)
     zero = depth.new_zeros(())
+    norm = 1.0
+    if getattr(cfg, "depth_norm", "none") == "mean" and gt_depth is not None:
+        ok = _ref_ok(gt_depth)
+        if bool(ok.any()):
+            norm = float(gt_depth[ok].double().mean())
     parts: dict[str, Tensor] = {}
     parts["rgb"] = (rgb - images).abs().mean() if cfg.rgb > 0 else zero
     parts["ssim"] = ssim_loss(rgb, images) if cfg.ssim > 0 else zero
@@ -131,14 +140,14 @@ def head_loss(pred: TrainPrediction, images: Tensor, gt_depth: Tensor | None, cf
         if gt_depth.shape != depth.shape:
             raise ValueError(f"ground-truth depth {tuple(gt_depth.shape)} != rendered {tuple(depth.shape)}")
         gt = gt_depth.to(depth.dtype)
-        parts["depth"] = masked_l1(depth, gt, valid & _ref_ok(gt))
+        parts["depth"] = masked_l1(depth / norm, gt / norm, valid & _ref_ok(gt))
     else:
         parts["depth"] = zero
     if pred.vfm_depth is not None and cfg.align > 0:
         vfm = pred.vfm_depth.to(depth.dtype).detach()
         m = valid & _ref_ok(vfm)
         target = align_depth(vfm, depth.detach(), m, cfg.align_mode)
-        parts["align"] = masked_l1(depth, target, m)
+        parts["align"] = masked_l1(depth / norm, target / norm, m)
     else:
         parts["align"] = zero
     total = (cfg.depth * parts["depth"] + cfg.align * parts["align"] + cfg.rgb * parts["rgb"]
