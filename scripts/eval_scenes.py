@@ -19,7 +19,8 @@ even / odd views) or ``--procedural room:10,object:5,outdoor:5`` (generated, see
         --out runs/eval_procedural
     python scripts/eval_scenes.py --scenes data/pathtraced --weights trained=... --out runs/eval_pt
 
-Writes ``results.json`` (every scene and row) and ``table.md`` (means per scene kind and overall);
+Writes ``results.json`` (every scene and row) and ``table.md`` (means per scene kind and overall;
+"PSNR (surfaces)": over the pixels with ground-truth depth, where the oracle is a bound);
 depth refinement and free-space filter as the route sets them (``--no-refine`` turns refinement off).
 """
 
@@ -64,6 +65,7 @@ def _scenes(args):
 
 def _run_row(row, backend, inputs, test, opts):
     from voxeltto.cli.demo import GroundTruthDepthBackend
+    from voxeltto.metrics.image import psnr
     from voxeltto.pipeline import reconstruct
     from voxeltto.pipeline.run import evaluate_views
 
@@ -75,9 +77,13 @@ def _run_row(row, backend, inputs, test, opts):
     else:
         rec = reconstruct(posed_in, opts, backend=backend)
     cams = inputs.cameras if row == "unposed" else None
-    m, _, _ = evaluate_views(rec, test, input_cameras=cams, renderer=opts.renderer)
+    m, renders, _ = evaluate_views(rec, test, input_cameras=cams, renderer=opts.renderer)
     tto = rec.summary.get("tto") or {}
     out = {k: float(v) for k, v in m.items()}
+    if test.depths is not None:  # on surface pixels only (sky / background has no depth, and the
+        # geometry oracle lifts none there, so its full-image PSNR is no bound on those pixels)
+        fg = test.depths.cpu() > 0
+        out["PSNR_fg"] = float(psnr(renders, test.images.float().cpu(), mask=fg, reduction="mean"))
     for key in ("rot_err_deg", "trans_err"):
         if isinstance(tto.get(key), (list, tuple)) and tto[key]:
             out[key] = float(tto[key][-1])
@@ -143,8 +149,8 @@ def table(results) -> str:
     kinds = sorted({r["kind"] for r in results}) + ["all"]
     labels = list(dict.fromkeys(r["weights"] for r in results))
     rows = list(dict.fromkeys(r["row"] for r in results))
-    lines = ["| kind | weights | row | scenes | test PSNR | test SSIM | test AbsRel |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| kind | weights | row | scenes | test PSNR | PSNR (surfaces) | test SSIM | test AbsRel |",
+             "|---|---|---|---|---|---|---|---|"]
     for kind in kinds:
         for label in labels:
             for row in rows:
@@ -158,7 +164,7 @@ def table(results) -> str:
                     return sum(vals) / len(vals) if vals else float("nan")
 
                 lines.append(f"| {kind} | {label} | {row} | {len(sel)} | {mean('PSNR'):.2f} | "
-                             f"{mean('SSIM'):.3f} | {mean('AbsRel'):.3f} |")
+                             f"{mean('PSNR_fg'):.2f} | {mean('SSIM'):.3f} | {mean('AbsRel'):.3f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1,6 +1,7 @@
-"""Demo weights (issue 11): the posed-clip share of VFM pre-training, and the bundled ``tiny``
+"""Demo weights (issues 11, 17): the posed-clip share of VFM pre-training, and the bundled ``tiny``
 weights (load; on unseen procedural rooms: the issue's targets where reached, regression bounds
-where not, and better than the same model untrained)."""
+where not, better than the same model untrained, and the trained head better than its seeded
+initialisation)."""
 
 from __future__ import annotations
 
@@ -146,3 +147,48 @@ def test_demo_targets_on_unseen_scenes(backends, seed):
     assert own["AbsRel"] < own_untrained["AbsRel"] - MARGIN_ABSREL_POSED, (own, own_untrained)
     assert posed["AbsRel"] < own["AbsRel"], (posed, own)  # and the refinement helps
     assert posed["rot_before"] < untrained["posed"]["rot_before"] - MARGIN_ROT_DEG
+
+
+# --- issue 17: the trained head against its seeded initialisation -------------------------------
+
+# Posed run, default route, depth refinement off, shaded procedural scenes at 112 px (the preset's
+# size), 8 input + 8 held-out views, 20 TTO steps; the same VFM in both. Measured with the bundled
+# weights (docs/demo_weights.md, "Head training"): room 2468 22.00 vs 21.14 dB (+0.86), object 97531
+# 15.12 vs 14.75 dB (+0.37); over 20 unseen scenes +0.65 dB. The margin leaves room for float noise.
+HEAD_SEEDS = ((2468, "room"), (97531, "object"))
+HEAD_MARGIN_DB = 0.2  # trained minus seeded test-view PSNR, each seed
+
+
+def _seeded_backend():
+    """The bundled VFM with the head at its seeded initialisation (as load_backend builds it)."""
+    from voxeltto.model import VoxelTTO
+    from voxeltto.pipeline import load_backend
+
+    backend = load_backend("tiny", None)
+    torch.manual_seed(0)
+    backend.model.head.load_state_dict(VoxelTTO.from_preset("tiny").head.state_dict())
+    return backend
+
+
+def _posed_psnr(backend, seed: int, kind: str) -> float:
+    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+    from voxeltto.pipeline import ReconstructOptions, evaluate_views, reconstruct
+
+    scene = make_scene(seed, kind)
+    views = render_views(scene, make_trajectory(scene, 16, "video", 112, 112, seed=seed), style="shaded")
+    inputs, test = views.select(list(range(0, 16, 2))), views.select(list(range(1, 16, 2)))
+    inputs.meta = {**inputs.meta, "has_cameras": True}
+    opts = ReconstructOptions(preset="tiny", tto_steps=20, progress=False, depth_refine=False)
+    m, _, _ = evaluate_views(reconstruct(inputs, opts, backend=backend), test)
+    return float(m["PSNR"])
+
+
+@pytest.mark.parametrize(("seed", "kind"), HEAD_SEEDS)
+def test_trained_head_beats_its_seeded_initialisation(seed, kind):
+    from voxeltto.pipeline import load_backend
+
+    torch.set_num_threads(1)
+    trained = _posed_psnr(load_backend("tiny", None), seed, kind)
+    seeded = _posed_psnr(_seeded_backend(), seed, kind)
+    print(f"{kind} {seed}: trained {trained:.2f} dB, seeded {seeded:.2f} dB")
+    assert trained >= seeded + HEAD_MARGIN_DB, (trained, seeded)
