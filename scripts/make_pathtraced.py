@@ -1382,6 +1382,22 @@ def _complete(folder: Path, seed: int, spp: int, res: int, n_views: int) -> bool
 # --------------------------------------------------------------------------------------------
 # a numerical check of the camera conventions (the tests do the same at tiny sizes)
 # --------------------------------------------------------------------------------------------
+def emissive_ball_scene(mi, center: np.ndarray, radius: float):
+    """A scene of one emissive sphere (radiance 1) and nothing else: the camera-convention probe."""
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 1},
+            "ball": {
+                "type": "sphere",
+                "center": np.asarray(center, dtype=float).tolist(),
+                "radius": float(radius),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            },
+        }
+    )
+
+
 def self_check(threads: int = 1, height: int = 48, width: int = 64) -> dict[str, float]:
     """An emissive sphere at a known point and a tilted plane: the sphere's pixel centroid against
     the OpenCV projection, the depth at it against camera z, the plane's depth against analytic z."""
@@ -1393,18 +1409,7 @@ def self_check(threads: int = 1, height: int = 48, width: int = 64) -> dict[str,
     Xc = w2c[:3, :3] @ X + w2c[:3, 3]
     uv = (K @ Xc)[:2] / Xc[2]
     r = 0.05
-    scene = mi.load_dict(
-        {
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": 1},
-            "ball": {
-                "type": "sphere",
-                "center": X.tolist(),
-                "radius": r,
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
-            },
-        }
-    )
+    scene = emissive_ball_scene(mi, X, r)
     img = render_linear(mi, scene, w2c, K, height, width, spp=256)[..., 0]
     v, u = np.mgrid[0:height, 0:width] + 0.5
     cen = np.array([(img * u).sum(), (img * v).sum()]) / img.sum()

@@ -48,18 +48,7 @@ def test_emissive_sphere_lands_on_the_opencv_projection(mp, mi, dx, dy):
     Xc = w2c[:3, :3] @ X + w2c[:3, 3]
     uv = (K @ Xc)[:2] / Xc[2]
     r = 0.08
-    scene = mi.load_dict(
-        {
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": 1},
-            "ball": {
-                "type": "sphere",
-                "center": X.tolist(),
-                "radius": r,
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
-            },
-        }
-    )
+    scene = mp.emissive_ball_scene(mi, X, r)
     img = mp.render_linear(mi, scene, w2c, K, H, W, spp=64)[..., 0]
     v, u = np.mgrid[0:H, 0:W] + 0.5
     cen = np.array([(img * u).sum(), (img * v).sum()]) / img.sum()
