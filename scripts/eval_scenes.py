@@ -105,6 +105,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-refine", action="store_true", help="depth refinement off in every row")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--limit", type=int, default=None, help="only the first N scenes")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="model config override for every weights, e.g. tto.refine_span=5.0 (repeatable)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -117,9 +119,10 @@ def main(argv=None) -> int:
     weights = [w.split("=", 1) for w in args.weights]
     backends = {}
     for label, spec in weights:
-        backends[(label, "default")] = load_backend("tiny", spec, "cpu")
+        backends[(label, "default")] = load_backend("tiny", spec, "cpu", overrides=args.override)
         if "paper" in rows:
-            backends[(label, "paper")] = load_backend("tiny", spec, "cpu", route="paper")
+            backends[(label, "paper")] = load_backend("tiny", spec, "cpu", overrides=args.override,
+                                                      route="paper")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = []
