@@ -64,8 +64,9 @@ def test_fixed_scale_is_not_refitted():
 
 # Issue 11's targets for the posed (TTO) run on unseen rooms: test-view PSNR >= 24 dB, depth
 # AbsRel <= 5 %, TTO lowering the rotation error >= 3x, posed beating unposed; all four are checked
-# as the issue states them. Measured with the bundled weights at the demo's 56x84, 20 TTO steps
-# (docs/demo_weights.md, "Demo metrics"), seeds 2468 / 97531, trained: posed test PSNR 30.69 /
+# as the issue states them. Measured with the issue-11 file at the demo's 56x84, 20 TTO steps
+# (docs/demo_weights.md, "Demo metrics"; the issue-17 file, trained head, passes the same checks:
+# seed 2468 posed 30.85 dB / 0.025 in the demo), seeds 2468 / 97531, trained: posed test PSNR 30.69 /
 # 28.54 dB, AbsRel 0.029 / 0.030 (0.069 / 0.065 without the photometric refinement; untrained
 # 0.103 / 0.149), rotation error 12.19 -> 1.27 / 12.53 -> 3.85 deg (9.6x / 3.3x; over 30 random
 # rooms 25 reach 3x, scripts/tto_rooms.py), unposed test PSNR 18.69 / 10.06 (untrained 15.22 / 4.83).
