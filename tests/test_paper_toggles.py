@@ -3,9 +3,7 @@ Markdown table, and the seed check against the tiny weights' training clips."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,12 +13,8 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "paper_toggles.py"
 
 
 @pytest.fixture(scope="module")
-def pt():
-    spec = importlib.util.spec_from_file_location("paper_toggles", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_toggles"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+def pt(load_script):
+    return load_script("paper_toggles")
 
 
 def test_rows_are_planned_from_the_preset(pt):

@@ -5,10 +5,8 @@ determinism by seed, and the output layout read back by Views.load and the camer
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,16 +14,10 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "make_pathtraced.py"
-
 
 @pytest.fixture(scope="module")
-def mp():
-    spec = importlib.util.spec_from_file_location("make_pathtraced", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["make_pathtraced"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+def mp(load_script):
+    return load_script("make_pathtraced")
 
 
 @pytest.fixture(scope="module")

@@ -584,6 +584,13 @@ def _texture_for(prim: Primitive, face: Tensor, uv: Tensor) -> Tensor:
     return out
 
 
+def _frame(prim: Primitive, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """(R local-to-world, centre, size) of ``prim`` as float32 tensors on ``device``."""
+    return (torch.tensor(prim.rot, dtype=torch.float32, device=device),
+            torch.tensor(prim.center, dtype=torch.float32, device=device),
+            torch.tensor(prim.size, dtype=torch.float32, device=device))
+
+
 def _occluded(scene: Scene, p: Tensor, n: Tensor, d: Tensor, max_t: Tensor | None, skip_room: bool) -> Tensor:
     """(M,) bool: the shadow rays from p (offset along n) in unit directions d hit a primitive
     closer than ``max_t`` (None: any distance)."""
@@ -592,9 +599,7 @@ def _occluded(scene: Scene, p: Tensor, n: Tensor, d: Tensor, max_t: Tensor | Non
     for prim in scene.primitives:
         if skip_room and prim.kind == "room":
             continue
-        R = torch.tensor(prim.rot, dtype=torch.float32, device=d.device)
-        c = torch.tensor(prim.center, dtype=torch.float32, device=d.device)
-        size = torch.tensor(prim.size, dtype=torch.float32, device=d.device)
+        R, c, size = _frame(prim, d.device)
         t = _intersect(prim.kind, size, (o - c) @ R, d @ R)
         hit |= torch.isfinite(t) if max_t is None else (t < max_t)
     return hit
@@ -711,9 +716,7 @@ def render_rays(
     t_best = torch.full_like(d[:, 0], math.inf)
     idx = torch.full_like(d[:, 0], -1, dtype=torch.int64)
     for k, prim in enumerate(prims):
-        R = torch.tensor(prim.rot, dtype=torch.float32, device=dev)
-        c = torch.tensor(prim.center, dtype=torch.float32, device=dev)
-        size = torch.tensor(prim.size, dtype=torch.float32, device=dev)
+        R, c, size = _frame(prim, dev)
         ol, dl = (o - c) @ R, d @ R  # world -> local: R^T x, as row vectors (ol is (1, 3) if shared)
         t = _intersect(prim.kind, size, ol, dl)
         closer = t < t_best

@@ -89,7 +89,8 @@ class VoxelAccumulator:
     acc = VoxelAccumulator(0.002); acc.add(cloud_a); acc.add(cloud_b); voxels = acc.result()
 
     State (V voxels so far, sorted by :func:`voxel_keys`): keys (V,) int64; sums (V, 7 + C) of
-    [w, w p, w a, w f] in ``accum_dtype``; mins (V,) min w; counts (V,) int64. Each add sorts
+    [w, w p, w a, w f] in ``accum_dtype`` (clouds with pixel footprints: (V, 8 + C), w u before the
+    features); mins (V,) min w; counts (V,) int64. Each add sorts
     its own points, segment-reduces them and merges with the state (sort of V + V_window keys),
     so memory is O(V), not O(points), and long sequences stream window by window
     (:meth:`add_points` validates each window).
@@ -101,11 +102,10 @@ class VoxelAccumulator:
         self.voxel_size = float(voxel_size)
         self.accum_dtype = accum_dtype
         self.keys: Tensor | None = None
-        self.sums: Tensor | None = None  # (V, 1 + 3 + 3 + C): sum w, sum w p, sum w a, sum w f
+        self.sums: Tensor | None = None  # (V, 1 + 3 + 3 [+ 1] + C): sum w, w p, w a, [w u,] w f
         self.mins: Tensor | None = None
         self.counts: Tensor | None = None
-        self.fps: Tensor | None = None  # (V,) sum w u (pixel footprints), when the clouds carry them
-        self.has_fp: bool | None = None
+        self.has_fp: bool | None = None  # the clouds carry pixel footprints (set by the first)
         self.out_dtype: torch.dtype | None = None
         self.feat_dim: int | None = None
         self.device: torch.device | None = None
@@ -129,15 +129,12 @@ class VoxelAccumulator:
         keys = voxel_keys(coords)
         dt = self.accum_dtype
         wd = w.to(dt)[:, None]
-        data = torch.cat([wd, wd * p.to(dt), wd * a.to(dt), wd * f.to(dt)], dim=1)
+        fp = [wd * cloud.footprints.detach().to(dt)[:, None]] if has_fp else []
+        data = torch.cat([wd, wd * p.to(dt), wd * a.to(dt), *fp, wd * f.to(dt)], dim=1)
         uniq, order, lengths = _segments(keys)
         sums = torch.segment_reduce(data[order], "sum", lengths=lengths, axis=0, unsafe=True)
         mins = torch.segment_reduce(w.to(dt)[order], "min", lengths=lengths, axis=0, unsafe=True)
-        fps = None
-        if has_fp:
-            fps = torch.segment_reduce((w.to(dt) * cloud.footprints.detach().to(dt))[order], "sum",
-                                       lengths=lengths, axis=0, unsafe=True)
-        self._merge(uniq, sums, mins, lengths, fps)
+        self._merge(uniq, sums, mins, lengths)
 
     def add_points(self, points: Tensor, colors: Tensor, feats: Tensor, weights: Tensor,
                    footprints: Tensor | None = None) -> None:
@@ -192,12 +189,12 @@ class VoxelAccumulator:
 
     def state_nbytes(self) -> int:
         """Bytes held by the running sums: O(voxels), independent of how many points were added."""
-        return sum(int(t.numel() * t.element_size())
-                   for t in (self.keys, self.sums, self.mins, self.counts, self.fps) if t is not None)
+        return sum(int(t.numel() * t.element_size()) for t in (self.keys, self.sums, self.mins, self.counts)
+                   if t is not None)
 
-    def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor, fps: Tensor | None) -> None:
+    def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor) -> None:
         if self.keys is None:
-            self.keys, self.sums, self.mins, self.counts, self.fps = keys, sums, mins, counts, fps
+            self.keys, self.sums, self.mins, self.counts = keys, sums, mins, counts
             return
         allk = torch.cat([self.keys, keys])
         uniq, order, lengths = _segments(allk)
@@ -208,9 +205,6 @@ class VoxelAccumulator:
         inv = torch.repeat_interleave(torch.arange(len(uniq), device=allk.device), lengths)
         cnt = torch.zeros(len(uniq), dtype=torch.long, device=allk.device)
         self.counts = cnt.index_add_(0, inv, torch.cat([self.counts, counts])[order])
-        if fps is not None:
-            self.fps = torch.segment_reduce(torch.cat([self.fps, fps])[order], "sum", lengths=lengths,
-                                            axis=0, unsafe=True)
         self.keys = uniq
 
     def result(self) -> Voxels:
@@ -225,16 +219,17 @@ class VoxelAccumulator:
                           z(0, dtype=torch.long), self.voxel_size, z(0) if self.has_fp else None)
         s = self.sums
         wsum = s[:, :1]
+        k = 8 if self.has_fp else 7  # where the features start
         return Voxels(
             coords=decode_keys(self.keys),
             centers=(s[:, 1:4] / wsum).to(out),
             colors=(s[:, 4:7] / wsum).to(out),
-            feats=(s[:, 7:] / wsum).to(out),
+            feats=(s[:, k:] / wsum).to(out),
             conf=self.mins.to(out),
             weight_sum=wsum[:, 0].to(out),
             counts=self.counts,
             voxel_size=self.voxel_size,
-            footprint=None if self.fps is None else (self.fps / wsum[:, 0]).to(out),
+            footprint=(s[:, 7] / wsum[:, 0]).to(out) if self.has_fp else None,
         )
 
 

@@ -129,7 +129,7 @@ def head_loss(pred: TrainPrediction, images: Tensor, gt_depth: Tensor | None, cf
     valid = pred.valid_mask() & torch.isfinite(depth)
     zero = depth.new_zeros(())
     norm = 1.0
-    if getattr(cfg, "depth_norm", "none") == "mean" and gt_depth is not None:
+    if cfg.depth_norm == "mean" and gt_depth is not None:
         ok = _ref_ok(gt_depth)
         if bool(ok.any()):
             norm = float(gt_depth[ok].double().mean())
