@@ -246,3 +246,47 @@ def test_cli_protocol_flag(replica_root, tmp_path):
     assert rc == 0
     summary = json.loads((tmp_path / "o" / "eval.json").read_text())
     assert summary["protocol"]["name"] == "paper" and summary["settings"][0]["name"] == WITHOUT_TTO
+
+
+def test_camera_enc_setting_is_the_camera_conditioned_vfm(replica_root, tmp_path):
+    """``--settings camera-enc`` (the paper's "Camera Enc." row): no TTO, the VFM conditioned on the
+    context cameras (its camera encoder runs), the head lifting with them; the pose row is the VFM's
+    own camera output under first-camera alignment and the depth needs no scale."""
+    from voxeltto.eval.protocols import CAMERA_ENC
+    from voxeltto.pipeline import load_backend
+
+    paper = parse_settings("no-tto,camera-enc,tto", 20, "paper")
+    assert [s.name for s in paper] == [WITHOUT_TTO, CAMERA_ENC, "tto@20"]
+    assert CAMERA_ENC == "Camera Enc."
+    assert paper[1].camera_enc and not paper[1].uses_tto and not paper[0].camera_enc
+    assert [s.name for s in parse_settings("camera-enc", 20)] == ["camera-enc"]
+    with pytest.warns(Warning):
+        be = load_backend("tiny", "random", "cpu")
+    calls = []
+    hook = be.model.vfm.cam_enc.register_forward_hook(lambda m, a, o: calls.append(1))
+    try:
+        run_eval(_opts(replica_root, settings="camera-enc"), tmp_path / "ce", backend=be)
+    finally:
+        hook.remove()
+    assert len(calls) >= 1
+    row = json.loads((tmp_path / "ce" / "scenes" / "room0.json").read_text())["settings"][0]
+    assert row["setting"] == "camera-enc" and row["tto_steps"] is None and "tto_loss" not in row
+    assert row["pose"]["align"] == "first_camera" and row["depth_scale"] == "none"
+    md = (tmp_path / "ce" / "tables.md").read_text()
+    assert "camera-enc: none (the head lifts with the given cameras)" in md
+
+
+def test_paper_protocol_on_dtu_adds_the_camera_enc_row(tmp_path):
+    from voxeltto.data import procedural_views
+    from voxeltto.data.datasets import write_dtu_copy
+    from voxeltto.eval.protocols import CAMERA_ENC
+
+    write_dtu_copy(procedural_views(5, n_views=49, height=H, width=W, kind="object"), tmp_path / "dtu")
+    opts = EvalOptions(dataset="dtu", root=str(tmp_path / "dtu"), preset="tiny", weights="random",
+                       protocol="paper", lpips=False, figures=False, progress=False)
+    with pytest.warns(Warning):
+        run = _prepare(opts, None)
+    assert [s.name for s in run.settings] == [WITHOUT_TTO, CAMERA_ENC, "tto@20"]
+    with pytest.warns(Warning):  # the default protocol: only what --settings names
+        base = _prepare(EvalOptions(**{**opts.to_dict(), "protocol": "default"}), None)
+    assert [s.name for s in base.settings] == ["no-tto", "tto@20"]

@@ -203,3 +203,24 @@ def test_bad_windows_raise_clear_errors():
         acc.add_points(p, a, f, torch.zeros_like(w))
     # nothing of the rejected windows reached the state
     _assert_same(acc.result(), voxelize(PointCloud(p, a, f, w), VS), 1e-12)
+
+
+def test_merged_accumulators_equal_one_accumulator():
+    """``merge`` (the ranks' accumulators on rank 0): two accumulators of disjoint window sets merged
+    == one accumulator of all windows == the independent oracle; an empty one merges as nothing;
+    mismatched layouts are refused."""
+    wins = [_points(400, seed=s) for s in range(4)]
+    a, b = _accumulate(wins[0::2]), _accumulate(wins[1::2])
+    a.merge(b)
+    a.merge(VoxelAccumulator(VS))  # a rank without a window
+    _assert_same(a.result(), _accumulate(wins).result(), 1e-12)
+    _, want, _, _, _ = _oracle(*(torch.cat([w[i] for w in wins]) for i in range(4)), VS)
+    got = a.result()
+    np.testing.assert_allclose(got.centers.numpy(), want["centers"], rtol=1e-12, atol=1e-12)
+    empty = VoxelAccumulator(VS)
+    empty.merge(b)  # into an accumulator that never saw a point
+    _assert_same(empty.result(), b.result(), 0)
+    with pytest.raises(ValueError, match="voxel sizes differ"):
+        a.merge(_accumulate(wins[:1], vs=0.5))
+    with pytest.raises(ValueError, match="layouts"):
+        a.merge(_accumulate([_points(10, c=3)]))

@@ -99,3 +99,44 @@ def test_paper_training_feeds_the_unconstrained_vfm():
     assert cfg.model.vfm_input == "unposed"
     yaml = TrainConfig.load(Path(__file__).resolve().parents[1] / "configs" / "paper.yaml")
     assert yaml == cfg
+
+
+def test_camera_enc_route_conditions_the_vfm_and_lifts_with_the_given_cameras(posed, tmp_path, capsys):
+    """``--route camera_enc`` (the paper's "Camera Enc." row): no TTO, the given cameras go into the
+    VFM's camera encoder, the head lifts with them; summary.json says so."""
+    from voxeltto.data.inputs import write_nerfstudio_scene
+    from voxeltto.pipeline import load_scene
+
+    backend = load_backend("tiny", None, route="camera_enc")
+    calls = []
+    hook = backend.model.vfm.cam_enc.register_forward_hook(lambda m, a, o: calls.append(a[0].shape))
+    try:
+        opt = ReconstructOptions(preset="tiny", renderer="R", progress=False, route="camera_enc")
+        rec = reconstruct(posed, opt, backend=backend)
+    finally:
+        hook.remove()
+    assert len(calls) == 1  # one VFM pass, conditioned on the cameras; no TTO pass
+    s = rec.summary
+    assert s["route"] == "camera_enc" and "tto" not in s
+    assert set(s["camera_enc"]) == {"rot_err_deg", "trans_err", "align"}
+    # the head lifted with the given cameras: the output cameras are the given ones in their units
+    torch.testing.assert_close(rec.cameras.w2c, posed.cameras.w2c.float(), atol=1e-4, rtol=1e-4)
+    # and the scene is the model's camera-conditioned forward, mapped to the user's frame
+    with torch.no_grad():
+        out = backend.model(posed.images, posed.cameras, vfm_input="cameras")
+    torch.testing.assert_close(rec.gaussians.means, out.gaussians_user().means, atol=1e-5, rtol=1e-5)
+    unposed = backend.predict(posed.images)  # without the cameras the VFM predicts other depth
+    assert not torch.allclose(unposed.depth, rec.depth, atol=1e-3, rtol=0.05)
+
+    tj = write_nerfstudio_scene(posed, tmp_path / "in", depth=False)
+    argv = ["reconstruct", "--images", str(tmp_path / "in" / "images"), "--cameras", str(tj),
+            "--route", "camera_enc", "--renderer", "R", "--no-report", "--quiet",
+            "--out", str(tmp_path / "o")]
+    assert main(argv) == 0
+    assert "camera_enc route (no TTO)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["route"] == "camera_enc"
+    g, cams, _ = load_scene(tmp_path / "o")
+    assert abs(len(g) - len(rec.gaussians)) < 0.01 * len(rec.gaussians)  # 8-bit PNG inputs: nearly the same
+    # windows: refused with the reason (a one-line CLI error, exit 2)
+    assert main([*argv[:-1], str(tmp_path / "w"), "--window", "3", "--overlap", "1"]) == 2
+    assert "no windowed form" in capsys.readouterr().err

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from voxeltto.core.config import ConfigError
+from voxeltto.core.distributed import DistInfo
 from voxeltto.train import checkpoint as ck
 from voxeltto.train.config import TrainConfig
-from voxeltto.train.distributed import DistInfo
 from voxeltto.train.loop import preflight
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

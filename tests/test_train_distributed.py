@@ -123,7 +123,7 @@ def test_cli_check_and_bad_override(tmp_path):
 
 def test_grad_checkpointing_and_cpu_autocast_do_not_change_training(tmp_path):
     """Recomputing activations must give the same steps; bf16 autocast stays off on the CPU."""
-    from voxeltto.train.distributed import DistInfo
+    from voxeltto.core.distributed import DistInfo
     from voxeltto.train.loop import Trainer, preflight
 
     base = _overrides(tmp_path / "a", steps=3, **{"data.batch_size": 2})

@@ -71,9 +71,11 @@ def test_trace_rotation_loss_is_2_minus_2cos_per_view_and_equals_chordal():
     assert want == pytest.approx(0.5, abs=1e-15)
     _, parts = tto_loss(pred, K_of(50, 50, 21, 14), gt, None, HW, PAPER)
     assert parts["rot"] == pytest.approx(want, abs=1e-12)
-    # under the default (geodesic angle) the same poses give the mean angle in radians
+    # the default is this loss too; the opt-in geodesic form gives the mean angle in radians
     _, dparts = tto_loss(pred, K_of(50, 50, 21, 14), gt, None, HW, TTOConfig())
-    assert dparts["rot"] == pytest.approx((0 + math.pi / 3 + math.pi / 2) / 3, abs=1e-9)
+    assert dparts["rot"] == pytest.approx(want, abs=1e-12)
+    _, aparts = tto_loss(pred, K_of(50, 50, 21, 14), gt, None, HW, TTOConfig(rot_loss="angle"))
+    assert aparts["rot"] == pytest.approx((0 + math.pi / 3 + math.pi / 2) / 3, abs=1e-9)
     # "chordal" is this loss: also (1/4M) sum ||R_p - R_g||_F^2
     Rp, Rq = torch.stack([rot("z", 60), rot("y", -25)]), torch.stack([torch.eye(3, dtype=D), rot("x", 10)])
     assert float(rotation_loss(Rp, Rq)) == pytest.approx(float(((Rp - Rq) ** 2).sum() / (4 * 2)), abs=1e-14)
@@ -195,7 +197,7 @@ def test_lora_block_indices_small_configs():
 
 DEFAULTS = {
     "steps": 20, "lr": 1e-3, "rank": 8, "alpha": None, "lora_init": "random", "train_A": True,
-    "blocks": None, "lora_layers": "alternating", "rot_loss": "angle", "trans_target": "centres",
+    "blocks": None, "lora_layers": "alternating", "rot_loss": "chordal", "trans_target": "centres",
     "lambda_pose": 1.0, "w_t": 1.0, "lambda_K": 0.1, "beta_t": 0.1, "beta_K": 0.01,
     "intrinsics_units": "normalised", "schedule": "constant", "keep_best": True, "early_stop_loss": 0.0,
     "early_stop_patience": 0, "ref_view_strategy": "first", "seed": 0, "progress": True,
@@ -213,7 +215,7 @@ def test_default_config_unchanged():
 def test_paper_preset_fields():
     assert "paper" in TTOConfig.presets()
     p = TTOConfig.preset("paper").to_dict()
-    want = dict(DEFAULTS, rot_loss="chordal", trans_target="translations", beta_t=1.0,
+    want = dict(DEFAULTS, trans_target="translations", beta_t=1.0,
                 intrinsics_units="pixels", beta_K=1.0, lora_layers="paper", keep_best=False,
                 lift_cameras="predicted", scale_fit="none", scale_per_view=False, depth_refine=False,
                 free_space=False, lora_init="random", train_A=True)

@@ -77,7 +77,12 @@ def _tiny() -> VoxelTTOConfig:
     # rotation error >= 3x on 48 (random, trained A at lr 3e-2: 25); 25 steps on all 50.
     # The posed depth is refined photometrically (procedural scenes: constant brightness holds);
     # the free-space filter stays off (mixed over 14 rooms: AbsRel 3 better, 2 worse by > 1 point)
-    tto = TTOConfig(lr=4e-2, rank=16, w_t=0.03, lora_init="gradient", train_A=False, depth_refine=True)
+    # Rotation loss: the geodesic angle, not the library default (the paper's chordal form). On 21
+    # unseen scenes chordal lowers the translation error 3.05 -> 1.87 and gains 0.18 dB, but the
+    # rotation error rises 5.0 -> 5.7 deg and 20 steps no longer cut it 3x (2.4x on the rooms of
+    # tests/test_tto_bundled.py): lr and w_t above were tuned for the angle (docs/paper_fidelity.md)
+    tto = TTOConfig(lr=4e-2, rank=16, w_t=0.03, lora_init="gradient", train_A=False, depth_refine=True,
+                    rot_loss="angle")
     # the VFM was trained at 56x84 (docs/demo_weights.md); its depth at 112 px is within a few
     # AbsRel points of 84 px, and the head (trained at 112 px) gains ~1 dB at 224 px test views
     # over 84 px inputs: 112 px is the longest side the preset runs at

@@ -74,7 +74,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
         "--tto-steps", type=int, default=20, help="TTO iterations of the 'tto' setting (default 20)"
     )
     p.add_argument(
-        "--settings", default="no-tto,tto", help="comma-separated: no-tto, tto, tto@N (default no-tto,tto)"
+        "--settings", default="no-tto,tto",
+        help="comma-separated: no-tto, camera-enc (the VFM conditioned on the context cameras, no TTO), "
+             "tto, tto@N (default no-tto,tto; --protocol paper on DTU adds camera-enc)"
     )
     p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="renderer at evaluation (default V)")
     p.add_argument(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -17,6 +18,8 @@ EXAMPLES = """examples:
   voxeltto reconstruct --images photos/ --cameras colmap/sparse/0 --tto-steps 50 --out out/
   # the paper's route: its TTO losses and LoRA placement, lift with the adapted predicted cameras
   voxeltto reconstruct --images photos/ --cameras photos/transforms.json --route paper --out out/
+  # no TTO: the cameras go into the VFM's camera encoder (the paper's "Camera Enc." row)
+  voxeltto reconstruct --images photos/ --cameras photos/transforms.json --route camera_enc --out out/
   # explicit files, trained weights of another preset, the 3DGS rasterizer, GPU
   voxeltto reconstruct --images a.jpg b.jpg c.jpg --preset da3-small --weights runs/small/model.safetensors \\
       --renderer R --device cuda --out out/
@@ -60,7 +63,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--route", choices=ROUTES, default="default",
                    help="with --cameras: default (this project's TTO settings for the preset: the given "
                         "cameras lift the depth after a scale fit) or paper (the paper's TTO losses, LoRA "
-                        "placement and lift with the adapted predicted cameras; docs/paper_fidelity.md)")
+                        "placement and lift with the adapted predicted cameras; docs/paper_fidelity.md) or "
+                        "camera_enc (no TTO: the VFM conditioned on the given cameras through its camera "
+                        "encoder, the paper's 'Camera Enc.' comparison; one pass, no windows)")
     p.add_argument("--renderer", choices=RENDER_MODES, default="V",
                    help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
     p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
@@ -102,6 +107,7 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
 
 def run(args: argparse.Namespace) -> int:
     from voxeltto.build import check_preset, check_weights
+    from voxeltto.core.distributed import env_world_size, init_distributed, shutdown_distributed
     from voxeltto.pipeline import ReconstructOptions, reconstruct, write_reconstruction
 
     opt = ReconstructOptions(preset=args.preset, weights=args.weights, tto_steps=args.tto_steps,
@@ -116,9 +122,19 @@ def run(args: argparse.Namespace) -> int:
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
     check_weights(opt.weights, opt.preset)
     views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
-    rec = reconstruct(views, opt)
-    files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet,
-                                 inputs=inputs)
+    dist = None
+    if env_world_size() > 1:  # under torchrun: the windows are spread over the ranks, rank 0 writes
+        dist = init_distributed("cuda" if opt.device.startswith("cuda") else "cpu")
+        opt = dataclasses.replace(opt, device=str(dist.device))
+    try:
+        rec = reconstruct(views, opt, dist=dist)
+        if rec is None:  # not rank 0
+            return 0
+        files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet,
+                                     inputs=inputs)
+    finally:
+        if dist is not None:
+            shutdown_distributed(dist)
     s = rec.summary
     c = s["counts"]
     lines = [f"reconstructed {c['views']} views -> {c['gaussians']} Gaussians from {c['voxels']} voxels "
@@ -129,6 +145,10 @@ def run(args: argparse.Namespace) -> int:
         lines.append(f"TTO {t['steps']} steps{route}: rotation error {t['rot_err_deg']['before']:.3f} -> "
                      f"{t['rot_err_deg']['after']:.3f} deg, translation error "
                      f"{t['trans_err']['before']:.4f} -> {t['trans_err']['after']:.4f}")
+    if "camera_enc" in s:
+        c = s["camera_enc"]
+        lines.append(f"camera_enc route (no TTO): the VFM's cameras under the given ones: rotation error "
+                     f"{c['rot_err_deg']:.3f} deg, translation error {c['trans_err']:.4f}")
     m = s["metrics"]["input views"]
     lines.append("input-view re-render: " + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
     lines.append(f"wrote {files['scene']} (and cameras.json, colmap/, depth/, conf/, renders/, summary.json"

@@ -43,7 +43,7 @@ def load_config(spec: str, overrides: list[str]):
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.train.distributed import init_distributed, shutdown_distributed
+    from voxeltto.core.distributed import init_distributed, shutdown_distributed
     from voxeltto.train.loop import preflight, train
 
     cfg = load_config(args.config, list(args.overrides))

@@ -225,6 +225,10 @@ class Sim3:
             torch.zeros(3, dtype=dtype, device=device),
         )
 
+    def to(self, *args, **kwargs) -> Sim3:
+        """The same transform with its tensors moved / cast (``Tensor.to``'s arguments)."""
+        return Sim3(self.s.to(*args, **kwargs), self.R.to(*args, **kwargs), self.t.to(*args, **kwargs))
+
     def apply_points(self, x: Tensor) -> Tensor:
         """x: (..., 3) -> (..., 3)."""
         return self.s * (x @ self.R.transpose(-1, -2)) + self.t

@@ -65,6 +65,7 @@ __all__ = [
     "PAPER_ALIGN_NOTE",
     "DEFAULT_ALIGN_NOTE",
     "WITHOUT_TTO",
+    "CAMERA_ENC",
     "TNT_DEPTH_NOTE",
     "paper_overrides",
     "paper_mismatches",
@@ -280,13 +281,19 @@ def select_frames(
     return FrameSplit(ctx, tst)
 
 
+CAMERA_ENC = "Camera Enc."  # the paper's name of the camera-encoder row (DTU table)
+
+
 @dataclass
 class Setting:
     """How a scene is reconstructed: ``tto_steps`` None = no TTO (feed-forward, Umeyama-aligned),
-    an int = TTO for that many steps against the context cameras (0 = alignment only)."""
+    an int = TTO for that many steps against the context cameras (0 = alignment only);
+    ``camera_enc``: no TTO, the VFM conditioned on the context cameras through its camera encoder
+    and the head lifting with them (``Backend.predict_posed``; the paper's "Camera Enc." row)."""
 
     name: str
     tto_steps: int | None = None
+    camera_enc: bool = False
 
     @property
     def uses_tto(self) -> bool:
@@ -294,9 +301,10 @@ class Setting:
 
 
 def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "default") -> list[Setting]:
-    """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps. Under the
-    ``paper`` protocol ``no-tto`` is named :data:`WITHOUT_TTO` ("w/o TTO"), the frozen VFM's
-    prediction (``tto_steps`` None)."""
+    """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps, ``camera-enc``
+    the camera-encoder route. Under the ``paper`` protocol ``no-tto`` is named :data:`WITHOUT_TTO`
+    ("w/o TTO"), the frozen VFM's prediction (``tto_steps`` None), and ``camera-enc``
+    :data:`CAMERA_ENC` ("Camera Enc.")."""
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}", param="protocol")
     names = spec.split(",") if isinstance(spec, str) else list(spec)
@@ -307,6 +315,8 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "
             continue
         if n in ("no-tto", WITHOUT_TTO):
             out.append(Setting(WITHOUT_TTO if protocol == "paper" else "no-tto", None))
+        elif n in ("camera-enc", CAMERA_ENC):
+            out.append(Setting(CAMERA_ENC if protocol == "paper" else "camera-enc", None, camera_enc=True))
         elif n == "tto":
             out.append(Setting(f"tto@{int(tto_steps)}", int(tto_steps)))
         elif n.startswith("tto@"):
@@ -318,7 +328,7 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "
                 raise ConfigError(f"setting {n!r}: TTO steps must be >= 0")
             out.append(Setting(n, k))
         else:
-            raise ConfigError(f"unknown setting {n!r}; use no-tto, tto or tto@<steps>")
+            raise ConfigError(f"unknown setting {n!r}; use no-tto, camera-enc, tto or tto@<steps>")
     if not out:
         raise ConfigError("no evaluation settings given (use e.g. no-tto,tto)")
     if len({s.name for s in out}) != len(out):
@@ -381,7 +391,14 @@ def reconstruct_setting(
     images = context.images.to(device)
     gt = context.cameras.to(dtype=torch.float64)
     t0 = time.perf_counter()
-    if setting.uses_tto:
+    if setting.camera_enc:
+        pred = backend.predict_posed(images, context.cameras.to(device))
+        _sync()
+        cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
+        pose = pose_errors(cams.to("cpu", torch.float64), gt, align="first_camera")
+        rec = SceneReconstruction(pred.gaussians, Sim3.identity(torch.float64), pose, "none", 1.0,
+                                  {"reconstruct": time.perf_counter() - t0})
+    elif setting.uses_tto:
         if len(context) < 2:
             raise InputError("the TTO setting needs >= 2 context views with cameras")
         pred, losses = backend.optimize(

@@ -42,16 +42,17 @@ from tqdm import tqdm
 
 from voxeltto import pipeline
 from voxeltto.core.config import Config
+from voxeltto.core.distributed import DistInfo, all_gather_object, init_distributed, shutdown_distributed
 from voxeltto.core.errors import ConfigError, InputError, InputNotFoundError, VoxelTTOWarning
 from voxeltto.data.datasets import get_dataset
 from voxeltto.data.views import Views
 from voxeltto.io.atomic import atomic_write_text
 from voxeltto.render import RenderMode
-from voxeltto.train.distributed import DistInfo, all_gather_object, init_distributed, shutdown_distributed
 
 from . import tables
 from .figures import plot_runtime, plot_tto_sweep, require_matplotlib
 from .protocols import (
+    CAMERA_ENC,
     DEFAULT_ALIGN_NOTE,
     DEPTH_UNITS,
     PAPER_ALIGN_NOTE,
@@ -412,7 +413,10 @@ def _depth_note(settings: list[Setting], depth_scale: str, unit: str, align: str
     if any(s.uses_tto for s in settings):
         parts.append("TTO settings: none (TTO puts the scene in the given cameras' units)")
     for s in settings:
-        if s.uses_tto:
+        if s.camera_enc:
+            parts.append(f"{s.name}: none (the head lifts with the given cameras)")
+    for s in settings:
+        if s.uses_tto or s.camera_enc:
             continue
         if depth_scale == "median":
             how = "median scaling, median(gt) / median(pred) over all views of the protocol"
@@ -543,6 +547,9 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     if opts.figures:
         require_matplotlib()  # fail before hours of evaluation, not after
     settings = parse_settings(opts.settings, opts.tto_steps, opts.protocol)
+    if opts.protocol == "paper" and opts.dataset == "dtu" and not any(s.camera_enc for s in settings):
+        # the paper's DTU table has a "Camera Enc." row: the VFM conditioned on the context cameras
+        settings.insert(1 if settings and not settings[0].uses_tto else 0, Setting(CAMERA_ENC, None, True))
     rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
     cfg = ProtocolConfig(renderer=opts.renderer, depth_scale=opts.depth_scale, max_depth=opts.max_depth,
                          rmse_factor=rmse_factor, depth_unit=unit,

@@ -192,6 +192,22 @@ class VoxelAccumulator:
         return sum(int(t.numel() * t.element_size()) for t in (self.keys, self.sums, self.mins, self.counts)
                    if t is not None)
 
+    def merge(self, other: VoxelAccumulator) -> None:
+        """Add another accumulator's sums into this one (e.g. another rank's windows): the result is
+        that of adding both accumulators' points to one (same voxel size, features and footprints)."""
+        if other.feat_dim is None:  # nothing was ever added there
+            return
+        if other.voxel_size != self.voxel_size:
+            raise ValueError(f"voxel sizes differ: {self.voxel_size} vs {other.voxel_size}")
+        if self.feat_dim is None:
+            self.feat_dim, self.out_dtype, self.device = other.feat_dim, other.out_dtype, other.device
+            self.has_fp = other.has_fp
+        elif (other.feat_dim, other.has_fp) != (self.feat_dim, self.has_fp):
+            raise ValueError("the accumulators hold different point layouts (feature width or footprints)")
+        if other.keys is not None:
+            self._merge(other.keys.to(self.device), other.sums.to(self.device, self.accum_dtype),
+                        other.mins.to(self.device, self.accum_dtype), other.counts.to(self.device))
+
     def _merge(self, keys: Tensor, sums: Tensor, mins: Tensor, counts: Tensor) -> None:
         if self.keys is None:
             self.keys, self.sums, self.mins, self.counts = keys, sums, mins, counts

@@ -23,8 +23,10 @@ from voxeltto.vfm.lora import disable_lora
 __all__ = ["ROUTES", "Backend", "Prediction", "Route", "VoxelTTOBackend", "load_backend"]
 
 # The posed route: "default" (this project's TTO settings per preset: given-camera lift, scale fit,
-# ...) or "paper" (every TTO choice the paper's; docs/paper_fidelity.md)
-Route = Literal["default", "paper"]
+# ...), "paper" (every TTO choice the paper's; docs/paper_fidelity.md) or "camera_enc" (no TTO: the
+# VFM conditioned on the given cameras through DA3's camera encoder, the head lifting with them; the
+# paper's "Camera Enc." comparison row)
+Route = Literal["default", "paper", "camera_enc"]
 ROUTES: tuple[str, ...] = get_args(Route)
 
 
@@ -85,6 +87,11 @@ class Backend(Protocol):
         :meth:`predict`."""
         ...
 
+    def predict_posed(self, images: Tensor, cameras: Cameras) -> Prediction:
+        """The camera-encoder route (no TTO): the model conditioned on the given ``cameras``;
+        the prediction in their frame and units, ``pose_cameras`` the model's own camera output."""
+        ...
+
 
 def say(progress: bool, msg: str) -> None:
     """One progress line on stderr (the pipeline's stage messages), when ``progress``."""
@@ -122,7 +129,7 @@ class VoxelTTOBackend:
         # the TTO settings of the posed route: the preset's own, or the paper's choices over them
         # (voxeltto.tto.config.PAPER_CHOICES; the preset keeps what the paper does not state)
         self.route = route
-        self.tto = model.cfg.tto if route == "default" else model.cfg.tto.replace(**PAPER_CHOICES)
+        self.tto = model.cfg.tto.replace(**PAPER_CHOICES) if route == "paper" else model.cfg.tto
         # the longest image side the model runs at: the preset's (VoxelTTOConfig.process_res)
         self.process_res = int(process_res or model.cfg.process_res)
         self.patch_size = int(model.cfg.vfm.patch_size)
@@ -149,6 +156,15 @@ class VoxelTTOBackend:
         with torch.no_grad():
             out, _, _, _ = self.model.run_vfm(images.to(self.device))
         return out.cameras(0)
+
+    def predict_posed(self, images: Tensor, cameras: Cameras) -> Prediction:
+        """DA3's posed mode: the VFM conditioned on ``cameras`` (camera encoder; normalised as DA3
+        normalises them), its depth lifted with those cameras (``VoxelTTO.forward(...,
+        vfm_input="cameras")``, the camera-conditioned training's input); no TTO. Pose cameras: the
+        VFM's own camera decoder output under that conditioning."""
+        with torch.no_grad():
+            out = self.model(images.to(self.device), cameras.to(self.device), vfm_input="cameras")
+        return self._prediction(out)
 
     def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
                  depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:

@@ -35,6 +35,7 @@ from voxeltto import __version__
 from voxeltto.build import DEFAULT_PRESET, TINY_NOTE
 from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.config import Config
+from voxeltto.core.distributed import DistInfo
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.data.views import Views
 from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_metrics, ssim
@@ -79,8 +80,10 @@ class ReconstructOptions(Config):
     overlap: int = 8
     """Views shared by consecutive windows (their overlap places each window in the first one's frame)."""
     route: Route = "default"
-    """Posed route: ``default`` (the preset's TTO settings) or ``paper`` (the paper's TTO and lift,
-    ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md)."""
+    """Posed route: ``default`` (the preset's TTO settings), ``paper`` (the paper's TTO and lift,
+    ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
+    conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
+    one pass, no windows). Unposed runs are the same under every route."""
 
     def validate(self) -> ReconstructOptions:
         """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
@@ -254,10 +257,17 @@ def fit_views(views: Views, backend: Backend) -> tuple[Views, dict[str, Any]]:
 
 
 def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
-                backend: Backend | None = None) -> Reconstruction:
+                backend: Backend | None = None, dist: DistInfo | None = None) -> Reconstruction | None:
     """Run the pipeline on ``views``; cameras are used when ``views.meta["has_cameras"]`` is true
-    (as :func:`voxeltto.data.load_input` sets it)."""
+    (as :func:`voxeltto.data.load_input` sets it).
+
+    dist: the ``torchrun`` process group (:func:`voxeltto.core.distributed.init_distributed`), every
+    rank calling with the same views and options: a windowed run spreads its windows over the ranks
+    (:func:`voxeltto.pipeline.windows.predict_windows`) and rank 0 decodes, renders and returns
+    the reconstruction; the other ranks return None. A run of one window runs on rank 0 alone."""
     opt = (options or ReconstructOptions()).validate()
+    if dist is not None and dist.enabled and not dist.is_main:
+        opt = dataclasses.replace(opt, progress=False)
     _check_views(views)
     timer = StageTimer()
     t_all = time.perf_counter()
@@ -281,27 +291,45 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     window = DEFAULT_WINDOW if opt.window is None else opt.window
     windowed: dict[str, Any] | None = None
     pred = None
-    if window and len(views) > window:
+    windowed_run = bool(window and len(views) > window)
+    camera_enc = posed and opt.route == "camera_enc"
+    if camera_enc and windowed_run:
+        raise ConfigError(f"route camera_enc conditions one VFM pass on all the given cameras and has no "
+                          f"windowed form: {len(views)} views exceed windows of {window}; pass --window 0 "
+                          "(one pass) or --max-views", param="route", value="camera_enc")
+    if dist is not None and dist.enabled and not windowed_run and not dist.is_main:
+        return None  # one pass: rank 0 runs it
+    if windowed_run:
         wins = plan_windows(len(views), window, opt.overlap)
+        ranks = f" over {dist.world_size} ranks" if dist is not None and dist.enabled else ""
         say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
-                           f"windows of {window} ({opt.overlap} overlapping) ...")
+                           f"windows of {window} ({opt.overlap} overlapping){ranks} ...")
         with timer("windows"):
             pred, windowed = predict_windows(backend, images, wins, views.cameras if posed else None,
                                              steps=opt.tto_steps, depth_refine=opt.depth_refine,
-                                             progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS)
+                                             progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS,
+                                             dist=dist)
+        if pred is None:  # another rank decodes and writes
+            return None
         if posed:
             tto = _windowed_tto(windowed, opt.tto_steps)
     else:
         say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
         with timer("predict"):
-            if posed:
+            if camera_enc:
+                pred = backend.predict_posed(images, views.cameras.to(opt.device))
+            elif posed:
                 before = backend.predict_cameras(images)  # the head's output is replaced after TTO
             else:
                 pred = backend.predict(images)
                 before = _pose_cams(pred)
         if pred is not None:
             _merge(timer, pred.timings_s, "predict")
-    if posed and windowed is None:
+    camera_block: dict[str, Any] | None = None
+    if camera_enc:  # no TTO: the pose errors of the VFM's own cameras under the given ones
+        rot, tr = _mean_errors(_pose_cams(pred), views.cameras)
+        camera_block = {"rot_err_deg": rot, "trans_err": tr, "align": "first_camera"}
+    elif posed and windowed is None:
         gt = views.cameras
         rot0, tr0 = _mean_errors(before, gt)
         say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
@@ -348,6 +376,8 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     }
     if tto is not None:
         summary["tto"] = tto
+    if camera_block is not None:
+        summary["camera_enc"] = camera_block
     if windowed is not None:
         summary["windows"] = windowed
     summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},

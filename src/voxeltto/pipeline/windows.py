@@ -29,12 +29,14 @@ Frames.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from voxeltto.core import Cameras, Sim3
+from voxeltto.core.distributed import DistInfo, all_gather_object, gather_object
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import backproject_depth, robust_sim3
 from voxeltto.head.lift import lift_points
@@ -80,10 +82,67 @@ def _overlap_pairs(d_src: Tensor, c_src: Tensor, cams_src: Cameras, d_dst: Tenso
     return src, dst, w
 
 
+@dataclass
+class _Window:
+    """One window's prediction, before it is placed: per view depth, conf and (lift) cameras on the
+    CPU (what placing needs, shared between ranks), and on the rank that ran it the device tensors
+    that lifting needs (images, pixel features, depth, conf, cameras)."""
+
+    k: int
+    w2c: Tensor  # (K, 4, 4) the window's cameras (unposed: its own frame; posed: the head frame)
+    K: Tensor  # (K, 3, 3)
+    depth: Tensor  # (K, H, W)
+    conf: Tensor  # (K, H, W)
+    pose_w2c: Tensor | None  # posed: the adapted prediction (user frame), for pose errors
+    entry: dict[str, Any]  # the report's entry (views, tto, seconds)
+    local: dict[str, Any] | None = None  # device tensors, on the rank that ran it only
+
+    def shared(self) -> _Window:
+        return _Window(self.k, self.w2c, self.K, self.depth, self.conf, self.pose_w2c, self.entry)
+
+
+def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int, cameras: Cameras | None,
+                steps: int, depth_refine: bool | None, u2h: Sim3 | None) -> _Window:
+    """The VFM (unposed) or TTO against the window's given cameras (posed) and the pixel features."""
+    model, dev = backend.model, backend.device
+    t0 = time.perf_counter()
+    H, W = images.shape[-2:]
+    imgs = images[idx].to(dev)
+    entry: dict[str, Any] = {"views": [idx[0], idx[-1]]}
+    pose = None
+    if cameras is None:
+        with torch.no_grad():
+            out, cams, depth, _ = model.run_vfm(imgs)
+        conf = out.depth_conf[0]
+    else:
+        cfg = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
+        sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
+        res = run_tto(model.vfm, imgs, sub, cfg=cfg)
+        cams, depth = res.head_inputs(user_to_head=u2h)
+        conf, out = res.conf, res.output
+        pose = res.cameras_user.w2c.detach().float().cpu()
+        h = res.history
+        entry["tto"] = {"steps": int(steps)}
+        if h:  # first and last step
+            for key in ("loss", "rot_err_deg", "trans_err"):
+                if key in h[0]:
+                    entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
+        if res.adapters is not None:
+            disable_lora(model.vfm)  # this window's adapters must not shape the next one
+    with torch.no_grad():
+        pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)
+    del out  # the VFM's activations go here
+    entry["seconds"] = round(time.perf_counter() - t0, 4)
+    return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
+                   depth.detach().float().cpu(), conf.detach().float().cpu(), pose, entry,
+                   {"imgs": imgs, "feats": pixel_feats, "depth": depth.detach(), "conf": conf.detach(),
+                    "cams": cams})
+
+
 def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
                     cameras: Cameras | None = None, *, steps: int = 20, depth_refine: bool | None = None,
-                    progress: bool = True, max_voxels: int | None = None,
-                    fit_stride: int = 4) -> tuple[Prediction, dict[str, Any]]:
+                    progress: bool = True, max_voxels: int | None = None, fit_stride: int = 4,
+                    dist: DistInfo | None = None) -> tuple[Prediction | None, dict[str, Any]]:
     """Run the windows (module docstring) and decode the fused grid.
 
     images: (N, 3, H, W) in [0, 1]; windows: from :func:`plan_windows` (each view in at least one,
@@ -91,14 +150,26 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     (posed, user frame) or None. Returns the prediction (Gaussians, cameras, depth, conf of all N
     views; user frame when posed, window 0's frame when not) and the report for summary.json:
     {"windows": [{"views": [first, last], "lifted": n, "seconds": s, "fit" | "tto": {...}}], ...}.
+
+    dist: the ``torchrun`` process group (:func:`voxeltto.core.distributed.init_distributed`;
+    every rank calls this with the same inputs). The windows are run in rounds of one window per
+    rank (window ``round * world + rank`` on this rank); after each round every rank receives every
+    window's per-view depth, confidence and cameras (not its features), places the round's windows
+    in order exactly as one process does (the same Sim(3) fits on the same numbers), and lifts its
+    own window into its own accumulator. Rank 0 then merges the accumulators (order-independent:
+    float64 sums) and decodes the grid; the other ranks return ``(None, report)``.
     """
     if not isinstance(backend, VoxelTTOBackend):
         raise ConfigError("windowed runs need the VoxelTTO model backend (voxeltto.pipeline.load_backend)")
+    info = dist or DistInfo()
     model, dev = backend.model, backend.device
     n = images.shape[0]
     seen = sorted({i for w in windows for i in w})
     if seen != list(range(n)):
         raise InputError(f"the windows cover views {seen[:3]}..., not all {n}")
+    for k in range(1, len(windows)):
+        if not set(windows[k]) & {i for w in windows[:k] for i in w}:
+            raise InputError(f"window {k} shares no view with the earlier ones; use an overlap >= 1")
     H, W = images.shape[-2:]
     depth_all = torch.zeros(n, H, W)
     conf_all = torch.zeros(n, H, W)
@@ -107,77 +178,79 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     pose_w2c = torch.zeros(n, 4, 4)  # posed: the adapted prediction per view (pose errors)
     placed = torch.zeros(n, dtype=torch.bool)
     vcfg = model.head.cfg.voxel
-    acc: VoxelAccumulator | None = None  # its voxel size comes from the first window (size_unit="footprint")
+    acc: VoxelAccumulator | None = None  # its voxel size comes from window 0 (size_unit="footprint")
     u2h = None
     if cameras is not None:  # the TTO frame of all given cameras, computed as run_tto computes it
         _, _, g = first_camera_frame(cameras.w2c.detach().double())
         u2h = Sim3(g.s.float(), g.R.float(), g.t.float())
     report: list[dict[str, Any]] = []
-    for k, idx in enumerate(windows):
-        t0 = time.perf_counter()
-        new = [i for i in idx if not placed[i]]
-        old = [i for i in idx if placed[i]]
-        if k > 0 and not old:
-            raise InputError(f"window {k} shares no view with the earlier ones; use an overlap >= 1")
-        imgs = images[idx].to(dev)
-        loc_new = [idx.index(i) for i in new]  # where this window's newly placed views sit in it
-        entry: dict[str, Any] = {"views": [idx[0], idx[-1]], "lifted": len(new)}
-        if cameras is None:
-            with torch.no_grad():
-                out, cams, depth, _ = model.run_vfm(imgs)
-            conf = out.depth_conf[0]
-            if k > 0:
+    world = info.world_size
+    for r0 in range(0, len(windows), world):
+        mine = r0 + info.rank
+        local = (_run_window(backend, images, windows[mine], mine, cameras, steps, depth_refine, u2h)
+                 if mine < len(windows) else None)
+        shared = all_gather_object(local.shared() if local is not None else None, info)
+        for win in shared:
+            if win is None:
+                continue
+            k, idx = win.k, windows[win.k]
+            new = [i for i in idx if not placed[i]]
+            old = [i for i in idx if placed[i]]
+            loc_new = [idx.index(i) for i in new]  # where this window's newly placed views sit in it
+            entry = {**win.entry, "lifted": len(new)}
+            sim = None
+            if cameras is None and k > 0:  # window 0 is the frame: left exactly as predicted
                 loc = [idx.index(i) for i in old]
-                src, dst, weights = _overlap_pairs(depth[loc].float().cpu(), conf[loc].float().cpu(),
-                                                   cams[loc].to("cpu"), depth_all[old], conf_all[old],
-                                                   Cameras(w2c_all[old], K_all[old], H, W), fit_stride)
+                src, dst, weights = _overlap_pairs(win.depth[loc], win.conf[loc],
+                                                   Cameras(win.w2c[loc], win.K[loc], H, W), depth_all[old],
+                                                   conf_all[old], Cameras(w2c_all[old], K_all[old], H, W),
+                                                   fit_stride)
                 if len(src) < 3:
                     raise InputError(f"window {k}: the overlap views have no pixel with a valid depth in "
                                      "both windows; use a larger overlap", param="overlap")
                 fit = robust_sim3(src.double(), dst.double(), weights.double())
-                d = cams.device
-                sim = Sim3(fit.sim.s.float().to(d), fit.sim.R.float().to(d), fit.sim.t.float().to(d))
+                sim = Sim3(fit.sim.s.float(), fit.sim.R.float(), fit.sim.t.float())
                 entry["fit"] = {**fit.summary(), "points": int(len(src))}
-            if k > 0:  # window 0 is the frame: left exactly as predicted
-                cams = Cameras(sim.apply_w2c(cams.w2c.float()), cams.K, H, W)
-                depth = depth * float(sim.s)
-            lift_cams = cams
-            feats_vfm = [p[0] for p, _ in out.feats]
-        else:
-            cfg = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
-            sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
-            res = run_tto(model.vfm, imgs, sub, cfg=cfg)
-            lift_cams, depth = res.head_inputs(user_to_head=u2h)
-            conf = res.conf
-            out = res.output
-            feats_vfm = [p[0] for p, _ in out.feats]
-            pose_w2c[new] = res.cameras_user.w2c[loc_new].float().cpu()  # from the window that lifts it
-            h = res.history
-            entry["tto"] = {"steps": int(steps)}
-            if h:  # first and last step
-                for key in ("loss", "rot_err_deg", "trans_err"):
-                    if key in h[0]:
-                        entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
-        if acc is None:
-            acc = VoxelAccumulator(model.head.resolve_voxel_size(depth[loc_new], lift_cams[loc_new]))
-        with torch.no_grad():
-            pixel_feats = model.head.feature_dpt(feats_vfm, imgs)
-            for a in range(0, len(loc_new), vcfg.chunk_views):  # as lift_and_voxelize does
-                c = loc_new[a:a + vcfg.chunk_views]
-                acc.add(lift_points(depth[c], conf[c], imgs[c], pixel_feats[c], lift_cams[c],
-                                    conf_percentile=vcfg.conf_percentile))
-        if cameras is not None and res.adapters is not None:
-            disable_lora(model.vfm)  # this window's adapters must not shape the next one
-        depth_all[new] = depth[loc_new].detach().float().cpu()
-        conf_all[new] = conf[loc_new].detach().float().cpu()
-        w2c_all[new] = lift_cams.w2c[loc_new].detach().float().cpu()
-        K_all[new] = lift_cams.K[loc_new].detach().float().cpu()
-        placed[new] = True
-        del out, pixel_feats, feats_vfm, imgs  # the window's activations go here
-        entry["seconds"] = round(time.perf_counter() - t0, 4)
-        report.append(entry)
-        note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
-        say(progress, f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} lifted{note}")
+            w2c = win.w2c if sim is None else sim.apply_w2c(win.w2c)
+            depth = win.depth if sim is None else win.depth * float(sim.s)
+            if acc is None:
+                first = Cameras(w2c, win.K, H, W).to(dev)[loc_new]
+                acc = VoxelAccumulator(model.head.resolve_voxel_size(depth[loc_new].to(dev), first))
+            if local is not None and k == local.k:  # lift this rank's window into its accumulator
+                loc_cams = local.local["cams"]
+                lift_cams = Cameras(loc_cams.w2c.float() if sim is None else
+                                    sim.to(loc_cams.w2c.device).apply_w2c(loc_cams.w2c.float()),
+                                    loc_cams.K, H, W)
+                d_lift = local.local["depth"] if sim is None else local.local["depth"] * float(sim.s)
+                imgs, pixel_feats, conf = local.local["imgs"], local.local["feats"], local.local["conf"]
+                with torch.no_grad():
+                    for a in range(0, len(loc_new), vcfg.chunk_views):  # as lift_and_voxelize does
+                        c = loc_new[a:a + vcfg.chunk_views]
+                        acc.add(lift_points(d_lift[c], conf[c], imgs[c], pixel_feats[c], lift_cams[c],
+                                            conf_percentile=vcfg.conf_percentile))
+                local.local = None  # the window's activations go here
+            depth_all[new] = depth[loc_new]
+            conf_all[new] = win.conf[loc_new]
+            w2c_all[new] = w2c[loc_new]
+            K_all[new] = win.K[loc_new]
+            if win.pose_w2c is not None:
+                pose_w2c[new] = win.pose_w2c[loc_new]  # from the window that lifts it
+            placed[new] = True
+            report.append(entry)
+            note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
+            say(progress and info.is_main,
+                f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} lifted{note}")
+        del local
+    assert acc is not None
+    parts = gather_object(acc, info)
+    info_out = {"windows": report, "window": len(windows[0]),
+                "overlap": len(set(windows[0]) & set(windows[1])) if len(windows) > 1 else 0}
+    if info.enabled:
+        info_out["ranks"] = world
+    if parts is None:  # not rank 0: its share is with rank 0 now
+        return None, info_out
+    for other in parts[1:]:
+        acc.merge(other)
     voxels = acc.result()
     if len(voxels) == 0:
         raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
@@ -195,7 +268,5 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         depth_out = depth_all / float(u2h.s)
         pose = Cameras(pose_w2c, K_all, H, W)
     pred = Prediction(g.detach(), cams_out, depth_out, conf_all, voxels=len(voxels), pose_cameras=pose)
-    info = {"windows": report, "window": len(windows[0]),
-            "overlap": len(set(windows[0]) & set(windows[1])) if len(windows) > 1 else 0,
-            "voxels": len(voxels), "tiled": max_voxels is not None and len(voxels) > max_voxels}
-    return pred, info
+    info_out.update({"voxels": len(voxels), "tiled": max_voxels is not None and len(voxels) > max_voxels})
+    return pred, info_out

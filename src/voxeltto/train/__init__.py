@@ -4,7 +4,7 @@
     result = train(TrainConfig.preset("tiny-head").override(["run.out_dir=runs/t"]))
 
 Command line: ``voxeltto train CONFIG [key=value ...]``; multi-GPU via ``torchrun`` (see
-:mod:`voxeltto.train.distributed` and ``docs/training.md``).
+:mod:`voxeltto.core.distributed` and ``docs/training.md``).
 """
 
 from .checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint

@@ -3,7 +3,7 @@
 The plan for optimizer step ``s`` is a list of ``data.batch_size`` :class:`ClipRef` drawn from a
 generator seeded by ``(data.seed, s)`` alone: the source (by the datasets' weights), a clip seed
 and a frame count in ``[min_frames, max_frames]``. Rank ``r`` of ``W`` takes clips ``r, r + W, ...``
-(:func:`voxeltto.train.distributed.shard`). Because nothing depends on what ran before, the data
+(:func:`voxeltto.core.distributed.shard`). Because nothing depends on what ran before, the data
 position of a run is just its step counter: a resumed run, or a run on a different number of
 ranks, sees exactly the same clips.
 

@@ -29,6 +29,15 @@ from typing import Any
 import torch
 from torch import nn
 
+from voxeltto.core.distributed import (
+    DistInfo,
+    all_gather_object,
+    all_reduce_mean,
+    barrier,
+    init_distributed,
+    shard,
+    shutdown_distributed,
+)
 from voxeltto.data.views import Views
 
 from .checkpoint import (
@@ -44,15 +53,6 @@ from .checkpoint import (
 )
 from .config import ConfigError, TrainConfig
 from .data import ClipRef, ClipSource, build_sources, clip_plan, val_plan
-from .distributed import (
-    DistInfo,
-    all_gather_object,
-    all_reduce_mean,
-    barrier,
-    init_distributed,
-    shard,
-    shutdown_distributed,
-)
 from .logging import MetricsLog, depth_to_rgb, save_image_grid, tensorboard_available
 from .losses import TrainPrediction, head_loss
 from .schedule import build_optimizer

@@ -47,9 +47,12 @@ class TTOConfig(Config):
     # for DA3-GIANT); "paper": the paper's "layers 13-40 of 40" read as 1-based, i.e. 0-based
     # alt_start-1..depth-1 (12..39, 28 blocks): also the last per-view block before the camera tokens
     lora_layers: Literal["alternating", "paper"] = "alternating"
-    # "angle" (geodesic, steady gradient near the optimum) or "chordal": 1/(2M) sum [3 - tr(R_p^T R_g)],
-    # which is the paper's rotation loss itself (no separate "trace" option: it would be this one)
-    rot_loss: str = "angle"
+    # "chordal": 1/(2M) sum [3 - tr(R_p^T R_g)], the paper's rotation loss itself (no separate "trace"
+    # option: it would be this one), or "angle" (geodesic, steady gradient near the optimum). Default
+    # chordal since the toggle ablation (docs/paper_fidelity.md, 21 unseen procedural scenes, bundled
+    # tiny weights): against "angle" translation error 3.05 -> 1.87, test PSNR +0.18 dB, AbsRel
+    # -0.011, rotation +0.74 deg (the same direction as the session-5 weights: -1.18, +0.30 dB)
+    rot_loss: str = "chordal"
     # What L_trans compares, both in the first-camera frame with each set divided by its own mean
     # norm (the same number for both choices: |t_i| = |c_i| there): "centres" the camera centres
     # (= the c2w translations); "translations" the w2c translations t_i = -R_i c_i (the paper's text

@@ -1,9 +1,10 @@
 """TTO losses on the aligned cameras (see :mod:`voxeltto.tto.align`).
 
-* L_rot, rotations relative to the first camera: by default (``rot_loss="angle"``) the mean
-  geodesic angle in radians; ``"chordal"``: 1/(2M) sum_i [3 - tr(R_pred,i^T R_gt,i)]
-  (= mean of 1 - cos(angle_i) = 1/(4M) sum ||R_pred,i - R_gt,i||_F^2), whose gradient fades near
-  agreement: exactly the paper's rotation loss (the ``paper`` preset uses it);
+* L_rot, rotations relative to the first camera: by default (``rot_loss="chordal"``)
+  1/(2M) sum_i [3 - tr(R_pred,i^T R_gt,i)] (= mean of 1 - cos(angle_i) = 1/(4M) sum
+  ||R_pred,i - R_gt,i||_F^2), whose gradient fades near agreement: exactly the paper's rotation
+  loss; ``"angle"``: the mean geodesic angle in radians (opt-in; worse translation in the toggle
+  ablation, docs/paper_fidelity.md);
 * L_trans = SmoothL1(c_pred, c_gt; beta_t), mean over views and axes, on the first-camera-frame,
   unit-mean-distance camera centres (``trans_target="centres"``, the default) or on the w2c
   translations t_i = -R_i c_i of the same normalised cameras (``"translations"``; |t_i| = |c_i|

@@ -1,5 +1,7 @@
 """torch.distributed plumbing for ``torchrun``: process group, device, sharding, reductions.
 
+Shared by training (:mod:`voxeltto.train.loop`), the windows of one reconstruction
+(:mod:`voxeltto.pipeline.windows`) and ``voxeltto eval`` (:mod:`voxeltto.eval.runner`).
 One process per GPU (or CPU worker). ``torchrun`` sets RANK / WORLD_SIZE / LOCAL_RANK /
 MASTER_ADDR / MASTER_PORT; without them everything runs as a single process and no process group
 is created. The backend is NCCL when the device is CUDA and gloo otherwise.
@@ -27,7 +29,7 @@ import torch.distributed as dist
 from voxeltto.core.errors import ConfigError
 
 __all__ = ["DistInfo", "init_distributed", "shutdown_distributed", "shard", "all_reduce_mean",
-           "barrier", "broadcast_object", "all_gather_object"]
+           "barrier", "broadcast_object", "all_gather_object", "gather_object", "env_world_size"]
 
 
 @dataclass
@@ -58,6 +60,11 @@ def _pick_device(device: str, local_rank: int) -> torch.device:
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
     return torch.device("cpu")
+
+
+def env_world_size() -> int:
+    """The WORLD_SIZE ``torchrun`` set (1 outside torchrun)."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
 
 
 def init_distributed(device: str = "auto") -> DistInfo:
@@ -123,4 +130,13 @@ def all_gather_object(obj, info: DistInfo) -> list:
         return [obj]
     out = [None] * info.world_size
     dist.all_gather_object(out, obj)
+    return out
+
+
+def gather_object(obj, info: DistInfo, dst: int = 0) -> list | None:
+    """Every rank's ``obj`` on rank ``dst`` (in rank order; None on the other ranks)."""
+    if not info.enabled:
+        return [obj]
+    out = [None] * info.world_size if info.rank == dst else None
+    dist.gather_object(obj, out, dst=dst)
     return out
