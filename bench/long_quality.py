@@ -7,7 +7,10 @@ preset's size) is ray-cast; every 7th frame is held out (8 test views), the othe
 input. Each input set is reconstructed twice, all at once (``window=0``) and in windows, unposed
 and posed (5 TTO steps), and scored on the held-out views (:func:`voxeltto.pipeline.evaluate_views`).
 The unposed trajectory error is that of the predicted input cameras against the truth after the
-first-camera Sim(3) alignment (:func:`voxeltto.metrics.pose_errors`).
+first-camera Sim(3) alignment (:func:`voxeltto.metrics.pose_errors`). Unposed depth is up to
+scale (the first-camera alignment's scale comes from the camera centres, which the tiny VFM does not
+predict on its depth's scale), so AbsRel is also reported after one median scale per scene over
+its test views (``AbsRel_med``).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import time
 import torch
 
 from voxeltto.data.procedural import make_scene, make_trajectory, render_views
-from voxeltto.metrics import pose_errors
+from voxeltto.metrics import depth_metrics, pose_errors
 from voxeltto.pipeline import ReconstructOptions, evaluate_views, load_backend, reconstruct
 
 
@@ -47,15 +50,18 @@ def main() -> None:
                 opt = ReconstructOptions(preset="tiny", tto_steps=5, renderer="V", progress=False,
                                          window=window, overlap=a.overlap)
                 rec = reconstruct(v, opt, backend=backend)
-                m, _, _ = evaluate_views(rec, test, input_cameras=None if posed else inp.cameras)
+                m, _, depth = evaluate_views(rec, test, input_cameras=None if posed else inp.cameras)
+                # unposed depth is up to scale: also AbsRel after one median scale per scene
+                med = depth_metrics(depth, test.depths.float(), scale="median")["abs_rel"]
                 row = {"seed": seed, "posed": posed, "window": window, "PSNR": m["PSNR"],
-                       "AbsRel": m["AbsRel"], "seconds": time.perf_counter() - t0}
+                       "AbsRel": m["AbsRel"], "AbsRel_med": med, "seconds": time.perf_counter() - t0}
                 if not posed:
                     e = pose_errors(rec.cameras, inp.cameras, align="first_camera")
                     row.update(rot_err_deg=e["rot_err_deg"]["mean"], trans_err=e["trans_err"]["mean"])
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    print("\n| route | mode | PSNR | AbsRel | traj rot (deg) | traj trans |\n|---|---|---|---|---|---|")
+    print("\n| route | mode | PSNR | AbsRel | AbsRel (median-scaled) | traj rot (deg) | traj trans |\n"
+          "|---|---|---|---|---|---|---|")
     for posed in (False, True):
         for window in (0, a.window):
             rs = [r for r in rows if r["posed"] == posed and r["window"] == window]
@@ -67,6 +73,7 @@ def main() -> None:
             mode = "all at once" if window == 0 else f"windows K={window}, O={a.overlap}"
             route = "posed" if posed else "unposed"
             print(f"| {route} | {mode} | {mean('PSNR'):.2f} | {mean('AbsRel'):.3f} | "
+                  f"{mean('AbsRel_med'):.3f} | "
                   f"{mean('rot_err_deg'):.2f} | {mean('trans_err'):.3f} |")
     if a.json:
         with open(a.json, "w") as f:
