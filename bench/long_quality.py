@@ -31,10 +31,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[9001, 9002, 9003])
     ap.add_argument("--window", type=int, default=16)
     ap.add_argument("--overlap", type=int, default=4)
+    ap.add_argument("--routes", nargs="+", default=["unposed", "posed"], choices=["unposed", "posed"])
+    ap.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                    help="model config override, e.g. tto.depth_refine=false (repeatable)")
     ap.add_argument("--json")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    backend = load_backend("tiny", None)
+    backend = load_backend("tiny", None, overrides=a.override)
     rows = []
     for seed in a.seeds:
         scene = make_scene(seed, "room")
@@ -42,7 +45,7 @@ def main() -> None:
         test_idx = list(range(3, 56, 7))
         inp = views.select([i for i in range(56) if i not in test_idx])
         test = views.select(test_idx)
-        for posed in (False, True):
+        for posed in [r == "posed" for r in a.routes]:
             v = inp.select(list(range(len(inp))))
             v.meta = {**inp.meta, "has_cameras": posed}
             for window in (0, a.window):

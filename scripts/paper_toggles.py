@@ -80,6 +80,8 @@ TOGGLES: tuple[Toggle, ...] = (
            from_paper=True),
     Toggle("trans_target", "camera centres (ours) vs w2c translations (paper) in L_trans",
            {"trans_target": "centres"}, {"trans_target": "translations"}),
+    Toggle("w_t", "translation weight 0.03 (ours, tiny preset) vs 1 (the paper's L_rot + L_trans)",
+           {"w_t": 0.03}, {"w_t": 1.0}, extra=True),
     Toggle("beta_t", "SmoothL1 beta of L_trans 0.1 (ours) vs 1 (paper's SmoothL1)",
            {"beta_t": 0.1}, {"beta_t": 1.0}, extra=True),
     Toggle("intrinsics", "L_K on normalised intrinsics, beta 0.01 (ours) vs raw pixels, beta 1 (paper)",
@@ -112,14 +114,16 @@ class SceneCase:
 def training_seed_collisions(seeds: list[int]) -> list[int]:
     """The ``seeds`` that a clip of the bundled tiny weights' training used (``scripts/
     train_demo_weights.sh``: tiny-vfm.yaml with data.seed 0 for 1200 steps and data.seed 1 for 1400,
-    tiny-vfm-rooms.yaml with data.seed 2 for 5000; tiny-demo-head.yaml for its validation too)."""
+    tiny-vfm-rooms.yaml with data.seed 2 for 5000, tiny-vfm-112.yaml with data.seed 3 for 2000;
+    tiny-demo-head.yaml with data.seed 0 for 500 and 4 for 700; their validation clips too)."""
     from voxeltto.train.config import TrainConfig
     from voxeltto.train.data import clip_plan, val_plan
 
     root = Path(__file__).resolve().parents[1] / "configs"
     used: set[int] = set()
     for cfg_file, seed, steps in (("tiny-vfm.yaml", 0, 1200), ("tiny-vfm.yaml", 1, 1400),
-                                  ("tiny-vfm-rooms.yaml", 2, 5000), ("tiny-demo-head.yaml", 0, 200)):
+                                  ("tiny-vfm-rooms.yaml", 2, 5000), ("tiny-vfm-112.yaml", 3, 2000),
+                                  ("tiny-demo-head.yaml", 0, 500), ("tiny-demo-head.yaml", 4, 700)):
         data = TrainConfig.load(root / cfg_file).data.replace(seed=seed)
         for s in range(steps):
             used.update(c.seed for c in clip_plan(data, s))

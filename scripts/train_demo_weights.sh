@@ -2,9 +2,10 @@
 # Reproduces the bundled demo weights of the `tiny` preset (issue 11):
 #   src/voxeltto/assets/weights/tiny.safetensors  (whole model: vfm.* + head.*)
 # Stage 1 trains the tiny DA3-architecture VFM from scratch on procedural clips
-# (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only);
-# (VFM_FROM=<file> reuses a trained VFM instead); stage 2 trains the voxel head with that VFM frozen
-# (configs/tiny-demo-head.yaml; TRAIN_HEAD=0 skips it); stage 3 writes the whole model into one
+# (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only, then
+# configs/tiny-vfm-112.yaml at 112 px on all kinds; VFM_FROM=<file> reuses the 56x84 VFM,
+# VFM112_FROM=<file> the 112 px one); stage 2 trains the voxel head with the VFM frozen
+# (configs/tiny-demo-head.yaml, two stages; TRAIN_HEAD=0 skips it); stage 3 writes the whole model into one
 # safetensors file (scripts/compose_weights.py).
 # Then it scores the result with `voxeltto demo` on five unseen seeds (the model card's table).
 #
@@ -24,7 +25,7 @@ print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"
 }
 
 # 1. VFM from scratch (depth + gradient + camera + ray losses; half the clips posed); skipped with
-#    VFM_FROM=<whole-model or VFM file> (e.g. the bundled weights: their VFM is this stage's result)
+#    VFM_FROM=<whole-model or VFM file> (the 56x84 VFM of issue 11; the bundled file holds stage 1d's)
 if [ -n "${VFM_FROM:-}" ]; then
   mkdir -p "$RUNS"
   "$PY" scripts/compose_weights.py --extract-vfm "$VFM_FROM" "$RUNS/vfm.safetensors"
@@ -41,15 +42,31 @@ else
     model.init="$(latest "$RUNS/vfm2")" ${VFM_ARGS:-}
   VFM_W=$(latest "$RUNS/vfm3")
 fi
+VFM_56=$VFM_W  # the 56x84 VFM (issue 11), the first head stage's
+# 1d. (issue 17) fine-tune at the preset's 112 px on shaded + flat clips of all three kinds
+#     (configs/tiny-vfm-112.yaml, 2000 steps); VFM112_FROM=<file> reuses one
+if [ -n "${VFM112_FROM:-}" ]; then
+  "$PY" scripts/compose_weights.py --extract-vfm "$VFM112_FROM" "$RUNS/vfm112.safetensors"
+  VFM_W="$RUNS/vfm112.safetensors"
+else
+  "$VOX" train configs/tiny-vfm-112.yaml run.out_dir="$RUNS/vfm4" run.progress=false \
+    model.init="$VFM_W" ${VFM_ARGS:-}
+  VFM_W=$(latest "$RUNS/vfm4")
+fi
 
 # 2. voxel head with the VFM frozen (issue 17): configs/tiny-demo-head.yaml, the paper's loss
 #    (0.25 depth + 0.25 align + 0.9 RGB + 1.0 SSIM), the VFM unposed, two novel views per clip,
 #    112 px, shaded + flat procedural clips of all three kinds. TRAIN_HEAD=0 keeps the seeded head.
+#    The bundled head was trained in two stages: 2a on the 56x84 VFM (500 steps, lr 1e-3), then 2b
+#    on the 112 px VFM of stage 1d, from 2a's weights (550 steps, lr 5e-4, new clips: data.seed 4).
 HEAD_W=none
 if [ "${TRAIN_HEAD:-1}" = 1 ]; then
-  "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head" model.vfm_weights="$VFM_W" \
-    run.progress=false ${HEAD_ARGS:-}
-  HEAD_W=$(latest "$RUNS/head")
+  "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head" model.vfm_weights="$VFM_56" \
+    optim.steps=500 run.progress=false ${HEAD_ARGS:-}
+  "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head2" model.vfm_weights="$VFM_W" \
+    model.init="$(latest "$RUNS/head")" optim.steps=550 optim.lr=0.0005 optim.warmup_steps=10 \
+    data.seed=4 run.seed=4 run.progress=false ${HEAD_ARGS:-}
+  HEAD_W=$(latest "$RUNS/head2")
 fi
 
 # 3. one whole-model file (keys vfm.* / head.*), written atomically
