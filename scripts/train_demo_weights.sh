@@ -2,11 +2,12 @@
 # Reproduces the bundled demo weights of the `tiny` preset (issue 11):
 #   src/voxeltto/assets/weights/tiny.safetensors  (whole model: vfm.* + head.*)
 # Stage 1 trains the tiny DA3-architecture VFM from scratch on procedural clips
-# (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only, then
-# configs/tiny-vfm-112.yaml at 112 px on all kinds; VFM_FROM=<file> reuses the 56x84 VFM,
-# VFM112_FROM=<file> the 112 px one); stage 2 trains the voxel head with the VFM frozen
-# (configs/tiny-demo-head.yaml, two stages; TRAIN_HEAD=0 skips it); stage 3 writes the whole model into one
-# safetensors file (scripts/compose_weights.py).
+# (configs/tiny-vfm.yaml, two cosine cycles, then configs/tiny-vfm-rooms.yaml on rooms only;
+# VFM_FROM=<file> reuses the 56x84 VFM); stage 2 trains the voxel head with the VFM frozen
+# (configs/tiny-demo-head.yaml; TRAIN_HEAD=0 skips it); stage 3 writes the whole model into one
+# safetensors file (scripts/compose_weights.py). STAGE_112=1 adds issue 17's candidate, NOT the
+# bundled file: the VFM fine-tuned at 112 px on all kinds (configs/tiny-vfm-112.yaml;
+# VFM112_FROM=<file> reuses one) and a second head stage on it; give it another OUT_FILE.
 # Then it scores the result with `voxeltto demo` on five unseen seeds (the model card's table).
 #
 # usage: scripts/train_demo_weights.sh [RUNS_DIR] [OUT_FILE]
@@ -42,31 +43,38 @@ else
     model.init="$(latest "$RUNS/vfm2")" ${VFM_ARGS:-}
   VFM_W=$(latest "$RUNS/vfm3")
 fi
-VFM_56=$VFM_W  # the 56x84 VFM (issue 11), the first head stage's
-# 1d. (issue 17) fine-tune at the preset's 112 px on shaded + flat clips of all three kinds
-#     (configs/tiny-vfm-112.yaml, 2000 steps); VFM112_FROM=<file> reuses one
-if [ -n "${VFM112_FROM:-}" ]; then
-  "$PY" scripts/compose_weights.py --extract-vfm "$VFM112_FROM" "$RUNS/vfm112.safetensors"
-  VFM_W="$RUNS/vfm112.safetensors"
-else
-  "$VOX" train configs/tiny-vfm-112.yaml run.out_dir="$RUNS/vfm4" run.progress=false \
-    model.init="$VFM_W" ${VFM_ARGS:-}
-  VFM_W=$(latest "$RUNS/vfm4")
+VFM_56=$VFM_W  # the 56x84 VFM (issue 11): the bundled file's
+# 1d. (issue 17, STAGE_112=1 only: the candidate that is NOT bundled) fine-tune at the preset's
+#     112 px on shaded + flat clips of all three kinds (configs/tiny-vfm-112.yaml, 2000 steps);
+#     VFM112_FROM=<file> reuses one. Not bundled: on the demo's 56x84 rooms its 20-step TTO no
+#     longer cuts the rotation error 3x (issue 11's target; docs/demo_weights.md)
+if [ "${STAGE_112:-0}" = 1 ]; then
+  if [ -n "${VFM112_FROM:-}" ]; then
+    "$PY" scripts/compose_weights.py --extract-vfm "$VFM112_FROM" "$RUNS/vfm112.safetensors"
+    VFM_W="$RUNS/vfm112.safetensors"
+  else
+    "$VOX" train configs/tiny-vfm-112.yaml run.out_dir="$RUNS/vfm4" run.progress=false \
+      model.init="$VFM_W" ${VFM_ARGS:-}
+    VFM_W=$(latest "$RUNS/vfm4")
+  fi
 fi
 
 # 2. voxel head with the VFM frozen (issue 17): configs/tiny-demo-head.yaml, the paper's loss
 #    (0.25 depth + 0.25 align + 0.9 RGB + 1.0 SSIM), the VFM unposed, two novel views per clip,
 #    112 px, shaded + flat procedural clips of all three kinds. TRAIN_HEAD=0 keeps the seeded head.
-#    The bundled head was trained in two stages: 2a on the 56x84 VFM (500 steps, lr 1e-3), then 2b
-#    on the 112 px VFM of stage 1d, from 2a's weights (550 steps, lr 5e-4, new clips: data.seed 4).
+#    2a (bundled): on the 56x84 VFM, 500 steps, lr 1e-3. 2b (STAGE_112=1): on the 112 px VFM of
+#    stage 1d, from 2a's weights, 550 steps, lr 5e-4, new clips (data.seed 4).
 HEAD_W=none
 if [ "${TRAIN_HEAD:-1}" = 1 ]; then
   "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head" model.vfm_weights="$VFM_56" \
     optim.steps=500 run.progress=false ${HEAD_ARGS:-}
-  "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head2" model.vfm_weights="$VFM_W" \
-    model.init="$(latest "$RUNS/head")" optim.steps=550 optim.lr=0.0005 optim.warmup_steps=10 \
-    data.seed=4 run.seed=4 run.progress=false ${HEAD_ARGS:-}
-  HEAD_W=$(latest "$RUNS/head2")
+  HEAD_W=$(latest "$RUNS/head")
+  if [ "${STAGE_112:-0}" = 1 ]; then
+    "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/head2" model.vfm_weights="$VFM_W" \
+      model.init="$HEAD_W" optim.steps=550 optim.lr=0.0005 optim.warmup_steps=10 \
+      data.seed=4 run.seed=4 run.progress=false ${HEAD_ARGS:-}
+    HEAD_W=$(latest "$RUNS/head2")
+  fi
 fi
 
 # 3. one whole-model file (keys vfm.* / head.*), written atomically
