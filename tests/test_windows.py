@@ -126,5 +126,9 @@ def test_sixty_views_windowed_through_the_cli(tmp_path, capsys):
         assert s["counts"]["views"] == 60 and len(list((out / "depth").glob("*.npy"))) == 60
         if posed:
             assert "tto" in s and all("tto" in w for w in ws)
+            # each window's own depth-scale fit; the per-view factors over all 60 views at once
+            assert all("scale_fit" in w for w in ws)
+            fit = s["windows"]["lift"]["depth_scale_fit"]
+            assert len(fit["per_window"]) == len(ws) and len(fit["per_view"]["scales"]) == 60
         else:
             assert all("fit" in w for w in ws[1:])

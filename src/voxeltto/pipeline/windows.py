@@ -21,9 +21,15 @@ Frames.
   after a Huber warm-up: robust to gross per-pixel outliers such as depth edges and sky, not to an
   overlap that is wrong as a whole). ``x_chain = s R x_k + t``; cameras ``S.apply_w2c``, depth x s.
 * Posed: each window runs TTO against its own given cameras (:func:`voxeltto.tto.run_tto`) and
-  is lifted in the user's frame (the route's ``lift_cameras``); all windows share one head frame,
-  the TTO normalisation of *all* given cameras (first camera = identity, unit mean centre
-  distance), so the voxel size means the same thing as in a single pass.
+  its window-wide depth-scale fit (its TTO alignment puts its depth on its own scale); the rest of
+  the route's lift preparation (per-view scale factors, photometric refinement, free-space
+  filter: :func:`voxeltto.tto.loop.prepare_lift`) then runs once over *all* views, as in a single
+  pass, so views at window borders have partners across the border and the windows' scales are
+  reconciled view by view. Then each window goes through the VFM once more with its adapters
+  (kept on the CPU, a few MB) for the pixel features and is lifted. All windows share one head
+  frame, the TTO normalisation of *all* given cameras (first camera = identity, unit mean centre
+  distance), so the voxel size means the same thing as in a single pass. (Fitting everything per
+  window left the windows' scales disagreeing: +1.8 AbsRel points against one pass; BENCHMARKS.md.)
 """
 
 from __future__ import annotations
@@ -45,7 +51,9 @@ from voxeltto.head.tiling import decode_chunked, refine_tiled
 from voxeltto.head.voxelize import VoxelAccumulator
 from voxeltto.tto import run_tto
 from voxeltto.tto.align import first_camera_frame
-from voxeltto.vfm.lora import disable_lora
+from voxeltto.tto.config import TTOConfig
+from voxeltto.tto.loop import TTOResult, prepare_lift
+from voxeltto.vfm.lora import disable_lora, enable_lora, get_adapters
 
 from .backend import Prediction, VoxelTTOBackend, say
 
@@ -114,21 +122,27 @@ def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int
         with torch.no_grad():
             out, cams, depth, _ = model.run_vfm(imgs)
         conf = out.depth_conf[0]
-    else:
-        cfg = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
+    else:  # TTO only: the depth is prepared for the lift over all views at once (_posed_lift)
         sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
-        res = run_tto(model.vfm, imgs, sub, cfg=cfg)
-        cams, depth = res.head_inputs(user_to_head=u2h)
-        conf, out = res.conf, res.output
-        pose = res.cameras_user.w2c.detach().float().cpu()
-        h = res.history
+        res = run_tto(model.vfm, imgs, sub, cfg=_tto_only(backend.tto_config(steps, progress=False)))
         entry["tto"] = {"steps": int(steps)}
+        h = res.history
         if h:  # first and last step
             for key in ("loss", "rot_err_deg", "trans_err"):
                 if key in h[0]:
                     entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
-        if res.adapters is not None:
-            disable_lora(model.vfm)  # this window's adapters must not shape the next one
+        adapters = None
+        if res.adapters is not None:  # kept (CPU) for the lift pass; they must not shape the next window
+            adapters = {k: v.detach().cpu().clone() for k, v in res.adapters.state_dict().items()}
+            disable_lora(model.vfm)
+        _, depth = res.lift_inputs()  # with the window's fitted depth scale
+        if res.scale_fit is not None:
+            entry["scale_fit"] = {k: v for k, v in res.scale_fit.items() if isinstance(v, bool | int | float)}
+        cams = res.cameras_user
+        entry["seconds"] = round(time.perf_counter() - t0, 4)
+        return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
+                       depth.detach().float().cpu(), res.conf.detach().float().cpu(),
+                       cams.w2c.detach().float().cpu(), entry, {"adapters": adapters})
     with torch.no_grad():
         pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)
     del out  # the VFM's activations go here
@@ -137,6 +151,25 @@ def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int
                    depth.detach().float().cpu(), conf.detach().float().cpu(), pose, entry,
                    {"imgs": imgs, "feats": pixel_feats, "depth": depth.detach(), "conf": conf.detach(),
                     "cams": cams})
+
+
+def _tto_only(cfg: TTOConfig) -> TTOConfig:
+    """The route's TTO and its window-wide depth-scale fit (each window's TTO alignment puts its
+    depth on its own scale), without the rest of the lift preparation (per-view factors,
+    refinement, free-space filter), which runs over all views (:func:`_posed_lift`)."""
+    return cfg.replace(scale_per_view=False, depth_refine=False, free_space=False)
+
+
+def _posed_lift(images: Tensor, cameras: Cameras, depth: Tensor, conf: Tensor, w2c: Tensor, K: Tensor,
+                cfg: TTOConfig, scale_fitted: dict) -> TTOResult:
+    """The lift preparation of the route (:func:`voxeltto.tto.loop.prepare_lift`: given-camera
+    lift, depth-scale fit, per-view factors, refinement, filter) over *all* N views at once, on the
+    windows' TTO-adapted depth and cameras (user frame): the same fit a single pass makes, so the
+    windows share one depth scale (fitted per window, the scales disagreed: BENCHMARKS.md)."""
+    H, W = images.shape[-2:]
+    res = TTOResult(output=None, cameras_user=Cameras(w2c, K, H, W), depth_user=depth, conf=conf,
+                    pred_to_user=None, user_to_head=None, view_ids=list(range(len(depth))))
+    return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted)
 
 
 def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
@@ -184,6 +217,8 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         _, _, g = first_camera_frame(cameras.w2c.detach().double())
         u2h = Sim3(g.s.float(), g.R.float(), g.t.float())
     report: list[dict[str, Any]] = []
+    new_views: dict[int, list[int]] = {}  # posed: the views each window lifts
+    mine_posed: list[_Window] = []  # posed: this rank's windows (their adapters) for the lift pass
     world = info.world_size
     for r0 in range(0, len(windows), world):
         mine = r0 + info.rank
@@ -213,10 +248,12 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
                 entry["fit"] = {**fit.summary(), "points": int(len(src))}
             w2c = win.w2c if sim is None else sim.apply_w2c(win.w2c)
             depth = win.depth if sim is None else win.depth * float(sim.s)
-            if acc is None:
+            if acc is None and cameras is None:
                 first = Cameras(w2c, win.K, H, W).to(dev)[loc_new]
                 acc = VoxelAccumulator(model.head.resolve_voxel_size(depth[loc_new].to(dev), first))
-            if local is not None and k == local.k:  # lift this rank's window into its accumulator
+            if cameras is not None:
+                new_views[k] = new
+            elif local is not None and k == local.k:  # lift this rank's window into its accumulator
                 loc_cams = local.local["cams"]
                 lift_cams = Cameras(loc_cams.w2c.float() if sim is None else
                                     sim.to(loc_cams.w2c.device).apply_w2c(loc_cams.w2c.float()),
@@ -238,15 +275,57 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
             placed[new] = True
             report.append(entry)
             note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
+            verb = "placed" if cameras is not None else "lifted"
             say(progress and info.is_main,
-                f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} lifted{note}")
+                f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} {verb}{note}")
+        if local is not None and cameras is not None:
+            mine_posed.append(local)
         del local
+    lift_report = None
+    if cameras is not None:  # one lift preparation over all views, then each window lifted
+        full = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
+        fits = [w.get("scale_fit") for w in report if w.get("scale_fit") is not None]
+        scale_fitted = {"used": any(f["used"] for f in fits), "per_window": fits}
+        lifted = _posed_lift(images, cameras, depth_all, conf_all, w2c_all, K_all, full, scale_fitted)
+        lift_report = {k: v for k, v in (("depth_scale_fit", lifted.scale_fit),
+                                         ("depth_refine", lifted.depth_refine),
+                                         ("free_space_filter", lifted.free_space)) if v is not None}
+        head_cams, head_depth = lifted.head_inputs(user_to_head=u2h)
+        first = windows[0]
+        acc = VoxelAccumulator(model.head.resolve_voxel_size(head_depth[first].to(dev),
+                                                             head_cams[first].to(dev)))
+        adapters = get_adapters(model.vfm)
+        for win in mine_posed:  # this rank's windows, again through the VFM with their adapters
+            idx, new = windows[win.k], new_views[win.k]
+            if not new:
+                continue
+            imgs = images[idx].to(dev)
+            if win.local["adapters"] is not None:
+                adapters.load_state_dict(win.local["adapters"])
+                enable_lora(model.vfm)
+            with torch.no_grad():
+                out, _, _, _ = model.run_vfm(imgs)
+                loc_new = [idx.index(i) for i in new]
+                pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)[loc_new]
+                for a in range(0, len(new), vcfg.chunk_views):
+                    c = new[a:a + vcfg.chunk_views]
+                    lc = list(range(a, min(a + vcfg.chunk_views, len(new))))
+                    acc.add(lift_points(head_depth[c].to(dev), conf_all[c].to(dev), images[c].to(dev),
+                                        pixel_feats[lc], head_cams[c].to(dev),
+                                        conf_percentile=vcfg.conf_percentile))
+            if win.local["adapters"] is not None:
+                disable_lora(model.vfm)
+            del out, pixel_feats, imgs
+        depth_all = head_depth.float()  # what was lifted (head frame), NaN where not lifted
+        w2c_all = head_cams.w2c.float()
     assert acc is not None
     parts = gather_object(acc, info)
     info_out = {"windows": report, "window": len(windows[0]),
                 "overlap": len(set(windows[0]) & set(windows[1])) if len(windows) > 1 else 0}
     if info.enabled:
         info_out["ranks"] = world
+    if lift_report:
+        info_out["lift"] = lift_report
     if parts is None:  # not rank 0: its share is with rank 0 now
         return None, info_out
     for other in parts[1:]:

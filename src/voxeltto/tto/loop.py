@@ -93,8 +93,13 @@ class TTOResult:
         return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
 
 
-def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig) -> TTOResult:
-    """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`)."""
+def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig, *,
+                 scale_fitted: dict | None = None) -> TTOResult:
+    """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`).
+
+    scale_fitted: the depth is already at its fitted scale (the report of that fit, e.g. one fit
+    per window of a long sequence, :mod:`voxeltto.pipeline.windows`): the common factor is not
+    fitted again; the per-view factors and the rest follow as usual."""
     from .scale import fit_depth_scale, fit_view_scales
 
     if gt is None or len(res.view_ids) < 2:
@@ -110,11 +115,14 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
     if cfg.scale_fit != "none":
         wd = 0.0 if cfg.scale_fit == "rgb" else 1.0
         wr = 0.0 if cfg.scale_fit == "depth" else 1.0
-        k, info = fit_depth_scale(depth[ids], cams[ids], conf=res.conf[ids], images=images[ids].float(),
-                                  w_depth=wd, w_rgb=wr, span=cfg.scale_span)
-        depth = depth * k
-        log.info("depth scale fitted to the lift cameras: x%.4f (%s)", k, "used" if info["used"] else
-                 info.get("reason", "kept"))
+        if scale_fitted is not None:
+            info = dict(scale_fitted)
+        else:
+            k, info = fit_depth_scale(depth[ids], cams[ids], conf=res.conf[ids], images=images[ids].float(),
+                                      w_depth=wd, w_rgb=wr, span=cfg.scale_span)
+            depth = depth * k
+            log.info("depth scale fitted to the lift cameras: x%.4f (%s)", k, "used" if info["used"] else
+                     info.get("reason", "kept"))
         if cfg.scale_per_view and info["used"]:
             kv, vinfo = fit_view_scales(depth[ids], cams[ids], conf=res.conf[ids], images=images[ids].float(),
                                         w_depth=wd, w_rgb=wr)
