@@ -54,10 +54,10 @@ def add(self, cloud):
     real_add(self, cloud)
     state["acc"] = self
 VoxelAccumulator.add = add
-real_say = W._say
+real_say = W.say
 def say(progress, msg):
     marks.append((time.perf_counter(), rss()))
-W._say = say
+W.say = say
 wins = W.plan_windows(n, K, O)
 base = rss()
 th = threading.Thread(target=sample, daemon=True); th.start()
