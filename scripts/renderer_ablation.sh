@@ -8,13 +8,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs/renderer-ablation}
 VFM=${2:-src/voxeltto/assets/weights/tiny.safetensors}
-PY=${PY:-.venv/bin/python}
-VOX=${VOX:-.venv/bin/voxeltto}
-export OMP_NUM_THREADS=${TORCH_THREADS:-1}
+source scripts/train_env.sh  # PY, VOX, OMP_NUM_THREADS, latest
 mkdir -p "$RUNS"
 "$PY" scripts/compose_weights.py --extract-vfm "$VFM" "$RUNS/vfm.safetensors"
-latest() { "$PY" -c "import sys; from voxeltto.train.checkpoint import latest_checkpoint as l; \
-print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"; }
 for MODE in V R; do
   "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/train_$MODE" loss.render_mode=$MODE \
     model.vfm_weights="$RUNS/vfm.safetensors" data.height=56 data.width=84 optim.steps=200 \

@@ -16,14 +16,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs/demo-weights}
 OUT=${2:-src/voxeltto/assets/weights/tiny.safetensors}
-PY=${PY:-.venv/bin/python}
-VOX=${VOX:-.venv/bin/voxeltto}
-export OMP_NUM_THREADS=${TORCH_THREADS:-1}
-
-latest() {  # the weights file of a run's newest checkpoint
-  "$PY" -c "import sys; from voxeltto.train.checkpoint import latest_checkpoint as l; \
-print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"
-}
+source scripts/train_env.sh  # PY, VOX, OMP_NUM_THREADS, latest
 
 # 1. VFM from scratch (depth + gradient + camera + ray losses; half the clips posed); skipped with
 #    VFM_FROM=<whole-model or VFM file> (the 56x84 VFM of issue 11; the bundled file holds stage 1d's)

@@ -11,13 +11,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs/renderer-ablation}
 VFM=${2:-src/voxeltto/assets/weights/tiny.safetensors}
-PY=${PY:-.venv/bin/python}
-VOX=${VOX:-.venv/bin/voxeltto}
-export OMP_NUM_THREADS=${TORCH_THREADS:-1}
+source scripts/train_env.sh  # PY, VOX, OMP_NUM_THREADS, latest
 mkdir -p "$RUNS"
 [ -f "$RUNS/vfm.safetensors" ] || "$PY" scripts/compose_weights.py --extract-vfm "$VFM" "$RUNS/vfm.safetensors"
-latest() { "$PY" -c "import sys; from voxeltto.train.checkpoint import latest_checkpoint as l; \
-print(l(sys.argv[1] + '/checkpoints') / 'weights.safetensors')" "$1"; }
+# the renderer ablation's V head is this unposed run (same command): reused when it is there
+[ -f "$RUNS/head_V.safetensors" ] && [ ! -f "$RUNS/head_vfm_unposed.safetensors" ] && \
+  cp "$RUNS/head_V.safetensors" "$RUNS/head_vfm_unposed.safetensors"
 for INPUT in unposed cameras; do
   OUT="$RUNS/train_V"; [ "$INPUT" = cameras ] && OUT="$RUNS/train_V_cameras"
   if [ ! -f "$RUNS/head_vfm_$INPUT.safetensors" ]; then
