@@ -295,8 +295,10 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         acc = VoxelAccumulator(model.head.resolve_voxel_size(head_depth[first].to(dev),
                                                              head_cams[first].to(dev)))
         adapters = get_adapters(model.vfm)
+        say(progress and info.is_main, f"lift prepared over all {n} views; lifting the windows ...")
         for win in mine_posed:  # this rank's windows, again through the VFM with their adapters
             idx, new = windows[win.k], new_views[win.k]
+            say(progress and info.is_main, f"window {win.k + 1}/{len(windows)}: {len(new)} views lifted")
             if not new:
                 continue
             imgs = images[idx].to(dev)
