@@ -69,7 +69,7 @@ def env_world_size() -> int:
 
 def init_distributed(device: str = "auto") -> DistInfo:
     """Join the ``torchrun`` process group if there is one; pick this rank's device."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = env_world_size()
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     dev = _pick_device(device, local)

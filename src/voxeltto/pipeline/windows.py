@@ -92,32 +92,41 @@ def _overlap_pairs(d_src: Tensor, c_src: Tensor, cams_src: Cameras, d_dst: Tenso
 
 @dataclass
 class _Window:
-    """One window's prediction, before it is placed: per view depth, conf and (lift) cameras on the
-    CPU (what placing needs, shared between ranks), and on the rank that ran it the device tensors
-    that lifting needs (images, pixel features, depth, conf, cameras)."""
+    """One window's prediction, before it is placed: per view depth, conf and cameras on the CPU
+    (what placing needs, shared between ranks), and on the rank that ran it what lifting needs
+    (unposed: the device tensors; posed: the window's adapters)."""
 
     k: int
-    w2c: Tensor  # (K, 4, 4) the window's cameras (unposed: its own frame; posed: the head frame)
+    w2c: Tensor  # (K, 4, 4) unposed: the window's own frame; posed: the adapted prediction, user frame
     K: Tensor  # (K, 3, 3)
     depth: Tensor  # (K, H, W)
     conf: Tensor  # (K, H, W)
-    pose_w2c: Tensor | None  # posed: the adapted prediction (user frame), for pose errors
     entry: dict[str, Any]  # the report's entry (views, tto, seconds)
-    local: dict[str, Any] | None = None  # device tensors, on the rank that ran it only
+    local: dict[str, Any] | None = None  # on the rank that ran it only
 
     def shared(self) -> _Window:
-        return _Window(self.k, self.w2c, self.K, self.depth, self.conf, self.pose_w2c, self.entry)
+        return _Window(self.k, self.w2c, self.K, self.depth, self.conf, self.entry)
+
+
+def _lift_views(acc: VoxelAccumulator, depth: Tensor, conf: Tensor, imgs: Tensor, feats: Tensor,
+                cams: Cameras, vcfg) -> None:
+    """Lift V views (all tensors with V leading) into ``acc``, ``vcfg.chunk_views`` at a time, as
+    :func:`voxeltto.head.lift_and_voxelize` does."""
+    with torch.no_grad():
+        for a in range(0, len(depth), vcfg.chunk_views):
+            c = slice(a, a + vcfg.chunk_views)
+            acc.add(lift_points(depth[c], conf[c], imgs[c], feats[c], cams[c],
+                                conf_percentile=vcfg.conf_percentile))
 
 
 def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int, cameras: Cameras | None,
-                steps: int, depth_refine: bool | None, u2h: Sim3 | None) -> _Window:
+                steps: int) -> _Window:
     """The VFM (unposed) or TTO against the window's given cameras (posed) and the pixel features."""
     model, dev = backend.model, backend.device
     t0 = time.perf_counter()
     H, W = images.shape[-2:]
     imgs = images[idx].to(dev)
     entry: dict[str, Any] = {"views": [idx[0], idx[-1]]}
-    pose = None
     if cameras is None:
         with torch.no_grad():
             out, cams, depth, _ = model.run_vfm(imgs)
@@ -141,14 +150,14 @@ def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int
         cams = res.cameras_user
         entry["seconds"] = round(time.perf_counter() - t0, 4)
         return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
-                       depth.detach().float().cpu(), res.conf.detach().float().cpu(),
-                       cams.w2c.detach().float().cpu(), entry, {"adapters": adapters})
+                       depth.detach().float().cpu(), res.conf.detach().float().cpu(), entry,
+                       {"adapters": adapters})
     with torch.no_grad():
         pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)
     del out  # the VFM's activations go here
     entry["seconds"] = round(time.perf_counter() - t0, 4)
     return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
-                   depth.detach().float().cpu(), conf.detach().float().cpu(), pose, entry,
+                   depth.detach().float().cpu(), conf.detach().float().cpu(), entry,
                    {"imgs": imgs, "feats": pixel_feats, "depth": depth.detach(), "conf": conf.detach(),
                     "cams": cams})
 
@@ -208,7 +217,6 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     conf_all = torch.zeros(n, H, W)
     w2c_all = torch.zeros(n, 4, 4)
     K_all = torch.zeros(n, 3, 3)
-    pose_w2c = torch.zeros(n, 4, 4)  # posed: the adapted prediction per view (pose errors)
     placed = torch.zeros(n, dtype=torch.bool)
     vcfg = model.head.cfg.voxel
     acc: VoxelAccumulator | None = None  # its voxel size comes from window 0 (size_unit="footprint")
@@ -222,7 +230,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     world = info.world_size
     for r0 in range(0, len(windows), world):
         mine = r0 + info.rank
-        local = (_run_window(backend, images, windows[mine], mine, cameras, steps, depth_refine, u2h)
+        local = (_run_window(backend, images, windows[mine], mine, cameras, steps)
                  if mine < len(windows) else None)
         shared = all_gather_object(local.shared() if local is not None else None, info)
         for win in shared:
@@ -259,19 +267,14 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
                                     sim.to(loc_cams.w2c.device).apply_w2c(loc_cams.w2c.float()),
                                     loc_cams.K, H, W)
                 d_lift = local.local["depth"] if sim is None else local.local["depth"] * float(sim.s)
-                imgs, pixel_feats, conf = local.local["imgs"], local.local["feats"], local.local["conf"]
-                with torch.no_grad():
-                    for a in range(0, len(loc_new), vcfg.chunk_views):  # as lift_and_voxelize does
-                        c = loc_new[a:a + vcfg.chunk_views]
-                        acc.add(lift_points(d_lift[c], conf[c], imgs[c], pixel_feats[c], lift_cams[c],
-                                            conf_percentile=vcfg.conf_percentile))
+                loc = local.local
+                _lift_views(acc, d_lift[loc_new], loc["conf"][loc_new], loc["imgs"][loc_new],
+                            loc["feats"][loc_new], lift_cams[loc_new], vcfg)
                 local.local = None  # the window's activations go here
             depth_all[new] = depth[loc_new]
             conf_all[new] = win.conf[loc_new]
             w2c_all[new] = w2c[loc_new]
-            K_all[new] = win.K[loc_new]
-            if win.pose_w2c is not None:
-                pose_w2c[new] = win.pose_w2c[loc_new]  # from the window that lifts it
+            K_all[new] = win.K[loc_new]  # posed: w2c_all holds the adapted prediction (pose errors)
             placed[new] = True
             report.append(entry)
             note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
@@ -309,15 +312,12 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
                 out, _, _, _ = model.run_vfm(imgs)
                 loc_new = [idx.index(i) for i in new]
                 pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)[loc_new]
-                for a in range(0, len(new), vcfg.chunk_views):
-                    c = new[a:a + vcfg.chunk_views]
-                    lc = list(range(a, min(a + vcfg.chunk_views, len(new))))
-                    acc.add(lift_points(head_depth[c].to(dev), conf_all[c].to(dev), images[c].to(dev),
-                                        pixel_feats[lc], head_cams[c].to(dev),
-                                        conf_percentile=vcfg.conf_percentile))
+            _lift_views(acc, head_depth[new].to(dev), conf_all[new].to(dev), imgs[loc_new], pixel_feats,
+                        head_cams[new].to(dev), vcfg)
             if win.local["adapters"] is not None:
                 disable_lora(model.vfm)
             del out, pixel_feats, imgs
+        pose_w2c = w2c_all  # the adapted prediction, from the window that placed each view
         depth_all = head_depth.float()  # what was lifted (head frame), NaN where not lifted
         w2c_all = head_cams.w2c.float()
     assert acc is not None
