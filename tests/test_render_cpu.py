@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from test_render_robust import camera, random_scene
-from voxeltto.core import Gaussians
+from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.geometry import quat_to_rotmat
 from voxeltto.render import api, cpu, render
 
 FIELDS = ("means", "quats", "scales", "opacities", "sh")
@@ -128,3 +129,82 @@ def test_rendering_leaves_torch_thread_count_alone():
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip().splitlines()[-1] == "1"
+
+
+def _edge_params(n, degree, seed):
+    """float64 parameters with the rows the clamps and guards act on: a zero quaternion, a zero and
+    a negative scale, opacities outside [0, 1], a non-finite mean, a Gaussian behind the camera."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.float64
+    means = torch.randn(n, 3, generator=g, dtype=d) + torch.tensor([0.0, 0.0, 4.0], dtype=d)
+    quats = torch.randn(n, 4, generator=g, dtype=d)
+    scales = 0.3 * torch.randn(n, 3, generator=g, dtype=d)
+    opac = 1.2 * torch.rand(n, generator=g, dtype=d) - 0.1
+    sh = 0.5 * torch.randn(n, (degree + 2) ** 2, 3, generator=g, dtype=d)  # one band more than used
+    quats[0] = 0.0
+    scales[1, 0], scales[1, 1] = 0.0, -0.2
+    means[2, 0] = float("nan")
+    means[3, 2] = -1.0
+    return means, quats, scales, opac, sh
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2])
+@pytest.mark.parametrize("mode", ["R", "V"])
+def test_compiled_per_gaussian_backward_matches_torch_autograd(mode, degree):
+    # the hand-derived VJP of the per-Gaussian stage (cpu_project.vjp_r / vjp_v) against torch's
+    # autograd of the reference's prepare_view (+ ewa_project for R), float64, random upstream
+    # gradients on the rows the pixels read (zero on culled rows, as the pixel stage leaves them)
+    import numpy as np
+
+    from voxeltto.core.geometry import make_w2c
+    from voxeltto.render import cpu_project
+    from voxeltto.render.project import ewa_project, prepare_view
+
+    n = 64
+    params = [p.requires_grad_(True) for p in _edge_params(n, degree, seed=5 + degree)]
+    w2c = make_w2c(quat_to_rotmat(torch.tensor([1.0, 0.1, -0.2, 0.05], dtype=torch.float64))[None],
+                   torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64))[0]
+    K = torch.tensor([[60.0, 0, 30], [0, 55, 26], [0, 0, 1]], dtype=torch.float64)
+    vg = prepare_view(*params, w2c, near=0.01, far=1e10, sh_degree=degree)
+    if mode == "V":
+        outs = [vg.whiten.reshape(n, 9), vg.m0, vg.opacity[:, None], vg.color]
+    else:
+        means2d, _, conic = ewa_project(vg.mean_c, vg.cov_c, K, 60, 52)
+        outs = [means2d, conic, vg.opacity[:, None], vg.color, vg.mean_c[:, 2:]]
+    red = torch.randn(n, sum(o.shape[1] for o in outs), generator=torch.Generator().manual_seed(9),
+                      dtype=torch.float64)
+    red[~vg.keep] = 0.0
+    assert int(vg.keep.sum()) >= 0.75 * n, "the scene must keep most rows"
+    gouts = list(torch.split(red, [o.shape[1] for o in outs], dim=1))
+    ref = torch.autograd.grad(outs, params, gouts)
+    arrays = [p.detach().numpy() for p in params]
+    if mode == "V":
+        got = cpu_project.vjp_v(*arrays, degree, w2c.numpy(), red.numpy())
+    else:
+        got = cpu_project.vjp_r(*arrays, degree, w2c.numpy(), K.numpy(), 60, 52, red.numpy())
+    for name, a, b in zip(FIELDS, ref, got):
+        a = torch.nan_to_num(a)  # the non-finite row: torch's select gives 0 there too
+        assert a.abs().max() > 0, f"no gradient reaches {name}"
+        err = float((a - torch.from_numpy(np.asarray(b))).abs().max() / a.abs().max())
+        assert err < 1e-10, f"{mode} degree {degree}: d/d{name} max relative error {err:.2e}"
+    assert float(torch.from_numpy(got[4])[:, (degree + 1) ** 2:].abs().max()) == 0.0  # unused band
+
+
+@pytest.mark.parametrize("mode", ["R", "V"])
+def test_camera_gradients_match_the_reference(mode):
+    # w2c / K requiring grad take the autograd route through the reference's per-Gaussian code
+    gs = random_scene(120, seed=4, spread=1.0)
+    cams = camera(n=1, h=24, w=28, seed=4)
+    results = []
+    for impl in ("torch", "numba"):
+        w2c = cams.w2c.clone().requires_grad_(True)
+        K = cams.K.clone().requires_grad_(True)
+        params = [getattr(gs, f).clone().requires_grad_(True) for f in FIELDS]
+        out = render(Gaussians(*params), Cameras(w2c, K, cams.height, cams.width), mode=mode, impl=impl,
+                     median_iters=40)
+        (out.rgb.sum() + out.depth.sum()).backward()
+        results.append([w2c.grad, K.grad, params[0].grad])
+    for name, a, b in zip(("w2c", "K", "means"), *results):
+        assert a.abs().max() > 0, f"no gradient reaches {name}"
+        rel = float((a - b).norm() / a.norm())
+        assert rel <= 1e-3, f"{mode}: d/d{name} relative error {rel:.2e}"

@@ -2,16 +2,17 @@
 
 Forward, all compiled: the per-Gaussian stage (:mod:`.cpu_project`: sanitising, culling, camera
 space, SH colour, EWA for R, conservative boxes, tile lists) and the per-pixel stage
-(:mod:`.cpu_kernels`). Backward: the pixel kernels' hand-written backward gives the gradients of
-the packed per-Gaussian quantities the pixels read,
+(:mod:`.cpu_kernels`). Backward, all compiled: the pixel kernels' hand-written backward gives
+the gradients of the packed per-Gaussian quantities the pixels read,
 
     R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
     V: whitening M (N, 3, 3), m0 = M mu (N, 3), opacity (N,), colour (N, 3),
 
-and the torch reference's own per-Gaussian code (:func:`.project.prepare_view`,
-:func:`.project.ewa_project`), recomputed under autograd, carries them to the Gaussians' parameters
-(and to w2c / K where those require grad) by one vector-Jacobian product: the per-Gaussian
-derivatives are the reference's by construction, and only the pixel stage's are hand-written.
+and the per-Gaussian stage's hand-written VJP (:func:`.cpu_project.vjp_r` / ``vjp_v``, held to
+torch's autograd of :func:`.project.prepare_view` / :func:`.project.ewa_project` by the tests)
+carries them to the Gaussians' parameters. When w2c or K require grad, the reference's own
+per-Gaussian code is recomputed under autograd instead and one vector-Jacobian product gives the
+parameters' and the camera's gradients.
 
 The outputs are the reference's flat maps (same keys), so :func:`.api.render` assembles both the
 same way. The V median is solved to convergence in float64 (the reference takes a fixed number of
@@ -88,41 +89,46 @@ class _RenderView(torch.autograd.Function):
             rows, boxes, conics = _p.prepare_r(*args)
             order = np.argsort(rows[:, 10], kind="stable")  # camera z of the means, ties by index
             offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
-            out = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x, TILE,
-                               _tasks())
+            out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
+                                     TILE, _tasks())
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, np.arange(len(rows)), cfg.width, cfg.height, TILE)
+            order = np.argsort(rows[:, 17], kind="stable")  # distance of the means, ties by index
+            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
                                bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())
         if any(ctx.needs_input_grad[:7]):
             ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
             v = cfg.mode == "V"
-            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, out[:, 6].copy() if v else None,
-                         out[:, 7] > 0.5 if v else None)
+            # what the pixel backward starts from: V the median's solution and validity, R the final
+            # log transmittance and each pixel's last composited entry
+            pixel = (out[:, 6].copy(), out[:, 7] > 0.5) if v else (out[:, 3].copy(), last)
+            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel)
         return torch.from_numpy(out).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         inputs = ctx.saved_tensors
-        cfg, rows, boxes, conics, offsets, gids, kvec, median_t, valid = ctx.state
+        cfg, rows, boxes, conics, offsets, gids, kvec, pixel = ctx.state
         tiles_x = (cfg.width + TILE - 1) // TILE
         g = grad_out.detach().cpu().to(torch.float64).numpy()
         set_threads()
         if cfg.mode == "R":
             grad = np.ascontiguousarray(g[:, :5])
             buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=np.float64)
-            _k.r_backward(offsets, gids, boxes, conics, rows, grad, cfg.width, cfg.height, tiles_x, TILE, buf,
-                          _tasks())
+            _k.r_backward(offsets, gids, boxes, conics, rows, grad, *pixel, cfg.width, cfg.height,
+                          tiles_x, TILE, buf, _tasks())
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
-            _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
+            _k.v_backward(offsets, gids, boxes, conics, rows, kvec, *pixel, float(cfg.min_slope),
                           grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
         n = inputs[0].shape[0]
         red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
+        if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):
+            return _params_backward(cfg, inputs, red, ctx.needs_input_grad)
         red = torch.from_numpy(red).to(inputs[0].dtype)
         want = [i for i in range(7) if ctx.needs_input_grad[i]]
         with torch.enable_grad():
@@ -143,6 +149,21 @@ class _RenderView(torch.autograd.Function):
         for i, gr in zip(want, got):
             res[i] = gr if gr is not None else torch.zeros_like(inputs[i])
         return tuple(res)
+
+
+def _params_backward(cfg: _Config, inputs, red: np.ndarray, needs) -> tuple:
+    """The parameters' gradients from the packed rows' (compiled per-Gaussian VJP, camera fixed)."""
+    args = [_np(t) for t in inputs[:5]]
+    w2c = _np(inputs[5]).astype(np.float64)
+    if cfg.mode == "R":
+        got = _p.vjp_r(*args, cfg.degree, w2c, _np(inputs[6]).astype(np.float64), cfg.width, cfg.height, red)
+    else:
+        got = _p.vjp_v(*args, cfg.degree, w2c, red)
+    res: list[Tensor | None] = [None] * 8
+    for i in range(5):
+        if needs[i]:
+            res[i] = torch.from_numpy(got[i]).to(inputs[i].dtype)
+    return tuple(res)
 
 
 def render_view_cpu(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,

@@ -4,16 +4,22 @@ Plain ``@njit`` functions on numpy arrays; the autograd glue lives in :mod:`.cpu
 by 16 x 16 tiles: ``n_tasks`` prange tasks, task w running tiles w, w + n_tasks, ... (interleaved,
 so every thread gets a share of the costly image regions under numba's static schedule); every
 tile's arithmetic, and hence the result, is the same for any thread count and task count. Inside
-a tile the Gaussians of its list are scattered to the pixels of their conservative box whose
-centres their silhouette conic can hold (the box and conic come from the same 1/255 contour, so
-nothing the reference composites is left out), then each pixel runs its own list:
+a tile each Gaussian of its list reaches the pixels of its conservative box whose centres its
+silhouette conic can hold (:func:`_row_span`; the box and conic come from the same 1/255
+contour, so nothing the reference composites is left out). The tile is processed
+Gaussian-major: each Gaussian's packed row is read once and applied to the pixels of its spans.
 
-R (3DGS): the list in camera-z order of the means, alpha = o exp(power) of the EWA conic.
+R (3DGS): the tile list is in camera-z order of the means, which is each pixel's compositing
+order, so the Gaussians composite straight into per-pixel accumulators (alpha = o exp(power) of
+the EWA conic); a pixel finishes when its next pair would drop T below T_MIN, the tile when all
+its pixels have. The backward walks the list back to front from each pixel's last composited
+entry (kept by the forward), recovering T_i = T_{i+1} / (1 - a_i).
 V (stochastic solid): per pair the exact ray evaluation (q*, t*, precision along the unit ray, the
-cross-product form of ``reference.ray_peaks``), the kept pairs (alpha >= 1/255) sorted by t*
-(stable), front-to-back compositing, and the median of the full product T(t) = prod_i T_i(t)
-(``median.py`` has the formulas), solved in float64 by safeguarded Newton-bisection to
-convergence rather than a fixed number of steps.
+cross-product form of ``reference.ray_peaks``) into per-pixel slots; each pixel sorts its kept
+pairs (alpha >= 1/255) by t* (stable; the tile lists are in order of the means' distance, so
+this is an insertion sort of a nearly sorted list), composites front to back and solves the
+median of the full product T(t) = prod_i T_i(t) (``median.py`` has the formulas) in float64 by
+safeguarded Newton-bisection to convergence rather than a fixed number of steps.
 
 Compositing (both modes), with T_i = prod_{j<i} (1 - a_j) and w_i = a_i T_i over the composited
 prefix (a pair whose inclusive transmittance would drop below T_MIN ends the pixel; the products
@@ -22,11 +28,11 @@ are taken directly, in float64, where the reference sums log(1 - a) in float32):
     dL/dc_i = w_i g_rgb,   dL/df_i = w_i g_f,
     dL/da_i = T_i (g . f_i) - (sum_{j>i} w_j (g . f_j) + g_logT) / (1 - a_i),
 
-evaluated back to front with one running sum. The backward pass recomputes each pixel's list,
-writes each pair's gradient into the slot of its tile-list entry (a tile owns a contiguous range
-of entries, so no two threads write the same slot) and sums the entries per Gaussian column by
-column in entry order: deterministic, whatever the number of threads. All per-pixel arithmetic
-is float64; the outputs are cast back to the inputs' dtype by the caller.
+evaluated back to front with one running sum per pixel. Each pair's gradient goes to the slot
+of its tile-list entry (a tile owns a contiguous range of entries, so no two threads write the
+same slot; R sums a Gaussian's pixels in registers and writes its slot once) and the entries are
+summed per Gaussian in entry order: deterministic, whatever the number of threads. All
+per-pixel arithmetic is float64; the outputs are cast back to the inputs' dtype by the caller.
 
 Per-entry gradient layouts. R: 0-1 means2d, 2-4 conic (xx, xy, yy), 5 opacity, 6-8 colour,
 9 camera z. V: 0-8 whitening matrix M (row-major), 9-11 m0 = M mu, 12 opacity, 13-15 colour.
@@ -159,208 +165,203 @@ def _row_span(g, y, x0, x1, conics, kspan):
     return max(x0, int(math.ceil(lo - 0.5 - eps))), min(x1, int(math.floor(hi - 0.5 + eps)))
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _pixel_lists(t, offsets, gids, boxes, conics, kspan, tiles_x, width, height, tile):
-    """CSR of the tile's list entries per pixel (entries keep the list's order): each Gaussian goes
-    to the pixels of its box whose centres its silhouette conic can hold (:func:`_row_span`).
-
-    Returns (starts (tile*tile + 1,), ents (pairs,)) with entry indices local to the tile
-    (entry e0 + k of the list is k)."""
-    npix = tile * tile
-    ox = (t % tiles_x) * tile
-    oy = (t // tiles_x) * tile
-    xe = min(ox + tile, width) - 1
-    ye = min(oy + tile, height) - 1
-    starts = np.zeros(npix + 1, np.int64)
-    e0, e1 = offsets[t], offsets[t + 1]
-    span = np.empty((e1 - e0, tile, 2), np.int32)  # per entry and tile row: first, last pixel x
-    for e in range(e0, e1):
-        g = gids[e]
-        x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
-        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
-        for y in range(y0, y1 + 1):
-            xa, xb = _row_span(g, y, x0, x1, conics, kspan)
-            span[e - e0, y - oy, 0], span[e - e0, y - oy, 1] = xa, xb
-            for x in range(xa, xb + 1):
-                starts[(y - oy) * tile + (x - ox) + 1] += 1
-    for p in range(npix):
-        starts[p + 1] += starts[p]
-    fill = starts[:-1].copy()
-    ents = np.empty(starts[npix], np.int32)
-    for e in range(e0, e1):
-        g = gids[e]
-        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
-        for y in range(y0, y1 + 1):
-            for x in range(span[e - e0, y - oy, 0], span[e - e0, y - oy, 1] + 1):
-                p = (y - oy) * tile + (x - ox)
-                ents[fill[p]] = e - e0
-                fill[p] += 1
-    return starts, ents
-
-
 # ------------------------------------------------------------------------------------------------
 # R
 # ------------------------------------------------------------------------------------------------
+# Gaussian-major within a tile: the tile's list is already in compositing order (camera z of the
+# means), so every pixel sees its pairs in list order when the Gaussians are taken one by one and
+# each is splatted to the pixels of its span. Per-pixel state lives in tile-sized arrays; a pixel
+# is finished (transmittance stored negated) when its next pair would drop T below T_MIN, and the
+# tile stops when all its pixels are finished. The backward walks the list back to front from
+# each pixel's last composited entry, recovering T_i = T_{i+1} / (1 - a_i) (float64).
 @njit(cache=True, nogil=True, error_model="numpy")
-def _local(t, offsets, gids, rows):
-    """The tile's packed rows in list order (cache-local copies)."""
-    e0, e1 = offsets[t], offsets[t + 1]
-    loc = np.empty((e1 - e0, rows.shape[1]))
-    for k in range(e1 - e0):
-        loc[k] = rows[gids[e0 + k]]
-    return loc
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height, tile):
-    """Pixel lists (:func:`_pixel_lists`) and packed local rows (:func:`_local`) of tile t."""
-    starts, ents = _pixel_lists(t, offsets, gids, boxes, conics, kspan, tiles_x, width, height, tile)
-    return starts, ents, _local(t, offsets, gids, rows)
+def _tile_box(t, tiles_x, width, height, tile):
+    """(ox, oy, xe, ye): the tile's first and last pixel (inclusive)."""
+    ox = (t % tiles_x) * tile
+    oy = (t // tiles_x) * tile
+    return ox, oy, min(ox + tile, width) - 1, min(oy + tile, height) - 1
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _r_pair(px, py, k, loc):
-    """(power, alpha, clamped, skip) of local Gaussian k at pixel centre (px, py)."""
-    dx = px - loc[k, 0]
-    dy = py - loc[k, 1]
-    power = -0.5 * (loc[k, 2] * dx * dx + loc[k, 4] * dy * dy) - loc[k, 3] * dx * dy
-    if power > 0.0 or power < loc[k, 6]:
-        return power, 0.0, False, True
-    a = loc[k, 5] * math.exp(power)
-    clamped = a > ALPHA_MAX
-    if clamped:
-        a = ALPHA_MAX
-    return power, a, clamped, a < ALPHA_MIN
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _r_scratch(starts, tile):
-    cap = 0
-    for p in range(tile * tile):
-        cap = max(cap, starts[p + 1] - starts[p])
-    return (np.empty(cap, np.int64), np.empty(cap), np.empty(cap), np.empty(cap),
-            np.empty(cap, np.bool_))
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _r_prefix(px, py, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl):
-    """The composited pairs of pixel p in list order: local index, alpha, transmittance before it,
-    power, clamped; returns their count and the final transmittance."""
-    tr = 1.0
-    m = 0
-    for j in range(starts[p], starts[p + 1]):
-        k = ents[j]
-        power, a, clamped, skip = _r_pair(px, py, k, loc)
-        if skip:
-            continue
-        nxt = tr * (1.0 - a)
-        if nxt < T_MIN:
-            break
-        s_k[m], s_a[m], s_t[m], s_pw[m], s_cl[m] = k, a, tr, power, clamped
-        tr = nxt
-        m += 1
-    return m, tr
+def _r_alpha(power, o, lvl):
+    """(alpha, clamped) of a pair with the given power, or alpha -1 when the pair is skipped
+    (power outside [log(ALPHA_MIN / o), 0] or alpha below ALPHA_MIN)."""
+    if power > 0.0 or power < lvl:
+        return -1.0, False
+    a = o * math.exp(power)
+    if a > ALPHA_MAX:
+        return ALPHA_MAX, True
+    if a < ALPHA_MIN:
+        return -1.0, False
+    return a, False
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def r_forward(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks):
-    """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited."""
+    """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited; and (H*W,) int64
+    the last composited list entry of every pixel (-1: none), which the backward starts from."""
     kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     out = np.zeros((width * height, 6))
+    last = np.full(width * height, -1, np.int64)
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
+    npix = tile * tile
     for w in prange(nw):
+        tr = np.empty(npix)
+        acc = np.empty((npix, 4))
+        cnt = np.empty(npix, np.int64)
+        lst = np.empty(npix, np.int64)
         for t in range(w, n_tiles, nw):
-            if offsets[t + 1] == offsets[t]:
+            e0, e1 = offsets[t], offsets[t + 1]
+            if e1 == e0:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
-                                      tile)
-            s_k, s_a, s_t, s_pw, s_cl = _r_scratch(starts, tile)
-            ox = (t % tiles_x) * tile
-            oy = (t // tiles_x) * tile
-            for p in range(tile * tile):
-                x = ox + p % tile
-                y = oy + p // tile
-                if x >= width or y >= height:
-                    continue
-                n, tr = _r_prefix(x + 0.5, y + 0.5, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl)
-                r = gg = b = dep = 0.0
-                for j in range(n):
-                    k = s_k[j]
-                    w = s_a[j] * s_t[j]
-                    r += w * loc[k, 7]
-                    gg += w * loc[k, 8]
-                    b += w * loc[k, 9]
-                    dep += w * loc[k, 10]
-                i = y * width + x
-                out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-                out[i, 3], out[i, 4], out[i, 5] = math.log(tr), dep, n
-    return out
+            ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            tr[:] = 1.0
+            acc[:] = 0.0
+            cnt[:] = 0
+            lst[:] = -1
+            alive = (xe - ox + 1) * (ye - oy + 1)
+            for e in range(e0, e1):
+                g = gids[e]
+                x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
+                y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+                mx, my, ca, cb, cc = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4]
+                o, lvl = rows[g, 5], rows[g, 6]
+                for y in range(y0, y1 + 1):
+                    xa, xb = _row_span(g, y, x0, x1, conics, kspan)
+                    dy = y + 0.5 - my
+                    base = (y - oy) * tile - ox
+                    for x in range(xa, xb + 1):
+                        p = base + x
+                        T = tr[p]
+                        if T < 0.0:
+                            continue
+                        dx = x + 0.5 - mx
+                        power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                        a, _ = _r_alpha(power, o, lvl)
+                        if a < 0.0:
+                            continue
+                        nxt = T * (1.0 - a)
+                        if nxt < T_MIN:
+                            tr[p] = -T
+                            alive -= 1
+                            continue
+                        wt = a * T
+                        acc[p, 0] += wt * rows[g, 7]
+                        acc[p, 1] += wt * rows[g, 8]
+                        acc[p, 2] += wt * rows[g, 9]
+                        acc[p, 3] += wt * rows[g, 10]
+                        tr[p] = nxt
+                        cnt[p] += 1
+                        lst[p] = e
+                if alive == 0:
+                    break
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    p = (y - oy) * tile + (x - ox)
+                    i = y * width + x
+                    out[i, 0], out[i, 1], out[i, 2] = acc[p, 0], acc[p, 1], acc[p, 2]
+                    out[i, 3], out[i, 4], out[i, 5] = math.log(abs(tr[p])), acc[p, 3], cnt[p]
+                    last[i] = lst[p]
+    return out, last
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def r_backward(offsets, gids, boxes, conics, rows, grad, width, height, tiles_x, tile, buf, n_tasks):
-    """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth."""
+def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, height, tiles_x, tile, buf,
+               n_tasks):
+    """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth;
+    log_t, last (H*W,): the forward's final log transmittance and last composited entry."""
     kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
+    npix = tile * tile
     for w in prange(nw):
+        tr = np.empty(npix)
+        acc = np.empty(npix)
+        lst = np.empty(npix, np.int64)
+        gp = np.empty((npix, 5))
         for t in range(w, n_tiles, nw):
-            if offsets[t + 1] == offsets[t]:
-                continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
-                                      tile)
             e0 = offsets[t]
-            ox = (t % tiles_x) * tile
-            oy = (t // tiles_x) * tile
-            s_k, s_a, s_t, s_pw, s_cl = _r_scratch(starts, tile)
-            for p in range(tile * tile):
-                x = ox + p % tile
-                y = oy + p // tile
-                if x >= width or y >= height:
-                    continue
-                i = y * width + x
-                gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
-                if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0:
-                    continue
-                px, py = x + 0.5, y + 0.5
-                m, _ = _r_prefix(px, py, p, starts, ents, loc, s_k, s_a, s_t, s_pw, s_cl)
-                acc = 0.0
-                for j in range(m - 1, -1, -1):
-                    k = s_k[j]
-                    e = e0 + k
-                    a, tr = s_a[j], s_t[j]
-                    w = a * tr
-                    fg = gr * loc[k, 7] + gg * loc[k, 8] + gb * loc[k, 9] + gd * loc[k, 10]
-                    ga = tr * fg - (acc + glt) / (1.0 - a)
-                    acc += w * fg
-                    buf[e, 6] += w * gr
-                    buf[e, 7] += w * gg
-                    buf[e, 8] += w * gb
-                    buf[e, 9] += w * gd
-                    if s_cl[j]:
-                        continue
-                    buf[e, 5] += ga * math.exp(s_pw[j])
-                    gp = ga * a
-                    dx = px - loc[k, 0]
-                    dy = py - loc[k, 1]
-                    buf[e, 0] += gp * (loc[k, 2] * dx + loc[k, 3] * dy)
-                    buf[e, 1] += gp * (loc[k, 4] * dy + loc[k, 3] * dx)
-                    buf[e, 2] += gp * (-0.5 * dx * dx)
-                    buf[e, 3] += gp * (-dx * dy)
-                    buf[e, 4] += gp * (-0.5 * dy * dy)
+            if offsets[t + 1] == e0:
+                continue
+            ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            lst[:] = -1
+            top = -1
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    p = (y - oy) * tile + (x - ox)
+                    i = y * width + x
+                    nz = False
+                    for c in range(5):
+                        gp[p, c] = grad[i, c]
+                        nz = nz or grad[i, c] != 0.0
+                    if nz:
+                        lst[p] = last[i]
+                        top = max(top, last[i])
+                    tr[p] = math.exp(log_t[i])
+                    acc[p] = 0.0
+            for e in range(top, e0 - 1, -1):
+                g = gids[e]
+                x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
+                y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+                mx, my, ca, cb, cc = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4]
+                o, lvl = rows[g, 5], rows[g, 6]
+                f0, f1, f2, f3 = rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10]
+                b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
+                for y in range(y0, y1 + 1):
+                    xa, xb = _row_span(g, y, x0, x1, conics, kspan)
+                    py = y + 0.5
+                    dy = py - my
+                    base = (y - oy) * tile - ox
+                    for x in range(xa, xb + 1):
+                        p = base + x
+                        if e > lst[p]:
+                            continue
+                        px = x + 0.5
+                        dx = px - mx
+                        power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                        a, clamped = _r_alpha(power, o, lvl)
+                        if a < 0.0:
+                            continue
+                        T = tr[p] / (1.0 - a)
+                        tr[p] = T
+                        wt = a * T
+                        gr, gg, gb, glt, gd = gp[p, 0], gp[p, 1], gp[p, 2], gp[p, 3], gp[p, 4]
+                        fg = gr * f0 + gg * f1 + gb * f2 + gd * f3
+                        ga = T * fg - (acc[p] + glt) / (1.0 - a)
+                        acc[p] += wt * fg
+                        b6 += wt * gr
+                        b7 += wt * gg
+                        b8 += wt * gb
+                        b9 += wt * gd
+                        if clamped:
+                            continue
+                        b5 += ga * math.exp(power)
+                        gpw = ga * a
+                        b0 += gpw * (ca * dx + cb * dy)
+                        b1 += gpw * (cc * dy + cb * dx)
+                        b2 += gpw * (-0.5 * dx * dx)
+                        b3 += gpw * (-dx * dy)
+                        b4 += gpw * (-0.5 * dy * dy)
+                buf[e, 0], buf[e, 1], buf[e, 2], buf[e, 3], buf[e, 4] = b0, b1, b2, b3, b4
+                buf[e, 5], buf[e, 6], buf[e, 7], buf[e, 8], buf[e, 9] = b5, b6, b7, b8, b9
 
 
 # ------------------------------------------------------------------------------------------------
 # V
 # ------------------------------------------------------------------------------------------------
+# Per tile, the candidate pairs are evaluated Gaussian-major (each Gaussian's M, m0 read once and
+# applied to the rays of its span) into per-pixel slots, then every pixel sorts its kept pairs by
+# t*. The tile lists come in order of the means' distance from the camera, which is close to each
+# pixel's t* order, so the sort is an insertion sort of a nearly sorted list (a merge sort takes
+# over when it is not).
 @njit(cache=True, nogil=True, error_model="numpy")
-def _v_pair(d0, d1, d2, k, loc):
-    """(a = M d, c = a x m0) of local Gaussian k on the unit ray d."""
-    a0 = loc[k, 0] * d0 + loc[k, 1] * d1 + loc[k, 2] * d2
-    a1 = loc[k, 3] * d0 + loc[k, 4] * d1 + loc[k, 5] * d2
-    a2 = loc[k, 6] * d0 + loc[k, 7] * d1 + loc[k, 8] * d2
-    m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
+def _v_pair(d0, d1, d2, g, rows):
+    """(a = M d, c = a x m0) of Gaussian g on the unit ray d."""
+    a0 = rows[g, 0] * d0 + rows[g, 1] * d1 + rows[g, 2] * d2
+    a1 = rows[g, 3] * d0 + rows[g, 4] * d1 + rows[g, 5] * d2
+    a2 = rows[g, 6] * d0 + rows[g, 7] * d1 + rows[g, 8] * d2
+    m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]
     c0 = a1 * m_2 - a2 * m_1
     c1 = a2 * m_0 - a0 * m_2
     c2 = a0 * m_1 - a1 * m_0
@@ -368,37 +369,125 @@ def _v_pair(d0, d1, d2, k, loc):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp):
-    """Kept pairs of pixel p sorted by t* (stable), in sv[:, :m] (rows: local index, alpha, t*,
-    prec, q*, clamped); sc is unsorted scratch of the same shape. Returns m.
+def _unit_ray(x, y, kvec):
+    r0 = (x + 0.5 - kvec[2]) / kvec[0]
+    r1 = (y + 0.5 - kvec[3]) / kvec[1]
+    nrm = math.sqrt(r0 * r0 + r1 * r1 + 1.0)
+    return r0 / nrm, r1 / nrm, 1.0 / nrm
 
-    q* = |M d x M mu|^2 / |M d|^2, t* = (M d . M mu) / |M d|^2, precision |M d|^2 (unit d)."""
-    m = 0
-    for j in range(starts[p], starts[p + 1]):
-        k = ents[j]
-        a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
-        prec = a0 * a0 + a1 * a1 + a2 * a2
-        cc = c0 * c0 + c1 * c1 + c2 * c2
-        if cc > loc[k, 13] * prec:  # q* > level: alpha < ALPHA_MIN, no exp needed
-            continue
-        q = cc / prec
-        a = loc[k, 12] * math.exp(-0.5 * q)
-        clamped = a > ALPHA_MAX
-        if clamped:
-            a = ALPHA_MAX
-        if not (a >= ALPHA_MIN):
-            continue
-        sc[0, m], sc[1, m], sc[3, m], sc[4, m], sc[5, m] = k, a, prec, q, 1.0 if clamped else 0.0
-        sc[2, m] = (a0 * loc[k, 9] + a1 * loc[k, 10] + a2 * loc[k, 11]) / prec
-        perm[m] = m
-        m += 1
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height, tile):
+    """The kept pairs of tile t, per pixel in list order.
+
+    Returns rays (tile*tile, 3) unit ray directions, starts (tile*tile + 1,) the first slot of
+    each pixel, kept (tile*tile,) its kept count, and sc (6, slots): local entry index, alpha,
+    t*, prec, q*, clamped of each kept pair (q* = |M d x M mu|^2 / |M d|^2,
+    t* = (M d . M mu) / |M d|^2, precision |M d|^2 on the unit ray d). A pair is kept when its
+    alpha reaches ALPHA_MIN; its ray must pass the silhouette conic (:func:`_row_span`) first."""
+    npix = tile * tile
+    ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+    e0, e1 = offsets[t], offsets[t + 1]
+    rays = np.zeros((npix, 3))
+    for y in range(oy, ye + 1):
+        for x in range(ox, xe + 1):
+            p = (y - oy) * tile + (x - ox)
+            rays[p, 0], rays[p, 1], rays[p, 2] = _unit_ray(x, y, kvec)
+    starts = np.zeros(npix + 1, np.int64)
+    span = np.empty((e1 - e0, tile, 2), np.int32)  # per entry and tile row: first, last pixel x
+    for k in range(e1 - e0):
+        g = gids[e0 + k]
+        x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
+        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+        for y in range(y0, y1 + 1):
+            xa, xb = _row_span(g, y, x0, x1, conics, kvec)
+            span[k, y - oy, 0], span[k, y - oy, 1] = xa, xb
+            base = (y - oy) * tile - ox + 1
+            for x in range(xa, xb + 1):
+                starts[base + x] += 1
+    for p in range(npix):
+        starts[p + 1] += starts[p]
+    kept = np.zeros(npix, np.int64)
+    sc = np.empty((6, starts[npix]))
+    for k in range(e1 - e0):
+        g = gids[e0 + k]
+        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+        m00, m01, m02, m10, m11, m12 = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4], rows[g, 5]
+        m20, m21, m22 = rows[g, 6], rows[g, 7], rows[g, 8]
+        m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]
+        o, lev = rows[g, 12], rows[g, 13]
+        for y in range(y0, y1 + 1):
+            base = (y - oy) * tile - ox
+            for x in range(span[k, y - oy, 0], span[k, y - oy, 1] + 1):
+                p = base + x
+                d0, d1, d2 = rays[p, 0], rays[p, 1], rays[p, 2]
+                a0 = m00 * d0 + m01 * d1 + m02 * d2
+                a1 = m10 * d0 + m11 * d1 + m12 * d2
+                a2 = m20 * d0 + m21 * d1 + m22 * d2
+                c0 = a1 * m_2 - a2 * m_1
+                c1 = a2 * m_0 - a0 * m_2
+                c2 = a0 * m_1 - a1 * m_0
+                prec = a0 * a0 + a1 * a1 + a2 * a2
+                cc = c0 * c0 + c1 * c1 + c2 * c2
+                if cc > lev * prec:  # q* > level: alpha < ALPHA_MIN, no exp needed
+                    continue
+                q = cc / prec
+                a = o * math.exp(-0.5 * q)
+                clamped = a > ALPHA_MAX
+                if clamped:
+                    a = ALPHA_MAX
+                if not (a >= ALPHA_MIN):
+                    continue
+                j = starts[p] + kept[p]
+                kept[p] += 1
+                sc[0, j], sc[1, j], sc[3, j], sc[4, j], sc[5, j] = k, a, prec, q, 1.0 if clamped else 0.0
+                sc[2, j] = (a0 * m_0 + a1 * m_1 + a2 * m_2) / prec
+    return rays, starts, kept, sc
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sort_nearly(ids, key, tmp):
+    """Stable in-place sort of ``ids`` by key[ids]: insertion sort, handing over to the merge sort
+    (:func:`_sort_by_key`) once it has shifted more than a few times the length."""
+    n = len(ids)
+    budget = 4 * n + 32
+    shifts = 0
+    for i in range(1, n):
+        v = ids[i]
+        kv = key[v]
+        j = i - 1
+        while j >= 0 and key[ids[j]] > kv:
+            ids[j + 1] = ids[j]
+            j -= 1
+        shifts += i - 1 - j
+        ids[j + 1] = v
+        if shifts > budget:
+            _sort_by_key(ids, key, tmp)
+            return
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _v_sorted(p, starts, kept, sc, sv, perm, tmp):
+    """Pixel p's kept pairs sorted by t* (stable) into sv[:, :m]; returns m."""
+    m = kept[p]
+    j0 = starts[p]
+    for j in range(m):
+        perm[j] = j0 + j
     if m > 1:
-        _sort_by_key(perm[:m], sc[2], tmp)
+        _sort_nearly(perm[:m], sc[2], tmp)
     for j in range(m):
         src = perm[j]
         for r in range(6):
             sv[r, j] = sc[r, src]
     return m
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _v_scratch(kept):
+    cap = 0
+    for p in range(len(kept)):
+        cap = max(cap, kept[p])
+    return np.empty((6, cap)), np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap + 1)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -485,75 +574,47 @@ def _median(m, sv, pr, t_near):
     return t
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _unit_ray(x, y, kvec):
-    r0 = (x + 0.5 - kvec[2]) / kvec[0]
-    r1 = (y + 0.5 - kvec[3]) / kvec[1]
-    nrm = math.sqrt(r0 * r0 + r1 * r1 + 1.0)
-    return r0 / nrm, r1 / nrm, 1.0 / nrm
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr):
-    """Pixel (x, y) (tile pixel p): its unit ray, kept pairs in t* order (sv), transmittance
-    products (pr); returns (d0, d1, d2, kept count m, composited count n)."""
-    d0, d1, d2 = _unit_ray(x, y, kvec)
-    m = _v_list(p, starts, ents, d0, d1, d2, loc, sc, sv, perm, tmp)
-    _products(m, sv, pr)
-    n = 0
-    while n < m and pr[n + 1] >= T_MIN:
-        n += 1
-    return d0, d1, d2, m, n
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _scratch(starts, tile):
-    cap = 0
-    for p in range(tile * tile):
-        cap = max(cap, starts[p + 1] - starts[p])
-    return (np.empty((6, cap)), np.empty((6, cap)), np.empty(cap, np.int64), np.empty(cap, np.int64),
-            np.empty(cap + 1))
-
-
 @njit(cache=True, parallel=True, error_model="numpy")
 def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
               n_tasks):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
-    kspan = kvec  # V conics are in normalised image coordinates (z = 1 rays)
     out = np.zeros((width * height, 8))
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
         for t in range(w, n_tiles, nw):
-            if offsets[t + 1] == offsets[t]:
+            e0 = offsets[t]
+            if offsets[t + 1] == e0:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
-                                      tile)
-            sc, sv, perm, tmp, pr = _scratch(starts, tile)
-            ox = (t % tiles_x) * tile
-            oy = (t // tiles_x) * tile
-            for p in range(tile * tile):
-                x = ox + p % tile
-                y = oy + p // tile
-                if x >= width or y >= height:
-                    continue
-                d0, d1, d2, m, n = _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr)
-                r = gg = b = dep = 0.0
-                for j in range(n):
-                    k = int(sv[0, j])
-                    w = sv[1, j] * pr[j]
-                    r += w * loc[k, 14]
-                    gg += w * loc[k, 15]
-                    b += w * loc[k, 16]
-                    dep += w * sv[2, j]
-                i = y * width + x
-                out[i, 0], out[i, 1], out[i, 2] = r, gg, b
-                out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
-                if with_median and m > 0:
-                    tm = _median(m, sv, pr, near / d2)
-                    if tm >= 0.0:
-                        out[i, 6] = tm
-                        out[i, 7] = 1.0
+            rays, starts, kept, sc = _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width,
+                                             height, tile)
+            sv, perm, tmp, pr = _v_scratch(kept)
+            ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    p = (y - oy) * tile + (x - ox)
+                    m = _v_sorted(p, starts, kept, sc, sv, perm, tmp)
+                    _products(m, sv, pr)
+                    n = 0
+                    while n < m and pr[n + 1] >= T_MIN:
+                        n += 1
+                    r = gg = b = dep = 0.0
+                    for j in range(n):
+                        g = gids[e0 + int(sv[0, j])]
+                        wt = sv[1, j] * pr[j]
+                        r += wt * rows[g, 14]
+                        gg += wt * rows[g, 15]
+                        b += wt * rows[g, 16]
+                        dep += wt * sv[2, j]
+                    d2 = rays[p, 2]
+                    i = y * width + x
+                    out[i, 0], out[i, 1], out[i, 2] = r, gg, b
+                    out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
+                    if with_median and m > 0:
+                        tm = _median(m, sv, pr, near / d2)
+                        if tm >= 0.0:
+                            out[i, 6] = tm
+                            out[i, 7] = 1.0
     return out
 
 
@@ -563,119 +624,123 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
     median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""
-    kspan = kvec  # V conics are in normalised image coordinates (z = 1 rays)
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
         for t in range(w, n_tiles, nw):
-            if offsets[t + 1] == offsets[t]:
+            e0 = offsets[t]
+            if offsets[t + 1] == e0:
                 continue
-            starts, ents, loc = _tile(t, offsets, gids, boxes, conics, kspan, rows, tiles_x, width, height,
-                                      tile)
-            sc, sv, perm, tmp, pr = _scratch(starts, tile)
+            rays, starts, kept, sc = _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width,
+                                             height, tile)
+            sv, perm, tmp, pr = _v_scratch(kept)
             cap = sv.shape[1]
             g_a = np.empty(cap)
             g_t = np.empty(cap)
             g_p = np.empty(cap)
-            e0 = offsets[t]
-            ox = (t % tiles_x) * tile
-            oy = (t // tiles_x) * tile
-            for p in range(tile * tile):
-                x = ox + p % tile
-                y = oy + p // tile
-                if x >= width or y >= height:
-                    continue
-                i = y * width + x
-                gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
-                gm = grad[i, 5] if valid[i] else 0.0
-                if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
-                    continue
-                d0, d1, d2, m, n = _v_pixel(x, y, p, kvec, starts, ents, loc, sc, sv, perm, tmp, pr)
-                for j in range(m):
-                    g_a[j] = 0.0
-                    g_t[j] = 0.0
-                    g_p[j] = 0.0
-                # compositing, back to front over the composited prefix
-                acc = 0.0
-                for j in range(n - 1, -1, -1):
-                    k = int(sv[0, j])
-                    e = e0 + k
-                    a, tr = sv[1, j], pr[j]
-                    w = a * tr
-                    fg = gr * loc[k, 14] + gg * loc[k, 15] + gb * loc[k, 16] + gd * sv[2, j] * d2
-                    g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
-                    g_t[j] = w * gd * d2
-                    acc += w * fg
-                    buf[e, 13] += w * gr
-                    buf[e, 14] += w * gg
-                    buf[e, 15] += w * gb
-                # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
-                if gm != 0.0 and m > 0:
-                    tm = median_t[i]
-                    dfdt = 0.0
-                    for j in range(m):
-                        u = tm - sv[2, j]
-                        G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
-                        s = -0.5 if u > 0.0 else 0.5
-                        dfdt += s * sv[3, j] * u * G / (1.0 - G)
-                    kk = gm / (-min(dfdt, -min_slope))
-                    for j in range(m):
-                        u = tm - sv[2, j]
-                        ex = math.exp(-0.5 * sv[3, j] * u * u)
-                        G = sv[1, j] * ex
-                        after = u > 0.0
-                        s = -0.5 if after else 0.5
-                        inv = 1.0 / (1.0 - G)
-                        da = -s * ex * inv
-                        if after:
-                            da -= 1.0 / (1.0 - sv[1, j])
-                        g_a[j] += kk * da
-                        g_p[j] += kk * (s * u * u * G * inv * 0.5)
-                        g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
-                for j in range(m):
-                    k = int(sv[0, j])
-                    e = e0 + k
-                    gq = 0.0
-                    if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
-                        ex = math.exp(-0.5 * sv[4, j])
-                        buf[e, 12] += g_a[j] * ex
-                        gq = g_a[j] * loc[k, 12] * ex * -0.5
-                    gts, gpr = g_t[j], g_p[j]
-                    if gq == 0.0 and gts == 0.0 and gpr == 0.0:
+            ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    p = (y - oy) * tile + (x - ox)
+                    i = y * width + x
+                    gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
+                    gm = grad[i, 5] if valid[i] else 0.0
+                    if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
                         continue
-                    # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0, s = a . m0,
-                    # q = |c|^2 / p, t* = s / p: g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
-                    a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, k, loc)
-                    m_0, m_1, m_2 = loc[k, 9], loc[k, 10], loc[k, 11]
-                    prec = sv[3, j]
-                    sdot = sv[2, j] * prec
-                    gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
-                    gs = gts / prec
-                    k2 = 2.0 * gq / prec
-                    gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
-                    ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
-                    ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
-                    ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
-                    buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
-                    buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
-                    buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
-                    buf[e, 0] += ga0 * d0
-                    buf[e, 1] += ga0 * d1
-                    buf[e, 2] += ga0 * d2
-                    buf[e, 3] += ga1 * d0
-                    buf[e, 4] += ga1 * d1
-                    buf[e, 5] += ga1 * d2
-                    buf[e, 6] += ga2 * d0
-                    buf[e, 7] += ga2 * d1
-                    buf[e, 8] += ga2 * d2
+                    d0, d1, d2 = rays[p, 0], rays[p, 1], rays[p, 2]
+                    m = _v_sorted(p, starts, kept, sc, sv, perm, tmp)
+                    _products(m, sv, pr)
+                    n = 0
+                    while n < m and pr[n + 1] >= T_MIN:
+                        n += 1
+                    for j in range(m):
+                        g_a[j] = 0.0
+                        g_t[j] = 0.0
+                        g_p[j] = 0.0
+                    # compositing, back to front over the composited prefix
+                    acc = 0.0
+                    for j in range(n - 1, -1, -1):
+                        e = e0 + int(sv[0, j])
+                        g = gids[e]
+                        a, tr = sv[1, j], pr[j]
+                        wt = a * tr
+                        fg = gr * rows[g, 14] + gg * rows[g, 15] + gb * rows[g, 16] + gd * sv[2, j] * d2
+                        g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
+                        g_t[j] = wt * gd * d2
+                        acc += wt * fg
+                        buf[e, 13] += wt * gr
+                        buf[e, 14] += wt * gg
+                        buf[e, 15] += wt * gb
+                    # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
+                    if gm != 0.0 and m > 0:
+                        tm = median_t[i]
+                        dfdt = 0.0
+                        for j in range(m):
+                            u = tm - sv[2, j]
+                            G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
+                            s = -0.5 if u > 0.0 else 0.5
+                            dfdt += s * sv[3, j] * u * G / (1.0 - G)
+                        kk = gm / (-min(dfdt, -min_slope))
+                        for j in range(m):
+                            u = tm - sv[2, j]
+                            ex = math.exp(-0.5 * sv[3, j] * u * u)
+                            G = sv[1, j] * ex
+                            after = u > 0.0
+                            s = -0.5 if after else 0.5
+                            inv = 1.0 / (1.0 - G)
+                            da = -s * ex * inv
+                            if after:
+                                da -= 1.0 / (1.0 - sv[1, j])
+                            g_a[j] += kk * da
+                            g_p[j] += kk * (s * u * u * G * inv * 0.5)
+                            g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
+                    for j in range(m):
+                        e = e0 + int(sv[0, j])
+                        g = gids[e]
+                        gq = 0.0
+                        if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
+                            ex = math.exp(-0.5 * sv[4, j])
+                            buf[e, 12] += g_a[j] * ex
+                            gq = g_a[j] * rows[g, 12] * ex * -0.5
+                        gts, gpr = g_t[j], g_p[j]
+                        if gq == 0.0 and gts == 0.0 and gpr == 0.0:
+                            continue
+                        # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0,
+                        # s = a . m0, q = |c|^2 / p, t* = s / p:
+                        # g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
+                        a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, g, rows)
+                        m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]
+                        prec = sv[3, j]
+                        sdot = sv[2, j] * prec
+                        gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
+                        gs = gts / prec
+                        k2 = 2.0 * gq / prec
+                        gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
+                        ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
+                        ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
+                        ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
+                        buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
+                        buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
+                        buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
+                        buf[e, 0] += ga0 * d0
+                        buf[e, 1] += ga0 * d1
+                        buf[e, 2] += ga0 * d2
+                        buf[e, 3] += ga1 * d0
+                        buf[e, 4] += ga1 * d1
+                        buf[e, 5] += ga1 * d2
+                        buf[e, 6] += ga2 * d0
+                        buf[e, 7] += ga2 * d1
+                        buf[e, 8] += ga2 * d2
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def reduce_entries(buf, gids, n):
-    """(n, C) float64 per-Gaussian sums of the per-entry rows, each column summed in entry order."""
+    """(n, C) float64 per-Gaussian sums of the per-entry rows, summed in entry order (one pass over
+    the rows, so the result does not depend on the thread count)."""
     C = buf.shape[1]
     out = np.zeros((n, C))
-    for c in prange(C):
-        for e in range(buf.shape[0]):
-            out[gids[e], c] += buf[e, c]
+    for e in range(buf.shape[0]):
+        g = gids[e]
+        for c in range(C):
+            out[g, c] += buf[e, c]
     return out
