@@ -100,7 +100,8 @@ def camera(res: int, device: str):
     return Cameras(torch.eye(4)[None], K[None], res, res).to(device)
 
 
-def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool, head: bool = False) -> dict:
+def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool, head: bool = False,
+            timed: int = 1) -> dict:
     from voxeltto.render import render
 
     if head:
@@ -142,9 +143,21 @@ def run_one(mode: str, impl: str, n: int, res: int, device: str, backward: bool,
         out = step()
         if cuda:
             torch.cuda.synchronize()
-    res_d = {"cpu_s": time.process_time() - t_cpu, "wall_s": time.perf_counter() - t_wall,
+    cpu_s, wall_s = time.process_time() - t_cpu, time.perf_counter() - t_wall
+    for _ in range(timed - 1):  # the fastest of ``timed`` calls (a shared machine only adds time)
+        if backward:
+            for p in params:
+                p.grad = None
+        t_cpu, t_wall = time.process_time(), time.perf_counter()
+        with torch.set_grad_enabled(backward):
+            step()
+            if cuda:
+                torch.cuda.synchronize()
+        cpu_s, wall_s = min(cpu_s, time.process_time() - t_cpu), min(wall_s, time.perf_counter() - t_wall)
+    res_d = {"cpu_s": cpu_s, "wall_s": wall_s,
              "peak_mb": (torch.cuda.max_memory_allocated() if cuda else mem.peak) / 2**20,
-             "alpha_mean": float(out.alpha.mean()), "n_contrib_mean": float(out.n_contrib.float().mean()),
+             "alpha_mean": float(out.alpha.detach().mean()),
+             "n_contrib_mean": float(out.n_contrib.float().mean()),
              "impl_ran": out.impl}
     if mode == "V":
         res_d["valid_frac"] = float(out.valid.float().mean())
@@ -165,12 +178,16 @@ def main() -> None:
     ap.add_argument("--res", type=int, nargs="+", default=[224, 518], help="resolutions for --head")
     ap.add_argument("--table", default=None, metavar="JSON",
                     help="print the --head table of a saved --out file")
+    ap.add_argument("--timed", type=int, default=1,
+                    help="timed calls per row after the first (--head: default 2); the fastest is reported, "
+                         "peak memory is the first call's")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.one:
         mode, impl, n, res, bwd, *head = args.one.split(",")
-        print(json.dumps(run_one(mode, impl, int(n), int(res), args.device, bwd == "1", bool(head))))
+        row = run_one(mode, impl, int(n), int(res), args.device, bwd == "1", bool(head), args.timed)
+        print(json.dumps(row))
         return
     if args.table:
         with open(args.table) as f:
@@ -261,7 +278,7 @@ def head_table(args) -> None:
 
     def one(mode, impl, res, bwd, threads):
         cmd = [sys.executable, __file__, "--one", f"{mode},{impl},{args.head},{res},{int(bwd)},head",
-               "--threads", str(threads)]
+               "--threads", str(threads), "--timed", str(max(args.timed, 2))]
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:
             print(p.stderr[-3000:], file=sys.stderr)

@@ -67,6 +67,13 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().cpu().numpy()
 
 
+def _order(boxes: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
+    """The Gaussians with a non-empty box, by ``key`` (R: camera z of the means) with ties by
+    index, or by index (V, whose kernel orders each tile itself): the order of every tile list."""
+    seen = np.flatnonzero((boxes[:, 1] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 2]))
+    return seen if key is None else seen[np.argsort(key[seen], kind="stable")]
+
+
 class _Config:
     """The non-tensor arguments of one view (passed to the autograd function as one object)."""
 
@@ -87,15 +94,13 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes, conics = _p.prepare_r(*args)
-            order = np.argsort(rows[:, 10], kind="stable")  # camera z of the means, ties by index
-            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _order(boxes, rows[:, 10]), cfg.width, cfg.height, TILE)
             out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
                                      TILE, _tasks())
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
-            order = np.argsort(rows[:, 17], kind="stable")  # distance of the means, ties by index
-            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _order(boxes), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
                                bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())
@@ -162,7 +167,7 @@ def _params_backward(cfg: _Config, inputs, red: np.ndarray, needs) -> tuple:
     res: list[Tensor | None] = [None] * 8
     for i in range(5):
         if needs[i]:
-            res[i] = torch.from_numpy(got[i]).to(inputs[i].dtype)
+            res[i] = torch.from_numpy(got[i])
     return tuple(res)
 
 

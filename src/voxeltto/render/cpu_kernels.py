@@ -16,9 +16,8 @@ its pixels have. The backward walks the list back to front from each pixel's las
 entry (kept by the forward), recovering T_i = T_{i+1} / (1 - a_i).
 V (stochastic solid): per pair the exact ray evaluation (q*, t*, precision along the unit ray, the
 cross-product form of ``reference.ray_peaks``) into per-pixel slots; each pixel sorts its kept
-pairs (alpha >= 1/255) by t* (stable; the tile lists are in order of the means' distance, so
-this is an insertion sort of a nearly sorted list), composites front to back and solves the
-median of the full product T(t) = prod_i T_i(t) (``median.py`` has the formulas) in float64 by
+pairs (alpha >= 1/255) by t* (a stable merge sort on copies of the keys), composites front to
+back and solves the median of the full product T(t) = prod_i T_i(t) (``median.py`` has the formulas) in float64 by
 safeguarded Newton-bisection to convergence rather than a fixed number of steps.
 
 Compositing (both modes), with T_i = prod_{j<i} (1 - a_j) and w_i = a_i T_i over the composited
@@ -56,61 +55,63 @@ FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)
 SPAN_EPS_PX = 1e-3  # slack of the per-row silhouette spans (rounding in the quadratic's roots)
 P_FLOOR = 1e-300  # transmittance products are kept above this (log stays finite)
+LOG_P_FLOOR = math.log(P_FLOOR)
 MAX_ITERS = 100
 N_GRAD_R = 10
 N_GRAD_V = 16
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _sort_by_key(ids, key, tmp):
-    """Stable in-place sort of ``ids`` by key[ids] (bottom-up merge sort, insertion sort runs)."""
-    n = len(ids)
+def _sort_keys(key, idx, tkey, tidx, n):
+    """Stable in-place sort of key[:n], carrying idx[:n] (bottom-up merge sort over insertion-sorted
+    runs of 16; tkey, tidx: scratch of the same length)."""
     run = 16
     for s0 in range(0, n, run):
         s1 = min(s0 + run, n)
         for i in range(s0 + 1, s1):
-            v = ids[i]
-            kv = key[v]
+            kv, v = key[i], idx[i]
             j = i - 1
-            while j >= s0 and key[ids[j]] > kv:
-                ids[j + 1] = ids[j]
+            while j >= s0 and key[j] > kv:
+                key[j + 1], idx[j + 1] = key[j], idx[j]
                 j -= 1
-            ids[j + 1] = v
+            key[j + 1], idx[j + 1] = kv, v
     width = run
-    in_tmp = False  # which buffer holds the current runs
+    in_tmp = False  # which buffers hold the current runs
     while width < n:
-        src = tmp if in_tmp else ids
-        dst = ids if in_tmp else tmp
+        sk, si = (tkey, tidx) if in_tmp else (key, idx)
+        dk, di = (key, idx) if in_tmp else (tkey, tidx)
         for lo in range(0, n, 2 * width):
             mid = min(lo + width, n)
             hi = min(lo + 2 * width, n)
             i, j, k = lo, mid, lo
             while i < mid and j < hi:
-                if key[src[j]] < key[src[i]]:
-                    dst[k] = src[j]
+                if sk[j] < sk[i]:
+                    dk[k], di[k] = sk[j], si[j]
                     j += 1
                 else:
-                    dst[k] = src[i]
+                    dk[k], di[k] = sk[i], si[i]
                     i += 1
                 k += 1
             while i < mid:
-                dst[k] = src[i]
+                dk[k], di[k] = sk[i], si[i]
                 i += 1
                 k += 1
             while j < hi:
-                dst[k] = src[j]
+                dk[k], di[k] = sk[j], si[j]
                 j += 1
                 k += 1
         in_tmp = not in_tmp
         width *= 2
     if in_tmp:
-        ids[:] = tmp[:n]
+        key[:n] = tkey[:n]
+        idx[:n] = tidx[:n]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
-    order of ``order`` (all Gaussian ids: R passes them by camera z of the means, V by index)."""
+    order of ``order`` (the ids of the Gaussians with a non-empty box: R by camera z of the means,
+    V by index; :func:`.cpu._order`)."""
     tiles_x = (width + tile - 1) // tile
     tiles_y = (height + tile - 1) // tile
     nt = tiles_x * tiles_y
@@ -351,10 +352,10 @@ def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, hei
 # V
 # ------------------------------------------------------------------------------------------------
 # Per tile, the candidate pairs are evaluated Gaussian-major (each Gaussian's M, m0 read once and
-# applied to the rays of its span) into per-pixel slots, then every pixel sorts its kept pairs by
-# t*. The tile lists come in order of the means' distance from the camera, which is close to each
-# pixel's t* order, so the sort is an insertion sort of a nearly sorted list (a merge sort takes
-# over when it is not).
+# applied to the rays of its span) into per-pixel slots in list order; every pixel then sorts its
+# kept pairs by t*. (The t* order of the many Gaussians that overlap at a surface point changes
+# from pixel to pixel: measured on a head-like scene, half of the pairs are inverted against the
+# order on the tile's centre ray, so no presorting helps.)
 @njit(cache=True, nogil=True, error_model="numpy")
 def _v_pair(d0, d1, d2, g, rows):
     """(a = M d, c = a x m0) of Gaussian g on the unit ray d."""
@@ -446,35 +447,14 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _sort_nearly(ids, key, tmp):
-    """Stable in-place sort of ``ids`` by key[ids]: insertion sort, handing over to the merge sort
-    (:func:`_sort_by_key`) once it has shifted more than a few times the length."""
-    n = len(ids)
-    budget = 4 * n + 32
-    shifts = 0
-    for i in range(1, n):
-        v = ids[i]
-        kv = key[v]
-        j = i - 1
-        while j >= 0 and key[ids[j]] > kv:
-            ids[j + 1] = ids[j]
-            j -= 1
-        shifts += i - 1 - j
-        ids[j + 1] = v
-        if shifts > budget:
-            _sort_by_key(ids, key, tmp)
-            return
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _v_sorted(p, starts, kept, sc, sv, perm, tmp):
+def _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx):
     """Pixel p's kept pairs sorted by t* (stable) into sv[:, :m]; returns m."""
     m = kept[p]
     j0 = starts[p]
     for j in range(m):
         perm[j] = j0 + j
-    if m > 1:
-        _sort_nearly(perm[:m], sc[2], tmp)
+        key[j] = sc[2, j0 + j]
+    _sort_keys(key, perm, tkey, tidx, m)
     for j in range(m):
         src = perm[j]
         for r in range(6):
@@ -484,10 +464,13 @@ def _v_sorted(p, starts, kept, sc, sv, perm, tmp):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _v_scratch(kept):
+    """Per-pixel scratch of a tile: sorted pairs (6, cap), slot order, keys and the merge buffers,
+    transmittance prefix products (cap + 1,)."""
     cap = 0
     for p in range(len(kept)):
         cap = max(cap, kept[p])
-    return np.empty((6, cap)), np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap + 1)
+    return (np.empty((6, cap)), np.empty(cap, np.int64), np.empty(cap), np.empty(cap),
+            np.empty(cap, np.int64), np.empty(cap + 1))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -504,36 +487,50 @@ def _log_t(t, m, sv, pr, reach):
 
     A pair with |t - t*| > its reach sqrt(2 FAR_E2 / prec) has G < exp(-FAR_E2): its factor is
     1 before its peak and 1 - alpha after it. With ``reach`` the largest of them, only the pairs
-    with t* in [t - reach, t + reach] (two binary searches) are evaluated; the ones before come
-    from the prefix products ``pr``. The factors are multiplied and one log taken."""
+    with t* in [t - reach, t + reach] (two binary searches) are evaluated. The factors are
+    (1 - alpha) / sqrt(1 - G) after the peak (t* < t) and sqrt(1 - G) before it, so
+
+        T(t) = pr[s] sqrt(prod_before (1 - G) / prod_after (1 - G)),
+
+    with s the number of pairs whose peak is before t (their 1 - alpha are the prefix product
+    ``pr[s]``): one square root and one log per evaluation. The two products are renormalised into
+    log offsets before they could underflow."""
     ts = sv[2, :m]
     i0 = np.searchsorted(ts, t - reach)
     i1 = np.searchsorted(ts, t + reach, side="right")
-    prod = pr[i0]
+    split = np.searchsorted(ts, t)  # pairs with t* < t
+    pb = pa = 1.0
+    lb = la = 0.0
     fp = 0.0
     for i in range(i0, i1):
         u = t - sv[2, i]
         e2 = 0.5 * sv[3, i] * u * u
         if e2 > FAR_E2:
-            if u > 0.0:
-                prod *= 1.0 - sv[1, i]
             continue
         G = sv[1, i] * math.exp(-e2)
-        sq = math.sqrt(1.0 - G)
+        omg = 1.0 - G
         if u > 0.0:
-            prod *= (1.0 - sv[1, i]) / sq
+            pa *= omg
+            if pa < 1e-150:
+                la += math.log(pa)
+                pa = 1.0
         else:
-            prod *= sq
-        fp -= 0.5 * sv[3, i] * abs(u) * G / (1.0 - G)
-    return math.log(max(prod, P_FLOOR)), fp
+            pb *= omg
+            if pb < 1e-150:
+                lb += math.log(pb)
+                pb = 1.0
+        fp -= 0.5 * sv[3, i] * abs(u) * G / omg
+    log_t = math.log(pr[split]) + 0.5 * (math.log(pb / pa) + lb - la)
+    return max(log_t, LOG_P_FLOOR), fp
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _median(m, sv, pr, t_near):
     """Ray distance where T = 1/2, or -1 when the bracket [t_near, far] does not hold the root."""
-    reach = 0.0
-    for i in range(m):
-        reach = max(reach, math.sqrt(2.0 * FAR_E2 / sv[3, i]))
+    prec_min = sv[3, 0]
+    for i in range(1, m):
+        prec_min = min(prec_min, sv[3, i])
+    reach = math.sqrt(2.0 * FAR_E2 / prec_min)
     f_inf = math.log(pr[m]) - LOG_HALF
     if not (f_inf < 0.0):
         return -1.0
@@ -588,12 +585,12 @@ def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width
                 continue
             rays, starts, kept, sc = _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width,
                                              height, tile)
-            sv, perm, tmp, pr = _v_scratch(kept)
+            sv, perm, key, tkey, tidx, pr = _v_scratch(kept)
             ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
             for y in range(oy, ye + 1):
                 for x in range(ox, xe + 1):
                     p = (y - oy) * tile + (x - ox)
-                    m = _v_sorted(p, starts, kept, sc, sv, perm, tmp)
+                    m = _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx)
                     _products(m, sv, pr)
                     n = 0
                     while n < m and pr[n + 1] >= T_MIN:
@@ -633,7 +630,7 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                 continue
             rays, starts, kept, sc = _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width,
                                              height, tile)
-            sv, perm, tmp, pr = _v_scratch(kept)
+            sv, perm, key, tkey, tidx, pr = _v_scratch(kept)
             cap = sv.shape[1]
             g_a = np.empty(cap)
             g_t = np.empty(cap)
@@ -648,7 +645,7 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                     if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
                         continue
                     d0, d1, d2 = rays[p, 0], rays[p, 1], rays[p, 2]
-                    m = _v_sorted(p, starts, kept, sc, sv, perm, tmp)
+                    m = _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx)
                     _products(m, sv, pr)
                     n = 0
                     while n < m and pr[n + 1] >= T_MIN:

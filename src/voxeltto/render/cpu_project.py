@@ -9,9 +9,8 @@ margins); :func:`.cpu_kernels.bin_tiles` makes the per-tile lists from them. Bac
 the packed rows' gradients to the parameters' (the camera fixed), with torch's conventions at the
 clamps; the tests hold values and gradients to :mod:`.project` and its autograd.
 
-Packed rows. V (N, 18): whitening M = S^-1 R_g^T (9, row-major), m0 = M mu (3), opacity,
-level = 2 log(opacity / ALPHA_MIN) (q* above it cannot reach ALPHA_MIN), colour (3), distance
-|mu| of the mean from the camera centre (the tile lists' order: close to each pixel's t* order).
+Packed rows. V (N, 17): whitening M = S^-1 R_g^T (9, row-major), m0 = M mu (3), opacity,
+level = 2 log(opacity / ALPHA_MIN) (q* above it cannot reach ALPHA_MIN), colour (3).
 R (N, 11): means2d (2), conic (xx, xy, yy), opacity, log(ALPHA_MIN / opacity), colour (3), z.
 """
 
@@ -28,7 +27,7 @@ from .tiles import _MARGIN_PX
 
 __all__ = ["prepare_v", "prepare_r", "V_COLS", "R_COLS"]
 
-V_COLS = 18
+V_COLS = 17
 R_COLS = 11
 C2 = tuple(float(c) for c in SH_C2)
 C3 = tuple(float(c) for c in SH_C3)
@@ -166,23 +165,24 @@ def _silhouette_v(g, rows, lev, conics):
     m2 = rows[g, 9] ** 2 + rows[g, 10] ** 2 + rows[g, 11] ** 2
     if not (m2 > lev * (1.0 + 1e-6)):
         return
-    w = np.zeros(3)
-    G = np.zeros((3, 3))
-    for j in range(3):
-        for i in range(3):
-            w[j] += rows[g, 3 * i + j] * rows[g, 9 + i]
-    for j in range(3):
-        for k in range(3):
-            for i in range(3):
-                G[j, k] += rows[g, 3 * i + j] * rows[g, 3 * i + k]
+    # w = M^T m0 and G = M^T M (M row-major in rows[g, 0:9])
+    w0 = rows[g, 0] * rows[g, 9] + rows[g, 3] * rows[g, 10] + rows[g, 6] * rows[g, 11]
+    w1 = rows[g, 1] * rows[g, 9] + rows[g, 4] * rows[g, 10] + rows[g, 7] * rows[g, 11]
+    w2 = rows[g, 2] * rows[g, 9] + rows[g, 5] * rows[g, 10] + rows[g, 8] * rows[g, 11]
     f = m2 - lev
     conics[g, 0] = 1.0
-    conics[g, 1] = f * G[0, 0] - w[0] * w[0]
-    conics[g, 2] = f * G[0, 1] - w[0] * w[1]
-    conics[g, 3] = f * G[1, 1] - w[1] * w[1]
-    conics[g, 4] = f * G[0, 2] - w[0] * w[2]
-    conics[g, 5] = f * G[1, 2] - w[1] * w[2]
-    conics[g, 6] = f * G[2, 2] - w[2] * w[2]
+    conics[g, 1] = f * _gram(rows, g, 0, 0) - w0 * w0
+    conics[g, 2] = f * _gram(rows, g, 0, 1) - w0 * w1
+    conics[g, 3] = f * _gram(rows, g, 1, 1) - w1 * w1
+    conics[g, 4] = f * _gram(rows, g, 0, 2) - w0 * w2
+    conics[g, 5] = f * _gram(rows, g, 1, 2) - w1 * w2
+    conics[g, 6] = f * _gram(rows, g, 2, 2) - w2 * w2
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _gram(rows, g, j, k):
+    """(M^T M)[j, k] of the whitening matrix in rows[g, 0:9]."""
+    return rows[g, j] * rows[g, k] + rows[g, 3 + j] * rows[g, 3 + k] + rows[g, 6 + j] * rows[g, 6 + k]
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -212,7 +212,6 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
             rows[g, 12] = o
             rows[g, 13] = 2.0 * math.log(o / ALPHA_MIN) + 1e-6
             _colour(g, means, sh, degree, center, rows, 14)
-            rows[g, 17] = math.sqrt(mc[0] * mc[0] + mc[1] * mc[1] + mc[2] * mc[2])
             _covariance(rg, s, cov)
             # box of the silhouette of the 1/255 ellipsoid (tiles.box_v): C = lev Sigma - mu mu^T
             lev = _level(o)
@@ -426,11 +425,13 @@ def _has_grad(red, g):
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
-    """Gradients (means, quats, scales, opacities, sh) float64 of the V rows' upstream gradients
+    """Gradients (means, quats, scales, opacities, sh; the inputs' dtypes, computed in float64) of
+    the V rows' upstream gradients
     ``red`` (N, 16): whitening M (9, row-major), m0 (3), opacity, colour (3)."""
     n = means.shape[0]
-    g_means, g_quats, g_scales = np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 3))
-    g_opac, g_sh = np.zeros(n), np.zeros(sh.shape)
+    g_means, g_quats = np.zeros((n, 3), means.dtype), np.zeros((n, 4), quats.dtype)
+    g_scales, g_opac = np.zeros((n, 3), scales.dtype), np.zeros(n, opacities.dtype)
+    g_sh = np.zeros(sh.shape, sh.dtype)
     center = _centre(w2c)
     nb, step = _blocks(n)
     for blk in prange(nb):
@@ -464,11 +465,13 @@ def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def vjp_r(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height, red):
-    """Gradients (means, quats, scales, opacities, sh) float64 of the R rows' upstream gradients
+    """Gradients (means, quats, scales, opacities, sh; the inputs' dtypes, computed in float64) of
+    the R rows' upstream gradients
     ``red`` (N, 10): means2d (2), conic (xx, xy, yy), opacity, colour (3), camera z."""
     n = means.shape[0]
-    g_means, g_quats, g_scales = np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 3))
-    g_opac, g_sh = np.zeros(n), np.zeros(sh.shape)
+    g_means, g_quats = np.zeros((n, 3), means.dtype), np.zeros((n, 4), quats.dtype)
+    g_scales, g_opac = np.zeros((n, 3), scales.dtype), np.zeros(n, opacities.dtype)
+    g_sh = np.zeros(sh.shape, sh.dtype)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
