@@ -17,8 +17,9 @@ entry (kept by the forward), recovering T_i = T_{i+1} / (1 - a_i).
 V (stochastic solid): per pair the exact ray evaluation (q*, t*, precision along the unit ray, the
 cross-product form of ``reference.ray_peaks``) into per-pixel slots; each pixel sorts its kept
 pairs (alpha >= 1/255) by t* (a stable merge sort on copies of the keys), composites front to
-back and solves the median of the full product T(t) = prod_i T_i(t) (``median.py`` has the formulas) in float64 by
-safeguarded Newton-bisection to convergence rather than a fixed number of steps.
+back and solves the median of the full product T(t) = prod_i T_i(t) (``median.py`` has the
+formulas) in float64 by safeguarded Newton-bisection to convergence rather than a fixed number of
+steps.
 
 Compositing (both modes), with T_i = prod_{j<i} (1 - a_j) and w_i = a_i T_i over the composited
 prefix (a pair whose inclusive transmittance would drop below T_MIN ends the pixel; the products
