@@ -108,35 +108,52 @@ def _sort_keys(key, idx, tkey, tidx, n):
         idx[:n] = tidx[:n]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+BIN_CHUNKS = 16  # order chunks binned in parallel (fixed, so the lists never depend on the threads)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
     order of ``order`` (the ids of the Gaussians with a non-empty box: R by camera z of the means,
-    V by index; :func:`.cpu._order`)."""
+    V by index; :func:`.cpu._order`).
+
+    ``order`` is cut into BIN_CHUNKS contiguous chunks, counted and filled in parallel: chunk c
+    writes its entries of tile t after those of chunks < c, so every list keeps the order."""
     tiles_x = (width + tile - 1) // tile
     tiles_y = (height + tile - 1) // tile
     nt = tiles_x * tiles_y
+    n = len(order)
+    step = (n + BIN_CHUNKS - 1) // BIN_CHUNKS
+    per = np.zeros((BIN_CHUNKS, nt), np.int64)
+    for c in prange(BIN_CHUNKS):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            g = order[i]
+            x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+            if x1 < x0 or y1 < y0:
+                continue
+            for ty in range(y0 // tile, y1 // tile + 1):
+                for tx in range(x0 // tile, x1 // tile + 1):
+                    per[c, ty * tiles_x + tx] += 1
     counts = np.zeros(nt + 1, np.int64)
-    for g in range(boxes.shape[0]):
-        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
-        if x1 < x0 or y1 < y0:
-            continue
-        for ty in range(y0 // tile, y1 // tile + 1):
-            for tx in range(x0 // tile, x1 // tile + 1):
-                counts[ty * tiles_x + tx + 1] += 1
-    for t in range(nt):
-        counts[t + 1] += counts[t]
-    fill = counts[:-1].copy()
+    for t in range(nt):  # tile-major prefix: per[c, t] becomes chunk c's first slot in tile t
+        acc = counts[t]
+        for c in range(BIN_CHUNKS):
+            k = per[c, t]
+            per[c, t] = acc
+            acc += k
+        counts[t + 1] = acc
     gids = np.empty(counts[nt], np.int64)
-    for g in order:
-        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
-        if x1 < x0 or y1 < y0:
-            continue
-        for ty in range(y0 // tile, y1 // tile + 1):
-            for tx in range(x0 // tile, x1 // tile + 1):
-                t = ty * tiles_x + tx
-                gids[fill[t]] = g
-                fill[t] += 1
+    for c in prange(BIN_CHUNKS):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            g = order[i]
+            x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+            if x1 < x0 or y1 < y0:
+                continue
+            for ty in range(y0 // tile, y1 // tile + 1):
+                for tx in range(x0 // tile, x1 // tile + 1):
+                    t = ty * tiles_x + tx
+                    gids[per[c, t]] = g
+                    per[c, t] += 1
     return counts, gids
 
 
@@ -731,14 +748,17 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                         buf[e, 8] += ga2 * d2
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy")
 def reduce_entries(buf, gids, n):
-    """(n, C) float64 per-Gaussian sums of the per-entry rows, summed in entry order (one pass over
-    the rows, so the result does not depend on the thread count)."""
+    """(n, C) float64 per-Gaussian sums of the per-entry rows, summed in entry order (two column
+    halves in parallel, each one pass over the rows: the result does not depend on the threads)."""
     C = buf.shape[1]
     out = np.zeros((n, C))
-    for e in range(buf.shape[0]):
-        g = gids[e]
-        for c in range(C):
-            out[g, c] += buf[e, c]
+    half = (C + 1) // 2
+    for h in prange(2):
+        c0, c1 = h * half, min(C, (h + 1) * half)
+        for e in range(buf.shape[0]):
+            g = gids[e]
+            for c in range(c0, c1):
+                out[g, c] += buf[e, c]
     return out
