@@ -67,11 +67,9 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().cpu().numpy()
 
 
-def _order(boxes: np.ndarray, key: np.ndarray | None = None) -> np.ndarray:
-    """The Gaussians with a non-empty box, by ``key`` (R: camera z of the means) with ties by
-    index, or by index (V, whose kernel orders each tile itself): the order of every tile list."""
-    seen = np.flatnonzero((boxes[:, 1] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 2]))
-    return seen if key is None else seen[np.argsort(key[seen], kind="stable")]
+def _visible(boxes: np.ndarray) -> np.ndarray:
+    """The ids of the Gaussians with a non-empty box, in index order."""
+    return np.flatnonzero((boxes[:, 1] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 2]))
 
 
 class _Config:
@@ -94,13 +92,14 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes, conics = _p.prepare_r(*args)
-            offsets, gids = _k.bin_tiles(boxes, _order(boxes, rows[:, 10]), cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _visible(boxes), cfg.width, cfg.height, TILE)
+            _k.sort_tiles(offsets, gids, rows[:, 10])  # camera z of the means, ties by index
             out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
                                      TILE, _tasks())
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, _order(boxes), cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _visible(boxes), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
                                bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())

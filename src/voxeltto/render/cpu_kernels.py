@@ -114,8 +114,8 @@ BIN_CHUNKS = 16  # order chunks binned in parallel (fixed, so the lists never de
 @njit(cache=True, parallel=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
-    order of ``order`` (the ids of the Gaussians with a non-empty box: R by camera z of the means,
-    V by index; :func:`.cpu._order`).
+    order of ``order`` (the ids of the Gaussians with a non-empty box, by index: :func:`.cpu._visible`;
+    R then sorts each list by camera z, :func:`sort_tiles`).
 
     ``order`` is cut into BIN_CHUNKS contiguous chunks, counted and filled in parallel: chunk c
     writes its entries of tile t after those of chunks < c, so every list keeps the order."""
@@ -155,6 +155,22 @@ def bin_tiles(boxes, order, width, height, tile):
                     gids[per[c, t]] = g
                     per[c, t] += 1
     return counts, gids
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def sort_tiles(offsets, gids, key):
+    """Each tile's list sorted in place by key[gid] (stable: ties keep the list order), tiles in
+    parallel. On lists binned in index order this is the order of a global stable sort by key."""
+    for t in prange(len(offsets) - 1):
+        e0, e1 = offsets[t], offsets[t + 1]
+        if e1 - e0 > 1:
+            seg = gids[e0:e1].copy()
+            k = np.empty(e1 - e0)
+            for i in range(e1 - e0):
+                k[i] = key[seg[i]]
+            perm = np.argsort(k, kind="mergesort")
+            for i in range(e1 - e0):
+                gids[e0 + i] = seg[perm[i]]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
