@@ -208,3 +208,31 @@ def test_camera_gradients_match_the_reference(mode):
         assert a.abs().max() > 0, f"no gradient reaches {name}"
         rel = float((a - b).norm() / a.norm())
         assert rel <= 1e-3, f"{mode}: d/d{name} relative error {rel:.2e}"
+
+
+def test_tile_lists_match_a_python_binning():
+    # bin_tiles (parallel over fixed chunks) + sort_tiles (per-tile stable sort) against plain
+    # Python: every tile's list holds the Gaussians whose box touches it, by key, ties by index
+    import numpy as np
+
+    from voxeltto.render import cpu_kernels
+
+    rng = np.random.default_rng(0)
+    n, w, h, tile = 3000, 100, 70, 16
+    x0, y0 = rng.integers(0, w, n), rng.integers(0, h, n)
+    boxes = np.stack([x0, np.minimum(x0 + rng.integers(-3, 40, n), w - 1), y0,
+                      np.minimum(y0 + rng.integers(0, 25, n), h - 1)], 1).astype(np.int64)
+    key = rng.integers(0, 50, n).astype(np.float64)  # many ties
+    offsets, gids = cpu_kernels.bin_tiles(boxes, cpu._visible(boxes), w, h, tile)
+    cpu_kernels.sort_tiles(offsets, gids, key)
+    tiles_x = (w + tile - 1) // tile
+    lists = [[] for _ in range(len(offsets) - 1)]
+    for g in sorted(range(n), key=lambda i: (key[i], i)):
+        a, b, c, d = boxes[g]
+        for ty in range(c // tile, d // tile + 1):
+            for tx in range(a // tile, b // tile + 1):
+                if b >= a:
+                    lists[ty * tiles_x + tx].append(g)
+    assert sum(map(len, lists)) == len(gids) > n
+    for t, want in enumerate(lists):
+        assert gids[offsets[t]:offsets[t + 1]].tolist() == want
