@@ -111,6 +111,22 @@ def _sort_keys(key, idx, tkey, tidx, n):
 BIN_CHUNKS = 16  # order chunks binned in parallel (fixed, so the lists never depend on the threads)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bin_chunk(ids, boxes, tile, tiles_x, slot, gids, fill):
+    """One chunk's pass of :func:`bin_tiles`: slot[t] += 1 for every tile t a box touches, and with
+    ``fill`` the Gaussian's id written at slot[t] first (slot then holds the next free entry)."""
+    for g in ids:
+        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+        if x1 < x0 or y1 < y0:
+            continue
+        for ty in range(y0 // tile, y1 // tile + 1):
+            for tx in range(x0 // tile, x1 // tile + 1):
+                t = ty * tiles_x + tx
+                if fill:
+                    gids[slot[t]] = g
+                slot[t] += 1
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
@@ -125,15 +141,9 @@ def bin_tiles(boxes, order, width, height, tile):
     n = len(order)
     step = (n + BIN_CHUNKS - 1) // BIN_CHUNKS
     per = np.zeros((BIN_CHUNKS, nt), np.int64)
+    gids = np.empty(0, np.int64)
     for c in prange(BIN_CHUNKS):
-        for i in range(c * step, min(n, (c + 1) * step)):
-            g = order[i]
-            x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
-            if x1 < x0 or y1 < y0:
-                continue
-            for ty in range(y0 // tile, y1 // tile + 1):
-                for tx in range(x0 // tile, x1 // tile + 1):
-                    per[c, ty * tiles_x + tx] += 1
+        _bin_chunk(order[c * step:min(n, (c + 1) * step)], boxes, tile, tiles_x, per[c], gids, False)
     counts = np.zeros(nt + 1, np.int64)
     for t in range(nt):  # tile-major prefix: per[c, t] becomes chunk c's first slot in tile t
         acc = counts[t]
@@ -144,16 +154,7 @@ def bin_tiles(boxes, order, width, height, tile):
         counts[t + 1] = acc
     gids = np.empty(counts[nt], np.int64)
     for c in prange(BIN_CHUNKS):
-        for i in range(c * step, min(n, (c + 1) * step)):
-            g = order[i]
-            x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
-            if x1 < x0 or y1 < y0:
-                continue
-            for ty in range(y0 // tile, y1 // tile + 1):
-                for tx in range(x0 // tile, x1 // tile + 1):
-                    t = ty * tiles_x + tx
-                    gids[per[c, t]] = g
-                    per[c, t] += 1
+        _bin_chunk(order[c * step:min(n, (c + 1) * step)], boxes, tile, tiles_x, per[c], gids, True)
     return counts, gids
 
 

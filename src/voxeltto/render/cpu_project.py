@@ -423,6 +423,25 @@ def _has_grad(red, g):
     return False
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _vjp_start(g, means, quats, scales, opacities, sh, degree, w2c, center, red, op_col, mc, rg, s, gcol,
+               g_mu, g_opac, g_sh, scr):
+    """The part both VJPs share: False for a row without upstream gradient or with a non-finite
+    value; else mc, R_g, s filled, the opacity's gradient (red[g, op_col], passed where the input is
+    in [0, 1]), the SH coefficients' (colour gradient red[g, op_col + 1: op_col + 4]) and the colour
+    direction's part of the mean's gradient in g_mu."""
+    if not _has_grad(red, g) or not _finite_row(g, means, quats, scales, opacities, sh):
+        return False
+    _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
+    if 0.0 <= opacities[g] <= 1.0:
+        g_opac[g] = red[g, op_col]
+    for c in range(3):
+        gcol[c] = red[g, op_col + 1 + c]
+        g_mu[c] = 0.0
+    _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr)
+    return True
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
     """Gradients (means, quats, scales, opacities, sh; the inputs' dtypes, computed in float64) of
@@ -439,15 +458,9 @@ def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
         g_rg, g_s, g_mc, g_mu, gcol = np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         scr, gq = np.empty((5, 16)), np.empty((3, 3))
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            if not _has_grad(red, g) or not _finite_row(g, means, quats, scales, opacities, sh):
+            if not _vjp_start(g, means, quats, scales, opacities, sh, degree, w2c, center, red, 12, mc, rg, s,
+                              gcol, g_mu, g_opac, g_sh, scr):
                 continue
-            _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
-            if 0.0 <= opacities[g] <= 1.0:
-                g_opac[g] = red[g, 12]
-            for c in range(3):
-                gcol[c] = red[g, 13 + c]
-                g_mu[c] = 0.0
-            _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr)
             for c in range(3):
                 g_mc[c] = 0.0
             for r in range(3):
@@ -484,16 +497,10 @@ def vjp_r(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height,
         scr, gq = np.empty((5, 16)), np.empty((3, 3))
         gsig, j0, j1, sj0, sj1 = np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            if not _has_grad(red, g) or not _finite_row(g, means, quats, scales, opacities, sh):
+            if not _vjp_start(g, means, quats, scales, opacities, sh, degree, w2c, center, red, 5, mc, rg, s,
+                              gcol, g_mu, g_opac, g_sh, scr):
                 continue
-            _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s)
             _covariance(rg, s, cov)
-            if 0.0 <= opacities[g] <= 1.0:
-                g_opac[g] = red[g, 5]
-            for c in range(3):
-                gcol[c] = red[g, 6 + c]
-                g_mu[c] = 0.0
-            _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr)
             zc = max(mc[2], 1e-6)
             ur, vr = mc[0] / zc, mc[1] / zc
             u, v = min(max(ur, u_lo), u_hi), min(max(vr, v_lo), v_hi)
