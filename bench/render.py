@@ -10,7 +10,8 @@ ray-cast views of procedural room 7 (224 x 224, pixel-footprint scales flattened
 ray, opacities 0.5-0.95, SH degree 2 from the pixel colours), rendered from a held-out camera of
 the same trajectory (intrinsics scaled for each ``--res``). Reference ("torch") and compiled
 ("numba") side by side, forward (R expected depth, V with median depth) and forward + backward
-(loss on rgb + depth), one fresh subprocess per row; the compiled rows also with 2 threads.
+(loss on rgb + depth), one fresh subprocess per row, the fastest of ``--timed`` calls (at least 2)
+after the kernels are loaded; the compiled rows also with 2 threads.
 
 Each configuration runs in a fresh subprocess (so the CPU peak resident memory is its own) and
 reports CPU time (process time, robust on a shared machine), wall time and peak memory (CUDA:
