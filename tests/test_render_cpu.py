@@ -236,3 +236,16 @@ def test_tile_lists_match_a_python_binning():
     assert sum(map(len, lists)) == len(gids) > n
     for t, want in enumerate(lists):
         assert gids[offsets[t]:offsets[t + 1]].tolist() == want
+
+
+def test_vectorised_exp_of_the_median_loops():
+    # the polynomial exp(-x) the median's vectorised loops use, against libm over its whole range
+    import math
+
+    import numpy as np
+
+    from voxeltto.render import cpu_kernels
+
+    x = np.linspace(0.0, cpu_kernels.FAR_E2, 4001)
+    rel = max(abs(cpu_kernels._exp_neg(v) - math.exp(-v)) / math.exp(-v) for v in x)
+    assert rel < 2e-12, rel

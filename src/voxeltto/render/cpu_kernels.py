@@ -516,6 +516,58 @@ def _products(m, sv, pr):
         pr[i + 1] = max(pr[i] * (1.0 - sv[1, i]), P_FLOOR)
 
 
+# fastmath for the loops that LLVM should vectorise (measured: it does not without "nnan", which
+# the kept pairs satisfy: their alpha, t* and precision are finite); no "ninf", no "afn"
+VEC = {"reassoc", "contract", "nsz", "arcp", "nnan"}
+WINDOW_BLOCK = 64  # pairs per block of the window: 0.01^64 > 1e-128, no product can underflow
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC, inline="always")
+def _exp_neg(x):
+    """exp(-x) for x in [0, FAR_E2] in plain arithmetic (so that a loop around it vectorises): the
+    degree-13 Taylor polynomial of exp(-x/64), squared six times; relative error < 2e-12."""
+    y = x * (-1.0 / 64.0)
+    p = 1.0 / 6227020800.0
+    p = p * y + 1.0 / 479001600.0
+    p = p * y + 1.0 / 39916800.0
+    p = p * y + 1.0 / 3628800.0
+    p = p * y + 1.0 / 362880.0
+    p = p * y + 1.0 / 40320.0
+    p = p * y + 1.0 / 5040.0
+    p = p * y + 1.0 / 720.0
+    p = p * y + 1.0 / 120.0
+    p = p * y + 1.0 / 24.0
+    p = p * y + 1.0 / 6.0
+    p = p * y + 0.5
+    p = p * y + 1.0
+    p = p * y + 1.0
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC)
+def _window_block(t, ts, prec, alpha, i0, i1):
+    """Products of 1 - G over the pairs i0..i1 whose peak is after t (pb) and before it (pa), and
+    their sum of d log T / dt (branch-free; a pair beyond FAR_E2 gives G ~ 4e-18 alpha, 1 - G = 1)."""
+    pa = 1.0
+    pb = 1.0
+    fp = 0.0
+    for i in range(i0, i1):
+        u = t - ts[i]
+        e2 = min(0.5 * prec[i] * u * u, FAR_E2)
+        G = alpha[i] * _exp_neg(e2)
+        omg = 1.0 - G
+        after = u > 0.0
+        pa *= omg if after else 1.0
+        pb *= 1.0 if after else omg
+        fp -= 0.5 * prec[i] * abs(u) * G / omg
+    return pa, pb, fp
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _log_t(t, m, sv, pr, reach):
     """log T(t) and d log T / dt of the pixel's kept pairs (sorted by t*).
@@ -528,35 +580,46 @@ def _log_t(t, m, sv, pr, reach):
         T(t) = pr[s] sqrt(prod_before (1 - G) / prod_after (1 - G)),
 
     with s the number of pairs whose peak is before t (their 1 - alpha are the prefix product
-    ``pr[s]``): one square root and one log per evaluation. The two products are renormalised into
-    log offsets before they could underflow."""
+    ``pr[s]``). The window runs in blocks of WINDOW_BLOCK pairs (:func:`_window_block`, vectorised),
+    each block's products turned into logs."""
     ts = sv[2, :m]
     i0 = np.searchsorted(ts, t - reach)
     i1 = np.searchsorted(ts, t + reach, side="right")
     split = np.searchsorted(ts, t)  # pairs with t* < t
-    pb = pa = 1.0
-    lb = la = 0.0
+    la = lb = 0.0
     fp = 0.0
-    for i in range(i0, i1):
-        u = t - sv[2, i]
-        e2 = 0.5 * sv[3, i] * u * u
-        if e2 > FAR_E2:
-            continue
-        G = sv[1, i] * math.exp(-e2)
-        omg = 1.0 - G
-        if u > 0.0:
-            pa *= omg
-            if pa < 1e-150:
-                la += math.log(pa)
-                pa = 1.0
-        else:
-            pb *= omg
-            if pb < 1e-150:
-                lb += math.log(pb)
-                pb = 1.0
-        fp -= 0.5 * sv[3, i] * abs(u) * G / omg
-    log_t = math.log(pr[split]) + 0.5 * (math.log(pb / pa) + lb - la)
+    for b0 in range(i0, i1, WINDOW_BLOCK):
+        pa, pb, f = _window_block(t, sv[2], sv[3], sv[1], b0, min(b0 + WINDOW_BLOCK, i1))
+        la += math.log(pa)
+        lb += math.log(pb)
+        fp += f
+    log_t = math.log(pr[split]) + 0.5 * (lb - la)
     return max(log_t, LOG_P_FLOOR), fp
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC)
+def _median_vjp(tm, gm, min_slope, m, ts, prec, alpha, g_a, g_p, g_t):
+    """Adds the median's implicit gradient gm dt/dtheta = -gm (dF/dtheta) / (dF/dt) at the root tm
+    (|dF/dt| clamped below at min_slope) to the pairs' alpha, precision and t* gradients
+    (``median.py`` has the formulas; branch-free loops, vectorised)."""
+    dfdt = 0.0
+    for j in range(m):
+        u = tm - ts[j]
+        G = alpha[j] * _exp_neg(min(0.5 * prec[j] * u * u, FAR_E2))
+        s = -0.5 if u > 0.0 else 0.5
+        dfdt += s * prec[j] * u * G / (1.0 - G)
+    kk = gm / (-min(dfdt, -min_slope))
+    for j in range(m):
+        u = tm - ts[j]
+        ex = _exp_neg(min(0.5 * prec[j] * u * u, FAR_E2))
+        G = alpha[j] * ex
+        after = u > 0.0
+        s = -0.5 if after else 0.5
+        inv = 1.0 / (1.0 - G)
+        da = -s * ex * inv - (1.0 / (1.0 - alpha[j]) if after else 0.0)
+        g_a[j] += kk * da
+        g_p[j] += kk * (s * u * u * G * inv * 0.5)
+        g_t[j] += kk * (-s * prec[j] * u * G * inv)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -705,27 +768,7 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                         buf[e, 15] += wt * gb
                     # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
                     if gm != 0.0 and m > 0:
-                        tm = median_t[i]
-                        dfdt = 0.0
-                        for j in range(m):
-                            u = tm - sv[2, j]
-                            G = sv[1, j] * math.exp(-0.5 * sv[3, j] * u * u)
-                            s = -0.5 if u > 0.0 else 0.5
-                            dfdt += s * sv[3, j] * u * G / (1.0 - G)
-                        kk = gm / (-min(dfdt, -min_slope))
-                        for j in range(m):
-                            u = tm - sv[2, j]
-                            ex = math.exp(-0.5 * sv[3, j] * u * u)
-                            G = sv[1, j] * ex
-                            after = u > 0.0
-                            s = -0.5 if after else 0.5
-                            inv = 1.0 / (1.0 - G)
-                            da = -s * ex * inv
-                            if after:
-                                da -= 1.0 / (1.0 - sv[1, j])
-                            g_a[j] += kk * da
-                            g_p[j] += kk * (s * u * u * G * inv * 0.5)
-                            g_t[j] += kk * (-s * sv[3, j] * u * G * inv)
+                        _median_vjp(median_t[i], gm, min_slope, m, sv[2], sv[3], sv[1], g_a, g_p, g_t)
                     for j in range(m):
                         e = e0 + int(sv[0, j])
                         g = gids[e]
