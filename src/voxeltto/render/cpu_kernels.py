@@ -49,8 +49,8 @@ from .median import LOG_HALF
 from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .reference import TAIL_SIGMAS
 
-__all__ = ["bin_tiles", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries", "N_GRAD_R",
-           "N_GRAD_V"]
+__all__ = ["bin_tiles", "sort_tiles", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries",
+           "N_GRAD_R", "N_GRAD_V"]
 
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)

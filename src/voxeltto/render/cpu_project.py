@@ -25,7 +25,7 @@ from ..core.sh import SH_C0, SH_C1, SH_C2, SH_C3
 from .project import ALPHA_MIN, EPS2D
 from .tiles import _MARGIN_PX
 
-__all__ = ["prepare_v", "prepare_r", "V_COLS", "R_COLS"]
+__all__ = ["prepare_v", "prepare_r", "vjp_v", "vjp_r", "V_COLS", "R_COLS"]
 
 V_COLS = 17
 R_COLS = 11
