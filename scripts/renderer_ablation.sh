@@ -6,19 +6,12 @@
 #   usage: scripts/renderer_ablation.sh [RUNS_DIR] [VFM_FILE]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUNS=${1:-runs/renderer-ablation}
-VFM=${2:-src/voxeltto/assets/weights/tiny.safetensors}
-source scripts/train_env.sh  # PY, VOX, OMP_NUM_THREADS, latest
-mkdir -p "$RUNS"
-"$PY" scripts/compose_weights.py --extract-vfm "$VFM" "$RUNS/vfm.safetensors"
+source scripts/ablation_env.sh "$@"  # RUNS, PY, VOX, SCENES, ablation_head
 for MODE in V R; do
-  "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$RUNS/train_$MODE" loss.render_mode=$MODE \
-    model.vfm_weights="$RUNS/vfm.safetensors" data.height=56 data.width=84 optim.steps=200 \
-    optim.warmup_steps=20 run.val_every=100 run.ckpt_every=100 run.progress=false
-  "$PY" scripts/compose_weights.py "$RUNS/vfm.safetensors" "$(latest "$RUNS/train_$MODE")" "$RUNS/head_$MODE.safetensors"
+  ablation_head "$RUNS/train_$MODE" "$RUNS/head_$MODE.safetensors" loss.render_mode=$MODE
 done
 for EVAL in V R; do
-  "$PY" scripts/eval_scenes.py --procedural room:4,object:2,outdoor:2 --size 112 --no-refine --rows posed \
+  "$PY" scripts/eval_scenes.py --procedural "$SCENES" --size 112 --no-refine --rows posed \
     --renderer $EVAL --weights "train-V=$RUNS/head_V.safetensors" --weights "train-R=$RUNS/head_R.safetensors" \
     --out "$RUNS/eval_$EVAL"
 done

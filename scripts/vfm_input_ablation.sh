@@ -9,23 +9,15 @@
 # The unposed run is the renderer ablation's train_V when RUNS_DIR holds it (same command).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUNS=${1:-runs/renderer-ablation}
-VFM=${2:-src/voxeltto/assets/weights/tiny.safetensors}
-source scripts/train_env.sh  # PY, VOX, OMP_NUM_THREADS, latest
-mkdir -p "$RUNS"
-[ -f "$RUNS/vfm.safetensors" ] || "$PY" scripts/compose_weights.py --extract-vfm "$VFM" "$RUNS/vfm.safetensors"
+source scripts/ablation_env.sh "$@"  # RUNS, PY, VOX, SCENES, ablation_head
 # the renderer ablation's V head is this unposed run (same command): reused when it is there
 [ -f "$RUNS/head_V.safetensors" ] && [ ! -f "$RUNS/head_vfm_unposed.safetensors" ] && \
   cp "$RUNS/head_V.safetensors" "$RUNS/head_vfm_unposed.safetensors"
 for INPUT in unposed cameras; do
   OUT="$RUNS/train_V"; [ "$INPUT" = cameras ] && OUT="$RUNS/train_V_cameras"
-  if [ ! -f "$RUNS/head_vfm_$INPUT.safetensors" ]; then
-    "$VOX" train configs/tiny-demo-head.yaml run.out_dir="$OUT" loss.render_mode=V model.vfm_input=$INPUT \
-      model.vfm_weights="$RUNS/vfm.safetensors" data.height=56 data.width=84 optim.steps=200 \
-      optim.warmup_steps=20 run.val_every=100 run.ckpt_every=100 run.progress=false
-    "$PY" scripts/compose_weights.py "$RUNS/vfm.safetensors" "$(latest "$OUT")" "$RUNS/head_vfm_$INPUT.safetensors"
-  fi
+  [ -f "$RUNS/head_vfm_$INPUT.safetensors" ] || \
+    ablation_head "$OUT" "$RUNS/head_vfm_$INPUT.safetensors" loss.render_mode=V model.vfm_input=$INPUT
 done
-"$PY" scripts/eval_scenes.py --procedural room:4,object:2,outdoor:2 --size 112 --no-refine --rows posed,paper \
+"$PY" scripts/eval_scenes.py --procedural "$SCENES" --size 112 --no-refine --rows posed,paper \
   --weights "vfm-unposed=$RUNS/head_vfm_unposed.safetensors" --weights "vfm-cameras=$RUNS/head_vfm_cameras.safetensors" \
   --out "$RUNS/eval_vfm_input"

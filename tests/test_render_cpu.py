@@ -223,7 +223,7 @@ def test_tile_lists_match_a_python_binning():
     boxes = np.stack([x0, np.minimum(x0 + rng.integers(-3, 40, n), w - 1), y0,
                       np.minimum(y0 + rng.integers(0, 25, n), h - 1)], 1).astype(np.int64)
     key = rng.integers(0, 50, n).astype(np.float64)  # many ties
-    offsets, gids = cpu_kernels.bin_tiles(boxes, cpu._visible(boxes), w, h, tile)
+    offsets, gids = cpu_kernels.bin_tiles(boxes, cpu._nonempty(boxes), w, h, tile)
     cpu_kernels.sort_tiles(offsets, gids, key)
     tiles_x = (w + tile - 1) // tile
     lists = [[] for _ in range(len(offsets) - 1)]

@@ -67,7 +67,7 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().cpu().numpy()
 
 
-def _visible(boxes: np.ndarray) -> np.ndarray:
+def _nonempty(boxes: np.ndarray) -> np.ndarray:
     """The ids of the Gaussians with a non-empty box, in index order."""
     return np.flatnonzero((boxes[:, 1] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 2]))
 
@@ -92,14 +92,14 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes, conics = _p.prepare_r(*args)
-            offsets, gids = _k.bin_tiles(boxes, _visible(boxes), cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _nonempty(boxes), cfg.width, cfg.height, TILE)
             _k.sort_tiles(offsets, gids, rows[:, 10])  # camera z of the means, ties by index
             out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
                                      TILE, _tasks())
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, _visible(boxes), cfg.width, cfg.height, TILE)
+            offsets, gids = _k.bin_tiles(boxes, _nonempty(boxes), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
                                bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())
@@ -109,13 +109,13 @@ class _RenderView(torch.autograd.Function):
             # what the pixel backward starts from: V the median's solution and validity, R the final
             # log transmittance and each pixel's last composited entry
             pixel = (out[:, 6].copy(), out[:, 7] > 0.5) if v else (out[:, 3].copy(), last)
-            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel)
+            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel, args[:5], w2c_np, k_np)
         return torch.from_numpy(out).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         inputs = ctx.saved_tensors
-        cfg, rows, boxes, conics, offsets, gids, kvec, pixel = ctx.state
+        cfg, rows, boxes, conics, offsets, gids, kvec, pixel, params_np, w2c_np, k_np = ctx.state
         tiles_x = (cfg.width + TILE - 1) // TILE
         g = grad_out.detach().cpu().to(torch.float64).numpy()
         set_threads()
@@ -132,7 +132,7 @@ class _RenderView(torch.autograd.Function):
         n = inputs[0].shape[0]
         red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
         if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):
-            return _params_backward(cfg, inputs, red, ctx.needs_input_grad)
+            return _params_backward(cfg, params_np, w2c_np, k_np, red, ctx.needs_input_grad)
         red = torch.from_numpy(red).to(inputs[0].dtype)
         want = [i for i in range(7) if ctx.needs_input_grad[i]]
         with torch.enable_grad():
@@ -155,14 +155,14 @@ class _RenderView(torch.autograd.Function):
         return tuple(res)
 
 
-def _params_backward(cfg: _Config, inputs, red: np.ndarray, needs) -> tuple:
-    """The parameters' gradients from the packed rows' (compiled per-Gaussian VJP, camera fixed)."""
-    args = [_np(t) for t in inputs[:5]]
-    w2c = _np(inputs[5]).astype(np.float64)
+def _params_backward(cfg: _Config, params_np: tuple, w2c_np: np.ndarray, k_np: np.ndarray, red: np.ndarray,
+                     needs) -> tuple:
+    """The parameters' gradients from the packed rows' (compiled per-Gaussian VJP, camera fixed), on
+    the forward's numpy views of the parameters."""
     if cfg.mode == "R":
-        got = _p.vjp_r(*args, cfg.degree, w2c, _np(inputs[6]).astype(np.float64), cfg.width, cfg.height, red)
+        got = _p.vjp_r(*params_np, cfg.degree, w2c_np, k_np, cfg.width, cfg.height, red)
     else:
-        got = _p.vjp_v(*args, cfg.degree, w2c, red)
+        got = _p.vjp_v(*params_np, cfg.degree, w2c_np, red)
     res: list[Tensor | None] = [None] * 8
     for i in range(5):
         if needs[i]:

@@ -130,7 +130,7 @@ def _bin_chunk(ids, boxes, tile, tiles_x, slot, gids, fill):
 @njit(cache=True, parallel=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
-    order of ``order`` (the ids of the Gaussians with a non-empty box, by index: :func:`.cpu._visible`;
+    order of ``order`` (the ids of the Gaussians with a non-empty box, by index: :func:`.cpu._nonempty`;
     R then sorts each list by camera z, :func:`sort_tiles`).
 
     ``order`` is cut into BIN_CHUNKS contiguous chunks, counted and filled in parallel: chunk c

@@ -102,27 +102,38 @@ def _covariance(rg, s, cov):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _colour(g, means, sh, degree, center, out, col0):
-    """3DGS SH colour towards the mean (max(0, sum sh_k Y_k(d) + 1/2)) into out[g, col0:col0+3]."""
+def _sh_basis(g, means, center, degree, basis):
+    """3DGS SH basis Y_k(d) (k < (degree + 1)^2) at the unit direction d from the camera centre to
+    Gaussian g's mean, into basis; returns d and |mu - c| (d = 0-safe as project.prepare_view)."""
     dx, dy, dz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
-    n = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
+    nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    n = max(nrm, 1e-12)
     x, y, z = dx / n, dy / n, dz / n
     xx, yy, zz = x * x, y * y, z * z
     xy, yz, xz = x * y, y * z, x * z
+    basis[0] = SH_C0
+    if degree >= 1:
+        basis[1], basis[2], basis[3] = -SH_C1 * y, SH_C1 * z, -SH_C1 * x
+    if degree >= 2:
+        basis[4], basis[5] = C2[0] * xy, C2[1] * yz
+        basis[6], basis[7], basis[8] = C2[2] * (2 * zz - xx - yy), C2[3] * xz, C2[4] * (xx - yy)
+    if degree >= 3:
+        basis[9], basis[10] = C3[0] * y * (3 * xx - yy), C3[1] * xy * z
+        basis[11], basis[12] = C3[2] * y * (4 * zz - xx - yy), C3[3] * z * (2 * zz - 3 * xx - 3 * yy)
+        basis[13], basis[14] = C3[4] * x * (4 * zz - xx - yy), C3[5] * z * (xx - yy)
+        basis[15] = C3[6] * x * (xx - 3 * yy)
+    return x, y, z, nrm
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _colour(g, means, sh, degree, center, out, col0, basis):
+    """3DGS SH colour towards the mean (max(0, sum sh_k Y_k(d) + 1/2)) into out[g, col0:col0+3]
+    (basis: (16,) scratch)."""
+    _sh_basis(g, means, center, degree, basis)
     for c in range(3):
-        v = 0.5 + SH_C0 * sh[g, 0, c]
-        if degree >= 1:
-            v += -SH_C1 * y * sh[g, 1, c] + SH_C1 * z * sh[g, 2, c] - SH_C1 * x * sh[g, 3, c]
-            if degree >= 2:
-                v += (C2[0] * xy * sh[g, 4, c] + C2[1] * yz * sh[g, 5, c]
-                      + C2[2] * (2 * zz - xx - yy) * sh[g, 6, c] + C2[3] * xz * sh[g, 7, c]
-                      + C2[4] * (xx - yy) * sh[g, 8, c])
-                if degree >= 3:
-                    v += (C3[0] * y * (3 * xx - yy) * sh[g, 9, c] + C3[1] * xy * z * sh[g, 10, c]
-                          + C3[2] * y * (4 * zz - xx - yy) * sh[g, 11, c]
-                          + C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[g, 12, c]
-                          + C3[4] * x * (4 * zz - xx - yy) * sh[g, 13, c]
-                          + C3[5] * z * (xx - yy) * sh[g, 14, c] + C3[6] * x * (xx - 3 * yy) * sh[g, 15, c])
+        v = 0.5
+        for k in range((degree + 1) * (degree + 1)):
+            v += basis[k] * sh[g, k, c]
         out[g, col0 + c] = max(v, 0.0)
 
 
@@ -197,7 +208,7 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     nb, step = _blocks(n)
     for blk in prange(nb):
-        mc, rg, s, cov = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+        mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         for g in range(blk * step, min(n, (blk + 1) * step)):
             o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
             if o < 0.0:
@@ -211,7 +222,7 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
                 rows[g, 9 + r] = acc
             rows[g, 12] = o
             rows[g, 13] = 2.0 * math.log(o / ALPHA_MIN) + 1e-6
-            _colour(g, means, sh, degree, center, rows, 14)
+            _colour(g, means, sh, degree, center, rows, 14, basis)
             _covariance(rg, s, cov)
             # box of the silhouette of the 1/255 ellipsoid (tiles.box_v): C = lev Sigma - mu mu^T
             lev = _level(o)
@@ -255,6 +266,34 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     return rows, boxes, conics
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _uv_limits(kmat, width, height):
+    """(u_lo, u_hi, v_lo, v_hi): the clamp of x/z, y/z in the EWA Jacobian (project.ewa_project)."""
+    fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    return (-(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x,
+            -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1):
+    """gsplat-classic EWA of one Gaussian (project.ewa_project): the Jacobian rows J0, J1 at the
+    clamped (u, v), Sigma J0 and Sigma J1 into j0, j1, sj0, sj1; returns (z, u, v) and the dilated
+    2D covariance entries (a, b, c) of J Sigma J^T + EPS2D I (z clamped at 1e-6, u, v clamped)."""
+    zc = max(mc[2], 1e-6)
+    u = min(max(mc[0] / zc, lim[0]), lim[1])
+    v = min(max(mc[1] / zc, lim[2]), lim[3])
+    j0[0], j0[1], j0[2] = fx / zc, 0.0, -fx * u / zc
+    j1[0], j1[1], j1[2] = 0.0, fy / zc, -fy * v / zc
+    for i in range(3):
+        sj0[i] = cov[i, 0] * j0[0] + cov[i, 1] * j0[1] + cov[i, 2] * j0[2]
+        sj1[i] = cov[i, 0] * j1[0] + cov[i, 1] * j1[1] + cov[i, 2] * j1[2]
+    a = j0[0] * sj0[0] + j0[1] * sj0[1] + j0[2] * sj0[2] + EPS2D
+    b = j0[0] * sj1[0] + j0[1] * sj1[1] + j0[2] * sj1[2]
+    c = j1[0] * sj1[0] + j1[1] * sj1[1] + j1[2] * sj1[2] + EPS2D
+    return zc, u, v, a, b, c
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed R rows (N, 11) float64, pixel boxes (N, 4) int64 and silhouette conics (N, 7) in pixel
@@ -265,31 +304,24 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
-    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    lim = _uv_limits(kmat, width, height)
     nb, step = _blocks(n)
     for blk in prange(nb):
-        mc, rg, s, cov = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+        mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
+        j0, j1, sj0, sj1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for g in range(blk * step, min(n, (blk + 1) * step)):
             o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
             if o < 0.0:
                 continue
             _covariance(rg, s, cov)
-            zc = max(mc[2], 1e-6)
-            u = min(max(mc[0] / zc, -(cx / fx + 0.3 * tan_x)), (width - cx) / fx + 0.3 * tan_x)
-            v = min(max(mc[1] / zc, -(cy / fy + 0.3 * tan_y)), (height - cy) / fy + 0.3 * tan_y)
-            j00, j02 = fx / zc, -fx * u / zc
-            j11, j12 = fy / zc, -fy * v / zc
-            # J cov J^T with J = [[j00, 0, j02], [0, j11, j12]]
-            a = j00 * (j00 * cov[0, 0] + j02 * cov[0, 2]) + j02 * (j00 * cov[2, 0] + j02 * cov[2, 2]) + EPS2D
-            b = j00 * (j11 * cov[0, 1] + j12 * cov[0, 2]) + j02 * (j11 * cov[2, 1] + j12 * cov[2, 2])
-            c = j11 * (j11 * cov[1, 1] + j12 * cov[1, 2]) + j12 * (j11 * cov[2, 1] + j12 * cov[2, 2]) + EPS2D
+            zc, _, _, a, b, c = _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1)
             det = max(a * c - b * b, 1e-12)
             mx, my = fx * mc[0] / zc + cx, fy * mc[1] / zc + cy
             rows[g, 0], rows[g, 1] = mx, my
             rows[g, 2], rows[g, 3], rows[g, 4] = c / det, -b / det, a / det
             rows[g, 5] = o
             rows[g, 6] = math.log(ALPHA_MIN / o) - 1e-6
-            _colour(g, means, sh, degree, center, rows, 7)
+            _colour(g, means, sh, degree, center, rows, 7, basis)
             rows[g, 10] = mc[2]
             lev = _level(o)
             # silhouette conic in pixels: 1/2 dx^T conic dx <= lev / 2 (the box's contour)
@@ -327,34 +359,23 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
 @njit(cache=True, nogil=True, error_model="numpy")
 def _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr):
     """SH colour of Gaussian g: writes g_sh[g] and adds the direction's part to g_mu (3,);
-    scr (5, 16) is scratch (basis, its x, y, z derivatives, masked colour gradient)."""
-    dx, dy, dz = means[g, 0] - center[0], means[g, 1] - center[1], means[g, 2] - center[2]
-    nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
-    n = max(nrm, 1e-12)
-    x, y, z = dx / n, dy / n, dz / n
-    xx, yy, zz = x * x, y * y, z * z
-    xy, yz, xz = x * y, y * z, x * z
+    scr (5, 16) is scratch (basis, its x, y, z derivatives (d Y_k / d d), masked colour gradient)."""
     nb = (degree + 1) * (degree + 1)
     basis, dbx, dby, dbz, gc = scr[0], scr[1], scr[2], scr[3], scr[4]
+    x, y, z, nrm = _sh_basis(g, means, center, degree, basis)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, yz, xz = x * y, y * z, x * z
     for k in range(nb):
         dbx[k] = dby[k] = dbz[k] = 0.0
-    basis[0] = SH_C0
     if degree >= 1:
-        basis[1], basis[2], basis[3] = -SH_C1 * y, SH_C1 * z, -SH_C1 * x
         dby[1], dbz[2], dbx[3] = -SH_C1, SH_C1, -SH_C1
     if degree >= 2:
-        basis[4], basis[5] = C2[0] * xy, C2[1] * yz
-        basis[6], basis[7], basis[8] = C2[2] * (2 * zz - xx - yy), C2[3] * xz, C2[4] * (xx - yy)
         dbx[4], dby[4] = C2[0] * y, C2[0] * x
         dby[5], dbz[5] = C2[1] * z, C2[1] * y
         dbx[6], dby[6], dbz[6] = -2 * C2[2] * x, -2 * C2[2] * y, 4 * C2[2] * z
         dbx[7], dbz[7] = C2[3] * z, C2[3] * x
         dbx[8], dby[8] = 2 * C2[4] * x, -2 * C2[4] * y
     if degree >= 3:
-        basis[9], basis[10] = C3[0] * y * (3 * xx - yy), C3[1] * xy * z
-        basis[11], basis[12] = C3[2] * y * (4 * zz - xx - yy), C3[3] * z * (2 * zz - 3 * xx - 3 * yy)
-        basis[13], basis[14] = C3[4] * x * (4 * zz - xx - yy), C3[5] * z * (xx - yy)
-        basis[15] = C3[6] * x * (xx - 3 * yy)
         dbx[9], dby[9] = 6 * C3[0] * xy, C3[0] * (3 * xx - 3 * yy)
         dbx[10], dby[10], dbz[10] = C3[1] * yz, C3[1] * xz, C3[1] * xy
         dbx[11], dby[11], dbz[11] = -2 * C3[2] * xy, C3[2] * (4 * zz - xx - 3 * yy), 8 * C3[2] * yz
@@ -486,10 +507,9 @@ def vjp_r(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height,
     g_scales, g_opac = np.zeros((n, 3), scales.dtype), np.zeros(n, opacities.dtype)
     g_sh = np.zeros(sh.shape, sh.dtype)
     center = _centre(w2c)
-    fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
-    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-    u_lo, u_hi = -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x
-    v_lo, v_hi = -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y
+    fx, fy = kmat[0, 0], kmat[1, 1]
+    lim = _uv_limits(kmat, width, height)
+    u_lo, u_hi, v_lo, v_hi = lim
     nb, step = _blocks(n)
     for blk in prange(nb):
         mc, rg, s, cov = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3))
@@ -501,17 +521,8 @@ def vjp_r(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height,
                               gcol, g_mu, g_opac, g_sh, scr):
                 continue
             _covariance(rg, s, cov)
-            zc = max(mc[2], 1e-6)
-            ur, vr = mc[0] / zc, mc[1] / zc
-            u, v = min(max(ur, u_lo), u_hi), min(max(vr, v_lo), v_hi)
-            j0[0], j0[1], j0[2] = fx / zc, 0.0, -fx * u / zc
-            j1[0], j1[1], j1[2] = 0.0, fy / zc, -fy * v / zc
-            for i in range(3):
-                sj0[i] = cov[i, 0] * j0[0] + cov[i, 1] * j0[1] + cov[i, 2] * j0[2]
-                sj1[i] = cov[i, 0] * j1[0] + cov[i, 1] * j1[1] + cov[i, 2] * j1[2]
-            a = j0[0] * sj0[0] + j0[1] * sj0[1] + j0[2] * sj0[2] + EPS2D
-            b = j0[0] * sj1[0] + j0[1] * sj1[1] + j0[2] * sj1[2]
-            c = j1[0] * sj1[0] + j1[1] * sj1[1] + j1[2] * sj1[2] + EPS2D
+            zc, u, v, a, b, c = _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1)
+            ur, vr = mc[0] / zc, mc[1] / zc  # unclamped: the clamps pass no gradient
             det_raw = a * c - b * b
             det = max(det_raw, 1e-12)
             gc0, gc1, gc2 = red[g, 2], red[g, 3], red[g, 4]
