@@ -33,6 +33,7 @@ from voxeltto.vfm.lora import (
 from voxeltto.vfm.net import DA3Net, VFMOutput
 from voxeltto.vfm.preprocess import imagenet_normalize
 
+from .adam import Adam, cosine_lr
 from .align import first_camera_frame, pose_errors, to_homogeneous
 from .config import TTOConfig
 from .losses import tto_loss
@@ -233,10 +234,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
                         seed=cfg.seed)
     for name, p in adapters.named_parameters():
         p.requires_grad_(cfg.train_A or not name.endswith(".A"))
-    opt = torch.optim.Adam([p for p in adapters.parameters() if p.requires_grad], lr=cfg.lr)
-    sched = None
-    if cfg.schedule == "cosine" and cfg.steps > 1:
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.steps, eta_min=0.1 * cfg.lr)
+    opt = Adam([p for p in adapters.parameters() if p.requires_grad], lr=cfg.lr)  # torch's update (adam.py)
+    cosine = cfg.schedule == "cosine" and cfg.steps > 1
     best_loss, best_state = math.inf, None
     prefix = frozen_prefix(net, x, ref_view_strategy=cfg.ref_view_strategy)
     gt_w2c, gt_K = cameras.w2c, cameras.K
@@ -258,13 +257,11 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
         if cfg.keep_best and float(loss.detach()) < best_loss:  # the adapters it was computed with
             best_loss = float(loss.detach())
             best_state = {k: v.detach().clone() for k, v in adapters.state_dict().items()}
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         loss.backward()
         if probe:
             init_from_gradient_probe(adapters)
-        opt.step()
-        if sched is not None:
-            sched.step()
+        opt.step(cosine_lr(cfg.lr, step, cfg.steps, 0.1 * cfg.lr) if cosine else cfg.lr)
         rot_e, tr_e = pose_errors(w2c[0, ids], gt_w2c)
         rec = dict(parts, step=step, rot_err_deg=float(rot_e.mean()), trans_err=float(tr_e.mean()))
         history.append(rec)
