@@ -211,8 +211,8 @@ def test_camera_gradients_match_the_reference(mode):
 
 
 def test_tile_lists_match_a_python_binning():
-    # bin_tiles (parallel over fixed chunks) + sort_tiles (per-tile stable sort) against plain
-    # Python: every tile's list holds the Gaussians whose box touches it, by key, ties by index
+    # depth_order (radix sort) + bin_tiles (parallel over fixed chunks) against plain Python: every
+    # tile's list holds the Gaussians whose box touches it, by key, ties by index
     import numpy as np
 
     from voxeltto.render import cpu_kernels
@@ -222,12 +222,13 @@ def test_tile_lists_match_a_python_binning():
     x0, y0 = rng.integers(0, w, n), rng.integers(0, h, n)
     boxes = np.stack([x0, np.minimum(x0 + rng.integers(-3, 40, n), w - 1), y0,
                       np.minimum(y0 + rng.integers(0, 25, n), h - 1)], 1).astype(np.int64)
-    key = rng.integers(0, 50, n).astype(np.float64)  # many ties
-    offsets, gids = cpu_kernels.bin_tiles(boxes, cpu._nonempty(boxes), w, h, tile)
-    cpu_kernels.sort_tiles(offsets, gids, key)
+    key = rng.integers(0, 50, n).astype(np.float64) * 0.37 - 5.0  # many ties, both signs
+    key[:7] = [0.0, -0.0, 1e-300, -1e-300, 3e10, -3e10, 2.5]
+    order = cpu_kernels.depth_order(cpu._nonempty(boxes), key)
+    offsets, gids = cpu_kernels.bin_tiles(boxes, order, w, h, tile)
     tiles_x = (w + tile - 1) // tile
     lists = [[] for _ in range(len(offsets) - 1)]
-    for g in sorted(range(n), key=lambda i: (key[i], i)):
+    for g in sorted(range(n), key=lambda i: (float(key[i]), i)):
         a, b, c, d = boxes[g]
         for ty in range(c // tile, d // tile + 1):
             for tx in range(a // tile, b // tile + 1):

@@ -92,8 +92,8 @@ class _RenderView(torch.autograd.Function):
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
             rows, boxes, conics = _p.prepare_r(*args)
-            offsets, gids = _k.bin_tiles(boxes, _nonempty(boxes), cfg.width, cfg.height, TILE)
-            _k.sort_tiles(offsets, gids, rows[:, 10])  # camera z of the means, ties by index
+            order = _k.depth_order(_nonempty(boxes), rows[:, 10])  # camera z of the means, ties by index
+            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
             out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
                                      TILE, _tasks())
             kvec = None

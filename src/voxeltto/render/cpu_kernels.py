@@ -49,7 +49,7 @@ from .median import LOG_HALF
 from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .reference import TAIL_SIGMAS
 
-__all__ = ["bin_tiles", "sort_tiles", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries",
+__all__ = ["bin_tiles", "depth_order", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries",
            "N_GRAD_R", "N_GRAD_V"]
 
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
@@ -112,38 +112,46 @@ BIN_CHUNKS = 16  # order chunks binned in parallel (fixed, so the lists never de
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _bin_chunk(ids, boxes, tile, tiles_x, slot, gids, fill):
-    """One chunk's pass of :func:`bin_tiles`: slot[t] += 1 for every tile t a box touches, and with
-    ``fill`` the Gaussian's id written at slot[t] first (slot then holds the next free entry)."""
-    for g in ids:
-        x0, x1, y0, y1 = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
+def _bin_chunk(ids, ob, tile, tiles_x, slot, gids, fill):
+    """One chunk's pass of :func:`bin_tiles` over the Gaussians ``ids`` with their boxes ``ob`` (in
+    the same order): slot[t] += 1 for every tile t a box touches, and with ``fill`` the Gaussian's
+    id written at slot[t] first (slot then holds the next free entry)."""
+    for i in range(len(ids)):
+        x0, x1, y0, y1 = ob[i, 0], ob[i, 1], ob[i, 2], ob[i, 3]
         if x1 < x0 or y1 < y0:
             continue
         for ty in range(y0 // tile, y1 // tile + 1):
             for tx in range(x0 // tile, x1 // tile + 1):
                 t = ty * tiles_x + tx
                 if fill:
-                    gids[slot[t]] = g
+                    gids[slot[t]] = ids[i]
                 slot[t] += 1
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def bin_tiles(boxes, order, width, height, tile):
     """Per-tile Gaussian lists (offsets (T + 1,), gids (P,)) of the pixel boxes, each list in the
-    order of ``order`` (the ids of the Gaussians with a non-empty box, by index: :func:`.cpu._nonempty`;
-    R then sorts each list by camera z, :func:`sort_tiles`).
+    order of ``order`` (the ids of the Gaussians with a non-empty box: for V by index,
+    :func:`.cpu._nonempty`; for R by camera z, :func:`depth_order`).
 
     ``order`` is cut into BIN_CHUNKS contiguous chunks, counted and filled in parallel: chunk c
-    writes its entries of tile t after those of chunks < c, so every list keeps the order."""
+    writes its entries of tile t after those of chunks < c, so every list keeps the order. The
+    boxes are gathered into that order once, so that both passes read them in sequence."""
     tiles_x = (width + tile - 1) // tile
     tiles_y = (height + tile - 1) // tile
     nt = tiles_x * tiles_y
     n = len(order)
     step = (n + BIN_CHUNKS - 1) // BIN_CHUNKS
+    ob = np.empty((n, 4), np.int64)
+    for c in prange(BIN_CHUNKS):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            g = order[i]
+            ob[i, 0], ob[i, 1], ob[i, 2], ob[i, 3] = boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3]
     per = np.zeros((BIN_CHUNKS, nt), np.int64)
     gids = np.empty(0, np.int64)
     for c in prange(BIN_CHUNKS):
-        _bin_chunk(order[c * step:min(n, (c + 1) * step)], boxes, tile, tiles_x, per[c], gids, False)
+        c0, c1 = c * step, min(n, (c + 1) * step)
+        _bin_chunk(order[c0:c1], ob[c0:c1], tile, tiles_x, per[c], gids, False)
     counts = np.zeros(nt + 1, np.int64)
     for t in range(nt):  # tile-major prefix: per[c, t] becomes chunk c's first slot in tile t
         acc = counts[t]
@@ -154,24 +162,56 @@ def bin_tiles(boxes, order, width, height, tile):
         counts[t + 1] = acc
     gids = np.empty(counts[nt], np.int64)
     for c in prange(BIN_CHUNKS):
-        _bin_chunk(order[c * step:min(n, (c + 1) * step)], boxes, tile, tiles_x, per[c], gids, True)
+        c0, c1 = c * step, min(n, (c + 1) * step)
+        _bin_chunk(order[c0:c1], ob[c0:c1], tile, tiles_x, per[c], gids, True)
     return counts, gids
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def sort_tiles(offsets, gids, key):
-    """Each tile's list sorted in place by key[gid] (stable: ties keep the list order), tiles in
-    parallel. On lists binned in index order this is the order of a global stable sort by key."""
-    for t in prange(len(offsets) - 1):
-        e0, e1 = offsets[t], offsets[t + 1]
-        if e1 - e0 > 1:
-            seg = gids[e0:e1].copy()
-            k = np.empty(e1 - e0)
-            for i in range(e1 - e0):
-                k[i] = key[seg[i]]
-            perm = np.argsort(k, kind="mergesort")
-            for i in range(e1 - e0):
-                gids[e0 + i] = seg[perm[i]]
+RADIX_BITS = 11  # digits of the depth order's radix sort (2048 buckets: the counts stay in L1)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def depth_order(ids, key):
+    """``ids`` stably sorted by key[ids] (ties keep the order of ``ids``), for R's compositing order.
+
+    An LSD radix sort on the float64 bit patterns made monotonic (negative: all bits flipped,
+    otherwise the sign bit set; -0.0 counts as 0.0), RADIX_BITS per pass, a pass skipped when one
+    digit holds every key. Binned in this order (:func:`bin_tiles`), each tile's list is the
+    tile's part of one global stable sort by key. The keys must not be NaN (R sorts the camera z of
+    the Gaussians it keeps, which lie in (near, far))."""
+    n = len(ids)
+    vals = np.empty(n)
+    for i in range(n):
+        vals[i] = key[ids[i]] + 0.0
+    bits = vals.view(np.uint64)
+    top = np.uint64(1) << np.uint64(63)
+    k = np.empty(n, np.uint64)
+    for i in range(n):
+        b = bits[i]
+        k[i] = ~b if b & top else b | top
+    cur, out = ids.copy(), np.empty(n, ids.dtype)
+    tmp = np.empty(n, np.uint64)
+    nb = 1 << RADIX_BITS
+    mask = np.uint64(nb - 1)
+    count = np.empty(nb + 1, np.int64)
+    for shift in range(0, 64, RADIX_BITS):
+        sh = np.uint64(shift)
+        count[:] = 0
+        for i in range(n):
+            count[((k[i] >> sh) & mask) + 1] += 1
+        if n == 0 or count.max() == n:
+            continue
+        for d in range(nb):
+            count[d + 1] += count[d]
+        for i in range(n):
+            d = (k[i] >> sh) & mask
+            j = count[d]
+            count[d] = j + 1
+            out[j] = cur[i]
+            tmp[j] = k[i]
+        cur, out = out, cur
+        k, tmp = tmp, k
+    return cur
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -232,13 +272,18 @@ def _r_alpha(power, o, lvl):
     return a, False
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def r_forward(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited; and (H*W,) int64
     the last composited list entry of every pixel (-1: none), which the backward starts from."""
+    out, last = np.zeros((width * height, 6)), np.full(width * height, -1, np.int64)
+    _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks, out, last)
+    return out, last
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks, out, last):
+    """:func:`r_forward` into the caller's buffers (out zeroed, last at -1)."""
     kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
-    out = np.zeros((width * height, 6))
-    last = np.full(width * height, -1, np.int64)
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     npix = tile * tile
@@ -669,11 +714,19 @@ def _median(m, sv, pr, t_near):
     return t
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
               n_tasks):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
     out = np.zeros((width * height, 8))
+    _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
+                    n_tasks, out)
+    return out
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
+                    n_tasks, out):
+    """:func:`v_forward` into the caller's zeroed ``out``."""
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
@@ -808,12 +861,18 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                         buf[e, 8] += ga2 * d2
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def reduce_entries(buf, gids, n):
     """(n, C) float64 per-Gaussian sums of the per-entry rows, summed in entry order (two column
     halves in parallel, each one pass over the rows: the result does not depend on the threads)."""
+    out = np.zeros((n, buf.shape[1]))
+    _reduce_entries_into(buf, gids, n, out)
+    return out
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _reduce_entries_into(buf, gids, n, out):
+    """:func:`reduce_entries` into the zeroed ``out``."""
     C = buf.shape[1]
-    out = np.zeros((n, C))
     half = (C + 1) // 2
     for h in prange(2):
         c0, c1 = h * half, min(C, (h + 1) * half)

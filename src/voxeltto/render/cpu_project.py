@@ -27,6 +27,9 @@ from .tiles import _MARGIN_PX
 
 __all__ = ["prepare_v", "prepare_r", "vjp_v", "vjp_r", "V_COLS", "R_COLS"]
 
+# INLINE: the helpers run once per Gaussian are inlined at numba's IR level (inline="always").
+# As calls they cost ~100 ns each (their array arguments): prepare_r at 300 k Gaussians took 92 ms
+# with them as calls, 50 ms inlined (one thread). LLVM already inlines the pixel kernels' helpers.
 V_COLS = 17
 R_COLS = 11
 C2 = tuple(float(c) for c in SH_C2)
@@ -34,17 +37,19 @@ C3 = tuple(float(c) for c in SH_C3)
 MIN_SCALE = 1e-6
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _finite_row(g, means, quats, scales, opacities, sh):
-    ok = math.isfinite(opacities[g])
+    """Whether every parameter of Gaussian g is finite (branch-free: x * 0 is 0 for a finite x and
+    NaN for an infinite or NaN one, so the sum is 0 exactly when all are finite)."""
+    z = opacities[g] * 0.0
     for j in range(3):
-        ok = ok and math.isfinite(means[g, j]) and math.isfinite(scales[g, j])
+        z += means[g, j] * 0.0 + scales[g, j] * 0.0
     for j in range(4):
-        ok = ok and math.isfinite(quats[g, j])
+        z += quats[g, j] * 0.0
     for k in range(sh.shape[1]):
         for c in range(3):
-            ok = ok and math.isfinite(sh[g, k, c])
-    return ok
+            z += sh[g, k, c] * 0.0
+    return z == 0.0
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -69,7 +74,7 @@ def _pixel_range(lo, hi, size):
     return i0, i1
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s):
     """Camera-space mean mc (3), R_g = R_cam R_q (3x3) and the clamped scales s of Gaussian g,
     written into the caller's scratch arrays (no allocation per Gaussian)."""
@@ -93,7 +98,7 @@ def _gaussian_camera(g, means, quats, scales, w2c, mc, rg, s):
         s[j] = max(abs(scales[g, j]), MIN_SCALE)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _covariance(rg, s, cov):
     for i in range(3):
         for j in range(3):
@@ -101,7 +106,7 @@ def _covariance(rg, s, cov):
                          + rg[i, 2] * rg[j, 2] * s[2] * s[2])
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _sh_basis(g, means, center, degree, basis):
     """3DGS SH basis Y_k(d) (k < (degree + 1)^2) at the unit direction d from the camera centre to
     Gaussian g's mean, into basis; returns d and |mu - c| (d = 0-safe as project.prepare_view)."""
@@ -125,7 +130,7 @@ def _sh_basis(g, means, center, degree, basis):
     return x, y, z, nrm
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _colour(g, means, sh, degree, center, out, col0, basis):
     """3DGS SH colour towards the mean (max(0, sum sh_k Y_k(d) + 1/2)) into out[g, col0:col0+3]
     (basis: (16,) scratch)."""
@@ -153,12 +158,15 @@ def _centre(w2c):
     return center
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes):
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
+def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, o_col, conics):
     """Clamped opacity of Gaussian g, with mc, rg, s filled (:func:`_gaussian_camera`), or -1 when
-    project.prepare_view culls it (non-finite row, z outside (near, far), opacity below 1/255);
-    its box starts empty either way."""
+    project.prepare_view culls it (non-finite row, z outside (near, far), opacity below 1/255).
+    Either way its box starts empty, its packed opacity rows[g, o_col] at 0 and its silhouette flag
+    conics[g, 0] at 0 (the buffers are not zeroed: a culled row holds nothing else)."""
     boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, -1, 0, -1
+    rows[g, o_col] = 0.0
+    conics[g, 0] = 0.0
     if not _finite_row(g, means, quats, scales, opacities, sh):
         return -1.0
     o = min(max(opacities[g], 0.0), 1.0)
@@ -168,7 +176,7 @@ def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, 
     return o
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _silhouette_v(g, rows, lev, conics):
     """The rays d = (u, v, 1) whose q* <= lev: d^T Q d <= 0 with
     Q = (|m0|^2 - lev) M^T M - (M^T m0)(M^T m0)^T (from |M d x m0|^2 <= lev |M d|^2). Flagged only
@@ -190,27 +198,49 @@ def _silhouette_v(g, rows, lev, conics):
     conics[g, 6] = f * _gram(rows, g, 2, 2) - w2 * w2
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _gram(rows, g, j, k):
     """(M^T M)[j, k] of the whitening matrix in rows[g, 0:9]."""
     return rows[g, j] * rows[g, k] + rows[g, 3 + j] * rows[g, 3 + k] + rows[g, 6 + j] * rows[g, 6 + k]
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+def _buffers(n, cols):
+    """rows (n, cols), boxes (n, 4) int64, conics (n, 7), uninitialised, from numpy.
+
+    numpy asks the kernel for transparent huge pages on large blocks (Linux); numba's own
+    ``np.empty`` does not, and first touching 4 KB pages cost ~20 ms per 50 MB here (2-core VM),
+    a fifth of the per-Gaussian stage. Every kernel's large outputs therefore come from numpy."""
+    return np.empty((n, cols)), np.empty((n, 4), np.int64), np.empty((n, 7))
+
+
+def _grad_buffers(means, quats, scales, opacities, sh):
+    """Zeroed gradients of the parameters, in their dtypes (numpy: see :func:`_buffers`)."""
+    return tuple(np.zeros(a.shape, a.dtype) for a in (means, quats, scales, opacities, sh))
+
+
 def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed V rows (N, 17) float64, pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0) and
-    silhouette conics (N, 7) (:func:`.cpu_kernels._row_span`, normalised image coordinates)."""
+    silhouette conics (N, 7) (:func:`.cpu_kernels._row_span`, normalised image coordinates).
+    The buffers come from numpy (see :func:`_buffers`); a culled row holds only what _visible sets."""
+    rows, boxes, conics = _buffers(means.shape[0], V_COLS)
+    _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
+                    rows, boxes, conics)
+    return rows, boxes, conics
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
+                    rows, boxes, conics):
+    """:func:`prepare_v` into the caller's buffers."""
     n = means.shape[0]
-    rows = np.zeros((n, V_COLS))
-    conics = np.zeros((n, 7))
-    boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     nb, step = _blocks(n)
     for blk in prange(nb):
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 12,
+                         conics)
             if o < 0.0:
                 continue
             # whitening M = S^-1 R_g^T, m0 = M mu; covariance R_g S^2 R_g^T
@@ -275,7 +305,7 @@ def _uv_limits(kmat, width, height):
             -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1):
     """gsplat-classic EWA of one Gaussian (project.ewa_project): the Jacobian rows J0, J1 at the
     clamped (u, v), Sigma J0 and Sigma J1 into j0, j1, sj0, sj1; returns (z, u, v) and the dilated
@@ -294,14 +324,20 @@ def _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1):
     return zc, u, v, a, b, c
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
     """Packed R rows (N, 11) float64, pixel boxes (N, 4) int64 and silhouette conics (N, 7) in pixel
-    coordinates (gsplat-classic EWA, as project.py)."""
+    coordinates (gsplat-classic EWA, as project.py); buffers as :func:`prepare_v`."""
+    rows, boxes, conics = _buffers(means.shape[0], R_COLS)
+    _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
+                    rows, boxes, conics)
+    return rows, boxes, conics
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
+                    rows, boxes, conics):
+    """:func:`prepare_r` into the caller's buffers."""
     n = means.shape[0]
-    rows = np.zeros((n, R_COLS))
-    conics = np.zeros((n, 7))
-    boxes = np.zeros((n, 4), np.int64)
     center = _centre(w2c)
     fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
     lim = _uv_limits(kmat, width, height)
@@ -310,7 +346,8 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         j0, j1, sj0, sj1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes)
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 5,
+                         conics)
             if o < 0.0:
                 continue
             _covariance(rg, s, cov)
@@ -356,7 +393,7 @@ def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
 #   g_Sigma = g_a J0 J0^T + g_b J0 J1^T + g_c J1 J1^T,  g_A = (g_Sigma + g_Sigma^T) A,
 #   g_J0 = 2 g_a Sigma J0 + g_b Sigma J1,  g_J1 = g_b Sigma J0 + 2 g_c Sigma J1,
 #   then J's entries (fx/z, -fx u/z, fy/z, -fy v/z) and the means2d to (x, y, z).
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr):
     """SH colour of Gaussian g: writes g_sh[g] and adds the direction's part to g_mu (3,);
     scr (5, 16) is scratch (basis, its x, y, z derivatives (d Y_k / d d), masked colour gradient)."""
@@ -404,7 +441,7 @@ def _colour_vjp(g, means, sh, degree, center, gcol, g_sh, g_mu, scr):
         g_mu[2] += (gz - z * dot) / nrm
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _params_vjp(g, means, quats, scales, w2c, g_rg, g_s, g_mc, g_mu, g_means, g_quats, g_scales, G):
     """The shared tail: (g_mc, g_Rg, g_s) of Gaussian g to its mean, quaternion and scales
     (G (3, 3): scratch)."""
@@ -436,7 +473,7 @@ def _params_vjp(g, means, quats, scales, w2c, g_rg, g_s, g_mc, g_mu, g_means, g_
     g_quats[g, 3] = (gz - z * dot) / n
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _has_grad(red, g):
     for c in range(red.shape[1]):
         if red[g, c] != 0.0:
@@ -444,7 +481,7 @@ def _has_grad(red, g):
     return False
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _vjp_start(g, means, quats, scales, opacities, sh, degree, w2c, center, red, op_col, mc, rg, s, gcol,
                g_mu, g_opac, g_sh, scr):
     """The part both VJPs share: False for a row without upstream gradient or with a non-finite
@@ -463,15 +500,20 @@ def _vjp_start(g, means, quats, scales, opacities, sh, degree, w2c, center, red,
     return True
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
     """Gradients (means, quats, scales, opacities, sh; the inputs' dtypes, computed in float64) of
-    the V rows' upstream gradients
-    ``red`` (N, 16): whitening M (9, row-major), m0 (3), opacity, colour (3)."""
+    the V rows' upstream gradients ``red`` (N, 16): whitening M (9, row-major), m0 (3), opacity,
+    colour (3)."""
+    grads = _grad_buffers(means, quats, scales, opacities, sh)
+    _vjp_v_into(means, quats, scales, opacities, sh, degree, w2c, red, *grads)
+    return grads
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _vjp_v_into(means, quats, scales, opacities, sh, degree, w2c, red, g_means, g_quats, g_scales, g_opac,
+                g_sh):
+    """:func:`vjp_v` into the caller's zeroed gradients."""
     n = means.shape[0]
-    g_means, g_quats = np.zeros((n, 3), means.dtype), np.zeros((n, 4), quats.dtype)
-    g_scales, g_opac = np.zeros((n, 3), scales.dtype), np.zeros(n, opacities.dtype)
-    g_sh = np.zeros(sh.shape, sh.dtype)
     center = _centre(w2c)
     nb, step = _blocks(n)
     for blk in prange(nb):
@@ -497,15 +539,20 @@ def vjp_v(means, quats, scales, opacities, sh, degree, w2c, red):
     return g_means, g_quats, g_scales, g_opac, g_sh
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
 def vjp_r(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height, red):
     """Gradients (means, quats, scales, opacities, sh; the inputs' dtypes, computed in float64) of
-    the R rows' upstream gradients
-    ``red`` (N, 10): means2d (2), conic (xx, xy, yy), opacity, colour (3), camera z."""
+    the R rows' upstream gradients ``red`` (N, 10): means2d (2), conic (xx, xy, yy), opacity,
+    colour (3), camera z."""
+    grads = _grad_buffers(means, quats, scales, opacities, sh)
+    _vjp_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height, red, *grads)
+    return grads
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _vjp_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, width, height, red, g_means, g_quats,
+                g_scales, g_opac, g_sh):
+    """:func:`vjp_r` into the caller's zeroed gradients."""
     n = means.shape[0]
-    g_means, g_quats = np.zeros((n, 3), means.dtype), np.zeros((n, 4), quats.dtype)
-    g_scales, g_opac = np.zeros((n, 3), scales.dtype), np.zeros(n, opacities.dtype)
-    g_sh = np.zeros(sh.shape, sh.dtype)
     center = _centre(w2c)
     fx, fy = kmat[0, 0], kmat[1, 1]
     lim = _uv_limits(kmat, width, height)
