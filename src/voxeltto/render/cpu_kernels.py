@@ -260,16 +260,17 @@ def _tile_box(t, tiles_x, width, height, tile):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _r_alpha(power, o, lvl):
-    """(alpha, clamped) of a pair with the given power, or alpha -1 when the pair is skipped
-    (power outside [log(ALPHA_MIN / o), 0] or alpha below ALPHA_MIN)."""
+    """(alpha, clamped, exp(power)) of a pair with the given power, or alpha -1 when the pair is
+    skipped (power outside [log(ALPHA_MIN / o), 0] or alpha below ALPHA_MIN)."""
     if power > 0.0 or power < lvl:
-        return -1.0, False
-    a = o * math.exp(power)
+        return -1.0, False, 0.0
+    ex = math.exp(power)
+    a = o * ex
     if a > ALPHA_MAX:
-        return ALPHA_MAX, True
+        return ALPHA_MAX, True, ex
     if a < ALPHA_MIN:
-        return -1.0, False
-    return a, False
+        return -1.0, False, ex
+    return a, False, ex
 
 
 def r_forward(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks):
@@ -319,7 +320,7 @@ def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, 
                             continue
                         dx = x + 0.5 - mx
                         power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                        a, _ = _r_alpha(power, o, lvl)
+                        a, _, _ = _r_alpha(power, o, lvl)
                         if a < 0.0:
                             continue
                         nxt = T * (1.0 - a)
@@ -401,7 +402,7 @@ def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, hei
                         px = x + 0.5
                         dx = px - mx
                         power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                        a, clamped = _r_alpha(power, o, lvl)
+                        a, clamped, ex = _r_alpha(power, o, lvl)
                         if a < 0.0:
                             continue
                         T = tr[p] / (1.0 - a)
@@ -417,7 +418,7 @@ def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, hei
                         b9 += wt * gd
                         if clamped:
                             continue
-                        b5 += ga * math.exp(power)
+                        b5 += ga * ex
                         gpw = ga * a
                         b0 += gpw * (ca * dx + cb * dy)
                         b1 += gpw * (cc * dy + cb * dx)
