@@ -250,3 +250,38 @@ def test_vectorised_exp_of_the_median_loops():
     x = np.linspace(0.0, cpu_kernels.FAR_E2, 4001)
     rel = max(abs(cpu_kernels._exp_neg(v) - math.exp(-v)) / math.exp(-v) for v in x)
     assert rel < 2e-12, rel
+
+
+def test_pair_sort_is_the_stable_sort():
+    # V's per-pixel sort (bucket pass + insertion, merge sort for clustered or non-finite keys)
+    # against numpy's stable argsort: random, tied, clustered (one far outlier), all equal, +-inf
+    import numpy as np
+
+    from voxeltto.render import cpu_kernels
+
+    rng = np.random.default_rng(3)
+    cases = []
+    for n in [0, 1, 2, 5, 16, 17, 40, 57, 64, 131, 300]:
+        x = rng.standard_normal(n)
+        cases += [x, np.round(x * 2) / 2, np.full(n, 0.25)]
+        if n > 2:
+            c = 1.0 + 1e-9 * rng.standard_normal(n)
+            c[0] = 50.0  # an outlier: every other key in one bucket (the merge sort)
+            cases.append(c)
+            y = x.copy()
+            y[1], y[2] = np.inf, -np.inf
+            cases.append(y)
+    for x in cases:
+        n = len(x)
+        key, idx = x.copy(), np.arange(n, dtype=np.int64) * 3
+        cpu_kernels._sort_keys(key, idx, np.empty(n), np.empty(n, np.int64), np.empty(n + 1, np.int64), n)
+        want = np.argsort(x, kind="stable")
+        assert idx.tolist() == (want * 3).tolist()
+        assert np.array_equal(key, x[want])
+    x = rng.standard_normal(40)
+    x[[3, 9]] = np.nan  # non-finite keys take the merge sort, as before this sort existed
+    a, ai = x.copy(), np.arange(40, dtype=np.int64)
+    b, bi = x.copy(), np.arange(40, dtype=np.int64)
+    cpu_kernels._sort_keys(a, ai, np.empty(40), np.empty(40, np.int64), np.empty(41, np.int64), 40)
+    cpu_kernels._merge_sort(b, bi, np.empty(40), np.empty(40, np.int64), 40)
+    assert ai.tolist() == bi.tolist()
