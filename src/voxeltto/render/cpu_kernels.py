@@ -518,7 +518,7 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
     """The kept pairs of tile t, per pixel in list order.
 
     Returns rays (tile*tile, 3) unit ray directions, starts (tile*tile + 1,) the first slot of
-    each pixel, kept (tile*tile,) its kept count, and sc (6, slots): local entry index, alpha,
+    each pixel, kept (tile*tile,) its kept count, and sc (slots, 6): local entry index, alpha,
     t*, prec, q*, clamped of each kept pair (q* = |M d x M mu|^2 / |M d|^2,
     t* = (M d . M mu) / |M d|^2, precision |M d|^2 on the unit ray d). A pair is kept when its
     alpha reaches ALPHA_MIN; its ray must pass the silhouette conic (:func:`_row_span`) first."""
@@ -545,7 +545,7 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
     for p in range(npix):
         starts[p + 1] += starts[p]
     kept = np.zeros(npix, np.int64)
-    sc = np.empty((6, starts[npix]))
+    sc = np.empty((starts[npix], 6))  # a pair per row: its six values in one cache line
     for k in range(e1 - e0):
         g = gids[e0 + k]
         y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
@@ -577,8 +577,8 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
                     continue
                 j = starts[p] + kept[p]
                 kept[p] += 1
-                sc[0, j], sc[1, j], sc[3, j], sc[4, j], sc[5, j] = k, a, prec, q, 1.0 if clamped else 0.0
-                sc[2, j] = (a0 * m_0 + a1 * m_1 + a2 * m_2) / prec
+                sc[j, 0], sc[j, 1], sc[j, 3], sc[j, 4], sc[j, 5] = k, a, prec, q, 1.0 if clamped else 0.0
+                sc[j, 2] = (a0 * m_0 + a1 * m_1 + a2 * m_2) / prec
     return rays, starts, kept, sc
 
 
@@ -589,12 +589,12 @@ def _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx, cnt):
     j0 = starts[p]
     for j in range(m):
         perm[j] = j0 + j
-        key[j] = sc[2, j0 + j]
+        key[j] = sc[j0 + j, 2]
     _sort_keys(key, perm, tkey, tidx, cnt, m)
     for j in range(m):
         src = perm[j]
         for r in range(6):
-            sv[r, j] = sc[r, src]
+            sv[r, j] = sc[src, r]
     return m
 
 
@@ -684,8 +684,11 @@ def _log_t(t, m, sv, pr, reach):
     ``pr[s]``). The window runs in blocks of WINDOW_BLOCK pairs (:func:`_window_block`, vectorised),
     each block's products turned into logs."""
     ts = sv[2, :m]
-    i0 = np.searchsorted(ts, t - reach)
-    i1 = np.searchsorted(ts, t + reach, side="right")
+    if t - reach <= ts[0] and t + reach >= ts[m - 1]:  # the usual case: the window holds every pair
+        i0, i1 = 0, m
+    else:
+        i0 = np.searchsorted(ts, t - reach)
+        i1 = np.searchsorted(ts, t + reach, side="right")
     split = np.searchsorted(ts, t)  # pairs with t* < t
     la = lb = 0.0
     fp = 0.0
@@ -734,8 +737,9 @@ def _median(m, sv, pr, t_near):
     if not (f_inf < 0.0):
         return -1.0
     lo = t_near
-    f_lo = _log_t(lo, m, sv, pr, reach)[0] - LOG_HALF
-    if not (f_lo > 0.0):
+    # T(t_near) > 1/2 is the bracket's other end; with every peak beyond reach of t_near, _log_t
+    # would return exactly log 1 = 0 there (no window, no pair before t), so it is not evaluated
+    if not (lo + reach < sv[2, 0]) and not (_log_t(lo, m, sv, pr, reach)[0] - LOG_HALF > 0.0):
         return -1.0
     # start at the pair where the step transmittance (alphas in t* order) drops below 1/2
     hi = lo
