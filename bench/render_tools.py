@@ -39,7 +39,7 @@ def inputs():
 
     gs, cam = head_scene(300000, "cpu")
     np_ = lambda t: t.detach().contiguous().numpy()  # noqa: E731
-    rows, boxes, _ = p.prepare_r(np_(gs.means), np_(gs.quats), np_(gs.scales), np_(gs.opacities),
+    rows, boxes = p.prepare_r(np_(gs.means), np_(gs.quats), np_(gs.scales), np_(gs.opacities),
                                  np_(gs.sh), 2, np_(cam.w2c[0]).astype(np.float64),
                                  np_(cam.K[0]).astype(np.float64), 0.01, 1e10, 224, 224)
     offsets, gids = k.bin_tiles(boxes, np.argsort(rows[:, 10], kind="stable"), 224, 224, 16)

@@ -77,11 +77,13 @@ def test_tile_boxes_are_conservative(mode, impl, monkeypatch):
     prepare = getattr(cpu_project, name)
 
     def full_box_compiled(*args):  # every kept Gaussian (opacity > 0 in its packed row) everywhere
-        rows, boxes, conics = prepare(*args)
+        out = prepare(*args)
+        rows, boxes = out[:2]
         kept = rows[:, o_col] > 0
         boxes[kept] = [0, cam.width - 1, 0, cam.height - 1]
-        conics[:, 0] = 0.0  # no silhouette spans either
-        return rows, boxes, conics
+        if mode == "V":
+            out[2][:, 0] = 0.0  # no silhouette spans either (R has none)
+        return out
 
     monkeypatch.setattr(cpu_project, name, full_box_compiled)
     dense = render(gs, cam, mode=mode, impl=impl, near=0.1)

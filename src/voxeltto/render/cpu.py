@@ -91,11 +91,12 @@ class _RenderView(torch.autograd.Function):
                 float(cfg.near), float(cfg.far), cfg.width, cfg.height)
         tiles_x = (cfg.width + TILE - 1) // TILE
         if cfg.mode == "R":
-            rows, boxes, conics = _p.prepare_r(*args)
+            rows, boxes = _p.prepare_r(*args)
+            conics = None  # R tests each pair of its box directly (no silhouette spans)
             order = _k.depth_order(_nonempty(boxes), rows[:, 10])  # camera z of the means, ties by index
             offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
-            out, last = _k.r_forward(offsets, gids, boxes, conics, rows, cfg.width, cfg.height, tiles_x,
-                                     TILE, _tasks())
+            out, last = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE,
+                                     _tasks())
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
@@ -122,8 +123,8 @@ class _RenderView(torch.autograd.Function):
         if cfg.mode == "R":
             grad = np.ascontiguousarray(g[:, :5])
             buf = np.zeros((len(gids), _k.N_GRAD_R), dtype=np.float64)
-            _k.r_backward(offsets, gids, boxes, conics, rows, grad, *pixel, cfg.width, cfg.height,
-                          tiles_x, TILE, buf, _tasks())
+            _k.r_backward(offsets, gids, boxes, rows, grad, *pixel, cfg.width, cfg.height, tiles_x, TILE,
+                          buf, _tasks())
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)

@@ -4,10 +4,11 @@ Plain ``@njit`` functions on numpy arrays; the autograd glue lives in :mod:`.cpu
 by 16 x 16 tiles: ``n_tasks`` prange tasks, task w running tiles w, w + n_tasks, ... (interleaved,
 so every thread gets a share of the costly image regions under numba's static schedule); every
 tile's arithmetic, and hence the result, is the same for any thread count and task count. Inside
-a tile each Gaussian of its list reaches the pixels of its conservative box whose centres its
-silhouette conic can hold (:func:`_row_span`; the box and conic come from the same 1/255
-contour, so nothing the reference composites is left out). The tile is processed
-Gaussian-major: each Gaussian's packed row is read once and applied to the pixels of its spans.
+a tile each Gaussian of its list reaches the pixels of its conservative box (R: all of them, its
+per-pair test is one quadratic form; V: those whose centres its silhouette conic can hold,
+:func:`_row_span`; box and conic come from the same 1/255 contour, so nothing the reference
+composites is left out). The tile is processed Gaussian-major: each Gaussian's packed row is read
+once and applied to those pixels.
 
 R (3DGS): the tile list is in camera-z order of the means, which is each pixel's compositing
 order, so the Gaussians composite straight into per-pixel accumulators (alpha = o exp(power) of
@@ -16,7 +17,7 @@ its pixels have. The backward walks the list back to front from each pixel's las
 entry (kept by the forward), recovering T_i = T_{i+1} / (1 - a_i).
 V (stochastic solid): per pair the exact ray evaluation (q*, t*, precision along the unit ray, the
 cross-product form of ``reference.ray_peaks``) into per-pixel slots; each pixel sorts its kept
-pairs (alpha >= 1/255) by t* (a stable merge sort on copies of the keys), composites front to
+pairs (alpha >= 1/255) by t* (a stable sort on copies of the keys), composites front to
 back and solves the median of the full product T(t) = prod_i T_i(t) (``median.py`` has the
 formulas) in float64 by safeguarded Newton-bisection to convergence rather than a fixed number of
 steps.
@@ -301,9 +302,12 @@ def _row_span(g, y, x0, x1, conics, kspan):
 # ------------------------------------------------------------------------------------------------
 # Gaussian-major within a tile: the tile's list is already in compositing order (camera z of the
 # means), so every pixel sees its pairs in list order when the Gaussians are taken one by one and
-# each is splatted to the pixels of its span. Per-pixel state lives in tile-sized arrays; a pixel
-# is finished (transmittance stored negated) when its next pair would drop T below T_MIN, and the
-# tile stops when all its pixels are finished. The backward walks the list back to front from
+# each is splatted to the pixels of its box (a pixel outside the 1/255 ellipse fails the power
+# test; per-row silhouette spans, as V uses, cost more than they saved: the pixel stage at 224 /
+# 518 px went 153 -> 140 / 396 -> 381 ms forward, 185 -> 159 / 564 -> 464 ms backward on the head
+# scene). Per-pixel state lives in tile-sized arrays; a pixel is finished (transmittance stored
+# negated) when its next pair would drop T below T_MIN, and the tile stops when all its pixels are
+# finished. The backward walks the list back to front from
 # each pixel's last composited entry, recovering T_i = T_{i+1} / (1 - a_i) (float64).
 @njit(cache=True, nogil=True, error_model="numpy")
 def _tile_box(t, tiles_x, width, height, tile):
@@ -328,18 +332,17 @@ def _r_alpha(power, o, lvl):
     return a, False, ex
 
 
-def r_forward(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks):
+def r_forward(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks):
     """(H*W, 6) float64: rgb, log T_final, expected depth sum w z, n composited; and (H*W,) int64
     the last composited list entry of every pixel (-1: none), which the backward starts from."""
     out, last = np.zeros((width * height, 6)), np.full(width * height, -1, np.int64)
-    _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks, out, last)
+    _r_forward_into(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks, out, last)
     return out, last
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, tile, n_tasks, out, last):
+def _r_forward_into(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_tasks, out, last):
     """:func:`r_forward` into the caller's buffers (out zeroed, last at -1)."""
-    kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     npix = tile * tile
@@ -364,11 +367,11 @@ def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, 
                 y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
                 mx, my, ca, cb, cc = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4]
                 o, lvl = rows[g, 5], rows[g, 6]
+                f0, f1, f2, f3 = rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10]
                 for y in range(y0, y1 + 1):
-                    xa, xb = _row_span(g, y, x0, x1, conics, kspan)
                     dy = y + 0.5 - my
                     base = (y - oy) * tile - ox
-                    for x in range(xa, xb + 1):
+                    for x in range(x0, x1 + 1):
                         p = base + x
                         T = tr[p]
                         if T < 0.0:
@@ -384,10 +387,10 @@ def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, 
                             alive -= 1
                             continue
                         wt = a * T
-                        acc[p, 0] += wt * rows[g, 7]
-                        acc[p, 1] += wt * rows[g, 8]
-                        acc[p, 2] += wt * rows[g, 9]
-                        acc[p, 3] += wt * rows[g, 10]
+                        acc[p, 0] += wt * f0
+                        acc[p, 1] += wt * f1
+                        acc[p, 2] += wt * f2
+                        acc[p, 3] += wt * f3
                         tr[p] = nxt
                         cnt[p] += 1
                         lst[p] = e
@@ -404,11 +407,10 @@ def _r_forward_into(offsets, gids, boxes, conics, rows, width, height, tiles_x, 
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, height, tiles_x, tile, buf,
+def r_backward(offsets, gids, boxes, rows, grad, log_t, last, width, height, tiles_x, tile, buf,
                n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_R); grad (H*W, 5): d rgb, d log T, d depth;
     log_t, last (H*W,): the forward's final log transmittance and last composited entry."""
-    kspan = np.array([1.0, 1.0, 0.0, 0.0])  # R conics are in pixel coordinates
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     npix = tile * tile
@@ -446,11 +448,10 @@ def r_backward(offsets, gids, boxes, conics, rows, grad, log_t, last, width, hei
                 f0, f1, f2, f3 = rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10]
                 b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
                 for y in range(y0, y1 + 1):
-                    xa, xb = _row_span(g, y, x0, x1, conics, kspan)
                     py = y + 0.5
                     dy = py - my
                     base = (y - oy) * tile - ox
-                    for x in range(xa, xb + 1):
+                    for x in range(x0, x1 + 1):
                         p = base + x
                         if e > lst[p]:
                             continue

@@ -159,14 +159,13 @@ def _centre(w2c):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
-def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, o_col, conics):
+def _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, o_col):
     """Clamped opacity of Gaussian g, with mc, rg, s filled (:func:`_gaussian_camera`), or -1 when
     project.prepare_view culls it (non-finite row, z outside (near, far), opacity below 1/255).
-    Either way its box starts empty, its packed opacity rows[g, o_col] at 0 and its silhouette flag
-    conics[g, 0] at 0 (the buffers are not zeroed: a culled row holds nothing else)."""
+    Either way its box starts empty and its packed opacity rows[g, o_col] at 0 (the buffers are not
+    zeroed: a culled row holds nothing else)."""
     boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, -1, 0, -1
     rows[g, o_col] = 0.0
-    conics[g, 0] = 0.0
     if not _finite_row(g, means, quats, scales, opacities, sh):
         return -1.0
     o = min(max(opacities[g], 0.0), 1.0)
@@ -205,12 +204,12 @@ def _gram(rows, g, j, k):
 
 
 def _buffers(n, cols):
-    """rows (n, cols), boxes (n, 4) int64, conics (n, 7), uninitialised, from numpy.
+    """rows (n, cols), boxes (n, 4) int64, uninitialised, from numpy.
 
     numpy asks the kernel for transparent huge pages on large blocks (Linux); numba's own
     ``np.empty`` does not, and first touching 4 KB pages cost ~20 ms per 50 MB here (2-core VM),
     a fifth of the per-Gaussian stage. Every kernel's large outputs therefore come from numpy."""
-    return np.empty((n, cols)), np.empty((n, 4), np.int64), np.empty((n, 7))
+    return np.empty((n, cols)), np.empty((n, 4), np.int64)
 
 
 def _grad_buffers(means, quats, scales, opacities, sh):
@@ -222,7 +221,8 @@ def prepare_v(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far,
     """Packed V rows (N, 17) float64, pixel boxes (N, 4) int64 (x0, x1, y0, y1; empty x1 < x0) and
     silhouette conics (N, 7) (:func:`.cpu_kernels._row_span`, normalised image coordinates).
     The buffers come from numpy (see :func:`_buffers`); a culled row holds only what _visible sets."""
-    rows, boxes, conics = _buffers(means.shape[0], V_COLS)
+    rows, boxes = _buffers(means.shape[0], V_COLS)
+    conics = np.empty((means.shape[0], 7))  # flag 0 (no spans) unless _silhouette_v sets it
     _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
                     rows, boxes, conics)
     return rows, boxes, conics
@@ -239,8 +239,8 @@ def _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
     for blk in prange(nb):
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 12,
-                         conics)
+            conics[g, 0] = 0.0
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 12)
             if o < 0.0:
                 continue
             # whitening M = S^-1 R_g^T, m0 = M mu; covariance R_g S^2 R_g^T
@@ -325,17 +325,18 @@ def _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1):
 
 
 def prepare_r(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height):
-    """Packed R rows (N, 11) float64, pixel boxes (N, 4) int64 and silhouette conics (N, 7) in pixel
-    coordinates (gsplat-classic EWA, as project.py); buffers as :func:`prepare_v`."""
-    rows, boxes, conics = _buffers(means.shape[0], R_COLS)
+    """Packed R rows (N, 11) float64 and pixel boxes (N, 4) int64 (gsplat-classic EWA, as
+    project.py); buffers as :func:`prepare_v`. R needs no silhouette spans: its per-pair test is one
+    quadratic form, cheaper than a row's span (:func:`.cpu_kernels.r_forward`)."""
+    rows, boxes = _buffers(means.shape[0], R_COLS)
     _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
-                    rows, boxes, conics)
-    return rows, boxes, conics
+                    rows, boxes)
+    return rows, boxes
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near, far, width, height,
-                    rows, boxes, conics):
+                    rows, boxes):
     """:func:`prepare_r` into the caller's buffers."""
     n = means.shape[0]
     center = _centre(w2c)
@@ -346,8 +347,7 @@ def _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         j0, j1, sj0, sj1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 5,
-                         conics)
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 5)
             if o < 0.0:
                 continue
             _covariance(rg, s, cov)
@@ -361,17 +361,11 @@ def _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
             _colour(g, means, sh, degree, center, rows, 7, basis)
             rows[g, 10] = mc[2]
             lev = _level(o)
-            # silhouette conic in pixels: 1/2 dx^T conic dx <= lev / 2 (the box's contour)
-            ca, cb, cc = c / det, -b / det, a / det
-            conics[g, 0], conics[g, 1], conics[g, 2], conics[g, 3] = 1.0, 0.5 * ca, 0.5 * cb, 0.5 * cc
-            conics[g, 4] = -0.5 * (ca * mx + cb * my)
-            conics[g, 5] = -0.5 * (cb * mx + cc * my)
-            conics[g, 6] = 0.5 * (ca * mx * mx + 2.0 * cb * mx * my + cc * my * my) - 0.5 * lev
             ex, ey = math.sqrt(lev * max(a, 0.0)), math.sqrt(lev * max(c, 0.0))
             x0, x1 = _pixel_range(mx - ex, mx + ex, width)
             y0, y1 = _pixel_range(my - ey, my + ey, height)
             boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = x0, x1, y0, y1
-    return rows, boxes, conics
+    return rows, boxes
 
 
 # ------------------------------------------------------------------------------------------------
