@@ -7,6 +7,7 @@ Every test runs with one torch intra-op thread: on the 2-core CI machine more th
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
@@ -37,3 +38,17 @@ def load_script():
         return sys.modules[name]
 
     return load
+
+
+@pytest.fixture(scope="session")
+def fresh_python():
+    """``fresh_python(code)``: run ``code`` in a new interpreter (this folder importable, so test
+    modules' helpers can be used) and return the last line it printed; fails on a non-zero exit.
+    For what one process's state would hide (imports, thread counts)."""
+    def run(code: str) -> str:
+        pre = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        p = subprocess.run([sys.executable, "-c", pre + code], capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        return p.stdout.strip().splitlines()[-1]
+
+    return run

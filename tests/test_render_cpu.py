@@ -8,8 +8,6 @@ which implementation ``auto`` runs, and the fallback when numba cannot be import
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -114,21 +112,16 @@ def test_empty_and_fully_culled_scenes():
                 assert not out.valid.any()
 
 
-def test_rendering_leaves_torch_thread_count_alone():
+def test_rendering_leaves_torch_thread_count_alone(fresh_python):
     # numba's OpenMP pool start resets libgomp's thread count, which torch shares; in a fresh
     # process (where the pool starts) the caller's setting must survive the first render
-    import subprocess
-    import sys
-
-    here = str(Path(__file__).parent)
-    code = (f"import torch, sys; sys.path.insert(0, {here!r}); torch.set_num_threads(1)\n"
-            "from test_render_robust import camera, random_scene\n"
-            "from voxeltto.render import render\n"
-            "render(random_scene(20), camera(), mode='V'); render(random_scene(20), camera(), mode='R')\n"
-            "print(torch.get_num_threads())")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.strip().splitlines()[-1] == "1"
+    last = fresh_python("import torch; torch.set_num_threads(1)\n"
+                        "from test_render_robust import camera, random_scene\n"
+                        "from voxeltto.render import render\n"
+                        "for mode in 'VR':\n"
+                        "    render(random_scene(20), camera(), mode=mode)\n"
+                        "print(torch.get_num_threads())")
+    assert last == "1"
 
 
 def _edge_params(n, degree, seed):

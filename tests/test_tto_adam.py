@@ -1,9 +1,6 @@
 """The TTO's own Adam (voxeltto.tto.adam) against torch.optim.Adam and its cosine scheduler."""
 
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -75,15 +72,13 @@ def test_adam_rejects_bad_settings():
         Adam([torch.zeros(3)], lr=1e-3)
 
 
-def test_tto_does_not_import_the_dynamo_compiler():
+def test_tto_does_not_import_the_dynamo_compiler(fresh_python):
     # the reason this Adam exists: torch.optim imports torch._dynamo (~2 s) on first use
-    code = ("import sys, torch\n"
-            f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-            "from test_tto_loop import images, orbit, tto_net\n"
-            "from voxeltto.tto import TTOConfig, run_tto\n"
-            "res = run_tto(tto_net(), images(3), orbit(3), cfg=TTOConfig(steps=3, progress=False))\n"
-            "assert len(res.history) == 3, res.history\n"
-            "print('dynamo' if 'torch._dynamo' in sys.modules else 'clean')\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == "clean"
+    last = fresh_python(
+        "import sys\n"
+        "from test_tto_loop import images, orbit, tto_net\n"
+        "from voxeltto.tto import TTOConfig, run_tto\n"
+        "res = run_tto(tto_net(), images(3), orbit(3), cfg=TTOConfig(steps=3, progress=False))\n"
+        "assert len(res.history) == 3, res.history\n"
+        "print('dynamo' if 'torch._dynamo' in sys.modules else 'clean')\n")
+    assert last == "clean"
