@@ -519,10 +519,11 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
     """The kept pairs of tile t, per pixel in list order.
 
     Returns rays (tile*tile, 3) unit ray directions, starts (tile*tile + 1,) the first slot of
-    each pixel, kept (tile*tile,) its kept count, and sc (slots, 6): local entry index, alpha,
-    t*, prec, q*, clamped of each kept pair (q* = |M d x M mu|^2 / |M d|^2,
-    t* = (M d . M mu) / |M d|^2, precision |M d|^2 on the unit ray d). A pair is kept when its
-    alpha reaches ALPHA_MIN; its ray must pass the silhouette conic (:func:`_row_span`) first."""
+    each pixel, kept (tile*tile,) its kept count, and sc (slots, 6): local entry index, opacity,
+    t*, prec, q*, -1 of each kept pair (q* = |M d x M mu|^2 / |M d|^2, t* = (M d . M mu) / |M d|^2,
+    precision |M d|^2 on the unit ray d; :func:`_v_sorted` turns opacity and -1 into alpha and
+    exp(-q*/2)). A pair is kept when q* <= level, i.e. when its alpha o exp(-q*/2) reaches
+    ALPHA_MIN; its ray must pass the silhouette conic (:func:`_row_span`) first."""
     npix = tile * tile
     ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
     e0, e1 = offsets[t], offsets[t + 1]
@@ -567,25 +568,20 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
                 c2 = a0 * m_1 - a1 * m_0
                 prec = a0 * a0 + a1 * a1 + a2 * a2
                 cc = c0 * c0 + c1 * c1 + c2 * c2
-                if cc > lev * prec:  # q* > level: alpha < ALPHA_MIN, no exp needed
-                    continue
-                q = cc / prec
-                a = o * math.exp(-0.5 * q)
-                clamped = a > ALPHA_MAX
-                if clamped:
-                    a = ALPHA_MAX
-                if not (a >= ALPHA_MIN):
+                if not (cc <= lev * prec):  # q* > level: alpha = o exp(-q*/2) < ALPHA_MIN
                     continue
                 j = starts[p] + kept[p]
                 kept[p] += 1
-                sc[j, 0], sc[j, 1], sc[j, 3], sc[j, 4], sc[j, 5] = k, a, prec, q, 1.0 if clamped else 0.0
+                # the opacity for now: _v_alphas turns it into alpha per pixel, in a vectorised loop
+                sc[j, 0], sc[j, 1], sc[j, 3], sc[j, 4], sc[j, 5] = k, o, prec, cc / prec, -1.0
                 sc[j, 2] = (a0 * m_0 + a1 * m_1 + a2 * m_2) / prec
     return rays, starts, kept, sc
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx, cnt):
-    """Pixel p's kept pairs sorted by t* (stable) into sv[:, :m]; returns m."""
+    """Pixel p's kept pairs sorted by t* (stable) into sv[:, :m], with their alphas and exp(-q*/2)
+    (-1 where alpha is clamped) in rows 1 and 5 (:func:`_v_alphas`); returns m."""
     m = kept[p]
     j0 = starts[p]
     for j in range(m):
@@ -596,6 +592,7 @@ def _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx, cnt):
         src = perm[j]
         for r in range(6):
             sv[r, j] = sc[src, r]
+    _v_alphas(m, sv[1], sv[4], sv[5])
     return m
 
 
@@ -649,6 +646,19 @@ def _exp_neg(x):
     p = p * p
     p = p * p
     return p * p
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC)
+def _v_alphas(m, oa, q, ex):
+    """alpha = min(o exp(-q*/2), ALPHA_MAX) in place of the opacities oa[:m], and into ex[:m] the
+    factor exp(-q*/2) that the backward needs, or -1 where alpha is clamped (branch-free with the
+    polynomial exp, so that LLVM vectorises it: libm's exp in the scalar pair loop was ~170 ms of
+    its 550 ms at 518 px)."""
+    for j in range(m):
+        e = _exp_neg(0.5 * q[j])
+        a = oa[j] * e
+        ex[j] = -1.0 if a > ALPHA_MAX else e
+        oa[j] = min(a, ALPHA_MAX)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC)
@@ -887,8 +897,8 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                         e = e0 + int(sv[0, j])
                         g = gids[e]
                         gq = 0.0
-                        if sv[5, j] == 0.0:  # not clamped at ALPHA_MAX
-                            ex = math.exp(-0.5 * sv[4, j])
+                        ex = sv[5, j]  # exp(-q*/2), or -1 where alpha is clamped at ALPHA_MAX
+                        if ex >= 0.0:
                             buf[e, 12] += g_a[j] * ex
                             gq = g_a[j] * rows[g, 12] * ex * -0.5
                         gts, gpr = g_t[j], g_p[j]

@@ -10,7 +10,7 @@ the packed rows' gradients to the parameters' (the camera fixed), with torch's c
 clamps; the tests hold values and gradients to :mod:`.project` and its autograd.
 
 Packed rows. V (N, 17): whitening M = S^-1 R_g^T (9, row-major), m0 = M mu (3), opacity,
-level = 2 log(opacity / ALPHA_MIN) (q* above it cannot reach ALPHA_MIN), colour (3).
+level = 2 log(opacity / ALPHA_MIN) (a pair is kept when q* <= level, i.e. alpha >= ALPHA_MIN), colour (3).
 R (N, 11): means2d (2), conic (xx, xy, yy), opacity, log(ALPHA_MIN / opacity), colour (3), z.
 """
 
@@ -251,7 +251,7 @@ def _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
                     acc += rows[g, 3 * r + c] * mc[c]
                 rows[g, 9 + r] = acc
             rows[g, 12] = o
-            rows[g, 13] = 2.0 * math.log(o / ALPHA_MIN) + 1e-6
+            rows[g, 13] = 2.0 * math.log(o / ALPHA_MIN)  # the keep test: q* <= level (alpha >= ALPHA_MIN)
             _colour(g, means, sh, degree, center, rows, 14, basis)
             _covariance(rg, s, cov)
             # box of the silhouette of the 1/255 ellipsoid (tiles.box_v): C = lev Sigma - mu mu^T
