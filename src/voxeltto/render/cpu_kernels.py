@@ -87,8 +87,8 @@ def _sort_keys(key, idx, tkey, tidx, cnt, n):
     whole array, which only moves keys within their bucket. b(k) = floor((k - min) n / (max - min))
     is non-decreasing in k (each rounded operation is monotone), so the result is the stable sort.
     On the per-pixel t* of a head-like scene (55 keys on average) this takes 0.78 us against
-    2.3 us for :func:`_merge_sort`, which remains for clustered keys (a bucket above BUCKET_MAX),
-    non-finite keys and short arrays' worst cases."""
+    2.3 us for :func:`_merge_sort`, which remains for clustered keys (a bucket above BUCKET_MAX)
+    and non-finite keys; up to 16 keys are insertion-sorted directly."""
     if n <= 16:
         _insertion(key, idx, 0, n)
         return
@@ -317,6 +317,20 @@ def _tile_box(t, tiles_x, width, height, tile):
     return ox, oy, min(ox + tile, width) - 1, min(oy + tile, height) - 1
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _clip_box(g, boxes, ox, oy, xe, ye):
+    """(x0, x1, y0, y1): Gaussian g's pixel box clipped to the tile's pixels ox..xe, oy..ye."""
+    return max(boxes[g, 0], ox), min(boxes[g, 1], xe), max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _r_row(g, rows):
+    """Gaussian g's packed R row (:mod:`.cpu_project`): mean (x, y), conic (xx, xy, yy), opacity,
+    log(ALPHA_MIN / opacity), colour (3), camera z."""
+    return (rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4], rows[g, 5], rows[g, 6],
+            rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10])
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _r_alpha(power, o, lvl):
     """(alpha, clamped, exp(power)) of a pair with the given power, or alpha -1 when the pair is
@@ -363,11 +377,8 @@ def _r_forward_into(offsets, gids, boxes, rows, width, height, tiles_x, tile, n_
             alive = (xe - ox + 1) * (ye - oy + 1)
             for e in range(e0, e1):
                 g = gids[e]
-                x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
-                y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
-                mx, my, ca, cb, cc = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4]
-                o, lvl = rows[g, 5], rows[g, 6]
-                f0, f1, f2, f3 = rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10]
+                x0, x1, y0, y1 = _clip_box(g, boxes, ox, oy, xe, ye)
+                mx, my, ca, cb, cc, o, lvl, f0, f1, f2, f3 = _r_row(g, rows)
                 for y in range(y0, y1 + 1):
                     dy = y + 0.5 - my
                     base = (y - oy) * tile - ox
@@ -441,11 +452,8 @@ def r_backward(offsets, gids, boxes, rows, grad, log_t, last, width, height, til
                     acc[p] = 0.0
             for e in range(top, e0 - 1, -1):
                 g = gids[e]
-                x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
-                y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
-                mx, my, ca, cb, cc = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4]
-                o, lvl = rows[g, 5], rows[g, 6]
-                f0, f1, f2, f3 = rows[g, 7], rows[g, 8], rows[g, 9], rows[g, 10]
+                x0, x1, y0, y1 = _clip_box(g, boxes, ox, oy, xe, ye)
+                mx, my, ca, cb, cc, o, lvl, f0, f1, f2, f3 = _r_row(g, rows)
                 b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = 0.0
                 for y in range(y0, y1 + 1):
                     py = y + 0.5
@@ -536,8 +544,7 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
     span = np.empty((e1 - e0, tile, 2), np.int32)  # per entry and tile row: first, last pixel x
     for k in range(e1 - e0):
         g = gids[e0 + k]
-        x0, x1 = max(boxes[g, 0], ox), min(boxes[g, 1], xe)
-        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+        x0, x1, y0, y1 = _clip_box(g, boxes, ox, oy, xe, ye)
         for y in range(y0, y1 + 1):
             xa, xb = _row_span(g, y, x0, x1, conics, kvec)
             span[k, y - oy, 0], span[k, y - oy, 1] = xa, xb
@@ -550,7 +557,7 @@ def _v_tile(t, offsets, gids, boxes, conics, kvec, rows, tiles_x, width, height,
     sc = np.empty((starts[npix], 6))  # a pair per row: its six values in one cache line
     for k in range(e1 - e0):
         g = gids[e0 + k]
-        y0, y1 = max(boxes[g, 2], oy), min(boxes[g, 3], ye)
+        _, _, y0, y1 = _clip_box(g, boxes, ox, oy, xe, ye)
         m00, m01, m02, m10, m11, m12 = rows[g, 0], rows[g, 1], rows[g, 2], rows[g, 3], rows[g, 4], rows[g, 5]
         m20, m21, m22 = rows[g, 6], rows[g, 7], rows[g, 8]
         m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]

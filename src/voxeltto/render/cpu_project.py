@@ -208,7 +208,8 @@ def _buffers(n, cols):
 
     numpy asks the kernel for transparent huge pages on large blocks (Linux); numba's own
     ``np.empty`` does not, and first touching 4 KB pages cost ~20 ms per 50 MB here (2-core VM),
-    a fifth of the per-Gaussian stage. Every kernel's large outputs therefore come from numpy."""
+    a fifth of the per-Gaussian stage. The per-Gaussian and per-pixel outputs of every kernel
+    therefore come from numpy (the tile lists and per-tile scratch are smaller and stay numba's)."""
     return np.empty((n, cols)), np.empty((n, 4), np.int64)
 
 
