@@ -278,3 +278,128 @@ def test_pair_sort_is_the_stable_sort():
     cpu_kernels._sort_keys(a, ai, np.empty(40), np.empty(40, np.int64), np.empty(41, np.int64), 40)
     cpu_kernels._merge_sort(b, bi, np.empty(40), np.empty(40, np.int64), 40)
     assert ai.tolist() == bi.tolist()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_v_backward_from_the_forward_pairs_matches_recomputing_them(monkeypatch, dtype):
+    # the V backward reads the forward's sorted pairs (v_backward_saved); with the cap at 0 it
+    # evaluates and sorts them again (v_backward). float64 pairs hold the forward's own values, so
+    # the two agree to rounding; float32 pairs round t*, precision and q* to float32.
+    from voxeltto.render import cpu_kernels
+
+    gs = random_scene(300, seed=8, spread=1.2).to(dtype=dtype)
+    cams = camera(n=1, h=40, w=44, seed=8).to(dtype=dtype)
+    wts = {}
+    runs = {}
+    calls = {"saved": 0, "recompute": 0}
+    real_saved, real_recompute = cpu_kernels.v_backward_saved, cpu_kernels.v_backward
+
+    def counted(name, fn):
+        def wrapper(*args):
+            calls[name] += 1
+            return fn(*args)
+        return wrapper
+
+    monkeypatch.setattr(cpu_kernels, "v_backward_saved", counted("saved", real_saved))
+    monkeypatch.setattr(cpu_kernels, "v_backward", counted("recompute", real_recompute))
+    for name, cap in (("saved", cpu_kernels.SAVED_MAX_BYTES), ("recompute", 0)):
+        monkeypatch.setattr(cpu_kernels, "SAVED_MAX_BYTES", cap)
+        out = {}
+        for output in ("rgb", "alpha", "depth_expected", "median_t"):
+            o, g, wts[output] = grads(gs, cams, "V", "numba", output, wts.get(output))
+            out[output] = (o, g)
+        runs[name] = out
+    assert calls == {"saved": 4, "recompute": 4}
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for output, (o_s, g_s) in runs["saved"].items():
+        o_r, g_r = runs["recompute"][output]
+        assert torch.equal(o_s.rgb, o_r.rgb) and torch.equal(o_s.depth, o_r.depth)
+        for name, a, b in zip(FIELDS, g_r, g_s):
+            if name == "sh" and output != "rgb":
+                continue
+            assert a.norm() > 0, f"no gradient reaches {name}"
+            rel = float((a - b).norm() / a.norm())
+            assert rel <= tol, f"{output}: d/d{name} relative error {rel:.2e}"
+
+
+def test_saved_pairs_fit_their_task_regions():
+    # each prange task writes its tiles' sorted pairs one after the other inside its own region
+    # (sized by the box pixels of its tiles); every pixel's pairs are its kept pairs in t* order
+    import numpy as np
+
+    from voxeltto.render import cpu_kernels, cpu_project
+    from voxeltto.render.tiles import TILE
+
+    gs = random_scene(400, seed=2, spread=1.2).to(dtype=torch.float64)
+    cams = camera(n=1, h=50, w=60, seed=2).to(dtype=torch.float64)
+    w, h = cams.width, cams.height
+    K = cams.K[0].numpy()
+    rows, boxes, conics = cpu_project.prepare_v(*(getattr(gs, f).numpy() for f in FIELDS), 1,
+                                                cams.w2c[0].numpy(), K, 0.01, 1e10, w, h)
+    offsets, gids = cpu_kernels.bin_tiles(boxes, cpu._nonempty(boxes), w, h, TILE)
+    tiles_x = (w + TILE - 1) // TILE
+    n_tasks = 3
+    saved = cpu_kernels.v_saved_layout(offsets, gids, boxes, w, h, tiles_x, TILE, n_tasks, np.float64)
+    kvec = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    out = cpu_kernels.v_forward(offsets, gids, boxes, conics, rows, kvec, 0.01, True, w, h, tiles_x, TILE,
+                                n_tasks, saved)
+    _, pairs, region, tile_start, pix_start, pix_count = saved
+    assert pix_count.sum() > 5 * w * h, "the scene must overlap"
+    assert (pix_count >= out[:, 5]).all()  # kept >= composited
+    for t in range(len(offsets) - 1):
+        if offsets[t + 1] == offsets[t]:
+            continue
+        task = t % min(len(offsets) - 1, n_tasks)
+        ox, oy = (t % tiles_x) * TILE, (t // tiles_x) * TILE
+        pix = [y * w + x for y in range(oy, min(oy + TILE, h)) for x in range(ox, min(ox + TILE, w))]
+        assert pix_start[pix[0]] == tile_start[t]
+        end = pix_start[pix[-1]] + pix_count[pix[-1]]
+        assert region[task] <= tile_start[t] and end <= region[task + 1]
+        for a, b in zip(pix[:-1], pix[1:]):
+            assert pix_start[b] == pix_start[a] + pix_count[a]  # one after the other
+        for i in pix:
+            ts = pairs[pix_start[i]:pix_start[i] + pix_count[i], 1]
+            assert (np.diff(ts) >= 0).all()  # in t* order
+    # above the cap there is no layout (the backward then recomputes the pairs)
+    import voxeltto.render.cpu_kernels as k
+
+    cap = k.SAVED_MAX_BYTES
+    try:
+        k.SAVED_MAX_BYTES = int(pairs.shape[0] * 4 * 8) - 8
+        assert k.v_saved_layout(offsets, gids, boxes, w, h, tiles_x, TILE, n_tasks, np.float64) is None
+    finally:
+        k.SAVED_MAX_BYTES = cap
+
+
+def test_kept_pairs_share_one_budget_across_live_views(monkeypatch):
+    # the V pairs kept for the backward count against SAVED_MAX_BYTES for all views whose graphs are
+    # alive; a view beyond it recomputes its pairs in the backward, and the bytes are given back when
+    # the graph is freed
+    import gc
+
+    from voxeltto.render import cpu_kernels
+
+    gs = random_scene(300, seed=8, spread=1.2)
+    cams = camera(n=1, h=40, w=44, seed=8)
+    calls = {"saved": 0, "recompute": 0}
+    for name, attr in (("saved", "v_backward_saved"), ("recompute", "v_backward")):
+        real = getattr(cpu_kernels, attr)
+
+        def wrapper(*args, _real=real, _name=name):
+            calls[_name] += 1
+            return _real(*args)
+        monkeypatch.setattr(cpu_kernels, attr, wrapper)
+    gc.collect()
+    assert cpu._live_saved[0] == 0
+    params = [getattr(gs, f).clone().requires_grad_(True) for f in FIELDS]
+    first = render(Gaussians(*params), cams, mode="V", impl="numba")
+    one = cpu._live_saved[0]
+    assert one > 0
+    monkeypatch.setattr(cpu_kernels, "SAVED_MAX_BYTES", one + one // 2)  # room for one view only
+    second = render(Gaussians(*params), cams, mode="V", impl="numba")
+    assert cpu._live_saved[0] == one
+    (first.rgb.sum() + first.depth.sum() + second.rgb.sum() + second.depth.sum()).backward()
+    assert calls == {"saved": 1, "recompute": 1}
+    del first, second
+    gc.collect()
+    assert cpu._live_saved[0] == 0

@@ -2,7 +2,8 @@
 
 Forward, all compiled: the per-Gaussian stage (:mod:`.cpu_project`: sanitising, culling, camera
 space, SH colour, EWA for R, conservative boxes, tile lists) and the per-pixel stage
-(:mod:`.cpu_kernels`). Backward, all compiled: the pixel kernels' hand-written backward gives
+(:mod:`.cpu_kernels`). Backward, all compiled: the pixel kernels' hand-written backward (V's from
+the sorted pairs its forward kept, when they fit :data:`.cpu_kernels.SAVED_MAX_BYTES`) gives
 the gradients of the packed per-Gaussian quantities the pixels read,
 
     R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
@@ -20,6 +21,8 @@ Newton-bisection steps), so ``median_iters`` / ``median_newton`` do not apply he
 """
 
 from __future__ import annotations
+
+import weakref
 
 import numpy as np
 import torch
@@ -72,6 +75,26 @@ def _nonempty(boxes: np.ndarray) -> np.ndarray:
     return np.flatnonzero((boxes[:, 1] >= boxes[:, 0]) & (boxes[:, 3] >= boxes[:, 2]))
 
 
+_live_saved = [0]  # bytes of V's kept pairs alive in all views (their graphs not yet freed)
+
+
+def _saved_layout(offsets, gids, boxes, cfg, tiles_x, dtype):
+    """V's buffers for the sorted pairs (:func:`.cpu_kernels.v_saved_layout`) within what is left of
+    SAVED_MAX_BYTES for all views together, or None (the backward then evaluates the pairs again)."""
+    left = _k.SAVED_MAX_BYTES - _live_saved[0]
+    saved = _k.v_saved_layout(offsets, gids, boxes, cfg.width, cfg.height, tiles_x, TILE, _tasks(),
+                              np.float32 if dtype == torch.float32 else np.float64, left)
+    if saved is not None:
+        nbytes = saved[1].nbytes
+        _live_saved[0] += nbytes
+        weakref.finalize(saved[1], _release, nbytes)
+    return saved
+
+
+def _release(nbytes: int) -> None:
+    _live_saved[0] -= nbytes
+
+
 class _Config:
     """The non-tensor arguments of one view (passed to the autograd function as one object)."""
 
@@ -102,14 +125,18 @@ class _RenderView(torch.autograd.Function):
             rows, boxes, conics = _p.prepare_v(*args)
             offsets, gids = _k.bin_tiles(boxes, _nonempty(boxes), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
+            # with a backward to come, the forward keeps its sorted pairs (float32 for float32 inputs)
+            saved = _saved_layout(offsets, gids, boxes, cfg, tiles_x, means.dtype) \
+                if any(ctx.needs_input_grad[:7]) else None
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
-                               bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks())
+                               bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks(), saved)
         if any(ctx.needs_input_grad[:7]):
             ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
             v = cfg.mode == "V"
-            # what the pixel backward starts from: V the median's solution and validity, R the final
-            # log transmittance and each pixel's last composited entry
-            pixel = (out[:, 6].copy(), out[:, 7] > 0.5) if v else (out[:, 3].copy(), last)
+            # what the pixel backward starts from: V the median's solution and validity (and the
+            # forward's sorted pairs, or None), R the final log transmittance and each pixel's last
+            # composited entry
+            pixel = (out[:, 6].copy(), out[:, 7] > 0.5, saved) if v else (out[:, 3].copy(), last)
             ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel, args[:5], w2c_np, k_np)
         return torch.from_numpy(out).to(means.dtype)
 
@@ -128,8 +155,15 @@ class _RenderView(torch.autograd.Function):
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
-            _k.v_backward(offsets, gids, boxes, conics, rows, kvec, *pixel, float(cfg.min_slope),
-                          grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
+            median_t, valid, saved = pixel
+            if saved is None:
+                _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
+                              grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
+            else:
+                _, pairs, _, _, pix_start, pix_count = saved
+                _k.v_backward_saved(offsets, gids, rows, kvec, pairs, pix_start, pix_count, median_t, valid,
+                                    float(cfg.min_slope), grad, cfg.width, cfg.height, tiles_x, TILE, buf,
+                                    _tasks())
         n = inputs[0].shape[0]
         red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
         if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):

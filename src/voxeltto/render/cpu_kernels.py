@@ -20,7 +20,9 @@ cross-product form of ``reference.ray_peaks``) into per-pixel slots; each pixel 
 pairs (alpha >= 1/255) by t* (a stable sort on copies of the keys), composites front to
 back and solves the median of the full product T(t) = prod_i T_i(t) (``median.py`` has the
 formulas) in float64 by safeguarded Newton-bisection to convergence rather than a fixed number of
-steps.
+steps. With a backward to come, the forward keeps every pixel's sorted pairs (:func:`v_saved_layout`,
+float32 for float32 inputs) and the backward reads them instead of evaluating and sorting the pairs
+again (:func:`v_backward_saved`); above SAVED_MAX_BYTES it recomputes them (:func:`v_backward`).
 
 Compositing (both modes), with T_i = prod_{j<i} (1 - a_j) and w_i = a_i T_i over the composited
 prefix (a pair whose inclusive transmittance would drop below T_MIN ends the pixel; the products
@@ -50,8 +52,8 @@ from .median import LOG_HALF
 from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .reference import TAIL_SIGMAS
 
-__all__ = ["bin_tiles", "depth_order", "r_forward", "r_backward", "v_forward", "v_backward", "reduce_entries",
-           "N_GRAD_R", "N_GRAD_V"]
+__all__ = ["bin_tiles", "depth_order", "r_forward", "r_backward", "v_forward", "v_backward",
+           "v_backward_saved", "v_saved_layout", "reduce_entries", "N_GRAD_R", "N_GRAD_V"]
 
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)
@@ -793,21 +795,75 @@ def _median(m, sv, pr, t_near):
 
 
 def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-              n_tasks):
-    """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid."""
+              n_tasks, saved=None):
+    """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid.
+
+    ``saved``: a :func:`v_saved_layout` to fill with every pixel's sorted pairs for the backward."""
     out = np.zeros((width * height, 8))
+    if saved is None:
+        saved = _NO_SAVE
     _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out)
+                    n_tasks, out, *saved)
     return out
+
+
+# The forward's sorted pairs, kept for the backward (:func:`v_saved_layout`): per pair its local
+# entry index, t*, precision and q* (the backward recomputes alpha and exp(-q*/2) from q* with the
+# forward's own vectorised loop), so the backward needs neither the pair evaluation nor the sort
+# (about half of its time). Each prange task writes its tiles' pairs one after the other into its own
+# region, sized by the box pixels of its tiles (an upper bound of their kept pairs): the unwritten
+# tail of a region is never touched, so the memory used is that of the kept pairs.
+SAVED_FIELDS = 4
+SAVED_MAX_BYTES = 1 << 30  # all views' live regions together (virtual size); beyond, the backward recomputes
+_NO_SAVE = (False, np.zeros((1, SAVED_FIELDS)), np.zeros(1, np.int64), np.zeros(1, np.int64),
+            np.zeros(1, np.int64), np.zeros(1, np.int32))
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _box_pixels(offsets, gids, boxes, width, height, tiles_x, tile):
+    """Per tile, the pixels of its entries' boxes clipped to it (an upper bound of its kept pairs)."""
+    n_tiles = len(offsets) - 1
+    out = np.zeros(n_tiles, np.int64)
+    for t in prange(n_tiles):
+        ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+        n = 0
+        for e in range(offsets[t], offsets[t + 1]):
+            x0, x1, y0, y1 = _clip_box(gids[e], boxes, ox, oy, xe, ye)
+            n += max(x1 - x0 + 1, 0) * max(y1 - y0 + 1, 0)
+        out[t] = n
+    return out
+
+
+def v_saved_layout(offsets, gids, boxes, width, height, tiles_x, tile, n_tasks, dtype, budget=None):
+    """Buffers for :func:`v_forward` to keep its sorted pairs in, or None when their upper bound is
+    above ``budget`` bytes (default SAVED_MAX_BYTES): (True, pairs (bound, 4) of ``dtype``, region
+    start per task, tile start (filled by the forward), pixel start and pixel count (H*W,)). float32
+    pairs need the local entry indices to be exact (tile lists below 2^24 entries), else float64."""
+    n_tiles = len(offsets) - 1
+    if n_tiles == 0:
+        return None
+    if dtype == np.float32 and int(np.diff(offsets).max()) >= 1 << 24:
+        dtype = np.float64
+    bound = _box_pixels(offsets, gids, boxes, width, height, tiles_x, tile)
+    nw = max(1, min(n_tiles, n_tasks))
+    per_task = np.array([bound[w::nw].sum() for w in range(nw)], np.int64)
+    total = int(per_task.sum())
+    if total * SAVED_FIELDS * np.dtype(dtype).itemsize > (SAVED_MAX_BYTES if budget is None else budget):
+        return None
+    region = np.zeros(nw + 1, np.int64)
+    np.cumsum(per_task, out=region[1:])
+    return (True, np.empty((max(total, 1), SAVED_FIELDS), dtype), region, np.zeros(n_tiles, np.int64),
+            np.zeros(width * height, np.int64), np.zeros(width * height, np.int32))
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out):
-    """:func:`v_forward` into the caller's zeroed ``out``."""
+                    n_tasks, out, save, pairs, region, tile_start, pix_start, pix_count):
+    """:func:`v_forward` into the caller's zeroed ``out`` (and, with ``save``, the kept pairs)."""
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
+        cursor = region[w] if save else 0
         for t in range(w, n_tiles, nw):
             e0 = offsets[t]
             if offsets[t + 1] == e0:
@@ -816,10 +872,22 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
                                              height, tile)
             sv, perm, key, tkey, tidx, pr, cnt = _v_scratch(kept)
             ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            if save:
+                tile_start[t] = cursor
             for y in range(oy, ye + 1):
                 for x in range(ox, xe + 1):
                     p = (y - oy) * tile + (x - ox)
                     m = _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx, cnt)
+                    i = y * width + x
+                    if save:
+                        pix_start[i] = cursor
+                        pix_count[i] = m
+                        for j in range(m):
+                            pairs[cursor + j, 0] = sv[0, j]
+                            pairs[cursor + j, 1] = sv[2, j]
+                            pairs[cursor + j, 2] = sv[3, j]
+                            pairs[cursor + j, 3] = sv[4, j]
+                        cursor += m
                     _products(m, sv, pr)
                     n = 0
                     while n < m and pr[n + 1] >= T_MIN:
@@ -833,7 +901,6 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
                         b += wt * rows[g, 16]
                         dep += wt * sv[2, j]
                     d2 = rays[p, 2]
-                    i = y * width + x
                     out[i, 0], out[i, 1], out[i, 2] = r, gg, b
                     out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
                     if with_median and m > 0:
@@ -844,12 +911,90 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
     return out
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _v_pixel_backward(i, m, sv, pr, g_a, g_t, g_p, d0, d1, d2, e0, gids, rows, grad, median_t, valid,
+                      min_slope, buf):
+    """Pixel i's gradients (its m kept pairs sorted in sv, as :func:`_v_sorted` leaves them) added to
+    the per-entry rows of ``buf``."""
+    gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
+    gm = grad[i, 5] if valid[i] else 0.0
+    _products(m, sv, pr)
+    n = 0
+    while n < m and pr[n + 1] >= T_MIN:
+        n += 1
+    for j in range(m):
+        g_a[j] = 0.0
+        g_t[j] = 0.0
+        g_p[j] = 0.0
+    # compositing, back to front over the composited prefix
+    acc = 0.0
+    for j in range(n - 1, -1, -1):
+        e = e0 + int(sv[0, j])
+        g = gids[e]
+        a, tr = sv[1, j], pr[j]
+        wt = a * tr
+        fg = gr * rows[g, 14] + gg * rows[g, 15] + gb * rows[g, 16] + gd * sv[2, j] * d2
+        g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
+        g_t[j] = wt * gd * d2
+        acc += wt * fg
+        buf[e, 13] += wt * gr
+        buf[e, 14] += wt * gg
+        buf[e, 15] += wt * gb
+    # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
+    if gm != 0.0 and m > 0:
+        _median_vjp(median_t[i], gm, min_slope, m, sv[2], sv[3], sv[1], g_a, g_p, g_t)
+    for j in range(m):
+        e = e0 + int(sv[0, j])
+        g = gids[e]
+        gq = 0.0
+        ex = sv[5, j]  # exp(-q*/2), or -1 where alpha is clamped at ALPHA_MAX
+        if ex >= 0.0:
+            buf[e, 12] += g_a[j] * ex
+            gq = g_a[j] * rows[g, 12] * ex * -0.5
+        gts, gpr = g_t[j], g_p[j]
+        if gq == 0.0 and gts == 0.0 and gpr == 0.0:
+            continue
+        # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0,
+        # s = a . m0, q = |c|^2 / p, t* = s / p:
+        # g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
+        a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, g, rows)
+        m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]
+        prec = sv[3, j]
+        sdot = sv[2, j] * prec
+        gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
+        gs = gts / prec
+        k2 = 2.0 * gq / prec
+        gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
+        ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
+        ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
+        ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
+        buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
+        buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
+        buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
+        buf[e, 0] += ga0 * d0
+        buf[e, 1] += ga0 * d1
+        buf[e, 2] += ga0 * d2
+        buf[e, 3] += ga1 * d0
+        buf[e, 4] += ga1 * d1
+        buf[e, 5] += ga1 * d2
+        buf[e, 6] += ga2 * d0
+        buf[e, 7] += ga2 * d1
+        buf[e, 8] += ga2 * d2
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _no_grad(grad, valid, i):
+    return (grad[i, 0] == 0.0 and grad[i, 1] == 0.0 and grad[i, 2] == 0.0 and grad[i, 3] == 0.0
+            and grad[i, 4] == 0.0 and (grad[i, 5] == 0.0 or not valid[i]))
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_slope, grad, width, height,
                tiles_x, tile, buf, n_tasks):
     """Per-entry gradients into ``buf`` (P, N_GRAD_V); grad (H*W, 6): d rgb, d log T, d depth, d median t.
 
-    median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there)."""
+    median_t, valid (H*W,): the forward's solution (the implicit gradient is taken there). The pairs
+    are evaluated and sorted again, as in the forward (:func:`v_backward_saved` reads the forward's)."""
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
     for w in prange(nw):
@@ -861,82 +1006,59 @@ def v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, min_sl
                                              height, tile)
             sv, perm, key, tkey, tidx, pr, cnt = _v_scratch(kept)
             cap = sv.shape[1]
-            g_a = np.empty(cap)
-            g_t = np.empty(cap)
-            g_p = np.empty(cap)
+            g_a, g_t, g_p = np.empty(cap), np.empty(cap), np.empty(cap)
             ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
             for y in range(oy, ye + 1):
                 for x in range(ox, xe + 1):
                     p = (y - oy) * tile + (x - ox)
                     i = y * width + x
-                    gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
-                    gm = grad[i, 5] if valid[i] else 0.0
-                    if gr == 0.0 and gg == 0.0 and gb == 0.0 and glt == 0.0 and gd == 0.0 and gm == 0.0:
+                    if _no_grad(grad, valid, i):
                         continue
-                    d0, d1, d2 = rays[p, 0], rays[p, 1], rays[p, 2]
                     m = _v_sorted(p, starts, kept, sc, sv, perm, key, tkey, tidx, cnt)
-                    _products(m, sv, pr)
-                    n = 0
-                    while n < m and pr[n + 1] >= T_MIN:
-                        n += 1
+                    _v_pixel_backward(i, m, sv, pr, g_a, g_t, g_p, rays[p, 0], rays[p, 1], rays[p, 2], e0,
+                                      gids, rows, grad, median_t, valid, min_slope, buf)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def v_backward_saved(offsets, gids, rows, kvec, pairs, pix_start, pix_count, median_t, valid, min_slope, grad,
+                     width, height, tiles_x, tile, buf, n_tasks):
+    """:func:`v_backward` from the forward's sorted pairs (:func:`v_saved_layout`): alphas and
+    exp(-q*/2) are recomputed from q* and the opacities by the forward's own loop (:func:`_v_alphas`),
+    so every value is the forward's when the pairs are float64 (float32 pairs round t*, precision
+    and q* to float32)."""
+    n_tiles = len(offsets) - 1
+    nw = max(1, min(n_tiles, n_tasks))
+    for w in prange(nw):
+        for t in range(w, n_tiles, nw):
+            e0 = offsets[t]
+            if offsets[t + 1] == e0:
+                continue
+            ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
+            cap = 0
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    cap = max(cap, pix_count[y * width + x])
+            sv = np.empty((6, cap))
+            pr = np.empty(cap + 1)
+            g_a, g_t, g_p = np.empty(cap), np.empty(cap), np.empty(cap)
+            for y in range(oy, ye + 1):
+                for x in range(ox, xe + 1):
+                    i = y * width + x
+                    if _no_grad(grad, valid, i):
+                        continue
+                    m = pix_count[i]
+                    j0 = pix_start[i]
                     for j in range(m):
-                        g_a[j] = 0.0
-                        g_t[j] = 0.0
-                        g_p[j] = 0.0
-                    # compositing, back to front over the composited prefix
-                    acc = 0.0
-                    for j in range(n - 1, -1, -1):
-                        e = e0 + int(sv[0, j])
-                        g = gids[e]
-                        a, tr = sv[1, j], pr[j]
-                        wt = a * tr
-                        fg = gr * rows[g, 14] + gg * rows[g, 15] + gb * rows[g, 16] + gd * sv[2, j] * d2
-                        g_a[j] = tr * fg - (acc + glt) / (1.0 - a)
-                        g_t[j] = wt * gd * d2
-                        acc += wt * fg
-                        buf[e, 13] += wt * gr
-                        buf[e, 14] += wt * gg
-                        buf[e, 15] += wt * gb
-                    # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
-                    if gm != 0.0 and m > 0:
-                        _median_vjp(median_t[i], gm, min_slope, m, sv[2], sv[3], sv[1], g_a, g_p, g_t)
-                    for j in range(m):
-                        e = e0 + int(sv[0, j])
-                        g = gids[e]
-                        gq = 0.0
-                        ex = sv[5, j]  # exp(-q*/2), or -1 where alpha is clamped at ALPHA_MAX
-                        if ex >= 0.0:
-                            buf[e, 12] += g_a[j] * ex
-                            gq = g_a[j] * rows[g, 12] * ex * -0.5
-                        gts, gpr = g_t[j], g_p[j]
-                        if gq == 0.0 and gts == 0.0 and gpr == 0.0:
-                            continue
-                        # chain (q*, t*, prec) -> (a = M d, m0): with p = |a|^2, c = a x m0,
-                        # s = a . m0, q = |c|^2 / p, t* = s / p:
-                        # g_a = 2 a g_p' + m0 g_s + m0 x g_c, g_m0 = a g_s + g_c x a
-                        a0, a1, a2, c0, c1, c2 = _v_pair(d0, d1, d2, g, rows)
-                        m_0, m_1, m_2 = rows[g, 9], rows[g, 10], rows[g, 11]
-                        prec = sv[3, j]
-                        sdot = sv[2, j] * prec
-                        gpp = gpr - gq * sv[4, j] / prec - gts * sdot / (prec * prec)
-                        gs = gts / prec
-                        k2 = 2.0 * gq / prec
-                        gc0, gc1, gc2 = k2 * c0, k2 * c1, k2 * c2
-                        ga0 = 2.0 * a0 * gpp + m_0 * gs + (m_1 * gc2 - m_2 * gc1)
-                        ga1 = 2.0 * a1 * gpp + m_1 * gs + (m_2 * gc0 - m_0 * gc2)
-                        ga2 = 2.0 * a2 * gpp + m_2 * gs + (m_0 * gc1 - m_1 * gc0)
-                        buf[e, 9] += a0 * gs + (gc1 * a2 - gc2 * a1)
-                        buf[e, 10] += a1 * gs + (gc2 * a0 - gc0 * a2)
-                        buf[e, 11] += a2 * gs + (gc0 * a1 - gc1 * a0)
-                        buf[e, 0] += ga0 * d0
-                        buf[e, 1] += ga0 * d1
-                        buf[e, 2] += ga0 * d2
-                        buf[e, 3] += ga1 * d0
-                        buf[e, 4] += ga1 * d1
-                        buf[e, 5] += ga1 * d2
-                        buf[e, 6] += ga2 * d0
-                        buf[e, 7] += ga2 * d1
-                        buf[e, 8] += ga2 * d2
+                        k = pairs[j0 + j, 0]
+                        sv[0, j] = k
+                        sv[1, j] = rows[gids[e0 + int(k)], 12]
+                        sv[2, j] = pairs[j0 + j, 1]
+                        sv[3, j] = pairs[j0 + j, 2]
+                        sv[4, j] = pairs[j0 + j, 3]
+                    _v_alphas(m, sv[1], sv[4], sv[5])
+                    d0, d1, d2 = _unit_ray(x, y, kvec)
+                    _v_pixel_backward(i, m, sv, pr, g_a, g_t, g_p, d0, d1, d2, e0, gids, rows, grad, median_t,
+                                      valid, min_slope, buf)
 
 
 def reduce_entries(buf, gids, n):
