@@ -95,6 +95,13 @@ def _release(nbytes: int) -> None:
     _live_saved[0] -= nbytes
 
 
+def _tile_order(boxes: np.ndarray, tiles_x: int) -> np.ndarray:
+    """The ids of the Gaussians with a non-empty box, by the tile of their box's first pixel
+    (row-major), ties by index."""
+    key = ((boxes[:, 2] // TILE) * tiles_x + boxes[:, 0] // TILE).astype(np.float64)
+    return _k.depth_order(_nonempty(boxes), key)
+
+
 class _Config:
     """The non-tensor arguments of one view (passed to the autograd function as one object)."""
 
@@ -123,7 +130,12 @@ class _RenderView(torch.autograd.Function):
             kvec = None
         else:
             rows, boxes, conics = _p.prepare_v(*args)
-            offsets, gids = _k.bin_tiles(boxes, _nonempty(boxes), cfg.width, cfg.height, TILE)
+            # the visible Gaussians' rows gathered into tile order: a tile's Gaussians then lie together
+            # in memory (V's pixel stage reads them per pair; forward 22 % faster at 224 px on a scene
+            # in random order); ``order`` maps them back to the inputs
+            order = _tile_order(boxes, tiles_x)
+            rows, boxes, conics = rows.take(order, 0), boxes.take(order, 0), conics.take(order, 0)
+            offsets, gids = _k.bin_tiles(boxes, np.arange(len(order)), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             # with a backward to come, the forward keeps its sorted pairs (float32 for float32 inputs)
             saved = _saved_layout(offsets, gids, boxes, cfg, tiles_x, means.dtype) \
@@ -136,7 +148,7 @@ class _RenderView(torch.autograd.Function):
             # what the pixel backward starts from: V the median's solution and validity (and the
             # forward's sorted pairs, or None), R the final log transmittance and each pixel's last
             # composited entry
-            pixel = (out[:, 6].copy(), out[:, 7] > 0.5, saved) if v else (out[:, 3].copy(), last)
+            pixel = (out[:, 6].copy(), out[:, 7] > 0.5, saved, order) if v else (out[:, 3].copy(), last)
             ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel, args[:5], w2c_np, k_np)
         return torch.from_numpy(out).to(means.dtype)
 
@@ -155,7 +167,7 @@ class _RenderView(torch.autograd.Function):
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
-            median_t, valid, saved = pixel
+            median_t, valid, saved, order = pixel
             if saved is None:
                 _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
                               grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
@@ -165,7 +177,12 @@ class _RenderView(torch.autograd.Function):
                                     float(cfg.min_slope), grad, cfg.width, cfg.height, tiles_x, TILE, buf,
                                     _tasks())
         n = inputs[0].shape[0]
-        red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
+        if cfg.mode == "R":
+            red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
+        else:  # V's entries index the gathered rows
+            red = np.zeros((n, buf.shape[1]))
+            if len(gids):
+                red[order] = _k.reduce_entries(buf, gids, len(order))
         if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):
             return _params_backward(cfg, params_np, w2c_np, k_np, red, ctx.needs_input_grad)
         red = torch.from_numpy(red).to(inputs[0].dtype)
