@@ -123,18 +123,21 @@ class _RenderView(torch.autograd.Function):
         if cfg.mode == "R":
             rows, boxes = _p.prepare_r(*args)
             conics = None  # R tests each pair of its box directly (no silhouette spans)
-            order = _k.depth_order(_nonempty(boxes), rows[:, 10])  # camera z of the means, ties by index
-            offsets, gids = _k.bin_tiles(boxes, order, cfg.width, cfg.height, TILE)
+        else:
+            rows, boxes, conics = _p.prepare_v(*args)
+        # the visible Gaussians' rows gathered into tile order: a tile's Gaussians then lie together in
+        # memory (the pixel stage reads them per pair; on a scene in random order the pixel stage at
+        # 224 px is 15 % (R) and 22 % (V) faster); ``order`` maps them back to the inputs
+        order = _tile_order(boxes, tiles_x)
+        rows, boxes = rows.take(order, 0), boxes.take(order, 0)
+        if cfg.mode == "R":
+            depth = _k.depth_order(np.arange(len(order)), rows[:, 10])  # camera z of the means
+            offsets, gids = _k.bin_tiles(boxes, depth, cfg.width, cfg.height, TILE)
             out, last = _k.r_forward(offsets, gids, boxes, rows, cfg.width, cfg.height, tiles_x, TILE,
                                      _tasks())
             kvec = None
         else:
-            rows, boxes, conics = _p.prepare_v(*args)
-            # the visible Gaussians' rows gathered into tile order: a tile's Gaussians then lie together
-            # in memory (V's pixel stage reads them per pair; forward 22 % faster at 224 px on a scene
-            # in random order); ``order`` maps them back to the inputs
-            order = _tile_order(boxes, tiles_x)
-            rows, boxes, conics = rows.take(order, 0), boxes.take(order, 0), conics.take(order, 0)
+            conics = conics.take(order, 0)
             offsets, gids = _k.bin_tiles(boxes, np.arange(len(order)), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             # with a backward to come, the forward keeps its sorted pairs (float32 for float32 inputs)
@@ -148,14 +151,14 @@ class _RenderView(torch.autograd.Function):
             # what the pixel backward starts from: V the median's solution and validity (and the
             # forward's sorted pairs, or None), R the final log transmittance and each pixel's last
             # composited entry
-            pixel = (out[:, 6].copy(), out[:, 7] > 0.5, saved, order) if v else (out[:, 3].copy(), last)
-            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel, args[:5], w2c_np, k_np)
+            pixel = (out[:, 6].copy(), out[:, 7] > 0.5, saved) if v else (out[:, 3].copy(), last)
+            ctx.state = (cfg, rows, boxes, conics, offsets, gids, kvec, pixel, order, args[:5], w2c_np, k_np)
         return torch.from_numpy(out).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_out):
         inputs = ctx.saved_tensors
-        cfg, rows, boxes, conics, offsets, gids, kvec, pixel, params_np, w2c_np, k_np = ctx.state
+        cfg, rows, boxes, conics, offsets, gids, kvec, pixel, order, params_np, w2c_np, k_np = ctx.state
         tiles_x = (cfg.width + TILE - 1) // TILE
         g = grad_out.detach().cpu().to(torch.float64).numpy()
         set_threads()
@@ -167,7 +170,7 @@ class _RenderView(torch.autograd.Function):
         else:
             grad = np.ascontiguousarray(np.concatenate([g[:, :5], g[:, 6:7]], 1))
             buf = np.zeros((len(gids), _k.N_GRAD_V), dtype=np.float64)
-            median_t, valid, saved, order = pixel
+            median_t, valid, saved = pixel
             if saved is None:
                 _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
                               grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
@@ -177,12 +180,9 @@ class _RenderView(torch.autograd.Function):
                                     float(cfg.min_slope), grad, cfg.width, cfg.height, tiles_x, TILE, buf,
                                     _tasks())
         n = inputs[0].shape[0]
-        if cfg.mode == "R":
-            red = _k.reduce_entries(buf, gids, n) if len(gids) else np.zeros((n, buf.shape[1]))
-        else:  # V's entries index the gathered rows
-            red = np.zeros((n, buf.shape[1]))
-            if len(gids):
-                red[order] = _k.reduce_entries(buf, gids, len(order))
+        red = np.zeros((n, buf.shape[1]))  # the entries index the gathered rows
+        if len(gids):
+            red[order] = _k.reduce_entries(buf, gids, len(order))
         if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):
             return _params_backward(cfg, params_np, w2c_np, k_np, red, ctx.needs_input_grad)
         red = torch.from_numpy(red).to(inputs[0].dtype)
