@@ -722,25 +722,27 @@ def _log_t(t, m, sv, pr, reach):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=VEC)
-def _median_vjp(tm, gm, min_slope, m, ts, prec, alpha, g_a, g_p, g_t):
+def _median_vjp(tm, gm, min_slope, m, ts, prec, alpha, g_a, g_p, g_t, ex):
     """Adds the median's implicit gradient gm dt/dtheta = -gm (dF/dtheta) / (dF/dt) at the root tm
     (|dF/dt| clamped below at min_slope) to the pairs' alpha, precision and t* gradients
-    (``median.py`` has the formulas; branch-free loops, vectorised)."""
+    (``median.py`` has the formulas; branch-free loops, vectorised). ex: scratch of m values, the
+    pairs' exp(-prec u^2 / 2) from the first loop for the second."""
     dfdt = 0.0
     for j in range(m):
         u = tm - ts[j]
-        G = alpha[j] * _exp_neg(min(0.5 * prec[j] * u * u, FAR_E2))
+        e = _exp_neg(min(0.5 * prec[j] * u * u, FAR_E2))
+        ex[j] = e
+        G = alpha[j] * e
         s = -0.5 if u > 0.0 else 0.5
         dfdt += s * prec[j] * u * G / (1.0 - G)
     kk = gm / (-min(dfdt, -min_slope))
     for j in range(m):
         u = tm - ts[j]
-        ex = _exp_neg(min(0.5 * prec[j] * u * u, FAR_E2))
-        G = alpha[j] * ex
+        G = alpha[j] * ex[j]
         after = u > 0.0
         s = -0.5 if after else 0.5
         inv = 1.0 / (1.0 - G)
-        da = -s * ex * inv - (1.0 / (1.0 - alpha[j]) if after else 0.0)
+        da = -s * ex[j] * inv - (1.0 / (1.0 - alpha[j]) if after else 0.0)
         g_a[j] += kk * da
         g_p[j] += kk * (s * u * u * G * inv * 0.5)
         g_t[j] += kk * (-s * prec[j] * u * G * inv)
@@ -940,9 +942,10 @@ def _v_pixel_backward(i, m, sv, pr, g_a, g_t, g_p, d0, d1, d2, e0, gids, rows, g
         buf[e, 13] += wt * gr
         buf[e, 14] += wt * gg
         buf[e, 15] += wt * gb
-    # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope
+    # median: dt/dtheta = -(dF/dtheta) / (dF/dt), |dF/dt| clamped below at min_slope (the products
+    # pr are not needed any more: their array is the median's scratch)
     if gm != 0.0 and m > 0:
-        _median_vjp(median_t[i], gm, min_slope, m, sv[2], sv[3], sv[1], g_a, g_p, g_t)
+        _median_vjp(median_t[i], gm, min_slope, m, sv[2], sv[3], sv[1], g_a, g_p, g_t, pr)
     for j in range(m):
         e = e0 + int(sv[0, j])
         g = gids[e]
