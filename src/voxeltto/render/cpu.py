@@ -129,7 +129,7 @@ class _RenderView(torch.autograd.Function):
         # memory (the pixel stage reads them per pair; on a scene in random order the pixel stage at
         # 224 px is 15 % (R) and 22 % (V) faster); ``order`` maps them back to the inputs
         order = _tile_order(boxes, tiles_x)
-        rows, boxes = rows.take(order, 0), boxes.take(order, 0)
+        rows, boxes = _k.gather_rows(order, rows, boxes)
         if cfg.mode == "R":
             depth = _k.depth_order(np.arange(len(order)), rows[:, 10])  # camera z of the means
             offsets, gids = _k.bin_tiles(boxes, depth, cfg.width, cfg.height, TILE)
@@ -137,7 +137,7 @@ class _RenderView(torch.autograd.Function):
                                      _tasks())
             kvec = None
         else:
-            conics = conics.take(order, 0)
+            conics, = _k.gather_rows(order, conics)
             offsets, gids = _k.bin_tiles(boxes, np.arange(len(order)), cfg.width, cfg.height, TILE)
             kvec = np.array([k_np[0, 0], k_np[1, 1], k_np[0, 2], k_np[1, 2]])
             # with a backward to come, the forward keeps its sorted pairs (float32 for float32 inputs)
@@ -180,9 +180,7 @@ class _RenderView(torch.autograd.Function):
                                     float(cfg.min_slope), grad, cfg.width, cfg.height, tiles_x, TILE, buf,
                                     _tasks())
         n = inputs[0].shape[0]
-        red = np.zeros((n, buf.shape[1]))  # the entries index the gathered rows
-        if len(gids):
-            red[order] = _k.reduce_entries(buf, gids, len(order))
+        red = _k.reduce_entries(buf, gids, order, n)  # the entries index the gathered rows
         if not (ctx.needs_input_grad[5] or ctx.needs_input_grad[6]):
             return _params_backward(cfg, params_np, w2c_np, k_np, red, ctx.needs_input_grad)
         red = torch.from_numpy(red).to(inputs[0].dtype)

@@ -53,7 +53,7 @@ from .project import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .reference import TAIL_SIGMAS
 
 __all__ = ["bin_tiles", "depth_order", "r_forward", "r_backward", "v_forward", "v_backward",
-           "v_backward_saved", "v_saved_layout", "reduce_entries", "N_GRAD_R", "N_GRAD_V"]
+           "v_backward_saved", "v_saved_layout", "reduce_entries", "gather_rows", "N_GRAD_R", "N_GRAD_V"]
 
 FAR_E2 = 40.0  # 1/2 prec u^2 beyond which a Gaussian's factor G < exp(-40) = 4e-18: treated as 0
 NEWTON_TOL = 1e-7  # a Newton step below this (relative) ends the solve (measured error ~1e-12)
@@ -1064,23 +1064,40 @@ def v_backward_saved(offsets, gids, rows, kvec, pairs, pix_start, pix_count, med
                                       valid, min_slope, buf)
 
 
-def reduce_entries(buf, gids, n):
+def reduce_entries(buf, gids, ids, n):
     """(n, C) float64 per-Gaussian sums of the per-entry rows, summed in entry order (two column
-    halves in parallel, each one pass over the rows: the result does not depend on the threads)."""
+    halves in parallel, each one pass over the rows: the result does not depend on the threads).
+    The entries index gathered rows: entry e's Gaussian is ids[gids[e]]."""
     out = np.zeros((n, buf.shape[1]))
-    _reduce_entries_into(buf, gids, n, out)
+    _reduce_entries_into(buf, gids, ids, out)
     return out
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _reduce_entries_into(buf, gids, n, out):
+def _reduce_entries_into(buf, gids, ids, out):
     """:func:`reduce_entries` into the zeroed ``out``."""
     C = buf.shape[1]
     half = (C + 1) // 2
     for h in prange(2):
         c0, c1 = h * half, min(C, (h + 1) * half)
         for e in range(buf.shape[0]):
-            g = gids[e]
+            g = ids[gids[e]]
             for c in range(c0, c1):
                 out[g, c] += buf[e, c]
     return out
+
+
+def gather_rows(ids, *arrays):
+    """The rows ``ids`` of each 2-D array (numpy allocates, so large outputs get huge pages)."""
+    outs = tuple(np.empty((len(ids), a.shape[1]), a.dtype) for a in arrays)
+    for a, o in zip(arrays, outs):
+        _gather_into(ids, a, o)
+    return outs
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _gather_into(ids, src, out):
+    for i in prange(len(ids)):
+        g = ids[i]
+        for c in range(src.shape[1]):
+            out[i, c] = src[g, c]
