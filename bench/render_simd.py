@@ -30,12 +30,12 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 
 import numpy as np
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import median_time  # noqa: E402
 from render import head_camera, head_scene  # noqa: E402
 
 FM = {"reassoc", "contract", "nsz", "arcp", "nnan", "ninf"}
@@ -136,16 +136,6 @@ def simd_kernel():
     return run
 
 
-def best(fn, rep=4):
-    fn()
-    ts = []
-    for _ in range(rep):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
-
-
 def one_resolution(run, gs, cam224, res: int) -> str:
     """The table row of one resolution."""
     from voxeltto.render import cpu
@@ -164,8 +154,8 @@ def one_resolution(run, gs, cam224, res: int) -> str:
     rows32 = rows.astype(np.float32)
     ref, _ = k.r_forward(offsets, gids, boxes, rows, res, res, tiles_x, TILE, 8)
     got, lanes = run(offsets, gids, boxes, rows32, res, res, tiles_x)
-    t_ref = best(lambda: k.r_forward(offsets, gids, boxes, rows, res, res, tiles_x, TILE, 8))
-    t_got = best(lambda: run(offsets, gids, boxes, rows32, res, res, tiles_x))
+    t_ref = median_time(lambda: k.r_forward(offsets, gids, boxes, rows, res, res, tiles_x, TILE, 8), 4, min)
+    t_got = median_time(lambda: run(offsets, gids, boxes, rows32, res, res, tiles_x), 4, min)
     d_rgb = float(np.abs(got[:, :3] - ref[:, :3]).max())
     d_dep = float(np.abs(got[:, 4] - ref[:, 4]).max())
     n_diff = float((got[:, 5] != ref[:, 5]).mean())
