@@ -343,7 +343,7 @@ def test_saved_pairs_fit_their_task_regions():
     kvec = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
     out = cpu_kernels.v_forward(offsets, gids, boxes, conics, rows, kvec, 0.01, True, w, h, tiles_x, TILE,
                                 n_tasks, saved)
-    _, pairs, region, tile_start, pix_start, pix_count = saved
+    pairs, region, pix_start, pix_count = saved
     assert pix_count.sum() > 5 * w * h, "the scene must overlap"
     assert (pix_count >= out[:, 5]).all()  # kept >= composited
     for t in range(len(offsets) - 1):
@@ -352,9 +352,8 @@ def test_saved_pairs_fit_their_task_regions():
         task = t % min(len(offsets) - 1, n_tasks)
         ox, oy = (t % tiles_x) * TILE, (t // tiles_x) * TILE
         pix = [y * w + x for y in range(oy, min(oy + TILE, h)) for x in range(ox, min(ox + TILE, w))]
-        assert pix_start[pix[0]] == tile_start[t]
         end = pix_start[pix[-1]] + pix_count[pix[-1]]
-        assert region[task] <= tile_start[t] and end <= region[task + 1]
+        assert region[task] <= pix_start[pix[0]] and end <= region[task + 1]
         for a, b in zip(pix[:-1], pix[1:]):
             assert pix_start[b] == pix_start[a] + pix_count[a]  # one after the other
         for i in pix:

@@ -85,9 +85,9 @@ def _saved_layout(offsets, gids, boxes, cfg, tiles_x, dtype):
     saved = _k.v_saved_layout(offsets, gids, boxes, cfg.width, cfg.height, tiles_x, TILE, _tasks(),
                               np.float32 if dtype == torch.float32 else np.float64, left)
     if saved is not None:
-        nbytes = saved[1].nbytes
-        _live_saved[0] += nbytes
-        weakref.finalize(saved[1], _release, nbytes)
+        pairs = saved[0]
+        _live_saved[0] += pairs.nbytes
+        weakref.finalize(pairs, _release, pairs.nbytes)
     return saved
 
 
@@ -175,7 +175,7 @@ class _RenderView(torch.autograd.Function):
                 _k.v_backward(offsets, gids, boxes, conics, rows, kvec, median_t, valid, float(cfg.min_slope),
                               grad, cfg.width, cfg.height, tiles_x, TILE, buf, _tasks())
             else:
-                _, pairs, _, _, pix_start, pix_count = saved
+                pairs, _, pix_start, pix_count = saved
                 _k.v_backward_saved(offsets, gids, rows, kvec, pairs, pix_start, pix_count, median_t, valid,
                                     float(cfg.min_slope), grad, cfg.width, cfg.height, tiles_x, TILE, buf,
                                     _tasks())

@@ -624,6 +624,15 @@ def _products(m, sv, pr):
         pr[i + 1] = max(pr[i] * (1.0 - sv[1, i]), P_FLOOR)
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _composited(m, pr):
+    """The composited prefix: pairs until the next would drop T (the products pr) below T_MIN."""
+    n = 0
+    while n < m and pr[n + 1] >= T_MIN:
+        n += 1
+    return n
+
+
 # fastmath for the loops that LLVM should vectorise (measured: it does not without "nnan", which
 # the kept pairs satisfy: their alpha, t* and precision are finite); no "ninf", no "afn"
 VEC = {"reassoc", "contract", "nsz", "arcp", "nnan"}
@@ -802,10 +811,8 @@ def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width
 
     ``saved``: a :func:`v_saved_layout` to fill with every pixel's sorted pairs for the backward."""
     out = np.zeros((width * height, 8))
-    if saved is None:
-        saved = _NO_SAVE
     _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out, *saved)
+                    n_tasks, out, saved is not None, *(_NO_SAVE if saved is None else saved))
     return out
 
 
@@ -817,8 +824,7 @@ def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width
 # tail of a region is never touched, so the memory used is that of the kept pairs.
 SAVED_FIELDS = 4
 SAVED_MAX_BYTES = 1 << 30  # all views' live regions together (virtual size); beyond, the backward recomputes
-_NO_SAVE = (False, np.zeros((1, SAVED_FIELDS)), np.zeros(1, np.int64), np.zeros(1, np.int64),
-            np.zeros(1, np.int64), np.zeros(1, np.int32))
+_NO_SAVE = (np.zeros((1, SAVED_FIELDS)), np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int32))
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -838,8 +844,8 @@ def _box_pixels(offsets, gids, boxes, width, height, tiles_x, tile):
 
 def v_saved_layout(offsets, gids, boxes, width, height, tiles_x, tile, n_tasks, dtype, budget=None):
     """Buffers for :func:`v_forward` to keep its sorted pairs in, or None when their upper bound is
-    above ``budget`` bytes (default SAVED_MAX_BYTES): (True, pairs (bound, 4) of ``dtype``, region
-    start per task, tile start (filled by the forward), pixel start and pixel count (H*W,)). float32
+    above ``budget`` bytes (default SAVED_MAX_BYTES): (pairs (bound, 4) of ``dtype``, region start
+    per task (nw + 1,), and, filled by the forward, pixel start and pixel count (H*W,)). float32
     pairs need the local entry indices to be exact (tile lists below 2^24 entries), else float64."""
     n_tiles = len(offsets) - 1
     if n_tiles == 0:
@@ -854,13 +860,13 @@ def v_saved_layout(offsets, gids, boxes, width, height, tiles_x, tile, n_tasks, 
         return None
     region = np.zeros(nw + 1, np.int64)
     np.cumsum(per_task, out=region[1:])
-    return (True, np.empty((max(total, 1), SAVED_FIELDS), dtype), region, np.zeros(n_tiles, np.int64),
-            np.zeros(width * height, np.int64), np.zeros(width * height, np.int32))
+    return (np.empty((max(total, 1), SAVED_FIELDS), dtype), region, np.zeros(width * height, np.int64),
+            np.zeros(width * height, np.int32))
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out, save, pairs, region, tile_start, pix_start, pix_count):
+                    n_tasks, out, save, pairs, region, pix_start, pix_count):
     """:func:`v_forward` into the caller's zeroed ``out`` (and, with ``save``, the kept pairs)."""
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
@@ -874,8 +880,6 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
                                              height, tile)
             sv, perm, key, tkey, tidx, pr, cnt = _v_scratch(kept)
             ox, oy, xe, ye = _tile_box(t, tiles_x, width, height, tile)
-            if save:
-                tile_start[t] = cursor
             for y in range(oy, ye + 1):
                 for x in range(ox, xe + 1):
                     p = (y - oy) * tile + (x - ox)
@@ -891,9 +895,7 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
                             pairs[cursor + j, 3] = sv[4, j]
                         cursor += m
                     _products(m, sv, pr)
-                    n = 0
-                    while n < m and pr[n + 1] >= T_MIN:
-                        n += 1
+                    n = _composited(m, pr)
                     r = gg = b = dep = 0.0
                     for j in range(n):
                         g = gids[e0 + int(sv[0, j])]
@@ -921,9 +923,7 @@ def _v_pixel_backward(i, m, sv, pr, g_a, g_t, g_p, d0, d1, d2, e0, gids, rows, g
     gr, gg, gb, glt, gd = grad[i, 0], grad[i, 1], grad[i, 2], grad[i, 3], grad[i, 4]
     gm = grad[i, 5] if valid[i] else 0.0
     _products(m, sv, pr)
-    n = 0
-    while n < m and pr[n + 1] >= T_MIN:
-        n += 1
+    n = _composited(m, pr)
     for j in range(m):
         g_a[j] = 0.0
         g_t[j] = 0.0
