@@ -1,4 +1,4 @@
-"""Issue 21: no data loss, all-or-nothing outputs, no traceback for a user's mistake.
+"""No data loss, all-or-nothing outputs, no traceback for a user's mistake.
 
 Every case of the issue through the real CLI (``voxeltto.cli.main.main``, in process), each checking
 the exit code, the message's key words, the output folder and the hashes of every input file. The
@@ -238,13 +238,15 @@ def test_read_only_subfolder_of_the_old_output_is_found_before_any_work(good_out
 
 
 def test_stale_partial_folders_of_dead_runs_are_removed(good_output, data, capsys):
+    from voxeltto.io.atomic import owned_name
+
     dead = 2 ** 22 + 12345  # above the default pid_max: no such process
-    stale = [good_output.parent / f".out.partial-{dead}-abc", good_output.parent / f".out.old-{dead}-def",
-             good_output / ".partial-legacy1"]
+    stale = [good_output.parent / owned_name("out", "partial", dead),
+             good_output.parent / owned_name("out", "old", dead)]
     for s in stale:
         (s / "depth").mkdir(parents=True)
         (s / "depth" / "x.npy").write_bytes(b"x")
-    (good_output / f".scene.ply.tmp-{dead}-xyz.tmp").write_bytes(b"half")
+    (good_output / (owned_name("scene.ply", "tmp", dead) + ".tmp")).write_bytes(b"half")
     rc, _, err = cli(recon(data, good_output), capsys)
     assert rc == 0, err
     assert not any(s.exists() for s in stale)
@@ -253,11 +255,13 @@ def test_stale_partial_folders_of_dead_runs_are_removed(good_output, data, capsy
 
 
 def test_old_output_put_back_when_the_two_rename_fallback_died_between_renames(good_output, data, capsys):
+    from voxeltto.io.atomic import owned_name
+
     dead = 2 ** 22 + 12346
     before = {Path(f).relative_to(good_output): h for f, h in hashes(good_output).items()}
-    old = good_output.parent / f".out.old-{dead}-abc"
+    old = good_output.parent / owned_name("out", "old", dead)
     good_output.rename(old)
-    (good_output.parent / f".out.partial-{dead}-def").mkdir()
+    (good_output.parent / owned_name("out", "partial", dead)).mkdir()
     check_output_dir(good_output)  # what the next run does first
     assert {Path(f).relative_to(good_output): h for f, h in hashes(good_output).items()} == before
     assert sorted(p.name for p in good_output.parent.iterdir()) == ["D", "out"]

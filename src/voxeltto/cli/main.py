@@ -5,8 +5,10 @@ What the user sees when a command does not finish:
 * a mistake the user can fix (:class:`voxeltto.core.errors.UserError`): one line
   ``voxeltto CMD: error: ...`` on stderr, naming the flag of the parameter the message names
   (``UserError.param``), exit code 2;
-* Ctrl-C or SIGTERM: one line ``voxeltto CMD: interrupted, nothing written``, exit code 130
-  (outputs are staged and swapped in as a whole, so an interrupted run leaves the previous ones);
+* Ctrl-C or SIGTERM, at any moment (:mod:`voxeltto.core.interrupts`, installed before the
+  sub-commands import torch): one line ``voxeltto CMD: interrupted, nothing written``, exit code
+  130 (outputs are staged and swapped in as a whole, so an interrupted run leaves the previous
+  ones); when the output had already been swapped in, ``interrupted after writing OUT``, exit 0;
 * anything else is a bug, a plain ``ValueError`` included (voxeltto's own checks of its
   internal state): the traceback, then a line asking to report it, exit code 1.
 
@@ -17,15 +19,12 @@ Warnings (:class:`voxeltto.core.errors.VoxelTTOWarning`, the library's one route
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
-import signal
 import sys
-import threading
 import traceback
 import warnings
-from collections.abc import Iterator
 
+from voxeltto.core import interrupts
 from voxeltto.core.errors import UserError, VoxelTTOWarning
 
 # Sub-command modules, in the order ``--help`` lists them.
@@ -51,26 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
         p = mod.add_parser(sub)
         p.set_defaults(_run=mod.run, _parser=p, _interrupted=getattr(mod, "INTERRUPTED", "nothing written"))
     return parser
-
-
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that clean-up (staging folders) runs as for Ctrl-C."""
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise _Terminated()
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 def is_user_error(e: BaseException) -> bool:
@@ -105,7 +84,33 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _default_showwarning = warnings.showwarning
 
 
+def _command_name(argv: list[str]) -> str:
+    cmd = next((a for a in argv if not a.startswith("-")), None)
+    names = {"render_cmd": "render", "eval_cmd": "eval"}
+    known = {names.get(c, c) for c in COMMANDS}
+    return f"voxeltto {cmd}" if cmd in known else "voxeltto"
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    restore = interrupts.install(_command_name(argv))  # before the sub-commands import torch
+    try:
+        return _main(argv)
+    finally:
+        restore()
+
+
+def _interrupted(name: str, what: str) -> int:
+    """The one line of an interrupted command; exit 0 when its output was written in full."""
+    done = interrupts.written()
+    if done:
+        print(f"\n{name}: interrupted after writing {', '.join(map(str, done))}", file=sys.stderr)
+        return 0
+    print(f"\n{name}: interrupted, {what}", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
@@ -114,14 +119,16 @@ def main(argv: list[str] | None = None) -> int:
     name = f"voxeltto {args.command}"
     command = getattr(args, "_parser", None)
     try:
-        with _sigterm_as_interrupt(), warnings.catch_warnings():
+        interrupts.running(name)
+        with warnings.catch_warnings():
             warnings.simplefilter("always", VoxelTTOWarning)
             warnings.showwarning = _show_warning
             return int(args._run(args) or 0)
     except KeyboardInterrupt:
-        print(f"\n{name}: interrupted, {args._interrupted}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(name, args._interrupted)
     except Exception as e:
+        if interrupts.requested():  # an error the interrupt provoked inside a library
+            return _interrupted(name, args._interrupted)
         if is_user_error(e):
             print(f"{name}: error: {user_message(e, command)}", file=sys.stderr)
             return EXIT_USER

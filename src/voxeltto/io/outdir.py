@@ -1,23 +1,40 @@
 """Output folders that are all-or-nothing and never take what voxeltto did not write.
 
-A command that writes a folder (``reconstruct --out``, ``render --out``, ``export --format
-colmap``, ``demo --out``) goes through :func:`check_output_dir` before any computation and
+The ownership rule, the same for every command that writes (reconstruct, render, export, demo,
+eval, train):
+
+* A folder is ours only when its manifest (``.voxeltto-output.json``) says so: the manifest lists
+  every file the command wrote, and voxeltto deletes or replaces only what it lists. There is no
+  guessing by name: a folder without a manifest is the user's, whatever it holds.
+* Temporary entries (staging folders, an old output on its way out, half-written files) carry an
+  owned name (:func:`voxeltto.io.atomic.owned_name`: a random part and a check hash) and their
+  writer's pid. A later run removes one only when its name passes the check and its writer is
+  gone; a user's ``.draft.tmp-99999-a`` or ``.out.old-1-mybackup`` is left alone.
+* Another voxeltto output nested inside an output folder (``render --out sc1/renders_again``) is
+  not part of it: replacing ``sc1`` would delete it, so the command is refused up front with one
+  line. What a command adds to a scene folder on purpose (``export``'s default files) is added to
+  that folder's manifest (:func:`register_output`) and replaced with it.
+
+A command that writes a folder goes through :func:`check_output_dir` before any computation and
 :func:`staged_output` at the end:
 
 * the folder may be missing (it is created, with its parents), empty, or a previous output of
-  voxeltto, recognised by its manifest (``.voxeltto-output.json``, the list of every file
-  written) and holding nothing else. Anything else is refused with :class:`OutputError` and left
-  as it was: a folder with other files in it, a file, a folder holding one of the command's
-  inputs, a read-only place;
-* the new output is built in a hidden sibling ``.NAME.partial-PID-XXXX`` and swapped in as a
-  whole by one rename (Linux ``renameat2(RENAME_EXCHANGE)``; elsewhere two renames), the old
-  output is kept until the swap and removed after it. A reader therefore sees the old output or
-  the new one, complete, never a mix; after a crash the hidden sibling is removed by the next
-  run into the same folder.
+  voxeltto holding nothing else. Anything else is refused with :class:`OutputError` and left as it
+  was: a folder with other files in it, a file, a folder holding one of the command's inputs, a
+  read-only place;
+* the new output is built in a hidden sibling (an owned name of kind ``partial``) and swapped in as
+  a whole by one rename (Linux ``renameat2(RENAME_EXCHANGE)``; elsewhere two renames), with Ctrl-C
+  held during the swap (:func:`voxeltto.core.interrupts.critical`). The old output is kept until
+  the swap and its listed files removed after it. A reader therefore sees the old output or the
+  new one, complete, never a mix; after a crash the next run into the same folder removes the
+  hidden sibling (or, when the crash fell between the two renames of the fallback, puts the old
+  output back).
 
 Single output files (``export --out FILE``) go through :func:`check_output_file` (never an
 existing file that voxeltto did not write) and :func:`voxeltto.io.atomic.atomic_path`.
-Permissions follow the umask (0644 files and 0755 folders under the usual 022).
+Permissions follow the umask (0644 files and 0755 folders under the usual 022). A write that
+fails (disk full, permissions) is an :class:`OutputError` naming the path and, for a full disk,
+the space that is free and the space the output needs (:func:`write_failed`).
 """
 
 from __future__ import annotations
@@ -28,25 +45,21 @@ import errno
 import json
 import os
 import shutil
-import tempfile
+import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from voxeltto import __version__
-from voxeltto.core.errors import OutputError
-from voxeltto.io.atomic import TMP_TAG, atomic_write_text, current_umask
+from voxeltto.core import interrupts
+from voxeltto.core.errors import OutputError, VoxelTTOWarning
+from voxeltto.io.atomic import TMP_TAG, atomic_write_text, current_umask, owned_name, parse_owned, pid_alive
 
 __all__ = ["MANIFEST", "check_output_dir", "check_output_file", "clean_stale", "is_our_output",
-           "register_output", "staged_output"]
+           "register_output", "staged_output", "write_failed"]
 
 MANIFEST = ".voxeltto-output.json"
 _PARTIAL, _OLD = "partial", "old"
-# what reconstruct wrote before outputs had a manifest (and its export defaults): such a folder
-# still counts as ours when it holds nothing else and its summary.json names voxeltto
-_LEGACY_TOP = {"scene.ply", "cameras.json", "summary.json", "report.html", "scene.splat",
-               "scene_export.ply", "scene_points.glb"}
-_LEGACY_DIRS = {"depth": (".npy", ".png"), "conf": (".npy", ".png"), "renders": (".npy", ".png"),
-                "colmap": (".txt",), "colmap_export": (".txt",)}
+_KINDS = (_PARTIAL, _OLD, TMP_TAG)
 
 
 def _err(msg: str) -> OutputError:
@@ -72,7 +85,7 @@ def _check_creatable(target: Path, what: str) -> None:
         raise _err(f"{what} {target}: {anc} is not writable; choose a folder you can write to")
 
 
-def _check_inputs(target: Path, inputs: Iterable[str | Path], what: str, *, folder: bool) -> None:
+def _check_inputs(target: Path, inputs: Iterable[str | Path | None], what: str, *, folder: bool) -> None:
     for inp in inputs:
         if inp is None:
             continue
@@ -90,130 +103,123 @@ def _files(root: Path) -> Iterator[str]:
             yield (rel / n).as_posix()
 
 
-def _read_manifest(folder: Path) -> set[str] | None:
+def _manifest(folder: Path) -> dict | None:
     try:
         data = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
-        files = data["files"]
-        if data.get("voxeltto_output") != 1 or not all(isinstance(f, str) for f in files):
+        if data.get("voxeltto_output") != 1 or not all(isinstance(f, str) for f in data["files"]):
             return None
-        return set(files)
-    except (OSError, ValueError, KeyError, TypeError):
+        return data
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 
 
-def _legacy(folder: Path) -> bool:
-    try:
-        s = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(s, dict) and "voxeltto" in s and "files" in s
+def _read_manifest(folder: Path) -> set[str] | None:
+    data = _manifest(folder)
+    return None if data is None else set(data["files"])
 
 
-def _foreign(folder: Path, limit: int = 5) -> list[str]:
-    """Files under ``folder`` (an existing folder) that voxeltto did not write; [] when none."""
+def _foreign(folder: Path, limit: int = 5) -> tuple[list[str], list[str]]:
+    """(files voxeltto did not write, nested outputs of other voxeltto commands) under ``folder``
+    (an existing folder), each at most ``limit`` long."""
     listed = _read_manifest(folder)
-    legacy = listed is None and _legacy(folder)
     out: list[str] = []
+    nested: list[str] = []
     for top in sorted(os.listdir(folder)):
         p = folder / top
         if top == MANIFEST and listed is not None:
             continue
         if p.is_dir() and not p.is_symlink():
-            if top.startswith(".partial-") and (listed is not None or legacy):
-                continue  # an old run's staging folder inside the output (before outputs were swapped)
-            if _read_manifest(p) is not None:  # a nested output of ours (render --out out/renders_again)
-                out += [f"{top}/{f}" for f in _foreign(p, limit)]
+            files = list(_files(p))
+            if listed is not None and files and all(f"{top}/{f}" in listed for f in files):
+                continue  # the output's own subfolder (an export registered into it included)
+            if _read_manifest(p) is not None:
+                nested.append(f"{top}/")
                 continue
-            for f in _files(p):
-                rel = f"{top}/{f}"
-                ok = (rel in listed) if listed is not None else (
-                    legacy and top in _LEGACY_DIRS and "/" not in f and f.endswith(_LEGACY_DIRS[top]))
-                if not ok:
-                    out.append(rel)
-        else:
-            ok = (top in listed) if listed is not None else (legacy and top in _LEGACY_TOP)
-            if not ok:
-                out.append(top)
-        if len(out) >= limit:
+            out += [f"{top}/{f}" for f in files if listed is None or f"{top}/{f}" not in listed]
+            if not files:
+                out.append(f"{top}/")
+        elif listed is None or top not in listed:
+            out.append(top)
+        if len(out) >= limit or len(nested) >= limit:
             break
-    return out[:limit]
+    return out[:limit], nested[:limit]
 
 
 def is_our_output(folder: str | Path) -> bool:
-    """True when ``folder`` is a folder holding only what voxeltto wrote there."""
+    """True when ``folder`` is a folder holding only what voxeltto wrote there (its manifest)."""
     f = Path(folder)
-    return f.is_dir() and not f.is_symlink() and (_read_manifest(f) is not None or _legacy(f)) \
-        and not _foreign(f, 1)
+    return f.is_dir() and not f.is_symlink() and _read_manifest(f) is not None and _foreign(f, 1) == ([], [])
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _remove_owned(folder: Path) -> list[str]:
+    """Remove a folder of ours: with a manifest, the files it lists and the folders that held
+    them, once empty; without one (a staging folder that never got its manifest), everything, as
+    all of it was written by the run that named it. Returns (some of) what was left, [] when the
+    folder is gone."""
+    _make_removable(folder)
+    listed = _read_manifest(folder)
+    if listed is None:
+        shutil.rmtree(folder, ignore_errors=True)
+    else:
+        dirs = {folder}
+        for rel in sorted(listed | {MANIFEST}):
+            dirs.update(folder / a for a in Path(rel).parents if a != Path("."))
+            with contextlib.suppress(OSError):
+                os.unlink(folder / rel)
+        for d in sorted(dirs, key=lambda d: -len(d.parts)):
+            with contextlib.suppress(OSError):
+                os.rmdir(d)
+    if not os.path.lexists(folder):
+        return []
+    return sorted(_files(folder))[:5] or ["its empty folders"]
 
 
-def _stale_pid(name: str, kinds: tuple[str, ...]) -> int | None:
-    """The writer's pid in a hidden staging / old / temporary name (``.X.KIND-PID-...``), else None."""
-    if not name.startswith("."):
-        return None
-    for kind in kinds:
-        tail = name.rpartition(f".{kind}-")[2] if f".{kind}-" in name else ""
-        pid = tail.split("-", 1)[0]
-        if pid.isdigit():
-            return int(pid)
-    return None
+def _warn_left(folder: Path, left: list[str]) -> None:
+    warnings.warn(f"the previous output, moved aside to {folder}, could not be removed in full "
+                  f"({', '.join(left)}): remove that folder yourself", VoxelTTOWarning, stacklevel=3)
+
+
+def _stale(p: Path, base: str, kinds: tuple[str, ...]) -> bool:
+    """An entry of ours beside (or inside) ``base`` whose writer is gone."""
+    o = parse_owned(p.name, kinds)
+    return o is not None and o.base == base and not pid_alive(o.pid)
 
 
 def clean_stale(target: str | Path) -> list[Path]:
     """Remove what runs that died left behind: the hidden staging / old-output siblings of
-    ``target`` and, inside an output of ours, hidden staging folders and temporary files."""
+    ``target`` (owned names, dead writers) and, inside an output of ours, the owned temporary
+    entries of dead writers. Nothing else is touched."""
     target = _real(target)
     removed: list[Path] = []
-
-    def rm(p: Path) -> None:
-        if p.is_dir() and not p.is_symlink():
-            _make_removable(p)
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            with contextlib.suppress(OSError):
-                p.unlink()
-        removed.append(p)
-
     parent = target.parent
-    if parent.is_dir() and not os.path.lexists(target):
+    if not parent.is_dir():
+        return removed
+    siblings = [p for p in parent.iterdir() if p.name.startswith(f".{target.name}.")]
+    if not os.path.lexists(target):
         # the two-rename fallback died between its renames: the old output goes back in place
-        for p in sorted(parent.glob(f".{glob_escape(target.name)}.{_OLD}-*")):
-            pid = _stale_pid(p.name, (_OLD,))
-            if pid is not None and not _pid_alive(pid) and p.is_dir() and _read_manifest(p) is not None:
+        for p in sorted(siblings):
+            if _stale(p, target.name, (_OLD,)) and p.is_dir() and _read_manifest(p) is not None:
                 os.rename(p, target)
+                siblings.remove(p)
                 break
-    if parent.is_dir():
-        for kind in (_PARTIAL, _OLD):
-            for p in parent.glob(f".{glob_escape(target.name)}.{kind}-*"):
-                pid = _stale_pid(p.name, (kind,))
-                if pid is not None and not _pid_alive(pid) and p.is_dir() and not p.is_symlink():
-                    rm(p)
-    ours = target.is_dir() and not target.is_symlink() and (_read_manifest(target) is not None
-                                                            or _legacy(target))
-    if ours:
+    for p in siblings:
+        if _stale(p, target.name, (_PARTIAL, _OLD)) and p.is_dir() and not p.is_symlink():
+            left = _remove_owned(p)
+            if left:
+                _warn_left(p, left)
+            removed.append(p)
+    if target.is_dir() and not target.is_symlink() and _read_manifest(target) is not None:
         for p in list(target.iterdir()):
-            if p.name.startswith(".partial-") and p.is_dir():  # staging folders of the pre-swap writer
-                rm(p)
+            o = parse_owned(p.name, _KINDS)
+            if o is None or pid_alive(o.pid):
                 continue
-            pid = _stale_pid(p.name, (_PARTIAL, _OLD, TMP_TAG))
-            if pid is not None and not _pid_alive(pid):
-                rm(p)
+            if p.is_dir() and not p.is_symlink():
+                _remove_owned(p)
+            else:
+                with contextlib.suppress(OSError):
+                    p.unlink()
+            removed.append(p)
     return removed
-
-
-def glob_escape(name: str) -> str:
-    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
 
 
 def _make_removable(p: Path) -> None:
@@ -227,8 +233,8 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
     """Validate an output folder before any computation; returns its real path.
 
     Raises :class:`OutputError` (nothing touched) when the path is a file, holds files voxeltto
-    did not write, holds or is one of ``inputs``, or cannot be written. Removes the stale staging
-    folders of dead runs into it.
+    did not write or another voxeltto output, holds or is one of ``inputs``, or cannot be
+    written. Removes the stale temporary entries of dead runs into it (:func:`clean_stale`).
     """
     if str(path).strip() == "":
         raise _err(f"{what} is empty; pass a folder path")
@@ -241,13 +247,20 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
     _check_creatable(target, what)
     clean_stale(target)
     if target.is_dir():
-        foreign = _foreign(target)
+        foreign, nested = _foreign(target)
+        if nested:
+            raise _err(f"{what} {path} holds {', '.join(nested)}, the output of another voxeltto command, "
+                       "which replacing it would delete; it is left untouched: move it out or pass another "
+                       "folder")
         if foreign:
             more = ", ..." if len(foreign) == 5 else ""
             raise _err(f"{what} {path} holds files voxeltto did not write ({', '.join(foreign)}{more}); "
                        "they are left untouched: pass a new or empty folder, or move them away")
+        empty = not any(target.iterdir())
         for dirpath, _, _ in os.walk(target):  # the old output is removed after the swap
             if not os.access(dirpath, os.W_OK | os.X_OK):
+                if empty:
+                    raise _err(f"{what} {path} is read-only; make it writable or pass another folder")
                 raise _err(f"{what} {path}: {dirpath} is read-only, so the previous output there cannot be "
                            "replaced; make it writable (chmod -R u+w) or pass another folder")
     return target
@@ -271,9 +284,7 @@ def check_output_file(path: str | Path, *, inputs: Iterable[str | Path | None] =
     _check_inputs(target, inputs, what, folder=False)
     _check_creatable(target, what)
     if os.path.lexists(target):
-        listed = _read_manifest(target.parent) or set()
-        legacy = _legacy(target.parent) and target.name in _LEGACY_TOP
-        if target.name not in listed and not legacy:
+        if target.name not in (_read_manifest(target.parent) or set()):
             raise _err(f"{what} {path} exists and voxeltto did not write it; it is left untouched: remove it "
                        "or pass another file name")
         if not os.access(target.parent, os.W_OK | os.X_OK):
@@ -282,25 +293,26 @@ def check_output_file(path: str | Path, *, inputs: Iterable[str | Path | None] =
 
 
 def register_output(path: str | Path) -> None:
-    """Add a file or folder just written inside an output folder of ours to that folder's manifest
-    (so the folder keeps counting as ours); nothing when the parent is not one."""
+    """Add a file or folder just written inside an output folder of ours to that folder's
+    manifest, so that it is part of that output (kept as ours, replaced with it); nothing when
+    the parent is not one."""
     p = _real(path)
-    listed = _read_manifest(p.parent)
-    if listed is None:
+    data = _manifest(p.parent)
+    if data is None:
         return
     new = {p.name} if not p.is_dir() else {f"{p.name}/{f}" for f in _files(p)}
-    if _read_manifest(p) is not None:  # a nested output with its own manifest: counted by it
-        new = set()
-    _write_manifest(p.parent, sorted(listed | new))
+    _write_manifest(p.parent, sorted(set(data["files"]) | new), data.get("command"))
 
 
-def _write_manifest(folder: Path, files: list[str]) -> None:
-    atomic_write_text(folder / MANIFEST, json.dumps(
-        {"voxeltto_output": 1, "voxeltto": __version__, "files": files}, indent=1) + "\n")
+def _write_manifest(folder: Path, files: list[str], command: str | None = None) -> None:
+    doc = {"voxeltto_output": 1, "voxeltto": __version__, "files": files}
+    if command:
+        doc["command"] = command
+    atomic_write_text(folder / MANIFEST, json.dumps(doc, indent=1) + "\n")
 
 
 def _fix_modes(root: Path) -> None:
-    """mkdtemp makes 0700 folders: give the tree the umask's modes (0755 / 0644 under 022)."""
+    """The staging folder is made 0700: give the tree the umask's modes (0755 / 0644 under 022)."""
     um = current_umask()
     for dirpath, _, filenames in os.walk(root):
         os.chmod(dirpath, 0o777 & ~um)
@@ -348,42 +360,86 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def _swap_in(stage: Path, target: Path) -> None:
-    """Put ``stage`` at ``target``; the previous ``target`` (if any) is removed afterwards."""
+    """Put ``stage`` at ``target`` (Ctrl-C held meanwhile); the files of the previous ``target``
+    (if any) are removed afterwards, and what cannot be removed is named in a warning."""
     parent = target.parent
-    if not os.path.lexists(target):
-        os.rename(stage, target)
+    with interrupts.critical():
+        if not os.path.lexists(target):
+            os.rename(stage, target)
+            _fsync_dir(parent)
+            interrupts.record_written(target)
+            return
+        old = stage  # after the exchange the stage path holds the old output
+        if not _exchange(stage, target):
+            old = parent / owned_name(target.name, _OLD)
+            os.rename(target, old)
+            os.rename(stage, target)
         _fsync_dir(parent)
-        return
-    old = stage  # after the exchange the stage path holds the old output
-    if not _exchange(stage, target):
-        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.{_OLD}-{os.getpid()}-", dir=parent))
-        os.rename(target, old)  # replaces the empty placeholder folder
-        os.rename(stage, target)
-    _fsync_dir(parent)
-    _make_removable(old)
-    shutil.rmtree(old, ignore_errors=True)
+        interrupts.record_written(target)
+        left = _remove_owned(old)
+    if left:
+        _warn_left(old, left)
+
+
+def _tree_bytes(root: Path) -> int:
+    total = 0
+    for dirpath, _, filenames in os.walk(root):
+        for n in filenames:
+            with contextlib.suppress(OSError):
+                total += os.lstat(os.path.join(dirpath, n)).st_size
+    return total
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:.1f} MB" if n < 1e9 else f"{n / 1e9:.2f} GB"
+
+
+def write_failed(path: str | Path, e: OSError, *, needed: int | None = None, kept: str = "") -> OutputError:
+    """The one-line error for an ``OSError`` while writing ``path``: what failed and, for a full
+    disk, the free space there and the space needed (``needed`` bytes: at least what was being
+    written). ``kept`` says what is left as it was."""
+    path = Path(path)
+    msg = f"writing {path} failed: {e.strerror or e}"
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        try:
+            free = shutil.disk_usage(_existing_ancestor(path.parent)).free
+            msg += f" ({_mb(free)} free there"
+            msg += f"; this output needs at least {_mb(needed)})" if needed else ")"
+        except OSError:
+            pass
+        msg += "; free some space or write elsewhere"
+    return OutputError(msg + (f"; {kept}" if kept else ""))
 
 
 @contextlib.contextmanager
 def staged_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
-                  what: str = "--out") -> Iterator[Path]:
+                  what: str = "--out", command: str | None = None) -> Iterator[Path]:
     """Yield an empty staging folder; when the block succeeds its content becomes ``path`` as a
-    whole (with a manifest of every file), replacing a previous output of ours. On an exception
-    or an interrupt the staging folder is removed and ``path`` is left as it was; an ``OSError``
-    while writing (disk full, permissions) becomes an :class:`OutputError` saying so."""
+    whole (with a manifest of every file, and the ``command`` that wrote it), replacing a
+    previous output of ours. On an exception or an interrupt the staging folder is removed and
+    ``path`` is left as it was; an ``OSError`` while writing (disk full, permissions) becomes an
+    :class:`OutputError` saying so (:func:`write_failed`)."""
     target = check_output_dir(path, inputs=inputs, what=what)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.{_PARTIAL}-{os.getpid()}-", dir=target.parent))
+    existed = target.is_dir() and any(target.iterdir())
+    kept = f"the previous output in {target} is unchanged" if existed else f"nothing was written to {target}"
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        stage = target.parent / owned_name(target.name, _PARTIAL)
+        stage.mkdir(mode=0o700)
+    except OSError as e:
+        raise write_failed(target, e, kept=kept) from e
     try:
         yield stage
-        _write_manifest(stage, sorted(_files(stage)))
+        _write_manifest(stage, sorted(_files(stage)), command)
         _fix_modes(stage)
         _fsync_tree(stage)
         check_output_dir(target, inputs=inputs, what=what)  # nothing foreign appeared meanwhile
+        if interrupts.requested():  # an interrupt a library swallowed: do not swap in
+            raise KeyboardInterrupt
         _swap_in(stage, target)
     except OSError as e:
-        raise OutputError(f"{target}: writing the outputs failed ({e}); the previous content of {target} "
-                          "is unchanged") from e
+        raise write_failed(target, e, needed=_tree_bytes(stage) if os.path.lexists(stage) else None,
+                           kept=kept) from e
     finally:
         if os.path.lexists(stage):
             _make_removable(stage)

@@ -1,0 +1,126 @@
+"""Ctrl-C and SIGTERM for the command line: one handler, from the first moment to the last.
+
+The CLI installs :func:`install` before it imports anything heavy (torch, numba). The handler
+has two phases:
+
+* **starting** (imports, argument parsing): nothing has been written, so the process prints one
+  line and ends at once with exit code 130. A ``KeyboardInterrupt`` raised inside an import can be
+  swallowed by a library's ``except BaseException`` and leave a half-imported module behind (the
+  run then fails much later with an unrelated error); ending at once avoids that.
+* **running** (:func:`running`): the first signal raises ``KeyboardInterrupt`` (``Terminated``
+  for SIGTERM) in the main thread, so that every ``finally`` runs and removes its staging folder.
+  Further signals are ignored while that unwinds. Code that must not be cut in half (the swap of a
+  finished output into place) runs under :func:`critical`: a signal arriving there is held and
+  raised when the block ends.
+
+What was written before the interrupt is recorded with :func:`record_written` (the outputs
+swapped into place, the checkpoints saved), so the CLI can say "interrupted after writing OUT"
+and exit 0 instead of claiming that nothing was written. :func:`requested` tells whether a signal
+arrived, so that an exception an interrupt provoked inside a library (a ``SystemError`` out of a
+compiled kernel, a ``RecursionError`` out of a half-finished import) is reported as the interrupt
+it is.
+
+The state is per process; :func:`install` starts it afresh and returns a function that restores
+the previous handlers (for callers that run commands in process, such as the tests).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+__all__ = ["Terminated", "critical", "install", "record_written", "requested", "running", "written"]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs."""
+
+
+class _State:
+    def __init__(self) -> None:
+        self.phase = "off"  # off | starting | running
+        self.name = "voxeltto"
+        self.requested: int | None = None  # the signal that arrived
+        self.held: int | None = None  # a signal held by critical()
+        self.depth = 0  # nesting of critical()
+        self.written: list[Path] = []
+
+
+_state = _State()
+
+
+def _handler(signum, frame) -> None:
+    st = _state
+    if st.phase == "starting":
+        sys.stderr.write(f"\n{st.name}: interrupted, nothing written\n")
+        sys.stderr.flush()
+        os._exit(130)
+    if st.requested is not None:
+        return  # already unwinding: let the clean-up finish
+    if st.depth:
+        st.held = signum
+        return
+    st.requested = signum
+    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def install(name: str = "voxeltto") -> Callable[[], None]:
+    """Install the handler for SIGINT and SIGTERM in the starting phase; returns the undo.
+
+    Outside the main thread (where signals cannot be caught) nothing is installed."""
+    global _state
+    _state = _State()
+    _state.name = name
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    _state.phase = "starting"
+
+    def undo() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+        _state.phase = "off"
+
+    return undo
+
+
+def running(name: str | None = None) -> None:
+    """Leave the starting phase: from now on a signal raises ``KeyboardInterrupt``."""
+    if name:
+        _state.name = name
+    if _state.phase == "starting":
+        _state.phase = "running"
+
+
+def requested() -> bool:
+    """Whether Ctrl-C or SIGTERM arrived since :func:`install`."""
+    return _state.requested is not None
+
+
+@contextlib.contextmanager
+def critical() -> Iterator[None]:
+    """Hold Ctrl-C / SIGTERM until the block has finished; then raise it."""
+    _state.depth += 1
+    try:
+        yield
+    finally:
+        _state.depth -= 1
+    if _state.depth == 0 and _state.held is not None and _state.requested is None:
+        signum, _state.held = _state.held, None
+        _state.requested = signum
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def record_written(path: str | Path) -> None:
+    """Note that ``path`` (an output folder or file) was written completely."""
+    _state.written.append(Path(path))
+
+
+def written() -> list[Path]:
+    """What :func:`record_written` noted since :func:`install`, in order."""
+    return list(_state.written)
