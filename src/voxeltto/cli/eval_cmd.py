@@ -169,11 +169,14 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.core.errors import InputError
     from voxeltto.eval.figures import PlotDependencyMissing
     from voxeltto.eval.runner import EvalOptions, run_eval
+    from voxeltto.io.outdir import claim_output_dir
 
     if args.combine:
         from voxeltto.eval.tables import merge_runs
+        from voxeltto.io.outdir import staged_output
 
-        rows = merge_runs(args.combine, args.out)
+        with staged_output(args.out, inputs=args.combine, command="eval --combine") as stage:
+            rows = merge_runs(args.combine, stage)
         print(
             f"combined {len(args.combine)} runs ({len(rows)} rows) -> {args.out}/combined.md", file=sys.stdout
         )
@@ -209,6 +212,9 @@ def run(args: argparse.Namespace) -> int:
     )
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)
+    # before any work: --out is new, empty or an earlier eval folder (every rank checks; rank 0 claims)
+    claim_output_dir(args.out, command="eval --ablation" if args.ablation else "eval",
+                     inputs=[args.root, args.dtu_eval_root], check_only=True)
     if args.ablation:
         return _run_ablation(args, opts)
     try:

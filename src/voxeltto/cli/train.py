@@ -50,11 +50,13 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         info = init_distributed(cfg.run.device)
         try:
-            preflight(cfg, info)
+            prep = preflight(cfg, info)
         finally:
             shutdown_distributed(info)
+        where = (f"resumes from step {prep.resume.step}" if prep.resume is not None
+                 else "an earlier run folder of voxeltto train" if prep.own_run else "new")
         print(f"config OK: mode {cfg.mode}, model {cfg.model.kind}/{cfg.model.preset}, "
-              f"{cfg.optim.steps} steps, out_dir {cfg.run.out_dir}")
+              f"{cfg.optim.steps} steps, out_dir {cfg.run.out_dir} ({where})")
         return 0
     res = train(cfg)
     if not res.losses:

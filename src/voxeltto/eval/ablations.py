@@ -37,6 +37,7 @@ from typing import Any
 from voxeltto.build import build_model
 from voxeltto.core.errors import CheckpointError, ConfigError
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.outdir import claim_output_dir
 from voxeltto.pipeline import VoxelTTOBackend
 
 from . import tables
@@ -170,6 +171,7 @@ def run_ablation(
         raise ConfigError("ablation variant names must be distinct")
     eval_options.validate()
     out = Path(out_dir)
+    claim_output_dir(out, command="eval --ablation")  # new, empty or an earlier ablation folder (resumable)
     plan = plan_trainings(variants)
     rows: list[dict] = []
     trainings: dict[str, Any] = {}

@@ -42,11 +42,18 @@ from tqdm import tqdm
 
 from voxeltto import pipeline
 from voxeltto.core.config import Config
-from voxeltto.core.distributed import DistInfo, all_gather_object, init_distributed, shutdown_distributed
+from voxeltto.core.distributed import (
+    DistInfo,
+    all_gather_object,
+    barrier,
+    init_distributed,
+    shutdown_distributed,
+)
 from voxeltto.core.errors import ConfigError, InputError, InputNotFoundError, VoxelTTOWarning
 from voxeltto.data.datasets import get_dataset
 from voxeltto.data.views import Views
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.outdir import claim_output_dir
 from voxeltto.render import RenderMode
 
 from . import tables
@@ -503,6 +510,9 @@ def _run_eval(opts: EvalOptions, out: Path, backend, info: DistInfo) -> dict | N
         raise ConfigError("the TTO sweep runs in one process: drop sweep (--sweep) under torchrun",
                           param="sweep")
     run = _prepare(opts, backend)
+    if info.is_main:  # new, empty or an earlier eval folder; then ours from the first file on
+        claim_output_dir(out, command="eval", inputs=[opts.root, opts.dtu_eval_root])
+    barrier(info)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     res = _gather(run, _evaluate_scenes(run, out, info), info)
     if not info.is_main:

@@ -88,11 +88,23 @@ def write_json(path: str | Path, data: Any) -> Path:
     return path
 
 
+# the keys every aggregate row carries (what the tables print beside the metrics)
+AGGREGATE_KEYS = ("method", "setting", "protocol", "scenes", "views")
+
+
 def load_aggregate(path: str | Path) -> list[dict]:
     """The rows of an ``aggregate.json`` written by :func:`voxeltto.eval.runner.run_eval`."""
-    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: unreadable aggregate.json ({e})") from None
     if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
         raise InputError(f"{path}: not an aggregate.json (no 'rows' list)")
+    for i, row in enumerate(data["rows"]):
+        missing = [k for k in AGGREGATE_KEYS if not isinstance(row, dict) or k not in row]
+        if missing:
+            raise InputError(f"{path}: row {i} has no {', '.join(map(repr, missing))}: not an aggregate.json "
+                             "written by voxeltto eval, or a damaged one")
     return data["rows"]
 
 

@@ -54,8 +54,8 @@ from voxeltto.core import interrupts
 from voxeltto.core.errors import OutputError, VoxelTTOWarning
 from voxeltto.io.atomic import TMP_TAG, atomic_write_text, current_umask, owned_name, parse_owned, pid_alive
 
-__all__ = ["MANIFEST", "check_output_dir", "check_output_file", "clean_stale", "is_our_output",
-           "register_output", "staged_output", "write_failed"]
+__all__ = ["MANIFEST", "check_output_dir", "check_output_file", "claim_output_dir", "clean_stale",
+           "is_our_output", "register_output", "staged_output", "write_failed"]
 
 MANIFEST = ".voxeltto-output.json"
 _PARTIAL, _OLD = "partial", "old"
@@ -247,6 +247,10 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
     _check_creatable(target, what)
     clean_stale(target)
     if target.is_dir():
+        data = _manifest(target)
+        if data is not None and data.get("live"):
+            raise _err(f"{what} {path} is the working folder of voxeltto {data.get('command', '?')}; it is "
+                       "left untouched: pass another folder")
         foreign, nested = _foreign(target)
         if nested:
             raise _err(f"{what} {path} holds {', '.join(nested)}, the output of another voxeltto command, "
@@ -264,6 +268,57 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
                 raise _err(f"{what} {path}: {dirpath} is read-only, so the previous output there cannot be "
                            "replaced; make it writable (chmod -R u+w) or pass another folder")
     return target
+
+
+def _check_claim(path: str | Path, command: str, inputs: Iterable[str | Path | None], what: str
+                 ) -> tuple[Path, bool]:
+    """(real path, whether it is already this command's working folder); raises as
+    :func:`claim_output_dir` would, touching nothing."""
+    if str(path).strip() == "":
+        raise _err(f"{what} is empty; pass a folder path")
+    target = _real(path)
+    if target == Path(target.anchor):
+        raise _err(f"{what} {target}: the file-system root cannot be an output folder")
+    if os.path.lexists(target) and not target.is_dir():
+        raise _err(f"{what} {path} is a file, not a folder; pass a folder path (created if missing)")
+    _check_inputs(target, inputs, what, folder=True)
+    _check_creatable(target, what)
+    if not target.is_dir() or not any(target.iterdir()):
+        return target, False
+    data = _manifest(target)
+    if data is not None and data.get("live") and data.get("command") == command:
+        if not os.access(target, os.W_OK | os.X_OK):
+            raise _err(f"{what} {path} is read-only; make it writable or pass another folder")
+        return target, True
+    if data is not None:
+        raise _err(f"{what} {path} is an output of voxeltto {data.get('command', 'another command')}, not of "
+                   f"voxeltto {command}; it is left untouched: pass another folder")
+    foreign = sorted(os.listdir(target))[:5]
+    more = ", ..." if len(foreign) == 5 else ""
+    raise _err(f"{what} {path} holds files voxeltto did not write ({', '.join(foreign)}{more}) and is not an "
+               f"earlier voxeltto {command} folder; they are left untouched: pass a new or empty folder")
+
+
+def claim_output_dir(path: str | Path, *, command: str, inputs: Iterable[str | Path | None] = (),
+                     what: str = "--out", check_only: bool = False) -> bool:
+    """The working folder of a command that writes as it goes (``train``, ``eval``): it must be
+    missing, empty or an earlier working folder of the same ``command`` (its manifest says so;
+    that command may then add to it and rewrite its own files, e.g. to resume). Anything else is
+    refused with :class:`OutputError`, touching nothing. Unless ``check_only``, the folder is
+    created and its manifest written (``"live": true``: the folder is the command's, and other
+    commands refuse it). Returns whether it was already this command's folder."""
+    target, ours = _check_claim(path, command, inputs, what)
+    if check_only:
+        return ours
+    if not ours:
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+            doc = {"voxeltto_output": 1, "voxeltto": __version__, "command": command, "live": True,
+                   "files": []}
+            atomic_write_text(target / MANIFEST, json.dumps(doc, indent=1) + "\n")
+        except OSError as e:
+            raise write_failed(target, e) from e
+    return ours
 
 
 def check_output_file(path: str | Path, *, inputs: Iterable[str | Path | None] = (), what: str = "--out",

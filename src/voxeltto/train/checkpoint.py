@@ -25,7 +25,7 @@ from torch import nn
 
 from voxeltto.core.errors import CheckpointError
 from voxeltto.core.state_dict import compare
-from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.atomic import atomic_write_text, owned_name
 from voxeltto.io.checkpoint_dir import LATEST, META, STATE, WEIGHTS, latest_checkpoint, list_checkpoints
 
 __all__ = [
@@ -114,9 +114,7 @@ def save_checkpoint(root: str | Path, step: int, weights: dict[str, torch.Tensor
     root.mkdir(parents=True, exist_ok=True)
     name = f"step_{step:08d}"
     final = root / name
-    tmp = root / f".{name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = root / owned_name(name, "partial")  # a fresh name of ours: nothing to remove first
     tmp.mkdir()
     try:
         save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / WEIGHTS),
@@ -129,7 +127,7 @@ def save_checkpoint(root: str | Path, step: int, weights: dict[str, torch.Tensor
                 os.fsync(fh.fileno())
         _fsync_dir(tmp)
         if final.exists():  # re-saving the same step (e.g. after a resume): swap the old one out
-            old = root / f".{name}.old-{os.getpid()}"
+            old = root / owned_name(name, "old")
             os.replace(final, old)
             os.replace(tmp, final)
             shutil.rmtree(old, ignore_errors=True)

@@ -17,7 +17,6 @@ the device, dataset paths, TensorBoard, the output folder and checkpoint compati
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 import warnings
 from collections.abc import Callable
@@ -39,6 +38,7 @@ from voxeltto.core.distributed import (
     shutdown_distributed,
 )
 from voxeltto.data.views import Views
+from voxeltto.io.outdir import claim_output_dir
 
 from .checkpoint import (
     Checkpoint,
@@ -106,6 +106,7 @@ class _Prepared:
     sources: list[ClipSource]
     resume: Checkpoint | None
     out_dir: Path
+    own_run: bool = False  # out_dir is an earlier run folder of voxeltto train
 
 
 def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -> _Prepared:
@@ -163,13 +164,10 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
                                   f"({type(e).__name__}: {e})") from None
         check_compatible(w, task.trainable, what=f"model.init {p}")
         task.trainable.load_state_dict(w)
-    if info.is_main:  # writable without creating anything yet (the first existing ancestor)
-        anc = out_dir.resolve()
-        while not anc.exists():
-            anc = anc.parent
-        if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
-            raise ConfigError(f"run.out_dir {out_dir} cannot be written ({anc} is not a writable folder)")
-    return _Prepared(info, cfg, task, sources, resume, out_dir)
+    own = False
+    if info.is_main:  # missing, empty or this command's own run folder; nothing created yet
+        own = claim_output_dir(out_dir, command="train", what="run.out_dir", check_only=True)
+    return _Prepared(info, cfg, task, sources, resume, out_dir, own)
 
 
 def _config_changes(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -368,7 +366,7 @@ class Trainer:
         res = TrainResult(self.p.out_dir, start, cfg.optim.steps)
         log = None
         if info.is_main:
-            self.p.out_dir.mkdir(parents=True, exist_ok=True)
+            claim_output_dir(self.p.out_dir, command="train", what="run.out_dir")
             cfg.save(self.p.out_dir / "config.yaml")
             tb = self.p.out_dir / "tensorboard" if cfg.run.tensorboard else None
             log = MetricsLog(self.p.out_dir / "metrics.jsonl",
