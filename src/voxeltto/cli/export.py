@@ -32,7 +32,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from voxeltto.io.exports import EXPORT_FORMATS
-    from voxeltto.io.outdir import check_output_dir, check_output_file, register_output, staged_output
+    from voxeltto.io.outdir import (
+        check_output_dir,
+        check_output_file,
+        register_output,
+        staged_output,
+        write_failed,
+    )
     from voxeltto.pipeline import check_scene_dir, load_scene
 
     fmt = EXPORT_FORMATS[args.format]
@@ -45,10 +51,18 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(out, inputs=inputs, suffixes=(fmt.suffix,))
     g, cams, names = load_scene(scene)
     if fmt.suffix is None:
-        with staged_output(out, inputs=[scene]) as stage:
+        with staged_output(out, inputs=[scene], command="export") as stage:
             fmt.write(stage, g, cams, names)
     else:
-        fmt.write(out, g, cams, names)
-    register_output(out)  # inside the scene folder: it stays a folder of ours
+        existed = out.exists()
+        try:
+            fmt.write(out, g, cams, names)
+        except OSError as e:
+            raise write_failed(out, e, kept=f"the previous {out.name} is unchanged" if existed
+                               else f"nothing was written to {out}") from e
+    try:
+        register_output(out)  # inside the scene folder: part of that output
+    except OSError as e:
+        raise write_failed(out.parent, e, kept=f"{out} was written") from e
     print(f"wrote {out}")
     return 0

@@ -99,6 +99,10 @@ def _process_res(preset: str) -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from voxeltto.core.errors import InputError
+
+    if args.lora_rank < 1:
+        raise InputError(f"--lora-rank must be a positive rank, got {args.lora_rank}")
     rows = parameter_table(args.preset, args.lora_rank)
     size = _process_res(args.preset)
     if args.json:

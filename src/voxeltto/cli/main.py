@@ -19,6 +19,7 @@ Warnings (:class:`voxeltto.core.errors.VoxelTTOWarning`, the library's one route
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 import traceback
@@ -31,6 +32,9 @@ from voxeltto.core.errors import UserError, VoxelTTOWarning
 COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
 
 EXIT_USER, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
+# an OSError with one of these that no command turned into a message of its own: a full disk, a
+# quota, a read-only file system (a one-line error, exit 2, like a command's own)
+_DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,6 +135,11 @@ def _main(argv: list[str]) -> int:
             return _interrupted(name, args._interrupted)
         if is_user_error(e):
             print(f"{name}: error: {user_message(e, command)}", file=sys.stderr)
+            return EXIT_USER
+        if isinstance(e, OSError) and e.errno in _DISK_ERRNOS:  # the disk's state, not a bug
+            from voxeltto.io.outdir import write_failed
+
+            print(f"{name}: error: {write_failed(e.filename or 'a file', e)}", file=sys.stderr)
             return EXIT_USER
         traceback.print_exc()
         print(f"{name}: internal error ({type(e).__name__}): this is a bug in voxeltto, not in your input; "

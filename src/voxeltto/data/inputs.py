@@ -61,8 +61,39 @@ def placeholder_cameras(n: int, height: int, width: int, hfov_deg: float = 60.0)
     return Cameras(torch.eye(4).expand(n, 4, 4).clone(), K, height, width)
 
 
+_CONTROL = {"\n": "a newline", "\r": "a carriage return", "\t": "a tab"}
+
+
+def _check_names(files: list[Path], folder: Path | None) -> None:
+    """Before any work: every view name (the path relative to the folder, else the base name) is
+    distinct and can be written into every output, the COLMAP text model included (one name per
+    line, read up to the line's end: no control characters, no leading or trailing spaces)."""
+    seen: dict[str, Path] = {}
+    for f in files:
+        name = f.relative_to(folder).as_posix() if folder is not None else f.name
+        bad = next((c for c in name if ord(c) < 0x20 or ord(c) == 0x7F), None)
+        if bad is not None:
+            what = _CONTROL.get(bad, f"control character {bad!r}")
+            raise InputError(f"image file name {name!r} holds {what}, which the outputs' camera files "
+                             "(COLMAP images.txt, one name per line) cannot carry; rename the file")
+        if name != name.strip() or any(part != part.strip() for part in name.split("/")):
+            raise InputError(f"image file name {name!r} starts or ends with a space, which the COLMAP text "
+                             "model cannot carry; rename the file")
+        if name in seen:
+            raise InputError(f"two images have the same file name {name!r} ({seen[name]} and {f}); view "
+                             "names must be distinct: rename one, or put the images in one folder")
+        seen[name] = f
+
+
 def _resolve_images(images: str | Path | list) -> tuple[list[Path], Path | None, bool]:
-    """(files, their common folder or None, whether the user named a folder)."""
+    """(files, their common folder or None, whether the user named a folder); the names are
+    checked (:func:`_check_names`)."""
+    files, folder, given = _list_images(images)
+    _check_names(files, folder)
+    return files, folder, given
+
+
+def _list_images(images: str | Path | list) -> tuple[list[Path], Path | None, bool]:
     if isinstance(images, str | Path):
         p = Path(images)
         if p.is_dir():

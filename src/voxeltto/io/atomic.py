@@ -93,6 +93,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             os.fsync(f.fileno())
         os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, path)
+    except OSError as e:  # for the message (voxeltto.io.outdir.write_failed): how far it got
+        with contextlib.suppress(OSError):
+            e.bytes_written = os.path.getsize(tmp_path)
+        raise
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()

@@ -148,13 +148,24 @@ def parse_transforms(
                 vals["camera_angle_x"],
                 {k: v for k, v in dist.items() if v != 0.0},
                 model,
-                root / fp_depth if isinstance(fp_depth, str) else None,
-                root / fp_mask if isinstance(fp_mask, str) else None,
+                _inside(root, fp_depth, "depth_file_path", where) if isinstance(fp_depth, str) else None,
+                _inside(root, fp_mask, "mask_path", where) if isinstance(fp_mask, str) else None,
                 {k: v for k, v in fr.items() if k not in ("file_path", "transform_matrix")},
                 fp,
             )
         )
     return out, {k: v for k, v in data.items() if k not in ("frames", "test_frames")}
+
+
+def _inside(root: Path, rel: str, key: str, where: str) -> Path:
+    """``root / rel`` when it lies inside ``root`` (resolved, symlinks followed, before anything
+    is opened); a file the JSON names outside its own folder is refused."""
+    p = root / rel
+    base = root.resolve()
+    if base != p.resolve() and base not in p.resolve().parents:
+        raise InputError(f"{where}: '{key}' {rel!r} points outside the folder of the camera file ({root}); "
+                         "camera files may name only files inside their own folder")
+    return p
 
 
 def frames_to_cameras(frames: list[NerfstudioFrame], height: int, width: int) -> Cameras:

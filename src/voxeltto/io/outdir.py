@@ -455,11 +455,13 @@ def write_failed(path: str | Path, e: OSError, *, needed: int | None = None, kep
     written). ``kept`` says what is left as it was."""
     path = Path(path)
     msg = f"writing {path} failed: {e.strerror or e}"
+    needed = needed or getattr(e, "bytes_written", None)
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         try:
             free = shutil.disk_usage(_existing_ancestor(path.parent)).free
             msg += f" ({_mb(free)} free there"
-            msg += f"; this output needs at least {_mb(needed)})" if needed else ")"
+            msg += f"; this output needs more than the {_mb(needed)} written before it stopped)" if needed \
+                else ")"
         except OSError:
             pass
         msg += "; free some space or write elsewhere"

@@ -113,12 +113,17 @@ def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:
     return {nm: np.asarray(v[nm], dtype=np.float64) for nm in v.dtype.names}
 
 
+# |log-scale| above this (a size of e^30 ~ 1e13 or 1e-13 scene units) is not a Gaussian of a scene
+# but a broken value: its squared scale, the covariance, would leave float32 a few steps later.
+MAX_LOG_SCALE = 30.0
+
+
 def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=None) -> Gaussians:
     """Read a reference-layout 3DGS PLY into activated :class:`Gaussians`.
 
     The SH degree follows from the number of ``f_rest_*`` properties; the normals are optional.
-    Raises ``ValueError`` naming the file for missing properties, a wrong ``f_rest`` count or
-    non-finite values.
+    Raises :class:`InputError` naming the file for missing properties, a wrong ``f_rest`` count,
+    non-finite values or log-scales beyond :data:`MAX_LOG_SCALE`.
     """
     path = Path(path)
     raw = read_ply_raw(path)
@@ -150,7 +155,14 @@ def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=Non
                     ("rotations", quats)):
         if not np.isfinite(a).all():
             raise InputError(f"{path}: {int((~np.isfinite(a)).sum())} non-finite {name} value(s)")
-    opac = 1.0 / (1.0 + np.exp(-logit))
+    wild = np.abs(log_scale).max(axis=1) > MAX_LOG_SCALE
+    if wild.any():
+        raise InputError(f"{path}: {int(wild.sum())} of {n} Gaussians have log-scales beyond "
+                         f"+-{MAX_LOG_SCALE:g} (up to {float(np.abs(log_scale).max()):.3g}: sizes of "
+                         f"e^{MAX_LOG_SCALE:g} and more, whose covariances overflow); the file is not a "
+                         "usable 3DGS scene")
+    with np.errstate(over="ignore"):  # a logit below -709: exp overflows to inf, the opacity is 0
+        opac = 1.0 / (1.0 + np.exp(-logit))
 
     def t(a):
         return torch.from_numpy(np.ascontiguousarray(a)).to(dtype=dtype, device=device)

@@ -39,8 +39,10 @@ WEIGHT_NAMES = ("model.safetensors", "weights.safetensors")
 LoadReport = StateDictReport  # what load_state_dict_file returns
 
 
-def download_hint(variant: str | None = None) -> str:
-    hub = HUB_IDS.get(variant or "", "depth-anything/DA3-BASE")
+def download_hint(variant: str | None = None, repo: str | None = None) -> str:
+    """How to get a checkpoint: of hub ``repo`` when given, else of preset ``variant`` (DA3-BASE
+    when neither names one)."""
+    hub = repo or HUB_IDS.get(variant or "", "depth-anything/DA3-BASE")
     name = hub.split("/")[-1].lower()
     return (f"download it with `huggingface-cli download {hub} --local-dir checkpoints/{name}` "
             f"(pip install huggingface_hub) and pass that folder (it holds config.json and "
@@ -140,13 +142,13 @@ def resolve_checkpoint(source: str | Path,
             from huggingface_hub import hf_hub_download
         except ImportError:
             raise WeightsError(f"{text!r} looks like a hub id but huggingface_hub is not installed "
-                               f"(pip install huggingface_hub); or {download_hint()}") from None
+                               f"(pip install huggingface_hub); or {download_hint(repo=text)}") from None
         try:
             w = hf_hub_download(text, "model.safetensors", cache_dir=cache_dir)
             c = hf_hub_download(text, "config.json", cache_dir=cache_dir)
         except Exception as e:  # offline, unknown repo, gated ...
             raise WeightsError(f"could not fetch {text} from the hub ({type(e).__name__}: {e}); "
-                               f"{download_hint()}") from None
+                               f"{download_hint(repo=text)}") from None
         return Path(w), _config_from_json(Path(c))
     raise WeightsError(f"checkpoint {source!r} not found; {download_hint()}")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import ipaddress
 import json
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -44,6 +45,34 @@ def _payload(g: Gaussians, camera: Cameras | None) -> tuple[dict, bytes]:
     return scene_meta(g, camera, count=n), data
 
 
+_LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
+def host_allowed(header: str | None, bound: str, port: int) -> bool:
+    """Whether a request's ``Host:`` header names this server. A page of another site whose name
+    was re-pointed at this machine (DNS rebinding) sends its own name and is refused: the header
+    must name the bound address or, for a loopback / wildcard binding, localhost or an IP
+    literal, with the server's port."""
+    if not header:
+        return False
+    name, sep, p = header.rpartition(":")
+    if not sep or not p.isdigit() or int(p) != port or (name.count(":") and not name.startswith("[")):
+        return False
+    name = name.strip("[]").lower()
+    if name == bound.lower():
+        return True
+    if bound in ("0.0.0.0", "::", "") or bound in _LOCAL_NAMES:
+        if name in _LOCAL_NAMES:
+            return True
+        if bound in ("0.0.0.0", "::", ""):
+            try:
+                ipaddress.ip_address(name)
+                return True
+            except ValueError:
+                return False
+    return False
+
+
 def make_server(g: Gaussians, camera: Cameras | None = None, *, host: str = "127.0.0.1",
                 port: int = 0) -> ThreadingHTTPServer:
     """An HTTP server (not started) for ``/``, ``/scene.json`` and ``/scene.bin``; port 0 picks one."""
@@ -57,6 +86,10 @@ def make_server(g: Gaussians, camera: Cameras | None = None, *, host: str = "127
 
     class Handler(BaseHTTPRequestHandler):
         def do_GET(self):  # noqa: N802 (http.server API)
+            if not host_allowed(self.headers.get("Host"), self.server.server_address[0],
+                                self.server.server_address[1]):
+                self.send_error(403, "unexpected Host header")
+                return
             route = routes.get(self.path.split("?", 1)[0])
             if route is None:
                 self.send_error(404)
