@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.io.atomic import atomic_write_text
 
     say(f"[demo] writing {out}/ ...")
-    with staged_output(out) as stage:  # all of it or nothing; a previous demo output is replaced
+    with staged_output(out, command="demo") as stage:  # all or nothing; replaces a previous demo
         for rec, sub, extra in writes:
             (stage / sub).mkdir()
             write_outputs(rec, stage / sub, progress=False, report_extra=extra)

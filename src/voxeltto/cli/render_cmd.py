@@ -69,12 +69,12 @@ def run(args: argparse.Namespace) -> int:
         traj = orbit_trajectory(cams, args.frames) if args.trajectory == "orbit" else \
             interpolate_trajectory(cams, args.frames)
         rgb, _, _ = render_views(g, traj, args.renderer, progress=not args.quiet)
-        with staged_output(args.out, inputs=inputs) as stage:
+        with staged_output(args.out, inputs=inputs, command="render") as stage:
             path = write_video(stage / f"{args.trajectory}.mp4", rgb, fps=args.fps)
         print(f"wrote {Path(args.out) / path.name} ({len(traj)} frames, {traj.height}x{traj.width})")
         return 0
     rgb, depth, _ = render_views(g, cams, args.renderer, progress=not args.quiet)
-    with staged_output(args.out, inputs=inputs) as stage:
+    with staged_output(args.out, inputs=inputs, command="render") as stage:
         for i, s in enumerate(unique_stems(names)):
             save_png(stage / f"{s}.png", rgb[i])
             np.save(stage / f"{s}_depth.npy", depth[i].numpy().astype(np.float32))

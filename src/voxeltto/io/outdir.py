@@ -428,7 +428,11 @@ def _swap_in(stage: Path, target: Path) -> None:
         if not _exchange(stage, target):
             old = parent / owned_name(target.name, _OLD)
             os.rename(target, old)
-            os.rename(stage, target)
+            try:
+                os.rename(stage, target)
+            except OSError:
+                os.rename(old, target)  # the previous output back in place
+                raise
         _fsync_dir(parent)
         interrupts.record_written(target)
         left = _remove_owned(old)
@@ -485,6 +489,7 @@ def staged_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
         stage.mkdir(mode=0o700)
     except OSError as e:
         raise write_failed(target, e, kept=kept) from e
+    swapped = False
     try:
         yield stage
         _write_manifest(stage, sorted(_files(stage)), command)
@@ -494,10 +499,11 @@ def staged_output(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
         if interrupts.requested():  # an interrupt a library swallowed: do not swap in
             raise KeyboardInterrupt
         _swap_in(stage, target)
+        swapped = True  # the stage path now holds the old output's leftovers, if any: kept
     except OSError as e:
         raise write_failed(target, e, needed=_tree_bytes(stage) if os.path.lexists(stage) else None,
                            kept=kept) from e
     finally:
-        if os.path.lexists(stage):
+        if not swapped and os.path.lexists(stage):  # all of it written by this run
             _make_removable(stage)
             shutil.rmtree(stage, ignore_errors=True)

@@ -113,8 +113,9 @@ def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:
     return {nm: np.asarray(v[nm], dtype=np.float64) for nm in v.dtype.names}
 
 
-# |log-scale| above this (a size of e^30 ~ 1e13 or 1e-13 scene units) is not a Gaussian of a scene
-# but a broken value: its squared scale, the covariance, would leave float32 a few steps later.
+# a log-scale above this (a size of e^30 ~ 1e13 scene units) is not a Gaussian of a scene but a
+# broken value: its squared scale, the covariance, would overflow float32 a few steps later. (Tiny
+# scales are harmless: such a Gaussian covers no pixel.)
 MAX_LOG_SCALE = 30.0
 
 
@@ -123,7 +124,7 @@ def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=Non
 
     The SH degree follows from the number of ``f_rest_*`` properties; the normals are optional.
     Raises :class:`InputError` naming the file for missing properties, a wrong ``f_rest`` count,
-    non-finite values or log-scales beyond :data:`MAX_LOG_SCALE`.
+    non-finite values or log-scales above :data:`MAX_LOG_SCALE`.
     """
     path = Path(path)
     raw = read_ply_raw(path)
@@ -155,12 +156,11 @@ def read_ply(path: str | Path, *, dtype: torch.dtype = torch.float32, device=Non
                     ("rotations", quats)):
         if not np.isfinite(a).all():
             raise InputError(f"{path}: {int((~np.isfinite(a)).sum())} non-finite {name} value(s)")
-    wild = np.abs(log_scale).max(axis=1) > MAX_LOG_SCALE
+    wild = log_scale.max(axis=1) > MAX_LOG_SCALE
     if wild.any():
-        raise InputError(f"{path}: {int(wild.sum())} of {n} Gaussians have log-scales beyond "
-                         f"+-{MAX_LOG_SCALE:g} (up to {float(np.abs(log_scale).max()):.3g}: sizes of "
-                         f"e^{MAX_LOG_SCALE:g} and more, whose covariances overflow); the file is not a "
-                         "usable 3DGS scene")
+        raise InputError(f"{path}: {int(wild.sum())} of {n} Gaussians have log-scales above "
+                         f"{MAX_LOG_SCALE:g} (up to {float(log_scale.max()):.3g}: sizes e^{MAX_LOG_SCALE:g}"
+                         " and more, whose covariances overflow); the file is not a usable 3DGS scene")
     with np.errstate(over="ignore"):  # a logit below -709: exp overflows to inf, the opacity is 0
         opac = 1.0 / (1.0 + np.exp(-logit))
 

@@ -78,7 +78,7 @@ def write_reconstruction(rec: Reconstruction, out_dir: str | Path, *, report: bo
     interrupt the previous output stays as it was. Returns {what: path}.
     """
     say(progress, f"writing outputs to {out_dir} ...")
-    with staged_output(out_dir, inputs=inputs) as stage:
+    with staged_output(out_dir, inputs=inputs, command="reconstruct") as stage:
         files = write_outputs(rec, stage, report=report, progress=progress, report_extra=report_extra)
     out = Path(out_dir)
     return {k: str(out / v) for k, v in files.items()}
