@@ -96,12 +96,17 @@ def _command_name(argv: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; ``argv`` None: the process's own arguments (the console script)."""
+    process = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     restore = interrupts.install(_command_name(argv))  # before the sub-commands import torch
     try:
         return _main(argv)
     finally:
-        restore()
+        # the console script's process only exits now: a Ctrl-C while the interpreter shuts torch
+        # down would end it by the signal (exit -2) after its result was printed; a caller in
+        # process gets its handlers back
+        interrupts.ignore() if process else restore()
 
 
 def _interrupted(name: str, what: str) -> int:

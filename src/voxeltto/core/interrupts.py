@@ -34,7 +34,7 @@ import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["Terminated", "critical", "install", "record_written", "requested", "running", "written"]
+__all__ = ["Terminated", "critical", "ignore", "install", "record_written", "requested", "running", "written"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -87,6 +87,14 @@ def install(name: str = "voxeltto") -> Callable[[], None]:
         _state.phase = "off"
 
     return undo
+
+
+def ignore() -> None:
+    """From now on Ctrl-C and SIGTERM do nothing (the command is over; the process is exiting)."""
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+    _state.phase = "off"
 
 
 def running(name: str | None = None) -> None:
