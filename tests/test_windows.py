@@ -65,7 +65,16 @@ def test_one_window_is_one_pass_posed(seq, backend):
     assert pred.voxels == ref.voxels
     _same_gaussians(pred.gaussians, ref.gaussians)
     torch.testing.assert_close(pred.cameras.w2c, ref.cameras.w2c, atol=1e-4, rtol=0)
+    # the output cameras are those it lifted with (the given intrinsics), not the VFM's prediction
+    torch.testing.assert_close(pred.cameras.K, ref.cameras.K, atol=1e-4, rtol=0)
+    torch.testing.assert_close(pred.cameras.K, seq.cameras.K.float(), atol=1e-4, rtol=0)
     assert info["windows"][0]["tto"]["steps"] == 2
+    # so the summary's input-view PSNR (the scene rendered with the output cameras) is the same
+    from voxeltto.pipeline.run import _input_metrics, render_views
+
+    psnrs = [_input_metrics(render_views(p.gaussians, p.cameras, "R")[0], seq.images.float())["PSNR"]
+             for p in (ref, pred)]
+    assert abs(psnrs[0] - psnrs[1]) < 0.01 and psnrs[0] > 12, psnrs
 
 
 def test_chaining_recovers_window_zero_frame(seq, backend, monkeypatch):

@@ -372,6 +372,9 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         "sizing": sizing,
         "counts": {"views": len(views), "voxels": int(pred.voxels), "gaussians": len(g)},
         "metrics": {"input views": metrics},
+        "metrics_at": {"size": [views.height, views.width],
+                       "note": "input views: the scene rendered with the output cameras (cameras.json) at "
+                               "the processed size, against the input images resized (and cropped) to it"},
         "timings_s": {},
     }
     if tto is not None:

@@ -317,9 +317,9 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
             if win.local["adapters"] is not None:
                 disable_lora(model.vfm)
             del out, pixel_feats, imgs
-        pose_w2c = w2c_all  # the adapted prediction, from the window that placed each view
+        pose_w2c, pose_K = w2c_all, K_all  # the adapted prediction, from the window that placed each view
         depth_all = head_depth.float()  # what was lifted (head frame), NaN where not lifted
-        w2c_all = head_cams.w2c.float()
+        w2c_all, K_all = head_cams.w2c.float(), head_cams.K.float()  # the cameras it was lifted with
     assert acc is not None
     parts = gather_object(acc, info)
     info_out = {"windows": report, "window": len(windows[0]),
@@ -347,7 +347,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         inv = u2h.inverse()
         cams_out = Cameras(inv.apply_w2c(w2c_all.to(inv.R.dtype)).float(), K_all, H, W)
         depth_out = depth_all / float(u2h.s)
-        pose = Cameras(pose_w2c, K_all, H, W)
+        pose = Cameras(pose_w2c, pose_K, H, W)
     pred = Prediction(g.detach(), cams_out, depth_out, conf_all, voxels=len(voxels), pose_cameras=pose)
     info_out.update({"voxels": len(voxels), "tiled": max_voxels is not None and len(voxels) > max_voxels})
     return pred, info_out
