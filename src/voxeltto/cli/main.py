@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import os
 import sys
 import traceback
 import warnings
@@ -101,12 +102,20 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     restore = interrupts.install(_command_name(argv))  # before the sub-commands import torch
     try:
-        return _main(argv)
+        rc = _main(argv)
     finally:
         # the console script's process only exits now: a Ctrl-C while the interpreter shuts torch
         # down would end it by the signal (exit -2) after its result was printed; a caller in
         # process gets its handlers back
         interrupts.ignore() if process else restore()
+    if process and interrupts.requested():
+        # CPython ends a process by SIGINT (exit -2) at shutdown when a KeyboardInterrupt ever left
+        # a C-level run of Python code (inside a library), even one caught later: the clean-up
+        # has run, so exit with the code reported
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
 
 
 def _interrupted(name: str, what: str) -> int:
