@@ -161,25 +161,30 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
             yield i, j, torch.where(seen, cost, torch.full_like(cost, float("nan"))), ok[i]
 
 
-def _votes(pairs, log_grid: Tensor, distinct: float) -> tuple[Tensor, Tensor]:
-    """Log-scales voted by the (pixel, other view) cost curves with a clear interior minimum:
-    seen at the minimum and both grid neighbours, not at the grid's edge, and deeper than the
-    curve's median (over the scales where it is seen) by ``distinct``. Returns (votes, the
-    source view of each vote)."""
-    out, src = [], []
+def _pair_votes(c: Tensor, ok: Tensor, log_grid: Tensor, distinct: float) -> Tensor:
+    """The log-scales voted by one (view, partner) pair's cost curves (S, P) over its sampled
+    pixels ``ok``: the curves with a clear interior minimum, seen at the minimum and both grid
+    neighbours, not at the grid's edge, and deeper than the curve's median (over the scales where
+    it is seen) by ``distinct``."""
     n = len(log_grid)
+    c = c[:, ok]
+    finite = torch.isfinite(c)
+    mn, b = torch.where(finite, c, torch.full_like(c, float("inf"))).min(0)
+    inner = (b > 0) & (b < n - 1)
+    bl, br = (b - 1).clamp_min(0), (b + 1).clamp_max(n - 1)
+    cols = torch.arange(c.shape[1], device=c.device)
+    nb = finite[bl, cols] & finite[br, cols]
+    sharp = c.nanmedian(0).values - mn > distinct
+    good = inner & nb & sharp & torch.isfinite(mn)
+    return log_grid.to(c.device)[b[good]]
+
+
+def _votes(pairs, log_grid: Tensor, distinct: float) -> tuple[Tensor, Tensor]:
+    """The votes of every pair (:func:`_pair_votes`). Returns (votes, the source view of each vote)."""
+    out, src = [], []
     for i, _, c, ok in pairs:
-        c = c[:, ok]
-        finite = torch.isfinite(c)
-        mn, b = torch.where(finite, c, torch.full_like(c, float("inf"))).min(0)
-        inner = (b > 0) & (b < n - 1)
-        bl, br = (b - 1).clamp_min(0), (b + 1).clamp_max(n - 1)
-        cols = torch.arange(c.shape[1], device=c.device)
-        nb = finite[bl, cols] & finite[br, cols]
-        sharp = c.nanmedian(0).values - mn > distinct
-        good = inner & nb & sharp & torch.isfinite(mn)
-        out.append(log_grid.to(c.device)[b[good]])
-        src.append(torch.full((int(good.sum()),), i, dtype=torch.long, device=c.device))
+        out.append(_pair_votes(c, ok, log_grid, distinct))
+        src.append(torch.full((len(out[-1]),), i, dtype=torch.long, device=c.device))
     if not out:
         return log_grid.new_zeros(0), torch.zeros(0, dtype=torch.long)
     return torch.cat(out), torch.cat(src)
@@ -201,15 +206,26 @@ def fit_view_scales(depth: Tensor, cameras: Cameras, *, span: float = 1.5, steps
         raise ValueError(f"span must be > 1, got {span}")
     V = depth.shape[0]
     grid = torch.linspace(-math.log(span), math.log(span), steps, dtype=torch.float64)
-    votes, src = _votes(_pair_terms(depth, cameras, grid.exp(), conf, images, w_depth, w_rgb, pixels, trunc,
-                                    0.3, seed), grid, distinct * trunc)
     k = torch.ones(V, dtype=torch.float64)
-    counts = []
-    for v in range(V):
-        mine = votes[src == v]
-        counts.append(len(mine))
-        if len(mine) >= min_votes:
-            k[v] = float(mine.median().exp())
+    counts = [0] * V
+    mine: list[Tensor] = []  # the votes of the current view: its pairs come one after the other
+
+    def close(v: int) -> None:
+        votes = torch.cat(mine) if mine else grid.new_zeros(0)
+        counts[v] = len(votes)
+        if len(votes) >= min_votes:
+            k[v] = float(votes.median().exp())
+        mine.clear()
+
+    cur = None  # views are closed as they finish, so memory does not grow with the number of views
+    for i, _, c, ok in _pair_terms(depth, cameras, grid.exp(), conf, images, w_depth, w_rgb, pixels, trunc,
+                                   0.3, seed):
+        if cur is not None and i != cur:
+            close(cur)
+        cur = i
+        mine.append(_pair_votes(c, ok, grid, distinct * trunc))
+    if cur is not None:
+        close(cur)
     return k, {"scales": [round(float(x), 5) for x in k], "votes": counts}
 
 
