@@ -340,3 +340,10 @@ def test_viewer_refuses_a_foreign_host_header():
     assert host_allowed("192.168.1.5:8000", "0.0.0.0", 8000)
     assert not host_allowed("rebind.attacker.example:8000", "0.0.0.0", 8000)
     assert not host_allowed(None, "127.0.0.1", 8000)
+
+
+def test_an_output_another_live_process_is_writing_into_is_refused(good_output, data, capsys):
+    live = good_output / (owned_name("scene.splat", "tmp", os.getppid()) + ".tmp")  # a live pid
+    live.write_bytes(b"being written")
+    user_error(recon(data, good_output), capsys, "being written by another voxeltto process",
+               str(os.getppid()), watch=[good_output])

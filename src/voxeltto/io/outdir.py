@@ -251,6 +251,10 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
         if data is not None and data.get("live"):
             raise _err(f"{what} {path} is the working folder of voxeltto {data.get('command', '?')}; it is "
                        "left untouched: pass another folder")
+        busy = [o.pid for o in (parse_owned(n, _KINDS) for n in os.listdir(target)) if o is not None]
+        if busy:  # clean_stale removed those of dead writers
+            raise _err(f"{what} {path} is being written by another voxeltto process (pid {busy[0]}); wait "
+                       "for it to finish or pass another folder")
         foreign, nested = _foreign(target)
         if nested:
             raise _err(f"{what} {path} holds {', '.join(nested)}, the output of another voxeltto command, "

@@ -137,10 +137,14 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
     rays_w = torch.einsum("vji,vpj->vpi", R, rays_c)  # R^T ray
     dflat = d.reshape(V, -1)
     use_rgb = images is not None and w_rgb > 0
-    if use_rgb:
-        img = images.detach().to(torch.float64).to(d.device)
-        col_i = torch.gather(img.reshape(V, 3, -1), 2, idx[:, None].expand(-1, 3, -1))  # (V, 3, P)
+    if use_rgb:  # one view at a time in float64: no float64 copy of every image at once
+        img = images.detach()
+
+        def view64(j: int) -> Tensor:
+            return img[j:j + 1].to(device=d.device, dtype=torch.float64)
     for i in range(V):
+        if use_rgb:
+            col_i = torch.gather(view64(i).reshape(3, -1), 1, idx[i][None].expand(3, -1))  # (3, P)
         X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w[i])[None]  # (S, P, 3)
         for j in _partners(C, i, MAX_PARTNERS):
             u, v, zs, inside = project_points(X, R[j], t[j], K[j], H, W)
@@ -154,9 +158,9 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
                 cost = cost + w_depth * r.clamp_max(trunc)
             if use_rgb:
                 grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)[None]  # (1, S, P, 2)
-                cj = F.grid_sample(img[j:j + 1], grid, mode="bilinear", padding_mode="border",
+                cj = F.grid_sample(view64(j), grid, mode="bilinear", padding_mode="border",
                                    align_corners=False)[0]  # (3, S, P)
-                e = (cj - col_i[i][:, None]).abs().mean(0).clamp_max(trunc_rgb)
+                e = (cj - col_i[:, None]).abs().mean(0).clamp_max(trunc_rgb)
                 cost = cost + w_rgb * e * (trunc / trunc_rgb)  # both terms on the same [0, trunc] range
             yield i, j, torch.where(seen, cost, torch.full_like(cost, float("nan"))), ok[i]
 
