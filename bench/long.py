@@ -64,7 +64,7 @@ th = threading.Thread(target=sample, daemon=True); th.start()
 t0 = time.perf_counter()
 marks.append((t0, rss()))
 pred, info = W.predict_windows(backend, views.images, wins, views.cameras if posed else None, steps=5,
-                               progress=True, max_voxels=W.DEFAULT_MAX_VOXELS)
+                               progress=True, max_voxels=int(os.environ["BENCH_MAX_VOXELS"]))
 t1 = time.perf_counter()
 stop.set(); th.join()
 # per window: the samples between its start mark and the next mark
@@ -91,10 +91,16 @@ def main() -> int:
     ap.add_argument("--weights", default="none", help="weights spec (default: the preset's bundled)")
     ap.add_argument("--posed", action="store_true", help="TTO per window against the true cameras")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-voxels", type=int, default=None,
+                    help="U-Net tile budget in voxels (default: the pipeline's DEFAULT_MAX_VOXELS)")
     ap.add_argument("--table", help="also write the rows as JSON here")
     a = ap.parse_args()
+    if a.max_voxels is None:
+        from voxeltto.pipeline.windows import DEFAULT_MAX_VOXELS
+
+        a.max_voxels = DEFAULT_MAX_VOXELS
     h, w = (int(x) for x in a.size.lower().split("x"))
-    env = dict(os.environ, BENCH_THREADS=str(a.threads))
+    env = dict(os.environ, BENCH_THREADS=str(a.threads), BENCH_MAX_VOXELS=str(a.max_voxels))
     rows = []
     print(f"| views | windows | s | s / view | window MB | kept MB | peak MB | voxels |  "
           f"({a.preset}, {h}x{w}, "
