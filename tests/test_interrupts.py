@@ -111,7 +111,7 @@ def test_ctrl_c_at_random_moments(base, kind):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
             _, err = p.communicate(timeout=300)
-            lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
+            lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("warning:", "note:"))]
             where = f"{kind} at {t:.2f} s of {duration:.2f} s: rc {p.returncode}\n{err}"
             assert "Traceback" not in err and "internal error" not in err, where
             assert p.returncode in (0, 130), where

@@ -81,7 +81,7 @@ def user_error(argv, capsys, *words, watch=()):
 
 def one_line_user_error(rc: int, err: str, words) -> str:
     """Exit 2, no traceback, one message line (warnings aside) holding every word; returns it."""
-    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("warning:", "note:"))]
     assert rc == 2, err
     assert "Traceback" not in err, err
     assert len(lines) == 1, err
@@ -379,7 +379,7 @@ def test_ctrl_c_is_one_line_exit_130_and_nothing_written(data, good_output, tmp_
                 rc, _, err = cli(recon(data, out), capsys)
                 assert rc == 130, err
                 assert "Traceback" not in err and "interrupted, nothing written" in err
-                lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning:")]
+                lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("warning:", "note:"))]
                 assert len(lines) == 1, err
                 assert hashes(data, out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["D", "out"]

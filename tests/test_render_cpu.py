@@ -402,3 +402,38 @@ def test_kept_pairs_share_one_budget_across_live_views(monkeypatch):
     del first, second
     gc.collect()
     assert cpu._live_saved[0] == 0
+
+
+def test_first_use_of_uncached_kernels_says_it_compiles(monkeypatch, capfd):
+    """A new install's first render compiles the kernels for ~50 s: it says so, once per process;
+    with the kernels in numba's cache (this process has rendered before) it says nothing."""
+    from voxeltto.render import cpu
+
+    args = _tiny_args()
+    cpu.render_view_cpu(*args, mode="V", near=0.01, far=100.0, sh_degree=None)  # compiled and cached now
+    assert cpu.uncached_kernels() == []
+    capfd.readouterr()
+    monkeypatch.setattr(cpu, "_COMPILE_NOTED", False)
+    monkeypatch.setattr(cpu, "uncached_kernels", lambda: ["_bin_chunk"])
+    for _ in range(2):
+        cpu.render_view_cpu(*args, mode="V", near=0.01, far=100.0, sh_degree=None)
+    err = capfd.readouterr().err
+    assert err.count("note: compiling the CPU render kernels (1 not in numba's cache") == 1, err
+    assert err.count("note: compiled the CPU render kernels in") == 1, err
+    monkeypatch.setattr(cpu, "_COMPILE_NOTED", False)
+    monkeypatch.setattr(cpu, "uncached_kernels", lambda: [])
+    cpu.render_view_cpu(*args, mode="V", near=0.01, far=100.0, sh_degree=None)
+    assert "compil" not in capfd.readouterr().err
+
+
+def _tiny_args():
+    n = 30
+    gen = torch.Generator().manual_seed(3)
+    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 3.0])
+    quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=gen), dim=-1)
+    scales = torch.rand(n, 3, generator=gen) * 0.1 + 0.02
+    opac = torch.rand(n, generator=gen) * 0.8 + 0.1
+    sh = torch.rand(n, 1, 3, generator=gen)
+    w2c = torch.eye(4)
+    K = torch.tensor([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]])
+    return means, quats, scales, opac, sh, w2c, K, 32, 24

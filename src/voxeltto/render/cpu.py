@@ -22,11 +22,15 @@ Newton-bisection steps), so ``median_iters`` / ``median_newton`` do not apply he
 
 from __future__ import annotations
 
+import os
+import sys
+import time
 import weakref
 
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from ..core.sh import sh_degree_of
 from .project import ewa_project, prepare_view
@@ -46,6 +50,53 @@ else:
     IMPORT_ERROR = None
 
 AVAILABLE = _k is not None
+
+# the first render of a process whose kernels are not in numba's disk cache compiles them (~35 s on
+# 2 cores, once per install and numba version): say so rather than stall without a word
+_COMPILE_NOTED = False
+
+
+def _kernels() -> list:
+    return [v for m in (_k, _p) for v in vars(m).values() if isinstance(v, numba.core.registry.CPUDispatcher)]
+
+
+def uncached_kernels() -> list[str]:
+    """Names of the compiled kernels whose first use in this process will compile them: those
+    whose entry in numba's disk cache is stale, or all when the cache holds none of them (a new
+    install). Helpers compiled only into other kernels never get an entry of their own and do not
+    count. [] when the cache cannot be read."""
+    stale, present = [], 0
+    for d in _kernels():
+        try:
+            f = d._cache._cache_file
+            if not os.path.exists(f._index_path):
+                continue
+            present += 1
+            if not f._load_index():  # numba's index: {} when stale (source or numba changed)
+                stale.append(d.__name__)
+        except Exception:  # numba internals changed: say nothing rather than something wrong
+            return []
+    return stale if present else [d.__name__ for d in _kernels()]
+
+
+def _say(msg: str) -> None:
+    """A line on stderr that leaves a progress bar in place (tqdm's own writer)."""
+    tqdm.write(msg, file=sys.stderr)
+    sys.stderr.flush()
+
+
+def _note_compile() -> float | None:
+    """Once per process: if kernels must compile, say so (stderr) and return the start time."""
+    global _COMPILE_NOTED
+    if _COMPILE_NOTED:
+        return None
+    _COMPILE_NOTED = True
+    missing = uncached_kernels()
+    if not missing:
+        return None
+    _say(f"note: compiling the CPU render kernels ({len(missing)} not in numba's cache: once per install, "
+         "about 50 s on 2 cores) ...")
+    return time.perf_counter()
 
 
 def set_threads() -> int:
@@ -233,7 +284,11 @@ def render_view_cpu(means: Tensor, quats: Tensor, scales: Tensor, opacities: Ten
         raise ValueError(f"asked for SH degree {degree} but only {stored} is stored")
     cfg = _Config(mode, int(width), int(height), float(near), float(far), degree, float(min_slope),
                   bool(with_median))
+    t0 = _note_compile()
     out = _RenderView.apply(means, quats, scales, opacities, sh, w2c, K, cfg)
+    if t0 is not None:
+        _say(f"note: compiled the CPU render kernels in {time.perf_counter() - t0:.0f} s (cached for the "
+             "next runs)")
     maps = {"rgb": out[:, :3], "log_T": out[:, 3], "depth_expected": out[:, 4], "n_contrib": out[:, 5]}
     if mode == "V":
         maps["median_t"] = out[:, 6]
