@@ -379,7 +379,8 @@ def test_ctrl_c_is_one_line_exit_130_and_nothing_written(data, good_output, tmp_
                 rc, _, err = cli(recon(data, out), capsys)
                 assert rc == 130, err
                 assert "Traceback" not in err and "interrupted, nothing written" in err
-                lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("warning:", "note:"))]
+                lines = [ln for ln in err.splitlines()
+                         if ln.strip() and not ln.startswith(("warning:", "note:"))]
                 assert len(lines) == 1, err
                 assert hashes(data, out) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["D", "out"]
