@@ -98,7 +98,8 @@ class GroundTruthDepthBackend:
             feats = [p[0] for p, _ in out.feats]
             h = self.model.head(feats, images, depth * u2h.s, conf, cams_n)
         g = gaussians_to_user(h.decoded.gaussians, u2h).detach()
-        return Prediction(g, cameras, depth, conf, voxels=len(h.voxels)), []
+        return Prediction(g, cameras, depth, conf, voxels=len(h.voxels),
+                          gaussian_conf=h.voxels.conf[h.decoded.voxel].detach()), []
 
 
 def _parse_size(text: str) -> tuple[int, int]:

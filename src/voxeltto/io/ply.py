@@ -32,7 +32,7 @@ from ..core.gaussians import Gaussians
 from ..core.sh import sh_degree_of
 from .atomic import atomic_path
 
-__all__ = ["ply_property_names", "write_ply", "read_ply", "read_ply_raw"]
+__all__ = ["ply_property_names", "read_confidence", "read_ply", "read_ply_raw", "write_ply"]
 
 # Opacities are clamped this far from 0 and 1 before the logit so the file stays finite.
 _OPACITY_EPS = 1e-12
@@ -54,11 +54,14 @@ def _np64(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().to(torch.float64).numpy()
 
 
-def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> Path:
+def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False,
+              extra: dict[str, torch.Tensor] | None = None) -> Path:
     """Write ``gaussians`` as a reference-layout 3DGS PLY, atomically. Returns the path.
 
     Opacities are clamped to [1e-12, 1 - 1e-12] before the logit and scales to >= 1e-30 before the
     log (an exact 0 or 1 has no finite logit). ``text`` writes ASCII PLY (for debugging).
+    ``extra``: more per-Gaussian float properties after the reference ones (voxeltto writes
+    ``confidence``, its voxel's k_v); 3DGS readers skip properties they do not know.
     """
     g = gaussians
     try:
@@ -68,6 +71,11 @@ def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> 
     n = len(g)
     k = g.sh.shape[1]
     names = ply_property_names(g.sh_degree)
+    extra = dict(extra or {})
+    for nm, v in extra.items():
+        if nm in names or v.shape != (n,):
+            raise ValueError(f"extra PLY property {nm!r}: needs a new name and shape ({n},), got "
+                             f"{tuple(v.shape)}")
     sh = _np64(g.sh)  # (N, K, 3)
     op = np.clip(_np64(g.opacities), _OPACITY_EPS, 1.0 - _OPACITY_EPS)
     cols = [
@@ -78,7 +86,9 @@ def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> 
         (np.log(op) - np.log1p(-op))[:, None],
         np.log(np.maximum(_np64(g.scales), _SCALE_MIN)),
         _np64(g.quats),
+        *[_np64(v)[:, None] for v in extra.values()],
     ]
+    names = names + list(extra)
     data = np.concatenate(cols, axis=1).astype("<f4")
     assert data.shape[1] == len(names)
     vertex = np.empty(n, dtype=[(nm, "<f4") for nm in names])
@@ -89,6 +99,17 @@ def write_ply(path: str | Path, gaussians: Gaussians, *, text: bool = False) -> 
     with atomic_path(path) as tmp:
         ply.write(str(tmp))
     return path
+
+
+def read_confidence(path: str | Path) -> torch.Tensor | None:
+    """The per-Gaussian ``confidence`` a voxeltto scene.ply stores (float32), None without it."""
+    raw = read_ply_raw(path)
+    if "confidence" not in raw:
+        return None
+    c = raw["confidence"]
+    if not np.isfinite(c).all():
+        raise InputError(f"{path}: {int((~np.isfinite(c)).sum())} non-finite confidence value(s)")
+    return torch.from_numpy(c.astype(np.float32))
 
 
 def read_ply_raw(path: str | Path) -> dict[str, np.ndarray]:

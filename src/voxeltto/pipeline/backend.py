@@ -53,6 +53,7 @@ class Prediction:
     depth_refine: dict | None = None  # the photometric depth refinement's report (voxeltto.tto.refine)
     free_space: dict | None = None  # the free-space filter's report (voxeltto.tto.refine)
     tto_choices: dict | None = None  # the route-defining TTO settings that ran (PAPER_CHOICES' fields)
+    gaussian_conf: Tensor | None = None  # (G,) the confidence k_v of each Gaussian's voxel (export filters)
 
 
 @runtime_checkable
@@ -144,7 +145,8 @@ class VoxelTTOBackend:
         s = float(out.normalization.s)
         return Prediction(out.gaussians_user().detach(), out.cameras_user(), (out.depth / s).detach(),
                           out.vfm.depth_conf[0].detach(), voxels=len(out.voxels),
-                          pose_cameras=pose_cams if pose_cams is not None else out.vfm.cameras(0))
+                          pose_cameras=pose_cams if pose_cams is not None else out.vfm.cameras(0),
+                          gaussian_conf=out.voxels.conf[out.voxel].detach())
 
     def predict(self, images: Tensor) -> Prediction:
         with torch.no_grad():
@@ -184,5 +186,6 @@ class VoxelTTOBackend:
         pred = Prediction(g, cams_u, depth_u.detach(), res.conf.detach(), voxels=len(h.voxels),
                           pose_cameras=res.cameras_user, tto_log=list(res.history), scale_fit=res.scale_fit,
                           depth_refine=res.depth_refine, free_space=res.free_space,
-                          tto_choices={k: getattr(cfg, k) for k in PAPER_CHOICES})
+                          tto_choices={k: getattr(cfg, k) for k in PAPER_CHOICES},
+                          gaussian_conf=h.voxels.conf[h.decoded.voxel].detach())
         return pred, [float(r["loss"]) for r in res.history]

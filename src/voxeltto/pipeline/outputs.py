@@ -91,7 +91,8 @@ def write_outputs(rec: Reconstruction, folder: Path, *, report: bool = True, pro
     stage = Path(folder)
     t0 = time.perf_counter()
     stems = unique_stems(rec.views.names)
-    write_ply(stage / "scene.ply", rec.gaussians)
+    write_ply(stage / "scene.ply", rec.gaussians,
+              extra=None if rec.gaussian_conf is None else {"confidence": rec.gaussian_conf})
     write_cameras_json(stage / "cameras.json", rec.cameras, list(rec.views.names))
     model = colmap_io.cameras_to_model(rec.cameras.to(dtype=torch.float64), list(rec.views.names))
     colmap_io.write_model(model, stage / "colmap", binary=False)

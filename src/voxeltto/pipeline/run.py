@@ -122,6 +122,7 @@ class Reconstruction:
     render_depth: Tensor
     render_alpha: Tensor
     summary: dict[str, Any]
+    gaussian_conf: Tensor | None = None  # (G,) each Gaussian's voxel confidence (scene.ply "confidence")
 
 
 class StageTimer:
@@ -385,8 +386,9 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         summary["windows"] = windowed
     summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
                             "total": round(time.perf_counter() - t_all, 4)}
+    kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
     return Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
-                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary)
+                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary, kv)
 
 
 def _windowed_tto(windowed: dict[str, Any], steps: int) -> dict[str, Any]:

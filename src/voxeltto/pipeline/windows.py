@@ -348,6 +348,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         cams_out = Cameras(inv.apply_w2c(w2c_all.to(inv.R.dtype)).float(), K_all, H, W)
         depth_out = depth_all / float(u2h.s)
         pose = Cameras(pose_w2c, pose_K, H, W)
-    pred = Prediction(g.detach(), cams_out, depth_out, conf_all, voxels=len(voxels), pose_cameras=pose)
+    pred = Prediction(g.detach(), cams_out, depth_out, conf_all, voxels=len(voxels), pose_cameras=pose,
+                      gaussian_conf=voxels.conf[decoded.voxel].detach())
     info_out.update({"voxels": len(voxels), "tiled": max_voxels is not None and len(voxels) > max_voxels})
     return pred, info_out
