@@ -25,6 +25,8 @@ EXAMPLES = """examples:
       --renderer R --device cuda --out out/
   # plumbing check without any weights (an untrained model: the outputs are meaningless)
   voxeltto reconstruct --images photos/ --weights random --out /tmp/smoke
+  # a video: the sharpest frame of every half second (long videos run in windows by themselves)
+  voxeltto reconstruct --video clip.mp4 --fps 2 --out out/
 
 writes into --out: scene.ply (3DGS PLY), cameras.json, colmap/ (COLMAP text model), depth/ and
 conf/ (.npy + colourised .png per view), renders/ (input views re-rendered), summary.json
@@ -45,8 +47,16 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "the given cameras supervise a short test-time optimization (TTO) and "
                                    "all outputs are in the cameras' frame and units.",
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--images", nargs="+", required=True, metavar="DIR_OR_FILES",
-                   help="a folder of images or the image files")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", nargs="+", metavar="DIR_OR_FILES",
+                     help="a folder of images or the image files")
+    src.add_argument("--video", metavar="FILE",
+                     help="a video (any container FFmpeg reads; needs the video extra): the sharpest frame "
+                          "of each interval of --fps or --frames")
+    pick = p.add_mutually_exclusive_group()
+    pick.add_argument("--fps", type=float, metavar="F", help="with --video: frames kept per second of video")
+    pick.add_argument("--frames", type=int, metavar="N",
+                      help="with --video: N frames spread over the whole video (default 32)")
     p.add_argument("--cameras", metavar="PATH",
                    help="transforms.json (nerfstudio), a COLMAP model folder, or cameras.json")
     p.add_argument("--weights", metavar="PATH_OR_HUB_ID",
@@ -115,13 +125,30 @@ def run(args: argparse.Namespace) -> int:
                              progress=not args.quiet,
                              depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
                              route=args.route, window=args.window, overlap=args.overlap).validate()
+    from voxeltto.core.errors import InputError
     from voxeltto.io.outdir import check_output_dir
 
-    inputs = [*args.images, args.cameras, None if args.weights in (None, "random") else args.weights]
+    if args.video is None and (args.fps is not None or args.frames is not None):
+        raise InputError("--fps and --frames choose frames of a --video; with --images, pass --max-views")
+    if args.video is not None and args.cameras is not None:
+        raise InputError("--cameras cannot be matched to the frames of a --video; pass the frames as "
+                         "--images")
+    inputs = [*(args.images or [args.video]), args.cameras,
+              None if args.weights in (None, "random") else args.weights]
     check_output_dir(args.out, inputs=inputs)  # before any computation: hours may follow
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
     check_weights(opt.weights, opt.preset)
-    views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
+    if args.video is not None:
+        from voxeltto.data.video import load_video_views
+
+        frames = args.frames if args.frames is not None else (None if args.fps is not None else 32)
+        views = load_video_views(args.video, fps=args.fps, frames=frames)
+        v = views.meta["video"]
+        if not args.quiet:
+            print(f"{args.video}: {len(views)} frames of {v['duration_s'] or 0:.1f} s ({v['selection']})",
+                  file=sys.stderr)
+    else:
+        views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
     dist = None
     if env_world_size() > 1:  # under torchrun: the windows are spread over the ranks, rank 0 writes
         dist = init_distributed("cuda" if opt.device.startswith("cuda") else "cpu")

@@ -384,6 +384,10 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         summary["camera_enc"] = camera_block
     if windowed is not None:
         summary["windows"] = windowed
+    if "video" in views.meta:  # the frames kept from a video, with their time stamps
+        kept = set(views.names)
+        v = views.meta["video"]
+        summary["video"] = {**v, "frames": [f for f in v["frames"] if f["name"] in kept]}
     summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
                             "total": round(time.perf_counter() - t_all, 4)}
     kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
