@@ -152,8 +152,8 @@ def _subparser(name: str):
     return sub.choices[name]
 
 
-CLI_ONLY = {"reconstruct": {"images", "video", "fps", "frames", "cameras", "skip_unmatched", "no_report",
-                            "quiet", "out", "help"}}
+CLI_ONLY = {"reconstruct": {"images", "video", "fps", "frames", "masks", "mask_color", "cameras",
+                            "skip_unmatched", "no_report", "quiet", "out", "help"}}
 # flags whose values the CLI spells differently from the option
 SPELLED = {"depth_refine": {"auto": None, "on": True, "off": False}, "progress": None}
 

@@ -201,13 +201,15 @@ class VoxelTTO(nn.Module):
         return out, cams, depth, sim
 
     def forward(self, images: Tensor, cameras: Cameras | None = None, *,
-                vfm_input: str = "cameras") -> VoxelTTOOutput:
+                vfm_input: str = "cameras", lift_mask: Tensor | None = None) -> VoxelTTOOutput:
         """images (N, 3, H, W) in [0, 1], H and W multiples of 14; cameras: optional N user cameras.
 
         vfm_input (with cameras): ``"cameras"`` conditions the VFM on them (DA3's posed mode);
         ``"unposed"`` runs it without them, as the posed inference path does before TTO: its
         depth is brought into the cameras' frame (trajectory alignment, then the depth scale
         fitted to the given cameras, ``self.cfg.tto``) and lifted with the given cameras.
+        lift_mask: (N, H, W) bool, the pixels to lift (the others are left out, as pixels without
+        a valid depth).
         """
         if cameras is not None and vfm_input == "unposed":
             out, cams, depth, sim = self._run_vfm_unposed_lift(images, cameras)
@@ -216,6 +218,8 @@ class VoxelTTO(nn.Module):
         else:
             raise ValueError(f"vfm_input must be 'cameras' or 'unposed', got {vfm_input!r}")
         feats = [p[0] for p, _ in out.feats]
+        if lift_mask is not None:
+            depth = torch.where(lift_mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
         h = self.head(feats, images, depth, out.depth_conf[0], cams)
         d = h.decoded
         return VoxelTTOOutput(out, cams, depth, sim, h.voxels, d.gaussians, d.voxel, d.child, h.pixel_feats)

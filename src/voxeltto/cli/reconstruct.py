@@ -57,6 +57,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     pick.add_argument("--fps", type=float, metavar="F", help="with --video: frames kept per second of video")
     pick.add_argument("--frames", type=int, metavar="N",
                       help="with --video: N frames spread over the whole video (default 32)")
+    p.add_argument("--masks", metavar="DIR",
+                   help="one PNG per image (the image's name with .png; white keeps a pixel): the masked "
+                        "pixels are not lifted, do not vote in the depth-scale fit nor count in the metrics")
+    p.add_argument("--mask-color", metavar="R,G,B",
+                   help="drop the pixels of this constant background colour (0..255 each, within 8)")
     p.add_argument("--cameras", metavar="PATH",
                    help="transforms.json (nerfstudio), a COLMAP model folder, or cameras.json")
     p.add_argument("--weights", metavar="PATH_OR_HUB_ID",
@@ -133,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if args.video is not None and args.cameras is not None:
         raise InputError("--cameras cannot be matched to the frames of a --video; pass the frames as "
                          "--images")
-    inputs = [*(args.images or [args.video]), args.cameras,
+    inputs = [*(args.images or [args.video]), args.cameras, args.masks,
               None if args.weights in (None, "random") else args.weights]
     check_output_dir(args.out, inputs=inputs)  # before any computation: hours may follow
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
@@ -149,6 +154,14 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     else:
         views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
+    if args.masks is not None or args.mask_color is not None:
+        from voxeltto.data.inputs import apply_masks
+
+        views = apply_masks(views, args.masks, _mask_color(args.mask_color))
+        if not args.quiet:
+            f = views.meta["masked_fraction"]
+            print(f"masks: {100 * sum(f) / len(f):.1f} % of the pixels left out (per view "
+                  f"{100 * min(f):.1f}-{100 * max(f):.1f} %)", file=sys.stderr)
     dist = None
     if env_world_size() > 1:  # under torchrun: the windows are spread over the ranks, rank 0 writes
         dist = init_distributed("cuda" if opt.device.startswith("cuda") else "cpu")
@@ -182,3 +195,17 @@ def run(args: argparse.Namespace) -> int:
                  + (", report.html)" if "report" in files else ")"))
     print("\n".join(lines), file=sys.stdout)
     return 0
+
+
+def _mask_color(text: str | None) -> tuple[float, float, float] | None:
+    from voxeltto.core.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        rgb = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
+        raise InputError(f"--mask-color must be R,G,B with each 0..255, got {text!r}")
+    return tuple(v / 255 for v in rgb)

@@ -39,6 +39,7 @@ from voxeltto.io.images import (
 from .views import Views
 
 __all__ = [
+    "apply_masks",
     "load_input",
     "load_colmap_views",
     "load_nerfstudio_views",
@@ -548,3 +549,43 @@ def write_nerfstudio_scene(views: Views, root: str | Path, *, depth: bool = True
             extra.append({"depth_file_path": f"depth/frame_{i:05d}.png"})
     ns_io.write_transforms(root / "transforms.json", views.cameras, names, frame_extra=extra)
     return root / "transforms.json"
+
+
+def apply_masks(views: Views, masks_dir: str | Path | None = None,
+                mask_color: tuple[float, float, float] | None = None, *, tolerance: float = 8 / 255) -> Views:
+    """``views`` with the user's masks (``reconstruct --masks`` / ``--mask-color``): per view a bool
+    (H, W) map of the pixels to keep, AND-ed with any masks the views already carry.
+
+    masks_dir: one PNG per image, the image's name with ``.png`` (``a.jpg`` -> ``DIR/a.png``,
+    sub-folders kept), at the image's size; white (grey level > 0.5) keeps a pixel, black drops it.
+    mask_color: a constant background in [0, 1] RGB: pixels within ``tolerance`` of it in every
+    channel are dropped. Every view must keep some pixels. Raises :class:`InputError` naming the
+    file for a missing, unreadable or wrong-size mask.
+    """
+    if masks_dir is None and mask_color is None:
+        return views
+    keep = torch.ones(len(views), views.height, views.width, dtype=torch.bool)
+    if masks_dir is not None:
+        d = Path(masks_dir)
+        if not d.is_dir():
+            raise InputError(f"{d}: no such masks folder")
+        for i, name in enumerate(views.names):
+            p = d / Path(name).with_suffix(".png")
+            if not p.is_file():
+                raise InputError(f"no mask for {name}: expected {p} (one PNG per image, the image's name)")
+            m = load_image(p, background=0.0).mean(0)  # grey level; transparent counts as black
+            if tuple(m.shape) != (views.height, views.width):
+                raise InputError(f"{p} is {m.shape[1]}x{m.shape[0]} but its image {name} is "
+                                 f"{views.width}x{views.height}; masks must have their image's size")
+            keep[i] &= m > 0.5
+    if mask_color is not None:
+        c = torch.as_tensor(mask_color, dtype=views.images.dtype).reshape(1, 3, 1, 1)
+        keep &= ~((views.images - c).abs() <= tolerance).all(1)
+    if views.masks is not None:
+        keep &= views.masks.bool()
+    empty = [views.names[i] for i in range(len(views)) if not bool(keep[i].any())]
+    if empty:
+        raise InputError(f"the masks keep no pixel of {', '.join(empty[:3])}; white in a mask keeps a pixel")
+    dropped = [round(float(1 - k.float().mean()), 4) for k in keep]
+    meta = {**views.meta, "masked_fraction": dropped}
+    return Views(views.images, views.cameras, views.depths, views.names, meta, keep)

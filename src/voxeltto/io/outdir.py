@@ -228,14 +228,9 @@ def _make_removable(p: Path) -> None:
             os.chmod(dirpath, 0o700)
 
 
-def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
-                     what: str = "--out") -> Path:
-    """Validate an output folder before any computation; returns its real path.
-
-    Raises :class:`OutputError` (nothing touched) when the path is a file, holds files voxeltto
-    did not write or another voxeltto output, holds or is one of ``inputs``, or cannot be
-    written. Removes the stale temporary entries of dead runs into it (:func:`clean_stale`).
-    """
+def _folder_path(path: str | Path, inputs: Iterable[str | Path | None], what: str) -> Path:
+    """The real path of an output folder that may be created there; raises :class:`OutputError`
+    for an empty path, the root, a file, a folder holding an input, or a place not writable."""
     if str(path).strip() == "":
         raise _err(f"{what} is empty; pass a folder path")
     target = _real(path)
@@ -245,6 +240,18 @@ def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = 
         raise _err(f"{what} {path} is a file, not a folder; pass a folder path (created if missing)")
     _check_inputs(target, inputs, what, folder=True)
     _check_creatable(target, what)
+    return target
+
+
+def check_output_dir(path: str | Path, *, inputs: Iterable[str | Path | None] = (),
+                     what: str = "--out") -> Path:
+    """Validate an output folder before any computation; returns its real path.
+
+    Raises :class:`OutputError` (nothing touched) when the path is a file, holds files voxeltto
+    did not write or another voxeltto output, holds or is one of ``inputs``, or cannot be
+    written. Removes the stale temporary entries of dead runs into it (:func:`clean_stale`).
+    """
+    target = _folder_path(path, inputs, what)
     clean_stale(target)
     if target.is_dir():
         data = _manifest(target)
@@ -278,15 +285,7 @@ def _check_claim(path: str | Path, command: str, inputs: Iterable[str | Path | N
                  ) -> tuple[Path, bool]:
     """(real path, whether it is already this command's working folder); raises as
     :func:`claim_output_dir` would, touching nothing."""
-    if str(path).strip() == "":
-        raise _err(f"{what} is empty; pass a folder path")
-    target = _real(path)
-    if target == Path(target.anchor):
-        raise _err(f"{what} {target}: the file-system root cannot be an output folder")
-    if os.path.lexists(target) and not target.is_dir():
-        raise _err(f"{what} {path} is a file, not a folder; pass a folder path (created if missing)")
-    _check_inputs(target, inputs, what, folder=True)
-    _check_creatable(target, what)
+    target = _folder_path(path, inputs, what)
     if not target.is_dir() or not any(target.iterdir()):
         return target, False
     data = _manifest(target)

@@ -72,15 +72,19 @@ class Backend(Protocol):
     process_res: int | None
     patch_size: int | None
 
-    def predict(self, images: Tensor) -> Prediction:
-        """Unposed: images (N, 3, H, W) in [0, 1] -> prediction in the model's frame."""
+    def predict(self, images: Tensor, *, masks: Tensor | None = None) -> Prediction:
+        """Unposed: images (N, 3, H, W) in [0, 1] -> prediction in the model's frame. ``masks``
+        (N, H, W) bool, in every method that takes it: the pixels to lift (None: all); a backend
+        is called with it only when the user gave masks."""
         ...
 
     def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
-                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
+                 depth_refine: bool | None = None, masks: Tensor | None = None
+                 ) -> tuple[Prediction, list[float]]:
         """TTO against ``cameras`` for ``steps`` steps (0: alignment only). Returns the
         prediction in the cameras' frame and units, and the loss of every step.
-        ``depth_refine`` overrides the preset's ``TTOConfig.depth_refine`` (None: keep it)."""
+        ``depth_refine`` overrides the preset's ``TTOConfig.depth_refine`` (None: keep it); the
+        masked-out pixels neither vote in the depth-scale fits nor are lifted."""
         ...
 
     def predict_cameras(self, images: Tensor) -> Cameras:
@@ -88,7 +92,7 @@ class Backend(Protocol):
         :meth:`predict`."""
         ...
 
-    def predict_posed(self, images: Tensor, cameras: Cameras) -> Prediction:
+    def predict_posed(self, images: Tensor, cameras: Cameras, *, masks: Tensor | None = None) -> Prediction:
         """The camera-encoder route (no TTO): the model conditioned on the given ``cameras``;
         the prediction in their frame and units, ``pose_cameras`` the model's own camera output."""
         ...
@@ -148,9 +152,10 @@ class VoxelTTOBackend:
                           pose_cameras=pose_cams if pose_cams is not None else out.vfm.cameras(0),
                           gaussian_conf=out.voxels.conf[out.voxel].detach())
 
-    def predict(self, images: Tensor) -> Prediction:
+    def predict(self, images: Tensor, *, masks: Tensor | None = None) -> Prediction:
+        """The unposed prediction; ``masks`` (N, H, W) bool: the pixels to lift (None: all)."""
         with torch.no_grad():
-            out = self.model(images.to(self.device))
+            out = self.model(images.to(self.device), lift_mask=masks)
         return self._prediction(out)
 
     def predict_cameras(self, images: Tensor) -> Cameras:
@@ -159,22 +164,24 @@ class VoxelTTOBackend:
             out, _, _, _ = self.model.run_vfm(images.to(self.device))
         return out.cameras(0)
 
-    def predict_posed(self, images: Tensor, cameras: Cameras) -> Prediction:
+    def predict_posed(self, images: Tensor, cameras: Cameras, *, masks: Tensor | None = None) -> Prediction:
         """DA3's posed mode: the VFM conditioned on ``cameras`` (camera encoder; normalised as DA3
         normalises them), its depth lifted with those cameras (``VoxelTTO.forward(...,
         vfm_input="cameras")``, the camera-conditioned training's input); no TTO. Pose cameras: the
         VFM's own camera decoder output under that conditioning."""
         with torch.no_grad():
-            out = self.model(images.to(self.device), cameras.to(self.device), vfm_input="cameras")
+            out = self.model(images.to(self.device), cameras.to(self.device), vfm_input="cameras",
+                             lift_mask=masks)
         return self._prediction(out)
 
     def optimize(self, images: Tensor, cameras: Cameras, steps: int, *, progress: bool = True,
-                 depth_refine: bool | None = None) -> tuple[Prediction, list[float]]:
+                 depth_refine: bool | None = None, masks: Tensor | None = None
+                 ) -> tuple[Prediction, list[float]]:
         """:func:`voxeltto.tto.run_tto` on the frozen VFM (0 steps: alignment only), then the voxel
         head on the adapted prediction; everything in the cameras' frame and units."""
         images = images.to(self.device)
         cfg = self.tto_config(steps, progress=progress, depth_refine=depth_refine)
-        res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg)
+        res = run_tto(self.model.vfm, images, cameras.to(self.device), cfg=cfg, mask=masks)
         cams_u, depth_u = res.lift_inputs()
         cams_h, depth_h = res.head_inputs()
         with torch.no_grad():

@@ -288,6 +288,10 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     if sizing["resized"] or sizing["cropped"]:
         say(opt.progress, sizing["note"])
     images = views.images.to(opt.device)
+    # the user's masks (reconstruct --masks / --mask-color): masked-out pixels are not lifted, do
+    # not vote in the depth-scale fits and are left out of the input-view metrics
+    masks = None if views.masks is None else views.masks.to(opt.device)
+    mk = {} if masks is None else {"masks": masks}  # backends without masks support stay callable
     tto: dict[str, Any] | None = None
     window = DEFAULT_WINDOW if opt.window is None else opt.window
     windowed: dict[str, Any] | None = None
@@ -309,7 +313,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
             pred, windowed = predict_windows(backend, images, wins, views.cameras if posed else None,
                                              steps=opt.tto_steps, depth_refine=opt.depth_refine,
                                              progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS,
-                                             dist=dist)
+                                             dist=dist, masks=masks)
         if pred is None:  # another rank decodes and writes
             return None
         if posed:
@@ -318,11 +322,11 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
         with timer("predict"):
             if camera_enc:
-                pred = backend.predict_posed(images, views.cameras.to(opt.device))
+                pred = backend.predict_posed(images, views.cameras.to(opt.device), **mk)
             elif posed:
                 before = backend.predict_cameras(images)  # the head's output is replaced after TTO
             else:
-                pred = backend.predict(images)
+                pred = backend.predict(images, **mk)
                 before = _pose_cams(pred)
         if pred is not None:
             _merge(timer, pred.timings_s, "predict")
@@ -336,7 +340,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
         with timer("tto"):
             pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
-                                            progress=opt.progress, depth_refine=opt.depth_refine)
+                                            progress=opt.progress, depth_refine=opt.depth_refine, **mk)
         _merge(timer, pred.timings_s, "tto")
         rot1, tr1 = _mean_errors(_pose_cams(pred), gt)
         tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
@@ -360,7 +364,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
         renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
                                                progress=opt.progress)
-    metrics = _input_metrics(renders, views.images.float().cpu())
+    metrics = _input_metrics(renders, views.images.float().cpu(), None if masks is None else masks.cpu())
     summary: dict[str, Any] = {
         "voxeltto": __version__,
         "backend": backend.name,
@@ -416,10 +420,23 @@ def _merge(timer: StageTimer, sub: dict[str, float], parent: str) -> None:
         timer.times[f"{parent}.{k}"] = timer.times.get(f"{parent}.{k}", 0.0) + float(v)
 
 
-def _input_metrics(renders: Tensor, images: Tensor) -> dict[str, float]:
-    out = {"PSNR": float(psnr(renders, images, reduction="mean"))}
+def _input_metrics(renders: Tensor, images: Tensor, mask: Tensor | None = None) -> dict[str, float]:
+    """PSNR and SSIM of the renders against the images; with ``mask`` (N, H, W) bool both leave
+    the masked-out pixels out (SSIM: those pixels of the target set to the render's, the map's mean
+    over the kept pixels whose window lies in the image); every view keeps some pixels (checked
+    when the masks are loaded)."""
+    out = {"PSNR": float(psnr(renders, images, mask=mask, reduction="mean"))}
     if min(images.shape[-2:]) >= 11:
-        out["SSIM"] = float(ssim(renders, images, reduction="mean"))
+        if mask is None:
+            out["SSIM"] = float(ssim(renders, images, reduction="mean"))
+        else:
+            # the masked pixels take the render's value, so that they agree in every window and
+            # what the user masked cannot move the score; the map is averaged over the kept pixels
+            target = torch.where(mask[:, None], images, renders.clamp(0, 1))
+            smap = ssim(renders, target, reduction="map")  # (N, C, H - 2r, W - 2r)
+            r = (images.shape[-1] - smap.shape[-1]) // 2
+            keep = mask[:, None, r:mask.shape[-2] - r, r:mask.shape[-1] - r].expand_as(smap).to(smap.dtype)
+            out["SSIM"] = float((smap * keep).sum() / keep.sum().clamp_min(1))
     return out
 
 

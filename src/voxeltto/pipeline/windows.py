@@ -120,8 +120,9 @@ def _lift_views(acc: VoxelAccumulator, depth: Tensor, conf: Tensor, imgs: Tensor
 
 
 def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int, cameras: Cameras | None,
-                steps: int) -> _Window:
-    """The VFM (unposed) or TTO against the window's given cameras (posed) and the pixel features."""
+                steps: int, masks: Tensor | None = None) -> _Window:
+    """The VFM (unposed) or TTO against the window's given cameras (posed) and the pixel features;
+    ``masks`` (all N views): the window's masked-out pixels get no depth (not fitted, not lifted)."""
     model, dev = backend.model, backend.device
     t0 = time.perf_counter()
     H, W = images.shape[-2:]
@@ -131,9 +132,12 @@ def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int
         with torch.no_grad():
             out, cams, depth, _ = model.run_vfm(imgs)
         conf = out.depth_conf[0]
+        if masks is not None:
+            depth = torch.where(masks[idx].to(depth.device), depth, torch.full_like(depth, float("nan")))
     else:  # TTO only: the depth is prepared for the lift over all views at once (_posed_lift)
         sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
-        res = run_tto(model.vfm, imgs, sub, cfg=_tto_only(backend.tto_config(steps, progress=False)))
+        res = run_tto(model.vfm, imgs, sub, cfg=_tto_only(backend.tto_config(steps, progress=False)),
+                      mask=None if masks is None else masks[idx])
         entry["tto"] = {"steps": int(steps)}
         h = res.history
         if h:  # first and last step
@@ -170,7 +174,7 @@ def _tto_only(cfg: TTOConfig) -> TTOConfig:
 
 
 def _posed_lift(images: Tensor, cameras: Cameras, depth: Tensor, conf: Tensor, w2c: Tensor, K: Tensor,
-                cfg: TTOConfig, scale_fitted: dict) -> TTOResult:
+                cfg: TTOConfig, scale_fitted: dict, masks: Tensor | None = None) -> TTOResult:
     """The lift preparation of the route (:func:`voxeltto.tto.loop.prepare_lift`: given-camera
     lift, depth-scale fit, per-view factors, refinement, filter) over *all* N views at once, on the
     windows' TTO-adapted depth and cameras (user frame): the same fit a single pass makes, so the
@@ -178,13 +182,15 @@ def _posed_lift(images: Tensor, cameras: Cameras, depth: Tensor, conf: Tensor, w
     H, W = images.shape[-2:]
     res = TTOResult(output=None, cameras_user=Cameras(w2c, K, H, W), depth_user=depth, conf=conf,
                     pred_to_user=None, user_to_head=None, view_ids=list(range(len(depth))))
-    return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted)
+    return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted,
+                        mask=None if masks is None else masks.cpu())
 
 
 def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
                     cameras: Cameras | None = None, *, steps: int = 20, depth_refine: bool | None = None,
                     progress: bool = True, max_voxels: int | None = None, fit_stride: int = 4,
-                    dist: DistInfo | None = None) -> tuple[Prediction | None, dict[str, Any]]:
+                    dist: DistInfo | None = None, masks: Tensor | None = None
+                    ) -> tuple[Prediction | None, dict[str, Any]]:
     """Run the windows (module docstring) and decode the fused grid.
 
     images: (N, 3, H, W) in [0, 1]; windows: from :func:`plan_windows` (each view in at least one,
@@ -230,7 +236,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     world = info.world_size
     for r0 in range(0, len(windows), world):
         mine = r0 + info.rank
-        local = (_run_window(backend, images, windows[mine], mine, cameras, steps)
+        local = (_run_window(backend, images, windows[mine], mine, cameras, steps, masks)
                  if mine < len(windows) else None)
         shared = all_gather_object(local.shared() if local is not None else None, info)
         for win in shared:
@@ -289,7 +295,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         full = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
         fits = [w.get("scale_fit") for w in report if w.get("scale_fit") is not None]
         scale_fitted = {"used": any(f["used"] for f in fits), "per_window": fits}
-        lifted = _posed_lift(images, cameras, depth_all, conf_all, w2c_all, K_all, full, scale_fitted)
+        lifted = _posed_lift(images, cameras, depth_all, conf_all, w2c_all, K_all, full, scale_fitted, masks)
         lift_report = {k: v for k, v in (("depth_scale_fit", lifted.scale_fit),
                                          ("depth_refine", lifted.depth_refine),
                                          ("free_space_filter", lifted.free_space)) if v is not None}

@@ -95,14 +95,19 @@ class TTOResult:
 
 
 def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOConfig, *,
-                 scale_fitted: dict | None = None) -> TTOResult:
+                 scale_fitted: dict | None = None, mask: Tensor | None = None) -> TTOResult:
     """Fill ``res.cameras_lift`` / ``depth_lift`` / ``scale_fit`` (see :class:`TTOConfig`).
+
+    mask: (N, H, W) bool, the user's pixels to keep (``reconstruct --masks``): the others get no
+    depth, so they neither vote in the scale fits nor enter the refinement, nor are lifted.
 
     scale_fitted: the depth is already at its fitted scale (the report of that fit, e.g. one fit
     per window of a long sequence, :mod:`voxeltto.pipeline.windows`): the common factor is not
     fitted again; the per-view factors and the rest follow as usual."""
     from .scale import fit_depth_scale, fit_view_scales
 
+    if mask is not None:
+        res.depth_user = _masked(res.depth_user, mask)
     if gt is None or len(res.view_ids) < 2:
         return res
     ids = res.view_ids
@@ -152,6 +157,11 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
     return res
 
 
+def _masked(depth: Tensor, mask: Tensor) -> Tensor:
+    """``depth`` with NaN (no depth: not lifted, no vote) where ``mask`` is False."""
+    return torch.where(mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
+
+
 def pred_to_user_sim(pred_w2c: Tensor, gt_w2c: Tensor) -> tuple[Sim3, Sim3, Sim3]:
     """(pred -> user, pred -> TTO frame, user -> TTO frame) from matching camera sets (M, 3|4, 4)."""
     _, _, sim_p = first_camera_frame(pred_w2c.detach().double())
@@ -184,13 +194,14 @@ def align_to_user(out: VFMOutput, ids: list[int], gt: Cameras | None, history=No
 
 
 def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list[int] | None = None,
-            cfg: TTOConfig | None = None) -> TTOResult:
+            cfg: TTOConfig | None = None, *, mask: Tensor | None = None) -> TTOResult:
     """Fit fresh LoRA adapters of ``net`` to ``cameras`` and return the adapted prediction.
 
     images: (N, 3, H, W) in [0, 1] (sides multiples of 14); cameras: the given cameras (user
     frame, any units) of the views ``view_ids`` (default: all N, in order). Fewer than 2 views
     or given cameras: TTO is skipped with a logged message and the frozen prediction returned
-    (in the user frame when 2+ cameras allow the alignment, else in DA3's).
+    (in the user frame when 2+ cameras allow the alignment, else in DA3's). mask: the pixels
+    to lift (:func:`prepare_lift`).
     """
     cfg = cfg or TTOConfig()
     if images.dim() != 4 or images.shape[1] != 3:
@@ -228,7 +239,7 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
             out = net(x, ref_view_strategy=cfg.ref_view_strategy)
         usable = cameras if cameras is not None and len(cameras) >= 2 else None
         res = align_to_user(out, ids if usable is not None else [], usable, [], None, reason)
-        return prepare_lift(res, images, usable, cfg)
+        return prepare_lift(res, images, usable, cfg, mask=mask)
 
     adapters = add_lora(net, rank=cfg.rank, blocks=cfg.adapted_blocks(net.cfg), alpha=cfg.alpha,
                         seed=cfg.seed)
@@ -291,7 +302,8 @@ def run_tto(net: DA3Net, images: Tensor, cameras: Cameras | None, view_ids: list
             log.info("TTO: keeping the adapters of the lowest loss %.5f (last %.5f)", best_loss, float(final))
     with torch.no_grad():
         out = forward_from_prefix(net, prefix)
-    return prepare_lift(align_to_user(out, ids, cameras, history, adapters, None), images, cameras, cfg)
+    return prepare_lift(align_to_user(out, ids, cameras, history, adapters, None), images, cameras, cfg,
+                        mask=mask)
 
 
 def gaussians_after_tto(model, images: Tensor, res: TTOResult):
