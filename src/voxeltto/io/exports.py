@@ -24,6 +24,7 @@ from . import colmap as colmap_io
 from .glb import write_glb_gaussians
 from .ply import write_ply
 from .splat import write_splat
+from .spz import write_spz
 
 __all__ = ["EXPORT_FORMATS", "ExportFilter", "ExportFormat"]
 
@@ -45,6 +46,10 @@ def _ply(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> No
 
 def _splat(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
     write_splat(path, g)
+
+
+def _spz(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
+    write_spz(path, g)
 
 
 def _glb_points(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
@@ -140,6 +145,7 @@ class ExportFilter:
 EXPORT_FORMATS: dict[str, ExportFormat] = {
     "ply": ExportFormat(".ply", "scene_export.ply", "3DGS PLY", _ply),
     "splat": ExportFormat(".splat", "scene.splat", "the web viewers' 32-byte format", _splat),
+    "spz": ExportFormat(".spz", "scene.spz", "Niantic's compressed SPZ, version 3", _spz),
     "colmap": ExportFormat(None, "colmap_export", "text model of the cameras, points from the Gaussian means",
                            _colmap),
     "glb-points": ExportFormat(".glb", "scene_points.glb", "coloured point cloud", _glb_points),
