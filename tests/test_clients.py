@@ -1,8 +1,8 @@
 """voxeltto's compressed exports read by a real client: PlayCanvas's splat-transform (npm, pinned in
-``tests/clients/package-lock.json``) converts our SPZ back to a plain PLY, which the project's R
-renderer must draw as the original scene (>= 40 dB); and our file must be no larger than 1.2x
-splat-transform's own SPZ of the same scene. Node and npm come from the machine (skipped, naming
-the install, where they are absent); ``npm ci`` runs once per checkout."""
+``tests/clients/package-lock.json``) converts our SPZ and compressed PLY back to a plain PLY, which
+the project's R renderer must draw as the original scene (>= 40 dB); and our file must be no larger
+than 1.2x splat-transform's own encoding of the same scene. Node and npm come from the machine
+(skipped, naming the install, where they are absent); ``npm ci`` runs once per checkout."""
 
 from __future__ import annotations
 
@@ -46,7 +46,9 @@ def scene():
     return rec.gaussians, rec.cameras
 
 
-def test_spz_is_read_back_by_splat_transform(splat_transform, scene, tmp_path):
+@pytest.mark.parametrize("fmt", ["spz", "compressed.ply"])
+def test_compressed_exports_are_read_back_by_splat_transform(splat_transform, scene, tmp_path, fmt):
+    from voxeltto.io.compressed_ply import write_compressed_ply
     from voxeltto.io.ply import read_ply, write_ply
     from voxeltto.io.spz import write_spz
     from voxeltto.metrics import psnr
@@ -54,15 +56,17 @@ def test_spz_is_read_back_by_splat_transform(splat_transform, scene, tmp_path):
 
     g, cams = scene
     assert g.sh_degree == 2 and len(g) > 10_000
-    ours = write_spz(tmp_path / "ours.spz", g)
+    write = {"spz": write_spz, "compressed.ply": write_compressed_ply}[fmt]
+    ours = write(tmp_path / f"ours.{fmt}", g)
     back = read_ply(_convert(splat_transform, ours, tmp_path / "back.ply"))
     assert len(back) == len(g) and back.sh_degree == 2
-    torch.testing.assert_close(back.means, g.means, atol=2.0 ** -10, rtol=0)  # 24-bit fixed point
+    if fmt == "spz":  # order kept; 24-bit fixed point
+        torch.testing.assert_close(back.means, g.means, atol=2.0 ** -10, rtol=0)
     ref, _, _ = render_views(g, cams, "R")
     got, _, _ = render_views(back, cams, "R")
     db = float(psnr(got, ref, reduction="mean"))
     assert db >= 40.0, db
-    theirs = _convert(splat_transform, write_ply(tmp_path / "scene.ply", g), tmp_path / "theirs.spz")
+    theirs = _convert(splat_transform, write_ply(tmp_path / "scene.ply", g), tmp_path / f"theirs.{fmt}")
     ratio = ours.stat().st_size / theirs.stat().st_size
     assert ratio <= 1.2, (ours.stat().st_size, theirs.stat().st_size)
 

@@ -21,6 +21,7 @@ from voxeltto.core.errors import InputError
 from voxeltto.core.sh import sh_to_rgb
 
 from . import colmap as colmap_io
+from .compressed_ply import write_compressed_ply
 from .glb import write_glb_gaussians
 from .ply import write_ply
 from .splat import write_splat
@@ -50,6 +51,10 @@ def _splat(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> 
 
 def _spz(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
     write_spz(path, g)
+
+
+def _compressed_ply(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
+    write_compressed_ply(path, g)
 
 
 def _glb_points(path: Path, g: Gaussians, cams: Cameras | None, names: list[str]) -> None:
@@ -146,6 +151,8 @@ EXPORT_FORMATS: dict[str, ExportFormat] = {
     "ply": ExportFormat(".ply", "scene_export.ply", "3DGS PLY", _ply),
     "splat": ExportFormat(".splat", "scene.splat", "the web viewers' 32-byte format", _splat),
     "spz": ExportFormat(".spz", "scene.spz", "Niantic's compressed SPZ, version 3", _spz),
+    "compressed-ply": ExportFormat(".compressed.ply", "scene.compressed.ply",
+                                   "PlayCanvas's chunked, quantised PLY (SuperSplat)", _compressed_ply),
     "colmap": ExportFormat(None, "colmap_export", "text model of the cameras, points from the Gaussian means",
                            _colmap),
     "glb-points": ExportFormat(".glb", "scene_points.glb", "coloured point cloud", _glb_points),
