@@ -37,6 +37,7 @@ from voxeltto.core.distributed import (
     shard,
     shutdown_distributed,
 )
+from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.data.views import Views
 from voxeltto.io.outdir import claim_output_dir
 
@@ -150,7 +151,7 @@ def preflight(cfg: TrainConfig, info: DistInfo, task: nn.Module | None = None) -
         changed = _config_changes(resume.meta.get("config", {}), cfg.to_dict())
         if changed and info.is_main:
             warnings.warn(f"resuming {resume.path} with a changed config ({', '.join(changed[:8])}); the "
-                          f"run will not match an uninterrupted one", stacklevel=2)
+                          f"run will not match an uninterrupted one", VoxelTTOWarning, stacklevel=2)
     elif cfg.model.init:
         from safetensors.torch import load_file
 
