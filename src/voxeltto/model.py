@@ -25,6 +25,7 @@ from voxeltto.core.geometry import Sim3
 from voxeltto.head.config import HeadConfig
 from voxeltto.head.decoder import DecodedGaussians
 from voxeltto.head.head import VoxelHead
+from voxeltto.head.lift import masked_depth
 from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
 from voxeltto.head.voxelize import Voxels
 from voxeltto.tto.config import TTOConfig
@@ -219,7 +220,7 @@ class VoxelTTO(nn.Module):
             raise ValueError(f"vfm_input must be 'cameras' or 'unposed', got {vfm_input!r}")
         feats = [p[0] for p, _ in out.feats]
         if lift_mask is not None:
-            depth = torch.where(lift_mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
+            depth = masked_depth(depth, lift_mask)
         h = self.head(feats, images, depth, out.depth_conf[0], cams)
         d = h.decoded
         return VoxelTTOOutput(out, cams, depth, sim, h.voxels, d.gaussians, d.voxel, d.child, h.pixel_feats)

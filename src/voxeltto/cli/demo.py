@@ -87,13 +87,14 @@ class GroundTruthDepthBackend:
         return self
 
     def optimize(self, images, cameras, steps, *, progress=True, depth_refine=None, masks=None):
+        from voxeltto.head.lift import masked_depth
         from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
         from voxeltto.pipeline import Prediction
 
         depth = self.depths.to(self.device)  # exact depth: no TTO
         cams_n, u2h = normalize_cameras(cameras, depth)
         if masks is not None:  # the masked-out pixels have no depth: not lifted
-            depth = torch.where(masks.to(depth.device), depth, torch.full_like(depth, float("nan")))
+            depth = masked_depth(depth, masks)
         conf = torch.full_like(depth, 2.0)  # DA3-style confidence (>= 1): uniform
         with torch.no_grad():
             out = self.model.run_vfm(images.to(self.device))[0]

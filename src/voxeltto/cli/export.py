@@ -100,7 +100,5 @@ def _filter(args: argparse.Namespace):
             crop = tuple(float(v) for v in args.crop.split(","))
         except ValueError:
             raise InputError(f"--crop must be six numbers x0,y0,z0,x1,y1,z1, got {args.crop!r}") from None
-        if len(crop) != 6:
-            raise InputError(f"--crop must be six numbers x0,y0,z0,x1,y1,z1, got {args.crop!r}")
     return ExportFilter(min_opacity=args.min_opacity, conf_percentile=args.conf_percentile,
                         max_gaussians=args.max_gaussians, crop=crop)

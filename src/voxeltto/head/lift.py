@@ -15,7 +15,14 @@ from torch import Tensor
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import backproject_depth, check_shape
 
-__all__ = ["PointCloud", "confidence_to_weight", "lift_points", "percentile_mask", "pixel_footprint"]
+__all__ = ["PointCloud", "confidence_to_weight", "lift_points", "masked_depth", "percentile_mask",
+           "pixel_footprint"]
+
+
+def masked_depth(depth: Tensor, keep: Tensor) -> Tensor:
+    """``depth`` with NaN where ``keep`` is False: such pixels have no valid depth, so they are not
+    lifted and take no part in fits that sample valid depth (the user's masks, a lift filter)."""
+    return torch.where(keep.to(depth.device), depth, torch.full_like(depth, float("nan")))
 
 MIN_WEIGHT = 1e-6
 

@@ -106,8 +106,8 @@ class ExportFilter:
         if self.crop is not None:
             c = self.crop
             if len(c) != 6 or not all(np.isfinite(c)) or not all(c[i] < c[i + 3] for i in range(3)):
-                raise InputError(f"crop must be x0,y0,z0,x1,y1,z1 with x0 < x1, y0 < y1, z0 < z1, got "
-                                 f"{','.join(map(str, c))}", param="crop")
+                raise InputError(f"crop must be six numbers x0,y0,z0,x1,y1,z1 with x0 < x1, y0 < y1, "
+                                 f"z0 < z1, got {','.join(map(str, c))}", param="crop")
 
     @property
     def active(self) -> bool:

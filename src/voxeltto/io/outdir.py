@@ -316,9 +316,7 @@ def claim_output_dir(path: str | Path, *, command: str, inputs: Iterable[str | P
     if not ours:
         try:
             target.mkdir(parents=True, exist_ok=True)
-            doc = {"voxeltto_output": 1, "voxeltto": __version__, "command": command, "live": True,
-                   "files": []}
-            atomic_write_text(target / MANIFEST, json.dumps(doc, indent=1) + "\n")
+            _write_manifest(target, [], command, live=True)
         except OSError as e:
             raise write_failed(target, e) from e
     return ours
@@ -362,10 +360,15 @@ def register_output(path: str | Path) -> None:
     _write_manifest(p.parent, sorted(set(data["files"]) | new), data.get("command"))
 
 
-def _write_manifest(folder: Path, files: list[str], command: str | None = None) -> None:
-    doc = {"voxeltto_output": 1, "voxeltto": __version__, "files": files}
+def _write_manifest(folder: Path, files: list[str], command: str | None = None, *,
+                    live: bool = False) -> None:
+    """The manifest: the files written, the command that wrote them; ``live``: a working folder the
+    command writes as it goes (:func:`claim_output_dir`)."""
+    doc: dict = {"voxeltto_output": 1, "voxeltto": __version__, "files": files}
     if command:
         doc["command"] = command
+    if live:
+        doc["live"] = True
     atomic_write_text(folder / MANIFEST, json.dumps(doc, indent=1) + "\n")
 
 

@@ -45,7 +45,7 @@ from voxeltto.core import Cameras, Sim3
 from voxeltto.core.distributed import DistInfo, all_gather_object, gather_object
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import backproject_depth, robust_sim3
-from voxeltto.head.lift import lift_points
+from voxeltto.head.lift import lift_points, masked_depth
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.head.tiling import decode_chunked, refine_tiled
 from voxeltto.head.voxelize import VoxelAccumulator
@@ -133,7 +133,7 @@ def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int
             out, cams, depth, _ = model.run_vfm(imgs)
         conf = out.depth_conf[0]
         if masks is not None:
-            depth = torch.where(masks[idx].to(depth.device), depth, torch.full_like(depth, float("nan")))
+            depth = masked_depth(depth, masks[idx])
     else:  # TTO only: the depth is prepared for the lift over all views at once (_posed_lift)
         sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
         res = run_tto(model.vfm, imgs, sub, cfg=_tto_only(backend.tto_config(steps, progress=False)),

@@ -22,6 +22,7 @@ from torch import Tensor
 
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import Sim3
+from voxeltto.head.lift import masked_depth
 from voxeltto.vfm.lora import (
     LoRAAdapters,
     add_lora,
@@ -90,7 +91,7 @@ class TTOResult:
         cams, depth = self.lift_inputs()
         u2h = self.user_to_head if user_to_head is None else user_to_head
         if self.lift_mask is not None:
-            depth = torch.where(self.lift_mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
+            depth = masked_depth(depth, self.lift_mask)
         return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
 
 
@@ -107,7 +108,7 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
     from .scale import fit_depth_scale, fit_view_scales
 
     if mask is not None:
-        res.depth_user = _masked(res.depth_user, mask)
+        res.depth_user = masked_depth(res.depth_user, mask)
     if gt is None or len(res.view_ids) < 2:
         return res
     ids = res.view_ids
@@ -155,11 +156,6 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
         log.info("free-space filter: %.1f%% of the pixels not lifted", 100 * res.free_space["dropped"])
     res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
     return res
-
-
-def _masked(depth: Tensor, mask: Tensor) -> Tensor:
-    """``depth`` with NaN (no depth: not lifted, no vote) where ``mask`` is False."""
-    return torch.where(mask.to(depth.device), depth, torch.full_like(depth, float("nan")))
 
 
 def pred_to_user_sim(pred_w2c: Tensor, gt_w2c: Tensor) -> tuple[Sim3, Sim3, Sim3]:
