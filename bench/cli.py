@@ -106,15 +106,18 @@ def bench_writes(n_views: int, h: int, w: int, n: int, repeat: int) -> list[str]
 
 
 def bench_viewer(n: int, repeat: int) -> list[str]:
-    from voxeltto.io.splat import gaussians_to_splat_bytes
-    from voxeltto.viewer import pack_gaussians
+    """The offline viewer page (Spark bundle inline, the scene inside as SPZ) against the scene's
+    PLY bytes, the file ``voxeltto view`` serves as it is."""
+    from voxeltto.viewer import scene_bytes, write_static_viewer
 
     g = random_gaussians(n)
-    t_v = median_time(lambda: pack_gaussians(g), repeat)
-    t_s = median_time(lambda: gaussians_to_splat_bytes(g, sort=False), repeat)
-    mb = len(pack_gaussians(g)) / 2**20
-    return [f"| viewer buffer, {n} Gaussians ({mb:.1f} MiB) | {t_v * 1e3:.0f} ms | .splat bytes "
-            f"{t_s * 1e3:.0f} ms | {t_v / t_s:.2f} |"]
+    root = Path(tempfile.mkdtemp())
+    t_v = median_time(lambda: write_static_viewer(root / "v.html", g), repeat)
+    t_p = median_time(lambda: scene_bytes(g, "ply"), repeat)
+    mb, ply_mb = (root / "v.html").stat().st_size / 2**20, len(scene_bytes(g, "ply")) / 2**20
+    shutil.rmtree(root, ignore_errors=True)
+    return [f"| viewer.html (SPZ inside, bundle 3 MB), {n} Gaussians ({mb:.1f} MiB) | {t_v * 1e3:.0f} ms | "
+            f"PLY bytes ({ply_mb:.1f} MiB) {t_p * 1e3:.0f} ms | {t_v / t_p:.2f} |"]
 
 
 def bench_video(frames: int, h: int, w: int, repeat: int) -> list[str]:

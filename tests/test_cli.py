@@ -243,6 +243,41 @@ def check_posed_outputs(out, scene, calls, stdout=None):
 def test_posed_transforms(scene, posed_run):
     check_posed_outputs(posed_run["out"], scene, posed_run["backend"].calls)
     assert (posed_run["out"] / "report.html").is_file()
+    assert 'src="viewer.html"' in (posed_run["out"] / "report.html").read_text()
+    s = json.loads((posed_run["out"] / "summary.json").read_text())
+    assert s["files"]["viewer"] == "viewer.html" and (posed_run["out"] / "viewer.html").is_file()
+
+
+@pytest.mark.skipif(__import__("voxeltto.viewer", fromlist=["find_chromium"]).find_chromium() is None,
+                    reason="headless Chromium not found: `apt-get install -y chromium` (Debian)")
+def test_viewer_still_matches_the_render_of_the_first_camera(posed_run, tmp_path, capsys):
+    """Spark's still of a written scene from its first input camera (served: the scene's own PLY;
+    offline: viewer.html, SPZ inside) against the project's R render of that camera at the same
+    size: > 22 dB (29.9 here, 23.8 on the demo scene, where the home view orbited by 3 degrees gives
+    20.9), so a wrong camera convention, scale or frame fails."""
+    from voxeltto.viewer import screenshot
+
+    out = posed_run["out"]
+    from voxeltto.pipeline.outputs import view_stem
+
+    first = view_stem(json.loads((out / "cameras.json").read_text())["frames"][0]["file_path"])
+    rc, _, err = run_cli(["render", "--scene", str(out), "--scale", "4", "--renderer", "R", "--quiet",
+                          "--out", str(tmp_path / "r")], capsys)
+    assert rc == 0, err
+    ref = np.asarray(Image.open(tmp_path / "r" / f"{first}.png").convert("RGB")).astype(float)
+    h, w = ref.shape[:2]
+    rc, _, err = run_cli(["view", "--scene", str(out), "--screenshot", str(tmp_path / "served.png"),
+                          "--size", f"{w}x{h}"], capsys)
+    assert rc == 0, err
+    offline = screenshot((out / "viewer.html").as_uri(), tmp_path / "offline.png", width=w, height=h)
+    shots = {"served": tmp_path / "served.png", "offline": offline}
+    for kind, path in shots.items():
+        a = np.asarray(Image.open(path).convert("RGB")).astype(float)
+        keep = np.ones((h, w), bool)
+        keep[:20, :120] = False  # the page's status line
+        keep[-20:] = False  # and its help line
+        psnr = 10 * math.log10(255**2 / float(((a - ref) ** 2)[keep].mean()))
+        assert psnr > 22, (kind, psnr)
 
 
 def test_posed_colmap(scene, oracle, tmp_path, capsys):
@@ -485,7 +520,7 @@ def test_view_static_page_and_missing_scene(posed_run, tmp_path, capsys):
     rc, _, err = run_cli(["view", "--scene", str(posed_run["out"]), "--html", str(page)], capsys)
     assert rc == 0, err
     text = page.read_text()
-    assert "window.VOXELTTO_EMBED" in text and f'"count": {len(posed_run["gaussians"])}' in text
+    assert "window.VOXELTTO_SCENE" in text and f'"count": {len(posed_run["gaussians"])}' in text
     fails_with(["view", "--scene", str(tmp_path / "nope")], capsys, "nope", "reconstruct")
     fails_with(["render", "--scene", str(tmp_path), "--out", str(tmp_path / "r")], capsys, "scene.ply",
                "voxeltto reconstruct")

@@ -129,3 +129,29 @@ def test_ctrl_c_at_random_moments(base, kind):
                 assert all(("interrupted after writing" in ln) for ln in lines if "interrupted" in ln), where
                 outcomes["written"] += 1
     assert outcomes["interrupted"] >= N_MOMENTS // 2, outcomes
+
+
+SWALLOWED = r"""
+import signal, time
+from voxeltto.core import interrupts
+interrupts.install("t")
+interrupts.running()
+class D:
+    def __del__(self):  # the handler's KeyboardInterrupt raised here cannot propagate
+        signal.raise_signal(signal.SIGINT)
+try:
+    D()
+    for _ in range(200):
+        time.sleep(0.01)
+    print("not interrupted")
+except KeyboardInterrupt:
+    print("interrupted", interrupts.requested())
+"""
+
+
+def test_an_interrupt_swallowed_as_unraisable_is_raised_again():
+    """Ctrl-C landing where Python cannot raise (a __del__, an at-fork callback: seen once in the
+    random-moment test, as an "Exception ignored" traceback) still interrupts, without a traceback."""
+    p = subprocess.run([sys.executable, "-c", SWALLOWED], capture_output=True, text=True, timeout=60)
+    assert p.stdout.strip() == "interrupted True", (p.stdout, p.stderr)
+    assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr

@@ -113,7 +113,7 @@ def test_write_reconstruction_layout_and_report_extra(tmp_path):
     files = write_reconstruction(rec, tmp_path, progress=False, report_extra=extra)
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == [".voxeltto-output.json", "cameras.json", "colmap", "conf", "depth", "renders",
-                     "report.html", "scene.ply", "summary.json"]  # the manifest: issue 21
+                     "report.html", "scene.ply", "summary.json", "viewer.html"]
     assert sorted(p.name for p in (tmp_path / "depth").iterdir()) == ["sub__v0.npy", "sub__v0.png",
                                                                       "sub__v1.npy", "sub__v1.png"]
     np.testing.assert_array_equal(np.load(tmp_path / "depth" / "sub__v1.npy"), rec.depth[1].numpy())
@@ -122,7 +122,12 @@ def test_write_reconstruction_layout_and_report_extra(tmp_path):
     p = _Collect()
     p.feed(text)
     assert len(p.srcs) == 3 * 2 + 2
-    assert files["scene"] == str(tmp_path / "scene.ply")
+    # the report's only references: the offline viewer page beside it (a frame and a link)
+    assert p.links == ["viewer.html", "iframe", "viewer.html"], p.links
+    v = _Collect()
+    v.feed((tmp_path / "viewer.html").read_text())
+    assert v.links == ["script", "script"] and not v.srcs  # scene and bundle inline: nothing fetched
+    assert files["scene"] == str(tmp_path / "scene.ply") and files["viewer"] == str(tmp_path / "viewer.html")
 
 
 def test_write_reconstruction_failure_leaves_previous_outputs(tmp_path):

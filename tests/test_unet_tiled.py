@@ -21,6 +21,7 @@ from voxeltto.head.tiling import (
     decode_chunked,
     iter_tiles,
     plan_tile_size,
+    refine_decode_tiled,
     refine_tiled,
     run_tiled,
     run_unet_tiled,
@@ -202,6 +203,27 @@ def test_refine_tiled_and_decode_chunked_equal_the_head():
     for name in ("means", "quats", "scales", "opacities", "sh"):
         a, b = getattr(d.gaussians, name), getattr(d_ref.gaussians, name)
         assert a.shape == b.shape and float((a - b).abs().max()) <= 1e-5, name
+
+
+def test_refine_decode_tiled_equals_the_untiled_head():
+    """U-Net and decoder fused per tile: the untiled Gaussians, voxel-major, each voxel's rows in place."""
+    head, v = _head_and_voxels()
+    with torch.no_grad():
+        ref = head.decode(head.refine(v), v)
+        same = refine_decode_tiled(head, v)  # no budget: the untiled call
+        budget = len(v) // 3
+        s = plan_tile_size(v.coords, budget, halo=unet_halo(head.unet), align=2)
+        assert s is not None and len(list(iter_tiles(v.coords, s, 8))) > 2
+        tiled = refine_decode_tiled(head, v, max_voxels=budget)
+        small = refine_decode_tiled(head, v, tile_size=8)
+    for name in ("means", "quats", "scales", "opacities", "sh"):
+        assert torch.equal(getattr(same.gaussians, name), getattr(ref.gaussians, name)), name
+    for d in (tiled, small):
+        assert torch.equal(d.voxel, ref.voxel) and torch.equal(d.child, ref.child)
+        for name in ("means", "quats", "scales", "opacities", "sh"):
+            a, b = getattr(d.gaussians, name), getattr(ref.gaussians, name)
+            tol = 1e-4 * (1 + float(b.abs().max()))
+            assert a.shape == b.shape and float((a - b).abs().max()) <= tol, name
 
 
 def test_global_normalisation_is_refused():

@@ -226,6 +226,6 @@ def run(args: argparse.Namespace) -> int:
     print("\ntime per stage (s):")
     for name, t in stage_times.items():
         print(f"  {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
-    print(f"\nwrote {out}/ (per run: scene.ply, cameras.json, renders/, depth/, report.html; "
+    print(f"\nwrote {out}/ (per run: scene.ply, cameras.json, renders/, depth/, report.html, viewer.html; "
           f"demo_summary.json, demo_table.md) in {summary['total_s']:.1f} s")
     return 0

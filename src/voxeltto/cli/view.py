@@ -1,4 +1,4 @@
-"""``voxeltto view``: the scene in a browser (a static WebGL splat page served from localhost)."""
+"""``voxeltto view``: the scene in a browser, drawn by Spark (vendored; :mod:`voxeltto.viewer`)."""
 
 from __future__ import annotations
 
@@ -8,22 +8,27 @@ import time
 EXAMPLES = """examples:
   voxeltto view --scene out/                   # prints the URL and opens the default browser
   voxeltto view --scene out/ --port 8080 --no-browser
-  voxeltto view --scene out/ --html out/viewer.html      # one offline file, no server
+  voxeltto view --scene out/ --html out/viewer.html      # one offline file (scene inside as SPZ)
+  voxeltto view --scene out/ --html v.html --embed ply   # ... with the scene's PLY, lossless
   voxeltto view --scene out/ --screenshot still.png      # headless Chromium still (needs chromium)
 """
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    p = sub.add_parser("view", help="view a scene in the browser (WebGL splats)",
-                       description="Serve a small WebGL splat viewer of the scene on localhost (drag to "
-                                   "orbit, shift-drag to pan, wheel to zoom, r to reset to the first "
-                                   "input camera).",
+    p = sub.add_parser("view", help="view a scene in the browser (Spark splat renderer, SH colour)",
+                       description="Serve a viewer of the scene on localhost: the scene's own PLY drawn "
+                                   "by Spark (three.js), view-dependent colour included (drag to orbit, "
+                                   "shift-drag to pan, wheel to zoom, r to reset to the first input "
+                                   "camera).",
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", required=True, metavar="DIR", help="a reconstruct --out folder")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=0, help="port 1..65535 (default 0: any free one)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument("--html", metavar="FILE", help="write a self-contained viewer page instead of serving")
+    p.add_argument("--embed", choices=("spz", "ply"), default="spz",
+                   help="the scene file inside --html: spz (about 1/10 of the PLY, >= 40 dB) or ply "
+                        "(lossless; default spz)")
     p.add_argument("--screenshot", metavar="PNG", help="save a headless-Chromium still and exit")
     p.add_argument("--size", default="960x640",
                    help="screenshot size WxH, at least 320x200 (default 960x640)")
@@ -45,8 +50,9 @@ def run(args: argparse.Namespace) -> int:
     if args.screenshot:
         check_output_file(args.screenshot, inputs=inputs, what="--screenshot", suffixes=(".png",))
     g, cams, _ = load_scene(scene)
+    ply_bytes = (scene / "scene.ply").read_bytes()  # served as it is: the scene's own file
     if args.html:
-        print(f"wrote {write_static_viewer(args.html, g, cams)}")
+        print(f"wrote {write_static_viewer(args.html, g, cams, fmt=args.embed)}")
         return 0
     if args.screenshot:
         try:
@@ -56,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         if w < 320 or h < 200:
             # headless Chromium clamps smaller windows and the still comes out empty
             raise InputError(f"--size {args.size} is too small for a headless still; use at least 320x200")
-        srv, url = serve_in_thread(g, cams, host=args.host, port=args.port)
+        srv, url = serve_in_thread(g, cams, host=args.host, port=args.port, data=ply_bytes)
         try:
             print(f"wrote {screenshot(url, args.screenshot, width=w, height=h)}")
         finally:
@@ -64,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
             srv.server_close()
         return 0
     try:
-        srv = make_server(g, cams, host=args.host, port=args.port)
+        srv = make_server(g, cams, host=args.host, port=args.port, data=ply_bytes)
     except OSError as e:  # port taken, privileged, or an address this machine does not have
         raise InputError(f"cannot serve on {args.host}:{args.port}: {e.strerror or e}; pass another --port "
                          "(or none: any free one) or --host") from None

@@ -20,6 +20,11 @@ arrived, so that an exception an interrupt provoked inside a library (a ``System
 compiled kernel, a ``RecursionError`` out of a half-finished import) is reported as the interrupt
 it is.
 
+A ``KeyboardInterrupt`` raised where Python cannot propagate it (inside an at-fork callback, a
+``__del__``, a weakref callback) is swallowed and reported as an "Exception ignored" traceback;
+the hook that :func:`install` sets for those sends the signal once more, from a helper thread
+after the hook has returned, so that it is raised at the main thread's next ordinary step.
+
 The state is per process; :func:`install` starts it afresh and returns a function that restores
 the previous handlers (for callers that run commands in process, such as the tests).
 """
@@ -49,6 +54,7 @@ class _State:
         self.held: int | None = None  # a signal held by critical()
         self.depth = 0  # nesting of critical()
         self.written: list[Path] = []
+        self.redelivered = 0  # signals sent again after being swallowed (_unraisable)
 
 
 _state = _State()
@@ -69,6 +75,26 @@ def _handler(signum, frame) -> None:
     raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
+def _unraisable(info) -> None:
+    """``sys.unraisablehook``: our own interrupt, swallowed where it could not propagate, is sent
+    again (at most 3 times) to the main thread by a helper thread once this hook has returned
+    (50 ms later), so that the handler raises it at an ordinary step; anything else goes to the
+    previous hook."""
+    st = _state
+    if isinstance(info.exc_value, KeyboardInterrupt) and st.requested is not None and st.redelivered < 3:
+        signum, st.requested = st.requested, None
+        st.redelivered += 1
+        main = threading.main_thread().ident
+        t = threading.Timer(0.05, signal.pthread_kill, (main, signum))
+        t.daemon = True
+        t.start()
+        return
+    _previous_unraisable(info)
+
+
+_previous_unraisable = sys.unraisablehook
+
+
 def install(name: str = "voxeltto") -> Callable[[], None]:
     """Install the handler for SIGINT and SIGTERM in the starting phase; returns the undo.
 
@@ -78,12 +104,17 @@ def install(name: str = "voxeltto") -> Callable[[], None]:
     _state.name = name
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
+    global _previous_unraisable
     old = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    if sys.unraisablehook is not _unraisable:
+        _previous_unraisable = sys.unraisablehook
+    old_hook, sys.unraisablehook = _previous_unraisable, _unraisable
     _state.phase = "starting"
 
     def undo() -> None:
         for s, h in old.items():
             signal.signal(s, h)
+        sys.unraisablehook = old_hook
         _state.phase = "off"
 
     return undo

@@ -58,8 +58,8 @@ from .unet import SparseUNet
 from .voxelize import Voxels
 
 __all__ = [
-    "Tile", "decode_chunked", "iter_tiles", "plan_tile_size", "refine_tiled", "run_tiled",
-    "run_unet_tiled", "tile_voxel_counts", "unet_alignment", "unet_halo", "unet_reach",
+    "Tile", "decode_chunked", "iter_tiles", "plan_tile_size", "refine_decode_tiled", "refine_tiled",
+    "run_tiled", "run_unet_tiled", "tile_voxel_counts", "unet_alignment", "unet_halo", "unet_reach",
 ]
 
 
@@ -341,10 +341,59 @@ def refine_tiled(head: VoxelHead, voxels: Voxels, *, max_voxels: int | None = No
     levels = max(8, head.unet.levels)
     x = SparseTensor.from_coords(voxel_inputs(voxels), voxels.coords, backend=head.cfg.unet.backend,
                                  levels=levels)
+    tile_size = _plan(head, x.coords, max_voxels, tile_size)
+    return run_unet_tiled(head.unet, x, tile_size, levels=levels).feats
+
+
+def _plan(head: VoxelHead, coords: Tensor, max_voxels: int | None, tile_size: int | None) -> int | None:
     if tile_size is None and max_voxels is not None:
         al = unet_alignment(head.unet)
-        tile_size = plan_tile_size(x.coords, max_voxels, halo=unet_halo(head.unet), align=al)
-    return run_unet_tiled(head.unet, x, tile_size, levels=levels).feats
+        tile_size = plan_tile_size(coords, max_voxels, halo=unet_halo(head.unet), align=al)
+    return tile_size
+
+
+def refine_decode_tiled(head: VoxelHead, voxels: Voxels, *, max_voxels: int | None = None,
+                        tile_size: int | None = None) -> DecodedGaussians:
+    """``head.decode(head.refine(voxels), voxels)`` under a voxel budget, tile by tile: each tile's
+    own voxels are decoded as soon as its U-Net run ends, so what the whole grid holds at once is
+    its decoded Gaussians (n per voxel, written into place), never its (V, C) U-Net features nor
+    a whole-grid U-Net run. The same Gaussians in the same voxel-major order (rows v n .. v n + n - 1
+    of voxel v) as the untiled call, up to the float rounding of :func:`run_tiled`; one tile (or no
+    budget) is the untiled call itself. Tiles as :func:`refine_tiled`."""
+    levels = max(8, head.unet.levels)
+    tile_size = _plan(head, voxels.coords, max_voxels, tile_size)
+    if tile_size is None:
+        return head.decode(head.refine(voxels), voxels)
+    _check_no_global_ops(head.unet)
+    halo = unet_halo(head.unet, tile_size)
+    tiles = list(iter_tiles(voxels.coords, tile_size, halo))
+    if len(tiles) == 1:
+        return head.decode(head.refine(voxels), voxels)
+    inputs = voxel_inputs(voxels)
+    V, n = len(voxels), head.decoder.cfg.gaussians_per_voxel
+    fields = ("means", "quats", "scales", "opacities", "sh")
+    out: dict[str, Tensor] = {}
+    voxel = torch.empty(V * n, dtype=torch.long, device=inputs.device)
+    child = torch.empty(V * n, dtype=torch.long, device=inputs.device)
+    for tile in tiles:
+        sub = SparseTensor.from_coords(inputs[tile.members], voxels.coords[tile.members],
+                                       backend=head.cfg.unet.backend, levels=levels)
+        feats = head.unet(sub).feats[tile.own_pos]
+        del sub
+        own = tile.own
+        fp = None if voxels.footprint is None else voxels.footprint[own]
+        d = head.decoder(feats, voxels.centers[own], voxels.colors[own], voxels.voxel_size, fp)
+        del feats
+        rows = (own[d.voxel] * n + d.child)  # where each decoded row goes in the untiled order
+        for f in fields:
+            t = getattr(d.gaussians, f)
+            if f not in out:
+                out[f] = torch.empty((V * n, *t.shape[1:]), dtype=t.dtype, device=t.device)
+            out[f].index_copy_(0, rows, t)
+        voxel.index_copy_(0, rows, own[d.voxel])
+        child.index_copy_(0, rows, d.child)
+        del d
+    return DecodedGaussians(Gaussians(**out), voxel, child)
 
 
 def decode_chunked(decoder: SelfSplittingDecoder, feats: Tensor, voxels: Voxels,

@@ -10,7 +10,9 @@ exactly once, by the first window that holds it, into one streaming
 :class:`~voxeltto.head.voxelize.VoxelAccumulator`: the fused grid holds the same points a single
 pass over all views would lift with the same depths and cameras (the accumulator is
 order-independent). The sparse U-Net and the decoder then run once on the fused grid, spatially
-tiled when it exceeds ``max_voxels`` (:func:`voxeltto.head.tiling.refine_tiled`).
+tiled when it exceeds ``max_voxels``, each tile decoded as soon as its U-Net run ends
+(:func:`voxeltto.head.tiling.refine_decode_tiled`: only the decoded Gaussians of the whole grid
+are held at once).
 
 Frames.
 * Unposed: window 0's predicted frame (its first view = identity, DA3's scale), as a single pass.
@@ -47,7 +49,7 @@ from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import backproject_depth, robust_sim3
 from voxeltto.head.lift import lift_points, masked_depth
 from voxeltto.head.normalize import gaussians_to_user
-from voxeltto.head.tiling import decode_chunked, refine_tiled
+from voxeltto.head.tiling import refine_decode_tiled
 from voxeltto.head.voxelize import VoxelAccumulator
 from voxeltto.tto import run_tto
 from voxeltto.tto.align import first_camera_frame
@@ -342,8 +344,7 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     if len(voxels) == 0:
         raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
     with torch.no_grad():
-        feats = refine_tiled(model.head, voxels, max_voxels=max_voxels)
-        decoded = decode_chunked(model.head.decoder, feats, voxels, max_voxels)
+        decoded = refine_decode_tiled(model.head, voxels, max_voxels=max_voxels)
     head_cams = Cameras(w2c_all, K_all, H, W)
     if u2h is None:  # unposed: the head frame is window 0's frame, the output frame
         g, cams_out, depth_out = decoded.gaussians, head_cams, depth_all

@@ -107,13 +107,16 @@ def build_report(summary: Mapping[str, Any], *, title: str = "VoxelTTO reconstru
                  inputs: Tensor | None = None, renders: Tensor | None = None,
                  depths: Tensor | Sequence | None = None, names: Sequence[str] | None = None,
                  test_gt: Tensor | None = None, test_renders: Tensor | None = None,
-                 test_names: Sequence[str] | None = None, metrics: Mapping[str, Any] | None = None) -> str:
+                 test_names: Sequence[str] | None = None, metrics: Mapping[str, Any] | None = None,
+                 viewer: str | None = None) -> str:
     """The report page as a string.
 
     summary: the run's ``summary.json`` content (timings_s, counts, tto, ...); inputs / renders:
     (N, 3, H, W) in [0, 1]; depths: (N, H, W) raw depth (colourised here) or uint8 images;
     test_gt / test_renders: held-back views and their renders; metrics: a flat or nested mapping
-    (e.g. ``{"input views": {"PSNR": 27.1}, "test views": {...}}``).
+    (e.g. ``{"input views": {"PSNR": 27.1}, "test views": {...}}``); viewer: the name of the
+    offline viewer page beside the report (:func:`voxeltto.viewer.write_static_viewer`), shown in a
+    frame (a page beside it, so the report itself stays small and opens as fast as before).
     """
     names = list(names or [])
     parts = [f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}"
@@ -133,6 +136,12 @@ def build_report(summary: Mapping[str, Any], *, title: str = "VoxelTTO reconstru
         parts.append("<h2>Counts</h2>" + _table(summary["counts"]))
     if summary.get("timings_s"):
         parts.append("<h2>Time per stage (s)</h2>" + _table(summary["timings_s"], ("stage", "seconds")))
+    if viewer:
+        src = html.escape(viewer, quote=True)
+        style = "width:100%;max-width:960px;height:540px;border:0;background:#141414"
+        parts.append(f'<h2>Scene</h2><iframe src="{src}" title="scene viewer" style="{style}"></iframe>'
+                     f'<p><a href="{src}">open the viewer in its own window</a> (drag: orbit, shift+drag: '
+                     'pan, wheel: zoom, r: reset)</p>')
     parts.append(_grid("Input views", inputs, names))
     parts.append(_grid("Renders of the input views", renders, names))
     parts.append(_grid("Depth", depths, names, depth=True))

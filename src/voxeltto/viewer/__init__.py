@@ -1,8 +1,15 @@
-"""Browser viewer: a static WebGL2 splat page served from localhost (see :mod:`.page`)."""
+"""Browser viewer: the scene drawn by Spark (vendored), served from localhost or as one offline page."""
 
-from .headless import find_chromium, screenshot
-from .pack import FLOATS_PER_SPLAT, pack_gaussians, unpack_splats
-from .server import make_server, scene_meta, serve_in_thread, write_static_viewer
+from .headless import ViewerError, find_chromium, screenshot
+from .page import viewer_page
+from .server import (
+    VIEWER_FORMATS,
+    make_server,
+    scene_bytes,
+    scene_meta,
+    serve_in_thread,
+    write_static_viewer,
+)
 
-__all__ = ["FLOATS_PER_SPLAT", "find_chromium", "make_server", "pack_gaussians", "scene_meta", "screenshot",
-           "serve_in_thread", "unpack_splats", "write_static_viewer"]
+__all__ = ["VIEWER_FORMATS", "ViewerError", "find_chromium", "make_server", "scene_bytes", "scene_meta",
+           "screenshot", "serve_in_thread", "viewer_page", "write_static_viewer"]

@@ -1,10 +1,17 @@
-"""Serve the viewer page for one scene from localhost, or write it as one offline HTML file."""
+"""Serve the viewer page for one scene from localhost, or write it as one offline HTML file.
+
+Served: ``/`` (the page), ``/viewer.bundle.js``, ``/scene.json`` (:func:`scene_meta`) and the scene
+file it names (``scene.ply``: the scene's own PLY bytes when given, else the Gaussians written as
+PLY). Offline: the page with the bundle inline and the scene embedded as SPZ (about a tenth of the
+PLY's size; PSNR of the round trip in BENCHMARKS.md) or PLY.
+"""
 
 from __future__ import annotations
 
 import base64
 import ipaddress
 import json
+import tempfile
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -15,21 +22,26 @@ from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import InputError
 from voxeltto.io.atomic import atomic_write_text
 
-from .pack import FLOATS_PER_SPLAT, pack_gaussians
-from .page import PAGE_HTML
+from .page import BUNDLE_NAME, bundle_js, viewer_page
 
-__all__ = ["scene_meta", "make_server", "serve_in_thread", "write_static_viewer"]
+__all__ = ["VIEWER_FORMATS", "make_server", "scene_bytes", "scene_meta", "serve_in_thread",
+           "write_static_viewer"]
+
+VIEWER_FORMATS = ("ply", "spz")  # what the page hands to Spark
 
 
-def scene_meta(g: Gaussians, camera: Cameras | None = None, *, count: int | None = None) -> dict:
-    """The page's ``scene.json``: splat count, robust centre and radius, optional first camera."""
+def scene_meta(g: Gaussians, camera: Cameras | None = None, *, fmt: str = "ply") -> dict:
+    """The page's ``scene.json``: splat count, robust centre and radius, the scene file's name and
+    type, and the first camera (OpenCV world-to-camera rotation, centre, pixel focal) if given."""
     m = g.means.detach().to("cpu", torch.float64)
     if len(m) == 0:
         raise InputError("the scene has no Gaussians to view")
+    if not bool((g.opacities.detach() >= 1.0 / 255.0).any()):
+        raise InputError("every Gaussian is fully transparent (opacity < 1/255): nothing to view")
     centre = m.median(dim=0).values
     radius = float((m - centre).norm(dim=-1).quantile(0.9)) if len(m) > 1 else 1.0
-    meta = {"count": int(count if count is not None else len(m)), "center": centre.tolist(),
-            "radius": max(radius, 1e-6), "camera": None}
+    meta = {"count": len(m), "center": centre.tolist(), "radius": max(radius, 1e-6), "camera": None,
+            "file": f"scene.{fmt}", "type": fmt}
     if camera is not None:
         c = camera[0].to("cpu", torch.float64)
         meta["camera"] = {"R": c.R[0].tolist(), "center": c.centers[0].tolist(), "fy": float(c.fy[0]),
@@ -37,12 +49,18 @@ def scene_meta(g: Gaussians, camera: Cameras | None = None, *, count: int | None
     return meta
 
 
-def _payload(g: Gaussians, camera: Cameras | None) -> tuple[dict, bytes]:
-    data = pack_gaussians(g)
-    n = len(data) // (4 * FLOATS_PER_SPLAT)
-    if n == 0:
-        raise InputError("every Gaussian is fully transparent (opacity < 1/255): nothing to view")
-    return scene_meta(g, camera, count=n), data
+def scene_bytes(g: Gaussians, fmt: str = "ply") -> bytes:
+    """The Gaussians as a file the page loads: a reference-layout PLY or SPZ."""
+    if fmt == "spz":
+        from voxeltto.io.spz import gaussians_to_spz_bytes
+
+        return gaussians_to_spz_bytes(g)
+    if fmt != "ply":
+        raise InputError(f"viewer scene format must be one of {VIEWER_FORMATS}, got {fmt!r}")
+    from voxeltto.io.ply import write_ply
+
+    with tempfile.TemporaryDirectory(prefix="voxeltto-view-") as d:
+        return write_ply(Path(d) / "scene.ply", g).read_bytes()
 
 
 _LOCAL_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -74,14 +92,17 @@ def host_allowed(header: str | None, bound: str, port: int) -> bool:
 
 
 def make_server(g: Gaussians, camera: Cameras | None = None, *, host: str = "127.0.0.1",
-                port: int = 0) -> ThreadingHTTPServer:
-    """An HTTP server (not started) for ``/``, ``/scene.json`` and ``/scene.bin``; port 0 picks one."""
-    meta, data = _payload(g, camera)
+                port: int = 0, data: bytes | None = None) -> ThreadingHTTPServer:
+    """An HTTP server (not started) for the page, its bundle, ``scene.json`` and ``scene.ply``;
+    ``data``: the scene's own PLY file (else ``g`` is written as one); port 0 picks one."""
+    meta = scene_meta(g, camera, fmt="ply")
+    page = viewer_page(inline_bundle=False).encode("utf-8")
     routes = {
-        "/": ("text/html; charset=utf-8", PAGE_HTML.encode("utf-8")),
-        "/index.html": ("text/html; charset=utf-8", PAGE_HTML.encode("utf-8")),
+        "/": ("text/html; charset=utf-8", page),
+        "/index.html": ("text/html; charset=utf-8", page),
+        f"/{BUNDLE_NAME}": ("text/javascript; charset=utf-8", bundle_js().encode("utf-8")),
         "/scene.json": ("application/json", json.dumps(meta).encode("utf-8")),
-        "/scene.bin": ("application/octet-stream", data),
+        "/" + meta["file"]: ("application/octet-stream", data if data is not None else scene_bytes(g, "ply")),
     }
 
     class Handler(BaseHTTPRequestHandler):
@@ -116,11 +137,12 @@ def serve_in_thread(g: Gaussians, camera: Cameras | None = None, **kw) -> tuple[
     return srv, f"http://{host}:{port}/"
 
 
-def write_static_viewer(path: str | Path, g: Gaussians, camera: Cameras | None = None) -> Path:
-    """One self-contained HTML file (scene embedded as base64) that opens offline."""
-    meta, data = _payload(g, camera)
-    embed = "window.VOXELTTO_EMBED = " + json.dumps(
-        {"meta": meta, "data": base64.b64encode(data).decode("ascii")}) + ";"
+def write_static_viewer(path: str | Path, g: Gaussians, camera: Cameras | None = None, *,
+                        fmt: str = "spz") -> Path:
+    """One self-contained HTML file (bundle inline, scene embedded as base64 ``fmt``) that opens
+    offline, from the file system."""
+    meta = scene_meta(g, camera, fmt=fmt)
+    embed = {"meta": meta, "data": base64.b64encode(scene_bytes(g, fmt)).decode("ascii")}
     path = Path(path)
-    atomic_write_text(path, PAGE_HTML.replace("/*__EMBED__*/", embed, 1))
+    atomic_write_text(path, viewer_page(embed=embed))
     return path
