@@ -243,7 +243,9 @@ def plan_tile_size(coords: Tensor, max_voxels: int, *, halo: int, align: int = 1
     """The tile size for a voxel budget: None when all V voxels fit in one run (V <= max_voxels),
     else the largest S found, a multiple of ``align`` and at least ``halo``, for which every tile
     plus its halo holds at most ``max_voxels`` voxels (:func:`tile_voxel_counts`; a binary search
-    over S, every returned S checked). Memory of a sparse U-Net run grows with its voxel count,
+    over S, every returned S checked; counted 32 k voxels at a time: with the default chunk, the
+    candidate arrays of a 0.8 M-voxel grid took ~1 GB, more than the tiled run itself). Memory of
+    a sparse U-Net run grows with its voxel count,
     so the budget bounds the peak of each tile's run. Raises ``ValueError`` when even the smallest
     such tile exceeds the budget (then the halo alone holds too many voxels: raise the budget).
     """
@@ -258,8 +260,8 @@ def plan_tile_size(coords: Tensor, max_voxels: int, *, halo: int, align: int = 1
     m_lo = max(1, -(-halo // align))
     m_hi = max(m_lo, -(-ext // align))
 
-    def peak(m: int) -> int:
-        return int(tile_voxel_counts(coords, m * align, halo)[1].max())
+    def peak(m: int) -> int:  # 32 k voxels a chunk: its (voxel, tile) candidates stay ~100 MB
+        return int(tile_voxel_counts(coords, m * align, halo, chunk=1 << 15)[1].max())
 
     if peak(m_lo) > max_voxels:
         raise ValueError(
