@@ -83,7 +83,7 @@ def test_meta_and_refusals():
 
 def test_server_routes():
     g, cam = two_splats()
-    own = scene_bytes(g, "ply") + b""  # what a scene folder holds
+    own = scene_bytes(g, "ply")  # what a scene folder holds
     srv, url = serve_in_thread(g, cam, data=own)
     try:
         meta = json.loads(urllib.request.urlopen(url + "scene.json", timeout=10).read())

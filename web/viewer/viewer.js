@@ -96,7 +96,7 @@ async function main() {
   const radius = Math.max(meta.radius, 1e-6);
   const camera = new PerspectiveCamera(50, 1, 1e-3 * radius, 1e3 * radius);
   let view = homeView(meta);
-  let dirty = true, frames = 0;
+  let dirty = true;
 
   function place() {
     const w = canvas.clientWidth | 0, h = canvas.clientHeight | 0;

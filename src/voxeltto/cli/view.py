@@ -50,10 +50,10 @@ def run(args: argparse.Namespace) -> int:
     if args.screenshot:
         check_output_file(args.screenshot, inputs=inputs, what="--screenshot", suffixes=(".png",))
     g, cams, _ = load_scene(scene)
-    ply_bytes = (scene / "scene.ply").read_bytes()  # served as it is: the scene's own file
     if args.html:
         print(f"wrote {write_static_viewer(args.html, g, cams, fmt=args.embed)}")
         return 0
+    ply_bytes = (scene / "scene.ply").read_bytes()  # served as it is: the scene's own file
     if args.screenshot:
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))

@@ -29,7 +29,7 @@ from voxeltto.io.media import colorize_depth, save_png
 from voxeltto.io.outdir import staged_output
 from voxeltto.io.ply import read_ply, write_ply
 from voxeltto.report import write_report
-from voxeltto.viewer import write_static_viewer
+from voxeltto.viewer import viewable, write_static_viewer
 
 from .backend import say
 from .run import Reconstruction
@@ -113,7 +113,7 @@ def write_outputs(rec: Reconstruction, folder: Path, *, report: bool = True, pro
     if report:
         kw = {"inputs": rec.views.images, "renders": rec.renders, "depths": rec.depth,
               "names": list(rec.views.names), **(report_extra or {})}
-        if bool((rec.gaussians.opacities >= 1.0 / 255.0).any()):  # else there is nothing to view
+        if viewable(rec.gaussians):  # else there is nothing to view
             write_static_viewer(stage / "viewer.html", rec.gaussians, rec.cameras)
             files["viewer"] = kw["viewer"] = "viewer.html"
         write_report(stage / "report.html", rec.summary, **kw)

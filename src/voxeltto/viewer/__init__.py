@@ -8,8 +8,9 @@ from .server import (
     scene_bytes,
     scene_meta,
     serve_in_thread,
+    viewable,
     write_static_viewer,
 )
 
 __all__ = ["VIEWER_FORMATS", "ViewerError", "find_chromium", "make_server", "scene_bytes", "scene_meta",
-           "screenshot", "serve_in_thread", "viewer_page", "write_static_viewer"]
+           "screenshot", "serve_in_thread", "viewable", "viewer_page", "write_static_viewer"]

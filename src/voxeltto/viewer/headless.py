@@ -13,6 +13,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import select
 import shutil
 import subprocess
 import tempfile
@@ -70,8 +71,6 @@ class _Pipe:
                 return reply.get("result", {})
 
     def _read(self, deadline: float | None) -> dict[str, Any]:
-        import select
-
         while b"\0" not in self.buf:
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:

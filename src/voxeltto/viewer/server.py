@@ -24,10 +24,15 @@ from voxeltto.io.atomic import atomic_write_text
 
 from .page import BUNDLE_NAME, bundle_js, viewer_page
 
-__all__ = ["VIEWER_FORMATS", "make_server", "scene_bytes", "scene_meta", "serve_in_thread",
+__all__ = ["VIEWER_FORMATS", "make_server", "scene_bytes", "scene_meta", "serve_in_thread", "viewable",
            "write_static_viewer"]
 
 VIEWER_FORMATS = ("ply", "spz")  # what the page hands to Spark
+
+
+def viewable(g: Gaussians) -> bool:
+    """Whether any Gaussian is visible at all (opacity >= 1/255, the viewer's cut-off)."""
+    return bool((g.opacities.detach() >= 1.0 / 255.0).any())
 
 
 def scene_meta(g: Gaussians, camera: Cameras | None = None, *, fmt: str = "ply") -> dict:
@@ -36,7 +41,7 @@ def scene_meta(g: Gaussians, camera: Cameras | None = None, *, fmt: str = "ply")
     m = g.means.detach().to("cpu", torch.float64)
     if len(m) == 0:
         raise InputError("the scene has no Gaussians to view")
-    if not bool((g.opacities.detach() >= 1.0 / 255.0).any()):
+    if not viewable(g):
         raise InputError("every Gaussian is fully transparent (opacity < 1/255): nothing to view")
     centre = m.median(dim=0).values
     radius = float((m - centre).norm(dim=-1).quantile(0.9)) if len(m) > 1 else 1.0
