@@ -26,6 +26,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("tto",),
     ("model", "build"),
     ("metrics",),
+    ("refine",),
     ("report", "viewer"),
     ("pipeline",),
     ("train",),
