@@ -30,7 +30,7 @@ from voxeltto.core import interrupts
 from voxeltto.core.errors import UserError, VoxelTTOWarning
 
 # Sub-command modules, in the order ``--help`` lists them.
-COMMANDS = ["demo", "reconstruct", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
+COMMANDS = ["demo", "reconstruct", "refine_cmd", "render_cmd", "info", "export", "view", "train", "eval_cmd"]
 
 EXIT_USER, EXIT_BUG, EXIT_INTERRUPTED = 2, 1, 130
 # an OSError with one of these that no command turned into a message of its own: a full disk, a
@@ -91,7 +91,7 @@ _default_showwarning = warnings.showwarning
 
 def _command_name(argv: list[str]) -> str:
     cmd = next((a for a in argv if not a.startswith("-")), None)
-    names = {"render_cmd": "render", "eval_cmd": "eval"}
+    names = {"render_cmd": "render", "eval_cmd": "eval", "refine_cmd": "refine"}
     known = {names.get(c, c) for c in COMMANDS}
     return f"voxeltto {cmd}" if cmd in known else "voxeltto"
 

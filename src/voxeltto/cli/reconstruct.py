@@ -89,6 +89,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(default: windows of 32 when there are more than 32 views; 0: never)")
     p.add_argument("--overlap", type=int, default=8, metavar="O",
                    help="views shared by consecutive windows, 1..K-1 (default 8)")
+    p.add_argument("--holdout", type=int, default=0, metavar="K",
+                   help="with --cameras: hold out K views (evenly spaced) from the reconstruction and score "
+                        "them at the end (summary.json metrics 'test views'; the --refine curve)")
+    p.add_argument("--refine", type=int, default=0, metavar="STEPS",
+                   help="then refine the scene: STEPS of 3DGS's optimisation against the input views at "
+                        "their "
+                        "given size (voxeltto.refine; default 0: none; see `voxeltto refine --help`)")
+    p.add_argument("--refine-mode", choices=RENDER_MODES, default="V",
+                   help="renderer the refinement optimises through: V (default) or R")
+    p.add_argument("--refine-config", metavar="FILE", help="YAML of voxeltto.refine.RefineConfig fields")
+    p.add_argument("--keep-partial", action="store_true",
+                   help="on Ctrl-C during --refine, write the scene refined so far")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     p.add_argument("--skip-unmatched", action="store_true",
                    help="ignore images without a camera (and cameras without an image) instead of failing")
@@ -129,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
                              renderer=args.renderer, max_views=args.max_views, device=args.device,
                              progress=not args.quiet,
                              depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
-                             route=args.route, window=args.window, overlap=args.overlap).validate()
+                             route=args.route, window=args.window, overlap=args.overlap,
+                             holdout=args.holdout, refine=args.refine, refine_mode=args.refine_mode,
+                             refine_config=args.refine_config, keep_partial=args.keep_partial).validate()
     from voxeltto.core.errors import InputError
     from voxeltto.io.outdir import check_output_dir
 
@@ -138,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     if args.video is not None and args.cameras is not None:
         raise InputError("--cameras cannot be matched to the frames of a --video; pass the frames as "
                          "--images")
-    inputs = [*(args.images or [args.video]), args.cameras, args.masks,
+    inputs = [*(args.images or [args.video]), args.cameras, args.masks, args.refine_config,
               None if args.weights in (None, "random") else args.weights]
     check_output_dir(args.out, inputs=inputs)  # before any computation: hours may follow
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
@@ -170,6 +184,12 @@ def run(args: argparse.Namespace) -> int:
         rec = reconstruct(views, opt, dist=dist)
         if rec is None:  # not rank 0
             return 0
+        if args.images:  # where `voxeltto refine` finds them again
+            rec.summary["inputs"] = {"images": [str(Path(f).resolve()) for f in args.images],
+                                     "cameras": None if args.cameras is None else
+                                     str(Path(args.cameras).resolve()),
+                                     "masks": None if args.masks is None else str(Path(args.masks).resolve()),
+                                     "mask_color": _mask_color(args.mask_color)}
         files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet,
                                      inputs=inputs)
     finally:
@@ -189,8 +209,17 @@ def run(args: argparse.Namespace) -> int:
         c = s["camera_enc"]
         lines.append(f"camera_enc route (no TTO): the VFM's cameras under the given ones: rotation error "
                      f"{c['rot_err_deg']:.3f} deg, translation error {c['trans_err']:.4f}")
+    if "refine" in s:
+        r = s["refine"]
+        lines.append(f"refined {r['steps']} steps ({r['config']['render_mode']}) in {r['seconds']:.1f} s"
+                     + (" (interrupted; --keep-partial)" if r["interrupted"] else "")
+                     + f": input-view PSNR {s['metrics']['input views before refine']['PSNR']:.3f} -> "
+                       f"{s['metrics']['input views']['PSNR']:.3f}")
     m = s["metrics"]["input views"]
     lines.append("input-view re-render: " + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
+    if "test views" in s["metrics"]:
+        lines.append(f"held-out views ({len(s.get('holdout', []))}): "
+                     + ", ".join(f"{k} {v:.3f}" for k, v in s["metrics"]["test views"].items()))
     lines.append(f"wrote {files['scene']} (and cameras.json, colmap/, depth/, conf/, renders/, summary.json"
                  + (", report.html)" if "report" in files else ")"))
     print("\n".join(lines), file=sys.stdout)

@@ -39,7 +39,8 @@ import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["Terminated", "critical", "ignore", "install", "record_written", "requested", "running", "written"]
+__all__ = ["Terminated", "critical", "handled", "ignore", "install", "record_written", "requested",
+           "running", "written"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -134,6 +135,12 @@ def running(name: str | None = None) -> None:
         _state.name = name
     if _state.phase == "starting":
         _state.phase = "running"
+
+
+def handled() -> None:
+    """The caller caught the interrupt and goes on on purpose (``refine --keep-partial`` writes what it
+    has): the signal no longer counts as pending, and a further Ctrl-C interrupts again."""
+    _state.requested = None
 
 
 def requested() -> bool:

@@ -39,6 +39,7 @@ from voxeltto.core.distributed import DistInfo
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.data.views import Views
 from voxeltto.metrics import align_poses, depth_metrics, pose_errors, psnr, rgb_metrics, ssim
+from voxeltto.refine import RefineConfig
 from voxeltto.render import RenderMode, render
 
 from .backend import Backend, Prediction, Route, load_backend, say
@@ -47,7 +48,7 @@ from .windows import DEFAULT_MAX_VOXELS, DEFAULT_WINDOW, plan_windows, predict_w
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
     "check_intrinsics",
-    "evaluate_views", "fit_size", "fit_views", "reconstruct", "render_views", "select_views",
+    "evaluate_views", "fit_size", "fit_views", "reconstruct", "render_views", "select_views", "split_holdout",
 ]
 
 
@@ -84,6 +85,19 @@ class ReconstructOptions(Config):
     ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
     conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
     one pass, no windows). Unposed runs are the same under every route."""
+    holdout: int = 0
+    """Hold out this many views (evenly spaced; posed runs): they take no part in the reconstruction
+    and are scored at the end (``summary["metrics"]["test views"]``, and the refinement's curve)."""
+    refine: int = 0
+    """Refinement steps after the feed-forward pass (:mod:`voxeltto.refine`; 0: none): the scene
+    optimised against the input views at their given size (:mod:`voxeltto.pipeline.refinement`)."""
+    refine_mode: RenderMode = "V"
+    """Renderer the refinement optimises through (V or R)."""
+    refine_config: str | None = None
+    """A YAML file of :class:`~voxeltto.refine.RefineConfig` fields (``refine`` and ``refine_mode``
+    set its steps and renderer)."""
+    keep_partial: bool = False
+    """On Ctrl-C during the refinement, keep (and write) the scene refined so far."""
 
     def validate(self) -> ReconstructOptions:
         """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
@@ -96,7 +110,17 @@ class ReconstructOptions(Config):
         check_device(self.device)
         if self.window is not None and self.window != 0:
             plan_windows(self.window + 1, self.window, self.overlap)  # window >= 2, 1 <= overlap < window
+        for name in ("holdout", "refine"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}", param=name)
+        self.refine_settings()  # the file reads and its fields check now, before any work
         return self
+
+    def refine_settings(self) -> RefineConfig:
+        """The refinement's config: ``refine_config``'s file (or the defaults) with ``refine`` steps
+        and ``refine_mode``."""
+        base = RefineConfig() if self.refine_config is None else RefineConfig.load(self.refine_config)
+        return base.replace(steps=self.refine, render_mode=self.refine_mode).validate()
 
 
 def check_device(device: str) -> None:
@@ -138,6 +162,21 @@ class StageTimer:
             yield
         finally:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+
+
+def split_holdout(views: Views, k: int) -> tuple[Views, Views]:
+    """(inputs, held-out): ``k`` views evenly spaced inside the sequence are held out; the first
+    view (it holds the frame) always stays an input."""
+    n = len(views)
+    if k < 1 or n - k < 2:
+        raise InputError(f"--holdout {k} of {n} views leaves {n - k} input views; at least 2 must stay "
+                         "inputs")
+    test = sorted({min(n - 1, max(1, round(n / (k + 1) * (j + 1)))) for j in range(k)})
+    if len(test) < k:
+        raise InputError(f"--holdout {k}: cannot spread {k} held-out views over {n} views")
+    inputs = views.select([i for i in range(n) if i not in test])
+    inputs.meta = {**views.meta, "holdout": [views.names[i] for i in test]}
+    return inputs, views.select(test)
 
 
 def select_views(views: Views, max_views: int | None) -> Views:
@@ -274,6 +313,13 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     t_all = time.perf_counter()
     views = select_views(views, opt.max_views)
     posed = bool(views.meta.get("has_cameras", False))
+    test: Views | None = None
+    if opt.holdout:
+        if not posed:
+            raise InputError("--holdout needs --cameras: a held-out view is placed by its given camera, and "
+                             "an "
+                             "unposed run's frame is the model's own")
+        views, test = split_holdout(views, opt.holdout)
     if posed and len(views) < 2:
         raise InputError(f"only {len(views)} view with a camera: the given cameras need at least 2 views "
                          "(test-time optimization aligns the model to them); pass more images, or drop "
@@ -284,6 +330,7 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
             backend = load_backend(opt.preset, opt.weights, opt.device, route=opt.route)
         if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
             print(TINY_NOTE, file=sys.stderr)
+    full = views  # at the size given: what the refinement fits
     views, sizing = fit_views(views, backend)
     if sizing["resized"] or sizing["cropped"]:
         say(opt.progress, sizing["note"])
@@ -394,9 +441,23 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
         summary["video"] = {**v, "frames": [f for f in v["frames"] if f["name"] in kept]}
     summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
                             "total": round(time.perf_counter() - t_all, 4)}
+    if test is not None:
+        summary["holdout"] = list(test.names)
     kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
-    return Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
-                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary, kv)
+    rec = Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
+                         pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary, kv)
+    if opt.refine:
+        from .refinement import refine_reconstruction  # (it builds on this module)
+
+        rec = refine_reconstruction(rec, full.to("cpu"), opt.refine_settings(), test=test,
+                                    keep_partial=opt.keep_partial, progress=opt.progress, device=opt.device,
+                                    renderer=opt.renderer)
+    elif test is not None:
+        m, _, _ = evaluate_views(rec, test, renderer=opt.renderer, progress=opt.progress)
+        summary["metrics"]["test views"] = m
+        summary["metrics_at"]["test views"] = [test.height, test.width]
+    rec.summary["timings_s"]["total"] = round(time.perf_counter() - t_all, 4)
+    return rec
 
 
 def _windowed_tto(windowed: dict[str, Any], steps: int) -> dict[str, Any]:

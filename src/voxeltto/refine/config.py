@@ -68,11 +68,13 @@ class RefineConfig(Config):
     pose_opt: bool | None = None
     """Per-view se(3) correction and focal factor; None: on for unposed scenes, off when cameras were
     given (the given cameras stay fixed)."""
-    lr_pose: float = 1e-3
+    lr_pose: float = 1e-2
     """Adam rate of the pose corrections (rotation vector in radians, translation in scene units
     divided by the extent)."""
-    lr_focal: float = 1e-3
+    lr_focal: float = 1e-2
     """Adam rate of the per-view log focal factor."""
+    pose_decay: float = 0.01
+    """The pose and focal rates decay exponentially to this fraction of themselves over the run."""
     eval_every: int = 50
     """Steps between measurements of the curve (input and held-out PSNR)."""
     seed: int = 0
@@ -92,7 +94,7 @@ class RefineConfig(Config):
                 raise ConfigError(f"refine.{name} must be in [0, 1], got {v}", param=name)
         for name in ("depth_weight", "lr_means", "lr_means_final", "lr_scales", "lr_quats", "lr_opacities",
                      "lr_sh0", "lr_shN", "grad_threshold", "dense_frac", "prune_opacity", "lr_pose",
-                     "lr_focal"):
+                     "lr_focal", "pose_decay"):
             v = getattr(self, name)
             if not v >= 0.0:
                 raise ConfigError(f"refine.{name} must be >= 0, got {v}", param=name)

@@ -34,10 +34,12 @@ def knn_rms_distance(points: Tensor, k: int = 3, chunk: int = 2048) -> Tensor:
     return out
 
 
-def gaussians_from_points(points: Tensor, colors: Tensor, sh_degree: int = 2, opacity: float = 0.1) -> Gaussians:
+def gaussians_from_points(points: Tensor, colors: Tensor, sh_degree: int = 2,
+                          opacity: float = 0.1) -> Gaussians:
     """One Gaussian per point (module doc); points (N, 3), colors (N, 3) in [0, 1]."""
     if points.dim() != 2 or points.shape[1] != 3 or colors.shape != points.shape:
-        raise ValueError(f"points and colors must both be (N, 3), got {tuple(points.shape)} and {tuple(colors.shape)}")
+        raise ValueError(f"points and colors must both be (N, 3), got {tuple(points.shape)} and "
+                         f"{tuple(colors.shape)}")
     n = len(points)
     s = knn_rms_distance(points).clamp_min(1e-7).float()
     sh = torch.zeros(n, (sh_degree + 1) ** 2, 3)

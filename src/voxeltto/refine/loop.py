@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from voxeltto.core import Cameras, Gaussians
+from voxeltto.core import Cameras, Gaussians, interrupts
 from voxeltto.core.errors import InputError
 from voxeltto.core.geometry import camera_centers
 from voxeltto.metrics import psnr, ssim
@@ -131,7 +131,8 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     kernels on the CPU)."""
     cfg = (config or RefineConfig()).validate()
     if images.dim() != 4 or images.shape[1] != 3 or len(images) != len(cameras):
-        raise InputError(f"refine: images must be (N, 3, H, W) with one camera each, got {tuple(images.shape)} "
+        raise InputError("refine: images must be (N, 3, H, W) with one camera each, got "
+                         f"{tuple(images.shape)} "
                          f"for {len(cameras)} cameras")
     if tuple(images.shape[-2:]) != (cameras.height, cameras.width):
         raise InputError(f"refine: the images are {tuple(images.shape[-2:])} but the cameras are "
@@ -149,9 +150,10 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     rates = {"means": cfg.lr_means * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
              "logit_opacities": cfg.lr_opacities, "sh0": cfg.lr_sh0, "shN": cfg.lr_shN}
     opts = {k: Adam([params[k]], lr=rates[k], eps=1e-15) for k in GROUPS}
-    corr = CameraCorrection(cameras, extent)
-    pose_adam = [Adam([corr.rot, corr.trans], lr=cfg.lr_pose), Adam([corr.log_f], lr=cfg.lr_focal)] \
-        if pose_opt else []
+    corr = CameraCorrection(cameras, extent, CameraCorrection.median_depths(cameras, gaussians.means.detach())
+                            if pose_opt else None)
+    pose_adam = [Adam([corr.rot], lr=cfg.lr_pose), Adam([corr.trans], lr=cfg.lr_pose),
+                 Adam([corr.log_f], lr=cfg.lr_focal)] if pose_opt else []
     gen = torch.Generator().manual_seed(int(cfg.seed))
     max_deg = gaussians.sh_degree
     degree = _start_degree(gaussians.sh)
@@ -195,6 +197,8 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
             frac = step / max(1, cfg.steps - 1)
             opts["means"].lr = rates["means"] * (cfg.lr_means_final / cfg.lr_means) ** frac \
                 if cfg.lr_means > 0 else 0.0
+            for o, lr in zip(pose_adam, (cfg.lr_pose, cfg.lr_pose, cfg.lr_focal)):
+                o.lr = lr * cfg.pose_decay ** frac
             cam = corr.camera(i) if pose_opt else cameras[i]
             g = to_gaussians(params)
             out = render(g, cam, mode=cfg.render_mode, sh_degree=degree, background=background)
@@ -217,13 +221,15 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
                 for o in opts.values():
                     o.step()
                 if pose_adam:
-                    corr.rot.grad[0] = 0.0  # view 0 holds the frame
-                    corr.trans.grad[0] = 0.0
+                    for t in (corr.rot, corr.trans):  # view 0 holds the frame (it has no pose terms)
+                        if t.grad is not None:
+                            t.grad[0] = 0.0
                     for o in pose_adam:
                         o.step()
-                run_psnr.append(float(psnr(out.rgb.detach(), target, mask=None if m is None else m[None]).mean()))
+                run_psnr.append(float(psnr(out.rgb.detach(), target,
+                                           mask=None if m is None else m[None]).mean()))
             done = step + 1
-            if cfg.densify and done >= cfg.densify_start and done % cfg.densify_every == 0 and done <= stop_densify:
+            if cfg.densify and cfg.densify_start <= done <= stop_densify and done % cfg.densify_every == 0:
                 rec = densify_and_prune(params, opts, stats, extent=extent, grad_threshold=cfg.grad_threshold,
                                         dense_frac=cfg.dense_frac, prune_opacity=cfg.prune_opacity,
                                         max_gaussians=cfg.max_gaussians, generator=gen)
@@ -231,12 +237,14 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
                 stats = DensityStats.zeros(rec["gaussians"])
             spent += time.perf_counter() - t0
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", psnr=f"{run_psnr[-1]:.2f}", n=len(params["means"]))
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", psnr=f"{run_psnr[-1]:.2f}",
+                            n=len(params["means"]))
             if done % cfg.eval_every == 0 and done < cfg.steps:
                 point(done)
     except KeyboardInterrupt:
         if not keep_partial:
             raise
+        interrupts.handled()  # the scene so far is kept: writing it must not count as interrupted
         interrupted = True
     finally:
         bar.close()

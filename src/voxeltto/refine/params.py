@@ -8,11 +8,17 @@ normalised by the renderer; ``logit_opacities`` (N,); ``sh0`` (N, 1, 3), the DC 
 
 Cameras (gsplat's ``pose_opt``): view i is rendered with
 
-    w2c_i' = [exp([w_i]x) | e * t_i] @ w2c_i,      fx_i' = fx_i exp(f_i),  fy_i' = fy_i exp(f_i)
+    w2c_i' = [R_i | p_i - R_i p_i + e * t_i] @ w2c_i,   R_i = exp([w_i]x),
+    fx_i' = fx_i exp(f_i),  fy_i' = fy_i exp(f_i)
 
 with w_i a rotation vector (radians), t_i a translation in units of the scene extent e and f_i
-a log focal factor, all starting at 0 (the given camera). The principal point stays. View 0's
-pose stays fixed: it holds the frame, the Gaussians move with it.
+a log focal factor, all starting at 0 (the given camera); the principal point stays. The rotation
+turns about p_i = (0, 0, z_i), the point on the optical axis at the median depth z_i of the
+scene in view i, not about the camera centre: turning about the centre by a small angle moves
+the image of a scene at depth z much as a sideways step of z times the angle does, a long
+valley of the loss that Adam crawls along; about p_i the two are nearly independent (the
+rotation changes the perspective, the translation shifts the image). View 0's pose stays
+fixed: it holds the frame, the Gaussians move with it.
 """
 
 from __future__ import annotations
@@ -66,7 +72,7 @@ class CameraCorrection:
     """Per-view pose and focal corrections of ``cameras`` (module doc); ``extent`` scales the
     translations. ``params()`` are the leaf tensors to optimise."""
 
-    def __init__(self, cameras: Cameras, extent: float):
+    def __init__(self, cameras: Cameras, extent: float, pivots: Tensor | None = None):
         n = len(cameras)
         self.base = cameras.to(dtype=torch.float32)
         self.extent = float(extent)
@@ -74,6 +80,18 @@ class CameraCorrection:
         self.rot = torch.zeros(n, 3, device=dev, requires_grad=True)
         self.trans = torch.zeros(n, 3, device=dev, requires_grad=True)
         self.log_f = torch.zeros(n, device=dev, requires_grad=True)
+        self.pivots = torch.zeros(n, device=dev) if pivots is None else pivots.detach().float().to(dev)
+
+    @staticmethod
+    def median_depths(cameras: Cameras, means: Tensor) -> Tensor:
+        """(N,) the median camera z of the ``means`` in front of each camera (the pivots)."""
+        out = []
+        for i in range(len(cameras)):
+            w2c = cameras.w2c[i].to(means)
+            z = means @ w2c[2, :3] + w2c[2, 3]
+            z = z[z > 0]
+            out.append(z.median() if len(z) else z.new_tensor(1.0))
+        return torch.stack(out)
 
     def params(self) -> list[Tensor]:
         return [self.rot, self.trans, self.log_f]
@@ -85,12 +103,16 @@ class CameraCorrection:
             w2c = c.w2c
         else:
             D = torch.eye(4, dtype=torch.float32, device=c.w2c.device)
-            D = torch.cat([torch.cat([rotvec_to_rotmat(self.rot[i]), (self.extent * self.trans[i])[:, None]], 1),
-                           D[3:]], 0)
+            R = rotvec_to_rotmat(self.rot[i])
+            p = torch.zeros(3, device=R.device, dtype=R.dtype)
+            p = torch.cat([p[:2], self.pivots[i:i + 1]])
+            t = p - R @ p + self.extent * self.trans[i]
+            D = torch.cat([torch.cat([R, t[:, None]], 1), D[3:]], 0)
             w2c = D[None] @ c.w2c
         f = torch.exp(self.log_f[i])
-        S = torch.diag(torch.stack([f, f, torch.ones_like(f)]))
-        return Cameras(w2c, S[None] @ c.K, c.height, c.width)
+        one = torch.ones_like(f)
+        S = torch.stack([f, one, one, one, f, one, one, one, one]).reshape(3, 3)  # fx, fy only
+        return Cameras(w2c, c.K * S, c.height, c.width)
 
     @torch.no_grad()
     def cameras(self) -> Cameras:

@@ -37,7 +37,8 @@ from voxeltto.core.geometry import normalize_quat, quat_to_rotmat
 __all__ = ["DensityStats", "densify_and_prune", "screen_grad_norm"]
 
 
-def screen_grad_norm(means: Tensor, grad: Tensor, camera: Cameras, near: float = 0.01) -> tuple[Tensor, Tensor]:
+def screen_grad_norm(means: Tensor, grad: Tensor, camera: Cameras, near: float = 0.01) -> tuple[Tensor,
+                                                                                                Tensor]:
     """(|dL/du| in NDC units, in-frustum mask) per Gaussian of one view (module doc); means and
     grad (N, 3) in world units, camera a single view."""
     w2c, K = camera.w2c[0].to(means), camera.K[0].to(means)
@@ -94,7 +95,13 @@ def densify_and_prune(params: dict[str, Tensor], optimizers: dict, stats: Densit
     n = params["means"].shape[0]
     mean_grad = stats.mean()
     big = params["log_scales"].exp().amax(dim=1) > dense_frac * extent
-    want = (mean_grad >= grad_threshold) & torch.isfinite(mean_grad) if grow else torch.zeros(n, dtype=torch.bool)
+    opacity = torch.sigmoid(params["logit_opacities"].detach())
+    finite = torch.stack([torch.isfinite(p.detach().reshape(n, -1)).all(1) for p in params.values()]).all(0)
+    alive = (opacity >= prune_opacity) & finite
+    # children inherit their parent's opacity: 3DGS grows, then prunes all rows, so a transparent
+    # Gaussian is removed, never grown
+    want = (mean_grad >= grad_threshold) & torch.isfinite(mean_grad) & alive if grow else \
+        torch.zeros(n, dtype=torch.bool)
     room = max(0, max_gaussians - n)
     clone = want & ~big
     split = want & big
@@ -120,11 +127,7 @@ def densify_and_prune(params: dict[str, Tensor], optimizers: dict, stats: Densit
             new["log_scales"].append(params["log_scales"].detach()[si] - torch.log(torch.tensor(1.6)))
             for k in ("quats", "logit_opacities", "sh0", "shN"):
                 new[k].append(params[k].detach()[si])
-    opacity = torch.sigmoid(params["logit_opacities"].detach())
-    finite = torch.stack([torch.isfinite(p.detach().reshape(n, -1)).all(1) for p in params.values()]).all(0)
-    kept = ~split & (opacity >= prune_opacity) & finite
-    ki = torch.nonzero(kept).flatten()
-    # the grown rows are not pruned in the same step (their opacity is their parent's)
+    ki = torch.nonzero(~split & alive).flatten()
     n_grown = len(ci) + 2 * len(si)
     for k in list(params):
         rows = torch.cat([params[k].detach()[ki], *new[k]]).contiguous().requires_grad_(True)
@@ -133,4 +136,5 @@ def densify_and_prune(params: dict[str, Tensor], optimizers: dict, stats: Densit
         opt.params[0] = rows
         _edit_rows(opt, ki, n_grown)
     pruned = int(n - len(si) - len(ki))
-    return {"cloned": int(len(ci)), "split": int(len(si)), "pruned": pruned, "gaussians": int(len(ki) + n_grown)}
+    return {"cloned": int(len(ci)), "split": int(len(si)), "pruned": pruned,
+            "gaussians": int(len(ki) + n_grown)}
