@@ -244,21 +244,23 @@ def test_refine_command_writes_a_new_folder_and_leaves_the_scene(small, tmp_path
     assert rc == 2 and _hashes(scene) == before
 
 
-def _run_and_interrupt(args: list[str], tmp: Path) -> tuple[int, str]:
+def _run_and_interrupt(args: list[str], tmp: Path, marker: str) -> tuple[int, str]:
+    """Run the CLI, send SIGINT once ``marker`` appeared on its stderr (tqdm's bar: read by character)."""
+    import threading
+
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     p = subprocess.Popen([sys.executable, "-m", "voxeltto.cli.main", *args], stderr=subprocess.PIPE,
                          stdout=subprocess.PIPE, text=True, env=env, cwd=tmp)
-    seen = ""
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: p.stderr.read(1), "")), daemon=True)
+    reader.start()
     t0 = time.time()
-    while "refining" not in seen and time.time() - t0 < 120:
-        line = p.stderr.readline()
-        if not line:
-            break
-        seen += line
-    time.sleep(1.5)  # into the steps
+    while marker not in "".join(err) and p.poll() is None and time.time() - t0 < 120:
+        time.sleep(0.05)
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
-    return p.returncode, seen + err
+    p.wait(timeout=120)
+    reader.join(timeout=10)
+    return p.returncode, "".join(err)
 
 
 def test_ctrl_c_mid_refine_leaves_nothing_unless_asked(small, tmp_path):
@@ -266,12 +268,13 @@ def test_ctrl_c_mid_refine_leaves_nothing_unless_asked(small, tmp_path):
     before = _hashes(scene)
     args = ["refine", "--scene", str(scene), "--steps", "100000", "--render-mode", "R", "--no-report",
             "--out", str(tmp_path / "r1")]
-    rc, err = _run_and_interrupt(args, tmp_path)
+    rc, err = _run_and_interrupt(args, tmp_path, "refine (R)")
     assert rc == 130 and "interrupted, nothing written" in err and "Traceback" not in err, err
     assert not (tmp_path / "r1").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging leftovers
-    rc, err = _run_and_interrupt([*args[:-1], str(tmp_path / "r2"), "--keep-partial"], tmp_path)
+    # after the third step: the kept scene is a refined one
+    rc, err = _run_and_interrupt([*args[:-1], str(tmp_path / "r2"), "--keep-partial"], tmp_path, "| 3/")
     assert rc == 0 and "Traceback" not in err, err
     s = json.loads((tmp_path / "r2" / "summary.json").read_text())
-    assert s["refine"]["interrupted"] and 0 < s["refine"]["steps"] < 100000
+    assert s["refine"]["interrupted"] and 3 <= s["refine"]["steps"] < 100000
     assert _hashes(scene) == before

@@ -214,7 +214,9 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
             for o in (*opts.values(), *pose_adam):
                 o.zero_grad()
             loss.backward()
-            with torch.no_grad():
+            # the update as a whole or not at all: an interrupt is held until it is done, so that a
+            # kept partial scene never has half-updated or half-densified rows
+            with interrupts.critical(), torch.no_grad():
                 if cfg.densify and step < stop_densify and params["means"].grad is not None:
                     norm, seen = screen_grad_norm(params["means"].detach(), params["means"].grad, cam)
                     stats.add(norm, seen)
@@ -228,21 +230,24 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
                         o.step()
                 run_psnr.append(float(psnr(out.rgb.detach(), target,
                                            mask=None if m is None else m[None]).mean()))
-            done = step + 1
-            if cfg.densify and cfg.densify_start <= done <= stop_densify and done % cfg.densify_every == 0:
-                rec = densify_and_prune(params, opts, stats, extent=extent, grad_threshold=cfg.grad_threshold,
-                                        dense_frac=cfg.dense_frac, prune_opacity=cfg.prune_opacity,
-                                        max_gaussians=cfg.max_gaussians, generator=gen)
-                density.append({"step": done, **rec})
-                stats = DensityStats.zeros(rec["gaussians"])
+                done = step + 1
+                grow_now = cfg.densify_start <= done <= stop_densify and done % cfg.densify_every == 0
+                if cfg.densify and grow_now:
+                    rec = densify_and_prune(params, opts, stats, extent=extent,
+                                            grad_threshold=cfg.grad_threshold,
+                                            dense_frac=cfg.dense_frac, prune_opacity=cfg.prune_opacity,
+                                            max_gaussians=cfg.max_gaussians, generator=gen)
+                    density.append({"step": done, **rec})
+                    stats = DensityStats.zeros(rec["gaussians"])
             spent += time.perf_counter() - t0
             bar.update(1)
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}", psnr=f"{run_psnr[-1]:.2f}",
                             n=len(params["means"]))
             if done % cfg.eval_every == 0 and done < cfg.steps:
                 point(done)
-    except KeyboardInterrupt:
-        if not keep_partial:
+    except BaseException as e:
+        # Ctrl-C, or an error it provoked inside a library (interrupts.requested())
+        if not keep_partial or not (isinstance(e, KeyboardInterrupt) or interrupts.requested()):
             raise
         interrupts.handled()  # the scene so far is kept: writing it must not count as interrupted
         interrupted = True
