@@ -137,6 +137,47 @@ def test_density_control_follows_the_rule():
     assert rec["cloned"] == 1 and rec["split"] == 0 and rec["gaussians"] == 4
 
 
+def test_3d_filter_closes_the_lattice_seen_at_4x():
+    """A plane of small Gaussians one pixel footprint apart (as a 16x16 view sampled it): at 4x
+    the resolution the plane is mostly holes; with the 3D filter of that view's sampling it is
+    covered. The variance is s (z / f)^2 where the view holds the mean, 0 elsewhere."""
+    from voxeltto.render.filter3d import FILTER_SCALE, fold, sampling_variance, unfold
+
+    f, z, n = 16.0, 2.0, 16
+    K = torch.tensor([[[f, 0, 8.0], [0, f, 8.0], [0, 0, 1]]])
+    cam = Cameras(torch.eye(4)[None], K, 16, 16)
+    pix = (torch.arange(n) + 0.5 - 8.0) * z / f  # pixel centres on the plane z = 2
+    yy, xx = torch.meshgrid(pix, pix, indexing="ij")
+    means = torch.stack([xx.flatten(), yy.flatten(), torch.full((n * n,), z)], 1)
+    means = torch.cat([means, torch.tensor([[0.0, 0.0, -1.0]])])  # behind the camera: never seen
+    m = len(means)
+    foot = z / f
+    g = Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).expand(m, 4).contiguous(),
+                  torch.tensor([[0.25 * foot, 0.25 * foot, 0.01 * foot]]).expand(m, 3).contiguous(),
+                  torch.full((m,), 0.99), torch.full((m, 1, 3), 1.0))
+    var = sampling_variance(g.means, cam)
+    assert torch.allclose(var[:-1], torch.full((m - 1,), FILTER_SCALE * (z / f) ** 2))
+    assert var[-1] == 0
+    big = Cameras(torch.eye(4)[None], K * torch.tensor([[4.0], [4.0], [1.0]]), 64, 64)
+    inner = (slice(4, 60), slice(4, 60))  # inside the plane's silhouette
+
+    def holes(gs):
+        with torch.no_grad():
+            a = render(gs, big, mode="R").alpha[0][inner]
+        return float((a < 0.5).float().mean())
+
+    assert holes(g) > 0.3
+    filtered = fold(g, var)
+    assert holes(filtered) < 0.01
+    assert torch.equal(filtered.opacities, g.opacities)  # keep_opacity: an opaque surface stays opaque
+    back = unfold(filtered, var)
+    assert torch.allclose(back.scales, g.scales, rtol=1e-4, atol=1e-7)
+    mip = fold(g, var, keep_opacity=False)  # Mip-Splatting's integral-keeping opacity
+    ratio = torch.prod(g.scales / mip.scales, dim=1)
+    assert torch.allclose(mip.opacities, g.opacities * ratio)
+    assert torch.allclose(unfold(mip, var, keep_opacity=False).opacities, g.opacities, rtol=1e-4)
+
+
 def test_rotvec_to_rotmat_is_rodrigues():
     w = torch.tensor([[0.0, 0.0, 0.3], [1e-6, -2e-6, 0.0], [0.4, -0.2, 0.1]], dtype=torch.float64)
     R = rotvec_to_rotmat(w)
@@ -169,7 +210,7 @@ def test_camera_refinement_recovers_a_perturbed_view(small):
                                "lr_sh0",
                                 "lr_shN")}
     cfg = RefineConfig(steps=200, render_mode="R", densify=False, pose_opt=True, lr_pose=2e-2, lr_focal=2e-2,
-                       ssim_weight=0.0, **frozen)
+                       ssim_weight=0.0, filter3d=False, **frozen)
     res = refine(g, imgs, bad, cfg, posed=True, progress=False)
     err = float(rotation_angle_deg(res.cameras.w2c[1, :3, :3], cams.w2c[1, :3, :3]))
     assert res.pose_opt

@@ -65,6 +65,9 @@ class RefineConfig(Config):
     """Densification adds nothing beyond this count."""
     prune_opacity: float = 0.005
     """Gaussians below this opacity are removed at each densification step and at the end."""
+    filter3d: bool = True
+    """Render through Mip-Splatting's 3D filter at the input views' sampling and fold it into the
+    result (:mod:`voxeltto.render.filter3d`): no Gaussian narrower than the finest pixel that saw it."""
     pose_opt: bool | None = None
     """Per-view se(3) correction and focal factor; None: on for unposed scenes, off when cameras were
     given (the given cameras stay fixed)."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +39,7 @@ from voxeltto.core.errors import InputError
 from voxeltto.core.geometry import camera_centers
 from voxeltto.metrics import psnr, ssim
 from voxeltto.render import render
+from voxeltto.render.filter3d import fold, sampling_variance
 from voxeltto.tto.adam import Adam
 
 from .config import RefineConfig
@@ -121,14 +123,17 @@ def _test_psnr(g: Gaussians, cams: Cameras, images: Tensor, mode: str, degree: i
 def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: RefineConfig | None = None, *,
            posed: bool = True, masks: Tensor | None = None, test_images: Tensor | None = None,
            test_cameras: Cameras | None = None, keep_partial: bool = False, progress: bool = True,
-           background: Tensor | None = None) -> RefineResult:
+           background: Tensor | None = None,
+           on_point: Callable[[int, Gaussians, Cameras], dict[str, Any]] | None = None) -> RefineResult:
     """Optimise ``gaussians`` against ``images`` (N, 3, H, W) seen by ``cameras`` (module doc).
 
     posed: the cameras were given (they stay fixed unless ``config.pose_opt`` is True); unposed
     scenes refine their cameras by default. test_images / test_cameras: held-out views for the
     curve (in the scene's frame). keep_partial: on Ctrl-C return the scene so far (``interrupted``
-    set) instead of raising KeyboardInterrupt. Runs on the device of ``gaussians`` (the compiled CPU
-    kernels on the CPU)."""
+    set) instead of raising KeyboardInterrupt. on_point(step, gaussians, cameras): called at each
+    point of the curve with the scene and the (corrected) input cameras so far; the entries of the
+    dict it returns join the curve's row (a benchmark's own metrics). Runs on the device of
+    ``gaussians`` (the compiled CPU kernels on the CPU)."""
     cfg = (config or RefineConfig()).validate()
     if images.dim() != 4 or images.shape[1] != 3 or len(images) != len(cameras):
         raise InputError("refine: images must be (N, 3, H, W) with one camera each, got "
@@ -161,8 +166,18 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     depth0 = None
     if cfg.depth_weight > 0:
         with torch.no_grad():
-            depth0 = [_depth_of(render(gaussians, cameras[i], mode=cfg.render_mode, background=background))
+            start = fold(gaussians, sampling_variance(gaussians.means.detach(), cameras)) if cfg.filter3d \
+                else gaussians
+            depth0 = [_depth_of(render(start, cameras[i], mode=cfg.render_mode, background=background))
                       for i in range(n)]
+    # the 3D filter at the refinement's own sampling (the input cameras): rendered through, and
+    # folded into the result, so that the optimiser cannot shrink a Gaussian below it
+    carry = {"var": sampling_variance(gaussians.means.detach().float(), cameras)} if cfg.filter3d else {}
+
+    def scene(p: dict[str, Tensor]) -> Gaussians:
+        g = to_gaussians(p)
+        return fold(g, carry["var"]) if carry else g
+
     stats = DensityStats.zeros(len(gaussians))
     stop_densify = int(cfg.densify_stop_frac * cfg.steps)
     curve: list[dict[str, Any]] = []
@@ -174,16 +189,18 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     interrupted = False
 
     def point(step: int) -> None:
-        g = to_gaussians({k: v.detach() for k, v in params.items()})
+        g = scene({k: v.detach() for k, v in params.items()})
         row: dict[str, Any] = {"step": step, "seconds": round(spent, 3),
                                "input_psnr": (sum(run_psnr) / len(run_psnr)) if run_psnr else None,
                                "gaussians": len(g)}
         if test_images is not None:
             row["test_psnr"] = _test_psnr(g, test_cameras, test_images.to(dev), cfg.render_mode, degree)
+        if on_point is not None:
+            row.update(on_point(step, g, corr.cameras() if pose_opt else cameras))
         run_psnr.clear()
         curve.append(row)
 
-    if cfg.steps and test_images is not None:
+    if cfg.steps and (test_images is not None or on_point is not None):
         point(0)
     bar = tqdm(total=cfg.steps, desc=f"refine ({cfg.render_mode})", disable=not progress, leave=False)
     try:
@@ -200,7 +217,7 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
             for o, lr in zip(pose_adam, (cfg.lr_pose, cfg.lr_pose, cfg.lr_focal)):
                 o.lr = lr * cfg.pose_decay ** frac
             cam = corr.camera(i) if pose_opt else cameras[i]
-            g = to_gaussians(params)
+            g = scene(params)
             out = render(g, cam, mode=cfg.render_mode, sh_degree=degree, background=background)
             target = images[i:i + 1]
             m = None if masks is None else masks[i]
@@ -236,7 +253,7 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
                     rec = densify_and_prune(params, opts, stats, extent=extent,
                                             grad_threshold=cfg.grad_threshold,
                                             dense_frac=cfg.dense_frac, prune_opacity=cfg.prune_opacity,
-                                            max_gaussians=cfg.max_gaussians, generator=gen)
+                                            max_gaussians=cfg.max_gaussians, generator=gen, carry=carry)
                     density.append({"step": done, **rec})
                     stats = DensityStats.zeros(rec["gaussians"])
             spent += time.perf_counter() - t0
@@ -257,12 +274,12 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
         rec = densify_and_prune(params, opts, DensityStats.zeros(len(params["means"])), extent=extent,
                                 grad_threshold=cfg.grad_threshold, dense_frac=cfg.dense_frac,
                                 prune_opacity=cfg.prune_opacity, max_gaussians=cfg.max_gaussians,
-                                generator=gen, grow=False)
+                                generator=gen, grow=False, carry=carry)
         if rec["pruned"]:
             density.append({"step": done, **rec})
         point(done)
     with torch.no_grad():
-        g = to_gaussians({k: v.detach() for k, v in params.items()})
+        g = scene({k: v.detach() for k, v in params.items()})
         g = Gaussians(g.means.float().cpu(), g.quats.float().cpu(), g.scales.float().cpu(),
                       g.opacities.float().cpu(), g.sh.float().cpu())
     cams = corr.cameras() if pose_opt else cameras.to(dtype=torch.float32)

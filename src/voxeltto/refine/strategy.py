@@ -88,10 +88,13 @@ def _edit_rows(adam, index: Tensor, n_new: int) -> None:
 @torch.no_grad()
 def densify_and_prune(params: dict[str, Tensor], optimizers: dict, stats: DensityStats, *, extent: float,
                       grad_threshold: float, dense_frac: float, prune_opacity: float, max_gaussians: int,
-                      generator: torch.Generator, grow: bool = True) -> dict[str, int]:
+                      generator: torch.Generator, grow: bool = True,
+                      carry: dict[str, Tensor] | None = None) -> dict[str, int]:
     """One density-control step on ``params`` (replaced in place in the dict, new leaf tensors) and
     the matching rows of ``optimizers`` ({group: Adam over [params[group]]}); returns the counts
-    {"cloned", "split", "pruned", "gaussians"}. ``grow=False`` prunes only."""
+    {"cloned", "split", "pruned", "gaussians"}. ``grow=False`` prunes only. ``carry``: per-row
+    tensors that are not optimised (the 3D filter's variances), replaced in the dict the same way
+    (a child takes its parent's row)."""
     n = params["means"].shape[0]
     mean_grad = stats.mean()
     big = params["log_scales"].exp().amax(dim=1) > dense_frac * extent
@@ -135,6 +138,8 @@ def densify_and_prune(params: dict[str, Tensor], optimizers: dict, stats: Densit
         opt = optimizers[k]
         opt.params[0] = rows
         _edit_rows(opt, ki, n_grown)
+    for k, t in (carry or {}).items():
+        carry[k] = torch.cat([t[ki], t[ci], t[si], t[si]]).contiguous()
     pruned = int(n - len(si) - len(ki))
     return {"cloned": int(len(ci)), "split": int(len(si)), "pruned": pruned,
             "gaussians": int(len(ki) + n_grown)}
