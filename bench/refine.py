@@ -11,6 +11,8 @@ procedural scenes: the even and the odd views of a 16-frame video trajectory, se
 
 * ``ff``: the posed feed-forward scene (``voxeltto reconstruct --cameras``: TTO, the bundled tiny
   weights, 112 px), refined against the inputs at 224 px, cameras fixed;
+* ``ff+recolor``: the same scene, its colours first re-estimated from the input views
+  (``RefineConfig.recolor``);
 * ``unposed``: the unposed feed-forward scene, refined with its cameras (pose correction on); the
   test views are placed by first-camera alignment of the refined input cameras to the true ones;
 * ``oracle``: the geometry oracle's feed-forward scene (true depth and cameras into the voxel head),
@@ -38,7 +40,7 @@ import sys
 import time
 from pathlib import Path
 
-STARTS = ("ff", "unposed", "oracle", "sparse", "random")
+STARTS = ("ff", "ff+recolor", "unposed", "oracle", "sparse", "random")
 ROW_NAMES = (*STARTS, *(f"{s}-V" for s in STARTS))
 MARKS = (0, 50, 100, 200, 300, 500, 1000)
 
@@ -133,7 +135,7 @@ def _start(name: str, views, inp, test, backend, args):
     from voxeltto.refine import gaussians_from_points, random_points
 
     t0 = time.perf_counter()
-    if name in ("ff", "unposed", "oracle"):
+    if name in ("ff", "ff+recolor", "unposed", "oracle"):
         v = inp.select(list(range(len(inp))))
         v.meta = {**inp.meta, "has_cameras": name != "unposed"}
         opts = ReconstructOptions(progress=False)

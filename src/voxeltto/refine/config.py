@@ -65,6 +65,10 @@ class RefineConfig(Config):
     """Densification adds nothing beyond this count."""
     prune_opacity: float = 0.005
     """Gaussians below this opacity are removed at each densification step and at the end."""
+    recolor: bool = False
+    """Before the first step, set each Gaussian's colour to the mean of the input pixels its centre
+    lands on where it is not occluded, higher SH bands zeroed
+    (:func:`voxeltto.refine.init.recolor_from_views`)."""
     filter3d: bool = True
     """Render through Mip-Splatting's 3D filter at the input views' sampling and fold it into the
     result (:mod:`voxeltto.render.filter3d`): no Gaussian narrower than the finest pixel that saw it."""

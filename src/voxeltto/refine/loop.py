@@ -43,6 +43,7 @@ from voxeltto.render.filter3d import fold, sampling_variance
 from voxeltto.tto.adam import Adam
 
 from .config import RefineConfig
+from .init import recolor_from_views
 from .params import GROUPS, CameraCorrection, to_gaussians, to_params
 from .strategy import DensityStats, densify_and_prune, screen_grad_norm
 
@@ -150,6 +151,8 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     images = images.to(dev, torch.float32)
     masks = None if masks is None else masks.to(dev).bool()
     pose_opt = (not posed) if cfg.pose_opt is None else bool(cfg.pose_opt)
+    if cfg.recolor:
+        gaussians, _ = recolor_from_views(gaussians, images, cameras, mode=cfg.render_mode)
     extent = scene_extent(cameras, gaussians.means.detach())
     params = to_params(gaussians)
     rates = {"means": cfg.lr_means * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
