@@ -78,6 +78,24 @@ def test_loss_falls_on_a_small_scene(small, mode):
     assert len(res.curve) == 4 and res.curve[-1]["input_psnr"] > res.curve[0]["input_psnr"]
 
 
+def test_recolor_takes_the_colours_of_the_unoccluded_pixels(small):
+    """Colours scrambled, then re-estimated from the views: each seen Gaussian gets the mean colour
+    of the pixels its centre lands on; the scene's PSNR comes back up."""
+    from voxeltto.refine import recolor_from_views
+
+    v, g, imgs = small
+    gen = torch.Generator().manual_seed(1)
+    perm = torch.randperm(len(g), generator=gen)
+    scrambled = Gaussians(g.means, g.quats, g.scales, g.opacities, g.sh[perm])
+    before = _psnr_all(scrambled, v.cameras, imgs)
+    fixed, seen = recolor_from_views(scrambled, imgs, v.cameras)
+    after = _psnr_all(fixed, v.cameras, imgs)
+    assert float((seen > 0).float().mean()) > 0.5
+    assert after > before + 8.0, (before, after)
+    assert torch.equal(fixed.sh[seen == 0], scrambled.sh[seen == 0])  # unseen: untouched
+    assert torch.all(fixed.sh[seen > 0, 1:] == 0)
+
+
 def test_screen_gradient_of_a_mean_on_the_optical_axis():
     """|dL/du| in NDC units for L = c u (u the pixel column): |c| W / 2, whatever the mean's depth."""
     K = torch.tensor([[[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]])

@@ -7,11 +7,12 @@ parametrisation and the camera corrections), :mod:`.init` (3DGS's starts from po
 """
 
 from .config import RefineConfig
-from .init import gaussians_from_points, knn_rms_distance, random_points
+from .init import gaussians_from_points, knn_rms_distance, random_points, recolor_from_views
 from .loop import RefineResult, refine, scene_extent
 from .params import CameraCorrection, rotvec_to_rotmat, to_gaussians, to_params
 from .strategy import DensityStats, densify_and_prune, screen_grad_norm
 
 __all__ = ["CameraCorrection", "DensityStats", "RefineConfig", "RefineResult", "densify_and_prune",
-           "gaussians_from_points", "knn_rms_distance", "random_points", "refine", "rotvec_to_rotmat",
+           "gaussians_from_points", "knn_rms_distance", "random_points", "recolor_from_views",
+           "refine", "rotvec_to_rotmat",
            "scene_extent", "screen_grad_norm", "to_gaussians", "to_params"]

@@ -59,7 +59,7 @@ def random_points(n: int, lo: Tensor, hi: Tensor, seed: int = 0) -> tuple[Tensor
 
 @torch.no_grad()
 def recolor_from_views(g: Gaussians, images: Tensor, cameras: Cameras, *, mode: str = "R",
-                       tolerance: float = 0.02) -> tuple[Gaussians, Tensor]:
+                       tolerance: float = 0.1) -> tuple[Gaussians, Tensor]:
     """``g`` with each Gaussian's colour re-estimated from the views that see it: the mean of the
     image colours at its centre's pixel over the views where the centre lies on the rendered surface
     (camera z within ``tolerance`` of the scene's own rendered depth there: not occluded); the DC
