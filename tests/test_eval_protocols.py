@@ -67,6 +67,11 @@ def test_fixed_selection_dtu_and_errors():
     assert frame_selection_for("replica", n_context=3, n_test=None).n_context == 3
     assert frame_selection_for("replica").n_context == FRAME_SELECTION["replica"].n_context
     assert [s.tto_steps for s in parse_settings("no-tto,tto,tto@0", 7)] == [None, 7, 0]
+    r = parse_settings("tto,refine@300", 7)[1]
+    assert (r.name, r.tto_steps, r.refine_steps) == ("refine@300", 7, 300)
+    for bad in ("refine@0", "refine@x"):
+        with pytest.raises(ValueError, match="refine"):
+            parse_settings(bad)
     with pytest.raises(ValueError, match="unknown setting"):
         parse_settings("foo")
 

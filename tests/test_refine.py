@@ -337,3 +337,28 @@ def test_ctrl_c_mid_refine_leaves_nothing_unless_asked(small, tmp_path):
     s = json.loads((tmp_path / "r2" / "summary.json").read_text())
     assert s["refine"]["interrupted"] and 3 <= s["refine"]["steps"] < 100000
     assert _hashes(scene) == before
+
+
+def test_eval_setting_refine_at_n_refines_the_tto_scene(small):
+    """``refine@N`` in voxeltto eval: TTO's scene, then N refinement steps against the context views."""
+    from voxeltto.eval.protocols import parse_settings, reconstruct_setting
+    from voxeltto.pipeline import Prediction
+
+    v, g, imgs = small
+    gen = torch.Generator().manual_seed(2)
+    noisy = Gaussians(g.means, g.quats, g.scales, g.opacities, g.sh + 0.3 * torch.randn(g.sh.shape,
+                                                                                        generator=gen))
+
+    class Backend:
+        device = "cpu"
+
+        def optimize(self, images, cameras, steps, progress=False):
+            return Prediction(noisy, cameras, v.depths, torch.ones_like(v.depths), 0), [0.0]
+
+    ctx = v.select(list(range(len(v))))
+    ctx.images = imgs
+    tto, ref = parse_settings("tto,refine@30", 5)
+    a = reconstruct_setting(Backend(), ctx, tto)
+    b = reconstruct_setting(Backend(), ctx, ref)
+    assert a.gaussians is noisy and "refine" in b.timings_s
+    assert _psnr_all(b.gaussians, v.cameras, imgs, "V") > _psnr_all(a.gaussians, v.cameras, imgs, "V") + 2.0

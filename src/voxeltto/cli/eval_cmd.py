@@ -76,7 +76,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument(
         "--settings", default="no-tto,tto",
         help="comma-separated: no-tto, camera-enc (the VFM conditioned on the context cameras, no TTO), "
-             "tto, tto@N (default no-tto,tto; --protocol paper on DTU adds camera-enc)"
+             "tto, tto@N, refine@N (TTO, then N steps of voxeltto.refine against the context views; "
+             "default no-tto,tto; --protocol paper on DTU adds camera-enc)"
     )
     p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="renderer at evaluation (default V)")
     p.add_argument(

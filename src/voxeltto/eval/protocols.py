@@ -289,11 +289,14 @@ class Setting:
     """How a scene is reconstructed: ``tto_steps`` None = no TTO (feed-forward, Umeyama-aligned),
     an int = TTO for that many steps against the context cameras (0 = alignment only);
     ``camera_enc``: no TTO, the VFM conditioned on the context cameras through its camera encoder
-    and the head lifting with them (``Backend.predict_posed``; the paper's "Camera Enc." row)."""
+    and the head lifting with them (``Backend.predict_posed``; the paper's "Camera Enc." row);
+    ``refine_steps``: after TTO, that many steps of :func:`voxeltto.refine.refine` of the scene
+    against the context views (``refine@N``; the ablation's "+ refine" row)."""
 
     name: str
     tto_steps: int | None = None
     camera_enc: bool = False
+    refine_steps: int | None = None
 
     @property
     def uses_tto(self) -> bool:
@@ -302,9 +305,9 @@ class Setting:
 
 def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "default") -> list[Setting]:
     """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps, ``camera-enc``
-    the camera-encoder route. Under the ``paper`` protocol ``no-tto`` is named :data:`WITHOUT_TTO`
-    ("w/o TTO"), the frozen VFM's prediction (``tto_steps`` None), and ``camera-enc``
-    :data:`CAMERA_ENC` ("Camera Enc.")."""
+    the camera-encoder route, ``refine@N`` TTO (``tto_steps``) then N refinement steps. Under the
+    ``paper`` protocol ``no-tto`` is named :data:`WITHOUT_TTO` ("w/o TTO"), the frozen VFM's
+    prediction (``tto_steps`` None), and ``camera-enc`` :data:`CAMERA_ENC` ("Camera Enc.")."""
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}", param="protocol")
     names = spec.split(",") if isinstance(spec, str) else list(spec)
@@ -327,8 +330,17 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "
             if k < 0:
                 raise ConfigError(f"setting {n!r}: TTO steps must be >= 0")
             out.append(Setting(n, k))
+        elif n.startswith("refine@"):
+            try:
+                k = int(n[7:])
+            except ValueError:
+                raise ConfigError(f"setting {n!r}: expected refine@<steps>") from None
+            if k < 1:
+                raise ConfigError(f"setting {n!r}: refinement steps must be >= 1")
+            out.append(Setting(n, int(tto_steps), refine_steps=k))
         else:
-            raise ConfigError(f"unknown setting {n!r}; use no-tto, camera-enc, tto or tto@<steps>")
+            raise ConfigError(f"unknown setting {n!r}; use no-tto, camera-enc, tto, tto@<steps> or "
+                              "refine@<steps>")
     if not out:
         raise ConfigError("no evaluation settings given (use e.g. no-tto,tto)")
     if len({s.name for s in out}) != len(out):
@@ -408,8 +420,17 @@ def reconstruct_setting(
         cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
         pose = pose_errors(cams.to("cpu", torch.float64), gt, align="first_camera")
         to_frame = Sim3.identity(torch.float64)
+        gaussians = pred.gaussians
+        if setting.refine_steps:
+            from voxeltto.refine import RefineConfig, refine
+
+            t1 = time.perf_counter()
+            res = refine(gaussians.detach(), images, context.cameras.to(device),
+                         RefineConfig(steps=int(setting.refine_steps)), posed=True, progress=progress)
+            gaussians = res.gaussians.to(device)
+            pred.timings_s = {**(pred.timings_s or {}), "refine": time.perf_counter() - t1}
         rec = SceneReconstruction(
-            pred.gaussians,
+            gaussians,
             to_frame,
             pose,
             "none",

@@ -103,7 +103,7 @@ class EvalOptions(Config):
     preset: str | None = None
     weights: str | None = None  # a weights spec of voxeltto.build ("random": untrained)
     model_overrides: list[str] = field(default_factory=list)  # dotted VoxelTTOConfig overrides
-    settings: str = "no-tto,tto"  # comma-separated: no-tto, tto, tto@<steps>
+    settings: str = "no-tto,tto"  # comma-separated: no-tto, tto, tto@<steps>, refine@<steps>
     tto_steps: int = 20
     renderer: RenderMode = "V"
     depth_scale: Literal["umeyama", "median"] = "umeyama"  # the no-TTO depth scale policy
