@@ -62,7 +62,7 @@ def test_a_masked_box_holds_no_gaussian(posed):
     assert _inside(g_all, lo, hi, margin) > 100
     assert _inside(g_masked, lo, hi, margin) == 0
     # the input-view metrics leave the masked pixels out: the same renders score on the kept ones
-    from voxeltto.pipeline.run import _input_metrics
+    from voxeltto.pipeline.scene import input_metrics as _input_metrics
 
     r = runs["masked"].renders
     noisy = torch.where(keep[:, None], posed.images, torch.rand_like(posed.images))

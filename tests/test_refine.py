@@ -253,7 +253,7 @@ def _scene_folder(tmp: Path, small) -> tuple[Path, Path]:
     from voxeltto.io.cameras_json import write_cameras_json
     from voxeltto.io.media import save_png
     from voxeltto.pipeline import write_reconstruction
-    from voxeltto.pipeline.run import Reconstruction, render_views
+    from voxeltto.pipeline.scene import Reconstruction, render_views
 
     v, g, imgs = small
     names = [f"v{i}.png" for i in range(len(v))]

@@ -70,7 +70,8 @@ def test_one_window_is_one_pass_posed(seq, backend):
     torch.testing.assert_close(pred.cameras.K, seq.cameras.K.float(), atol=1e-4, rtol=0)
     assert info["windows"][0]["tto"]["steps"] == 2
     # so the summary's input-view PSNR (the scene rendered with the output cameras) is the same
-    from voxeltto.pipeline.run import _input_metrics, render_views
+    from voxeltto.pipeline.scene import input_metrics as _input_metrics
+    from voxeltto.pipeline.scene import render_views
 
     psnrs = [_input_metrics(render_views(p.gaussians, p.cameras, "R")[0], seq.images.float())["PSNR"]
              for p in (ref, pred)]

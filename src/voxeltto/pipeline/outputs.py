@@ -32,7 +32,7 @@ from voxeltto.report import write_report
 from voxeltto.viewer import viewable, write_static_viewer
 
 from .backend import say
-from .run import Reconstruction
+from .scene import Reconstruction
 
 __all__ = ["check_scene_dir", "load_scene", "unique_stems", "view_stem", "write_outputs",
            "write_reconstruction"]

@@ -28,7 +28,7 @@ from voxeltto.refine import RefineConfig, refine
 
 from .backend import say
 from .outputs import check_scene_dir, load_scene, unique_stems
-from .run import Reconstruction, _input_metrics, evaluate_views, render_views
+from .scene import Reconstruction, evaluate_views, input_metrics, render_views
 
 __all__ = ["input_size_cameras", "load_reconstruction", "processed_size_cameras", "refine_reconstruction"]
 
@@ -86,7 +86,7 @@ def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig
     summary["refine"] = res.summary()
     before = summary["metrics"]["input views"]
     summary["metrics"] = {**summary["metrics"], "input views before refine": before,
-                          "input views": _input_metrics(renders, rec.views.images.float().cpu(),
+                          "input views": input_metrics(renders, rec.views.images.float().cpu(),
                                                         None if rec.views.masks is None else rec.views.masks)}
     summary["counts"] = {**summary["counts"], "gaussians": len(gauss)}
     out = dataclasses.replace(rec, gaussians=gauss, cameras=cams, renders=renders, render_depth=rdepth,
