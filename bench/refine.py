@@ -185,10 +185,11 @@ def run(args) -> None:
             if (scene, start) in done:
                 continue
             g, cams, posed, t_start = _start(start, views, inp, test, backend, args)
-            steps = args.steps_ff if start in ("ff", "unposed", "oracle") else args.steps_scratch
+            feed_forward = start in ("ff", "ff+recolor", "unposed", "oracle")
+            steps = args.steps_ff if feed_forward else args.steps_scratch
             cfg = RefineConfig(steps=steps, render_mode=args.mode, eval_every=50, seed=args.seed,
-                               depth_weight=args.depth_weight if start in ("ff", "unposed",
-                                                                           "oracle") else 0.0)
+                               depth_weight=args.depth_weight if feed_forward else 0.0,
+                               recolor=start == "ff+recolor")
             t0 = time.perf_counter()
             r = refine(g, inp.images, cams, cfg, posed=posed, progress=False,
                        on_point=_evaluator(test, posed, inp, args.mode))

@@ -9,7 +9,8 @@
 Modules: :mod:`.run` (options, :func:`reconstruct`), :mod:`.scene` (:class:`Reconstruction`,
 :func:`render_views`, :func:`evaluate_views`), :mod:`.refinement` (refinement as a step of a
 reconstruction), :mod:`.backend` (the :class:`Backend` protocol and the real model behind it),
-:mod:`.outputs` (the scene folder: write and read). The model and its weights are built in :mod:`voxeltto.build`.
+:mod:`.outputs` (the scene folder: write and read). The model and its weights are built in
+:mod:`voxeltto.build`.
 """
 
 from .backend import Backend, Prediction, VoxelTTOBackend, load_backend
