@@ -15,6 +15,11 @@ median depth under V): the depth term holds the geometry the feed-forward pass p
 appearance sharpens. The extent is 3DGS's: 1.1 x the largest distance of an input camera centre
 from their mean (the distance of the scene's points from it when the cameras nearly coincide).
 
+With ``filter3d`` every Gaussian is rendered through Mip-Splatting's 3D filter at the input
+cameras' sampling (:mod:`voxeltto.render.filter3d`; the variances follow their rows through
+density control) and the result has it folded in. With ``recolor`` the start's colours are first
+re-estimated from the views (:func:`voxeltto.refine.init.recolor_from_views`).
+
 Masks (N, H, W) bool restrict every term to the kept pixels (SSIM: the masked target pixels
 take the render's value, as the input-view metrics do). The curve records, every ``eval_every``
 steps and at the end: the step, the optimisation seconds so far (evaluation excluded), the mean
@@ -137,9 +142,8 @@ def refine(gaussians: Gaussians, images: Tensor, cameras: Cameras, config: Refin
     ``gaussians`` (the compiled CPU kernels on the CPU)."""
     cfg = (config or RefineConfig()).validate()
     if images.dim() != 4 or images.shape[1] != 3 or len(images) != len(cameras):
-        raise InputError("refine: images must be (N, 3, H, W) with one camera each, got "
-                         f"{tuple(images.shape)} "
-                         f"for {len(cameras)} cameras")
+        raise InputError(f"refine: images must be (N, 3, H, W) with one camera each, got "
+                         f"{tuple(images.shape)} for {len(cameras)} cameras")
     if tuple(images.shape[-2:]) != (cameras.height, cameras.width):
         raise InputError(f"refine: the images are {tuple(images.shape[-2:])} but the cameras are "
                          f"{cameras.height}x{cameras.width}")
