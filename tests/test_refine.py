@@ -301,6 +301,15 @@ def test_refine_command_writes_a_new_folder_and_leaves_the_scene(small, tmp_path
     # --out = --scene is refused (an input), before any work
     rc = main(["refine", "--scene", str(scene), "--steps", "2", "--quiet", "--out", str(scene)])
     assert rc == 2 and _hashes(scene) == before
+    # a scene whose summary cannot be read: one line, exit 2
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "scene.ply").write_bytes((scene / "scene.ply").read_bytes())
+    (broken / "summary.json").write_text("{not json")
+    capsys.readouterr()
+    rc = main(["refine", "--scene", str(broken), "--steps", "2", "--quiet", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "summary.json: cannot read" in err and "Traceback" not in err
 
 
 def _run_and_interrupt(args: list[str], tmp: Path, marker: str) -> tuple[int, str]:

@@ -47,18 +47,27 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _recorded_inputs(scene: Path) -> dict:
+def _summary(scene: Path) -> dict:
+    """The scene's summary.json (InputError when it cannot be read)."""
     import json
 
+    from voxeltto.core.errors import InputError
+
+    path = scene / "summary.json"
     try:
-        return json.loads((scene / "summary.json").read_text(encoding="utf-8")).get("inputs") or {}
-    except (OSError, ValueError):
-        return {}
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read the summary of a `voxeltto reconstruct` output "
+                         f"({e})") from None
+    if not isinstance(summary, dict):
+        raise InputError(f"{path}: not the summary of a `voxeltto reconstruct` output")
+    return summary
 
 
 def run(args: argparse.Namespace) -> int:
     from voxeltto.cli.reconstruct import load_views
     from voxeltto.core.errors import InputError
+    from voxeltto.data.inputs import apply_masks
     from voxeltto.io.outdir import check_output_dir
     from voxeltto.pipeline import check_device, check_scene_dir, write_reconstruction
     from voxeltto.pipeline.refinement import load_reconstruction, refine_reconstruction
@@ -70,22 +79,19 @@ def run(args: argparse.Namespace) -> int:
     scene = check_scene_dir(args.scene)
     cfg = (RefineConfig() if args.config is None else RefineConfig.load(args.config))
     cfg = cfg.replace(steps=args.steps, render_mode=args.render_mode).validate()
-    rec_in = _recorded_inputs(scene)
+    summary = _summary(scene)
+    rec_in = summary.get("inputs") or {}
     images = args.images or rec_in.get("images")
     if not images:
         raise InputError(f"{scene}/summary.json does not record the input images; pass them with --images")
     cameras = rec_in.get("cameras")
     inputs = [scene, *images, cameras, args.config]
     check_output_dir(args.out, inputs=inputs)  # before any computation
-    from voxeltto.data.inputs import apply_masks
 
     views = load_views(list(images), cameras, skip_unmatched=True)
     if rec_in.get("masks") or rec_in.get("mask_color"):
         views = apply_masks(views, rec_in.get("masks"),
                             rec_in.get("mask_color") and tuple(rec_in["mask_color"]))
-    import json
-
-    summary = json.loads((scene / "summary.json").read_text(encoding="utf-8"))
     by_name = {n: i for i, n in enumerate(views.names)}
     names = list(summary.get("views", []))
     missing = [n for n in names if n not in by_name]
