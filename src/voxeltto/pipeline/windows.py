@@ -51,10 +51,7 @@ from voxeltto.head.lift import lift_points, masked_depth
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.head.tiling import refine_decode_tiled
 from voxeltto.head.voxelize import VoxelAccumulator
-from voxeltto.tto import run_tto
-from voxeltto.tto.align import first_camera_frame
-from voxeltto.tto.config import TTOConfig
-from voxeltto.tto.loop import TTOResult, prepare_lift
+from voxeltto.tto import head_frame, prepare_lift_over, run_tto
 from voxeltto.vfm.lora import disable_lora, enable_lora, get_adapters
 
 from .backend import Prediction, VoxelTTOBackend, say
@@ -92,6 +89,17 @@ def _overlap_pairs(d_src: Tensor, c_src: Tensor, cams_src: Cameras, d_dst: Tenso
     return src, dst, w
 
 
+def check_windows(windows: list[list[int]], n: int) -> None:
+    """Refuse a window plan that misses a view or has a window sharing no view with the earlier
+    ones (:class:`InputError`): every window after the first is placed by its overlap."""
+    seen = sorted({i for w in windows for i in w})
+    if seen != list(range(n)):
+        raise InputError(f"the windows cover views {seen[:3]}..., not all {n}")
+    for k in range(1, len(windows)):
+        if not set(windows[k]) & {i for w in windows[:k] for i in w}:
+            raise InputError(f"window {k} shares no view with the earlier ones; use an overlap >= 1")
+
+
 @dataclass
 class _Window:
     """One window's prediction, before it is placed: per view depth, conf and cameras on the CPU
@@ -121,71 +129,221 @@ def _lift_views(acc: VoxelAccumulator, depth: Tensor, conf: Tensor, imgs: Tensor
                                 conf_percentile=vcfg.conf_percentile))
 
 
+def _on_cpu(k: int, cams: Cameras, depth: Tensor, conf: Tensor, entry: dict[str, Any],
+            local: dict[str, Any]) -> _Window:
+    return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
+                   depth.detach().float().cpu(), conf.detach().float().cpu(), entry, local)
+
+
 def _run_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int, cameras: Cameras | None,
                 steps: int, masks: Tensor | None = None) -> _Window:
     """The VFM (unposed) or TTO against the window's given cameras (posed) and the pixel features;
     ``masks`` (all N views): the window's masked-out pixels get no depth (not fitted, not lifted)."""
+    if cameras is not None:
+        return _run_posed_window(backend, images, idx, k, cameras, steps, masks)
     model, dev = backend.model, backend.device
     t0 = time.perf_counter()
-    H, W = images.shape[-2:]
     imgs = images[idx].to(dev)
-    entry: dict[str, Any] = {"views": [idx[0], idx[-1]]}
-    if cameras is None:
-        with torch.no_grad():
-            out, cams, depth, _ = model.run_vfm(imgs)
+    with torch.no_grad():
+        out, cams, depth, _ = model.run_vfm(imgs)
         conf = out.depth_conf[0]
         if masks is not None:
             depth = masked_depth(depth, masks[idx])
-    else:  # TTO only: the depth is prepared for the lift over all views at once (_posed_lift)
-        sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
-        res = run_tto(model.vfm, imgs, sub, cfg=_tto_only(backend.tto_config(steps, progress=False)),
-                      mask=None if masks is None else masks[idx])
-        entry["tto"] = {"steps": int(steps)}
-        h = res.history
-        if h:  # first and last step
-            for key in ("loss", "rot_err_deg", "trans_err"):
-                if key in h[0]:
-                    entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
-        adapters = None
-        if res.adapters is not None:  # kept (CPU) for the lift pass; they must not shape the next window
-            adapters = {k: v.detach().cpu().clone() for k, v in res.adapters.state_dict().items()}
-            disable_lora(model.vfm)
-        _, depth = res.lift_inputs()  # with the window's fitted depth scale
-        if res.scale_fit is not None:
-            entry["scale_fit"] = {k: v for k, v in res.scale_fit.items() if isinstance(v, bool | int | float)}
-        cams = res.cameras_user
-        entry["seconds"] = round(time.perf_counter() - t0, 4)
-        return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
-                       depth.detach().float().cpu(), res.conf.detach().float().cpu(), entry,
-                       {"adapters": adapters})
-    with torch.no_grad():
         pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)
     del out  # the VFM's activations go here
-    entry["seconds"] = round(time.perf_counter() - t0, 4)
-    return _Window(k, cams.w2c.detach().float().cpu(), cams.K.detach().float().cpu(),
-                   depth.detach().float().cpu(), conf.detach().float().cpu(), entry,
-                   {"imgs": imgs, "feats": pixel_feats, "depth": depth.detach(), "conf": conf.detach(),
-                    "cams": cams})
+    entry = {"views": [idx[0], idx[-1]], "seconds": round(time.perf_counter() - t0, 4)}
+    return _on_cpu(k, cams, depth, conf, entry, {"imgs": imgs, "feats": pixel_feats, "depth": depth.detach(),
+                                                 "conf": conf.detach(), "cams": cams})
 
 
-def _tto_only(cfg: TTOConfig) -> TTOConfig:
-    """The route's TTO and its window-wide depth-scale fit (each window's TTO alignment puts its
-    depth on its own scale), without the rest of the lift preparation (per-view factors,
-    refinement, free-space filter), which runs over all views (:func:`_posed_lift`)."""
-    return cfg.replace(scale_per_view=False, depth_refine=False, free_space=False)
-
-
-def _posed_lift(images: Tensor, cameras: Cameras, depth: Tensor, conf: Tensor, w2c: Tensor, K: Tensor,
-                cfg: TTOConfig, scale_fitted: dict, masks: Tensor | None = None) -> TTOResult:
-    """The lift preparation of the route (:func:`voxeltto.tto.loop.prepare_lift`: given-camera
-    lift, depth-scale fit, per-view factors, refinement, filter) over *all* N views at once, on the
-    windows' TTO-adapted depth and cameras (user frame): the same fit a single pass makes, so the
-    windows share one depth scale (fitted per window, the scales disagreed: BENCHMARKS.md)."""
+def _run_posed_window(backend: VoxelTTOBackend, images: Tensor, idx: list[int], k: int, cameras: Cameras,
+                      steps: int, masks: Tensor | None) -> _Window:
+    """TTO only (``TTOConfig.window_only``): the depth is prepared for the lift over all views at
+    once (:func:`voxeltto.tto.prepare_lift_over`); the window keeps its adapters (CPU) for the
+    lift pass."""
+    model, dev = backend.model, backend.device
+    t0 = time.perf_counter()
     H, W = images.shape[-2:]
-    res = TTOResult(output=None, cameras_user=Cameras(w2c, K, H, W), depth_user=depth, conf=conf,
-                    pred_to_user=None, user_to_head=None, view_ids=list(range(len(depth))))
-    return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted,
-                        mask=None if masks is None else masks.cpu())
+    sub = Cameras(cameras.w2c[idx], cameras.K[idx], H, W).to(dev)
+    res = run_tto(model.vfm, images[idx].to(dev), sub,
+                  cfg=backend.tto_config(steps, progress=False).window_only(),
+                  mask=None if masks is None else masks[idx])
+    entry: dict[str, Any] = {"views": [idx[0], idx[-1]], "tto": {"steps": int(steps)}}
+    h = res.history
+    if h:  # first and last step
+        for key in ("loss", "rot_err_deg", "trans_err"):
+            if key in h[0]:
+                entry["tto"][key] = [float(h[0][key]), float(h[-1][key])]
+    adapters = None
+    if res.adapters is not None:  # kept (CPU) for the lift pass; they must not shape the next window
+        adapters = {k: v.detach().cpu().clone() for k, v in res.adapters.state_dict().items()}
+        disable_lora(model.vfm)
+    _, depth = res.lift_inputs()  # with the window's fitted depth scale
+    if res.scale_fit is not None:
+        entry["scale_fit"] = {k: v for k, v in res.scale_fit.items() if isinstance(v, bool | int | float)}
+    entry["seconds"] = round(time.perf_counter() - t0, 4)
+    return _on_cpu(k, res.cameras_user, depth, res.conf, entry, {"adapters": adapters})
+
+
+class _WindowRun:
+    """The state of one :func:`predict_windows` call: the views placed so far (depth, conf and
+    cameras of all N on the CPU), the accumulator, and the report. :meth:`place` takes the
+    windows in order; posed runs then :meth:`lift_posed`; rank 0 :meth:`decode` s."""
+
+    def __init__(self, backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
+                 cameras: Cameras | None, steps: int, masks: Tensor | None, fit_stride: int,
+                 progress: bool) -> None:
+        self.backend, self.images, self.windows, self.cameras = backend, images, windows, cameras
+        self.steps, self.masks, self.fit_stride, self.progress = steps, masks, fit_stride, progress
+        n, _, self.H, self.W = images.shape
+        self.depth, self.conf = torch.zeros(n, self.H, self.W), torch.zeros(n, self.H, self.W)
+        self.w2c, self.K = torch.zeros(n, 4, 4), torch.zeros(n, 3, 3)
+        self.placed = torch.zeros(n, dtype=torch.bool)
+        self.acc: VoxelAccumulator | None = None  # unposed: its voxel size comes from window 0
+        # posed: the head frame of all given cameras, as run_tto computes it for its own
+        self.u2h = None if cameras is None else head_frame(cameras)
+        self.report: list[dict[str, Any]] = []
+        self.new_views: dict[int, list[int]] = {}  # posed: the views each window lifts
+        self.posed_windows: list[_Window] = []  # posed: this rank's windows (their adapters)
+        self.lift_report: dict[str, Any] | None = None
+        self.pose: Cameras | None = None  # posed: the adapted prediction (pose errors)
+
+    def predict(self, k: int) -> _Window:
+        return _run_window(self.backend, self.images, self.windows[k], k, self.cameras, self.steps,
+                           self.masks)
+
+    def _fit_overlap(self, win: _Window, old: list[int]) -> tuple[Sim3, dict[str, Any]]:
+        """The Sim(3) that brings window ``win`` onto the already placed views ``old``."""
+        idx, H, W = self.windows[win.k], self.H, self.W
+        loc = [idx.index(i) for i in old]
+        src, dst, weights = _overlap_pairs(win.depth[loc], win.conf[loc],
+                                           Cameras(win.w2c[loc], win.K[loc], H, W), self.depth[old],
+                                           self.conf[old], Cameras(self.w2c[old], self.K[old], H, W),
+                                           self.fit_stride)
+        if len(src) < 3:
+            raise InputError(f"window {win.k}: the overlap views have no pixel with a valid depth in both "
+                             "windows; use a larger overlap", param="overlap")
+        fit = robust_sim3(src.double(), dst.double(), weights.double())
+        return Sim3(fit.sim.s.float(), fit.sim.R.float(), fit.sim.t.float()), {**fit.summary(),
+                                                                               "points": int(len(src))}
+
+    def place(self, win: _Window, local: _Window | None) -> None:
+        """Place window ``win`` (unposed: by its overlap, window 0 as predicted), record its newly
+        placed views and, unposed on the rank that ran it (``local``), lift them."""
+        k, idx = win.k, self.windows[win.k]
+        new = [i for i in idx if not self.placed[i]]
+        old = [i for i in idx if self.placed[i]]
+        loc_new = [idx.index(i) for i in new]  # where this window's newly placed views sit in it
+        entry = {**win.entry, "lifted": len(new)}
+        sim = None
+        if self.cameras is None and k > 0:  # window 0 is the frame: left exactly as predicted
+            sim, entry["fit"] = self._fit_overlap(win, old)
+        w2c = win.w2c if sim is None else sim.apply_w2c(win.w2c)
+        depth = win.depth if sim is None else win.depth * float(sim.s)
+        if self.acc is None and self.cameras is None:
+            first = Cameras(w2c, win.K, self.H, self.W).to(self.backend.device)[loc_new]
+            self.acc = VoxelAccumulator(self.backend.model.head.resolve_voxel_size(
+                depth[loc_new].to(self.backend.device), first))
+        if self.cameras is not None:
+            self.new_views[k] = new
+        elif local is not None and k == local.k:  # lift this rank's window into its accumulator
+            self._lift_unposed(local, sim, loc_new)
+        self.depth[new], self.conf[new] = depth[loc_new], win.conf[loc_new]
+        self.w2c[new], self.K[new] = w2c[loc_new], win.K[loc_new]
+        self.placed[new] = True
+        self.report.append(entry)
+        note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
+        verb = "placed" if self.cameras is not None else "lifted"
+        say(self.progress, f"window {k + 1}/{len(self.windows)}: views {idx[0]}..{idx[-1]}, {len(new)} "
+                           f"{verb}{note}")
+
+    def _lift_unposed(self, local: _Window, sim: Sim3 | None, loc_new: list[int]) -> None:
+        loc = local.local
+        cams = loc["cams"]
+        w2c = cams.w2c.float() if sim is None else sim.to(cams.w2c.device).apply_w2c(cams.w2c.float())
+        depth = loc["depth"] if sim is None else loc["depth"] * float(sim.s)
+        _lift_views(self.acc, depth[loc_new], loc["conf"][loc_new], loc["imgs"][loc_new],
+                    loc["feats"][loc_new], Cameras(w2c, cams.K, self.H, self.W)[loc_new],
+                    self.backend.model.head.cfg.voxel)
+        local.local = None  # the window's activations go here
+
+    def lift_posed(self, depth_refine: bool | None) -> None:
+        """One lift preparation over all views (:func:`voxeltto.tto.prepare_lift_over`), then each
+        of this rank's windows through the VFM again with its adapters, its new views lifted."""
+        backend, n = self.backend, len(self.placed)
+        fits = [w.get("scale_fit") for w in self.report if w.get("scale_fit") is not None]
+        lifted = prepare_lift_over(self.images, self.cameras, Cameras(self.w2c, self.K, self.H, self.W),
+                                   self.depth, self.conf,
+                                   backend.tto_config(self.steps, progress=False, depth_refine=depth_refine),
+                                   scale_fitted={"used": any(f["used"] for f in fits), "per_window": fits},
+                                   mask=self.masks)
+        self.lift_report = {k: v for k, v in (("depth_scale_fit", lifted.scale_fit),
+                                              ("depth_refine", lifted.depth_refine),
+                                              ("free_space_filter", lifted.free_space)) if v is not None}
+        head_cams, head_depth = lifted.head_inputs(user_to_head=self.u2h)
+        first, dev = self.windows[0], backend.device
+        self.acc = VoxelAccumulator(backend.model.head.resolve_voxel_size(head_depth[first].to(dev),
+                                                                          head_cams[first].to(dev)))
+        say(self.progress, f"lift prepared over all {n} views; lifting the windows ...")
+        for win in self.posed_windows:
+            self._lift_posed_window(win, head_cams, head_depth)
+        self.pose = Cameras(self.w2c, self.K, self.H, self.W)  # from the window that placed each view
+        self.depth = head_depth.float()  # what was lifted (head frame), NaN where not lifted
+        self.w2c, self.K = head_cams.w2c.float(), head_cams.K.float()  # the cameras it was lifted with
+
+    def _lift_posed_window(self, win: _Window, head_cams: Cameras, head_depth: Tensor) -> None:
+        model, dev = self.backend.model, self.backend.device
+        idx, new = self.windows[win.k], self.new_views[win.k]
+        say(self.progress, f"window {win.k + 1}/{len(self.windows)}: {len(new)} views lifted")
+        if not new:
+            return
+        imgs = self.images[idx].to(dev)
+        if win.local["adapters"] is not None:
+            get_adapters(model.vfm).load_state_dict(win.local["adapters"])
+            enable_lora(model.vfm)
+        with torch.no_grad():
+            out, _, _, _ = model.run_vfm(imgs)
+            loc_new = [idx.index(i) for i in new]
+            pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)[loc_new]
+        _lift_views(self.acc, head_depth[new].to(dev), self.conf[new].to(dev), imgs[loc_new], pixel_feats,
+                    head_cams[new].to(dev), model.head.cfg.voxel)
+        if win.local["adapters"] is not None:
+            disable_lora(model.vfm)
+
+    def summary(self, info: DistInfo) -> dict[str, Any]:
+        """The report for summary.json's ``windows`` block."""
+        windows = self.windows
+        out = {"windows": self.report, "window": len(windows[0]),
+               "overlap": len(set(windows[0]) & set(windows[1])) if len(windows) > 1 else 0}
+        if info.enabled:
+            out["ranks"] = info.world_size
+        if self.lift_report:
+            out["lift"] = self.lift_report
+        return out
+
+    def decode(self, parts: list[VoxelAccumulator], max_voxels: int | None) -> tuple[Prediction, int, bool]:
+        """Rank 0: the accumulators merged, the U-Net and decoder on the fused grid (tiled beyond
+        ``max_voxels``), the prediction in the output frame; (prediction, voxels, tiled)."""
+        acc = self.acc
+        for other in parts[1:]:
+            acc.merge(other)
+        voxels = acc.result()
+        if len(voxels) == 0:
+            raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
+        with torch.no_grad():
+            decoded = refine_decode_tiled(self.backend.model.head, voxels, max_voxels=max_voxels)
+        H, W = self.H, self.W
+        if self.u2h is None:  # unposed: the head frame is window 0's frame, the output frame
+            g, depth = decoded.gaussians, self.depth
+            cams = pose = Cameras(self.w2c, self.K, H, W)
+        else:
+            g = gaussians_to_user(decoded.gaussians, self.u2h)
+            inv = self.u2h.inverse()
+            cams = Cameras(inv.apply_w2c(self.w2c.to(inv.R.dtype)).float(), self.K, H, W)
+            depth, pose = self.depth / float(self.u2h.s), self.pose
+        pred = Prediction(g.detach(), cams, depth, self.conf, voxels=len(voxels), pose_cameras=pose,
+                          gaussian_conf=voxels.conf[decoded.voxel].detach())
+        return pred, len(voxels), max_voxels is not None and len(voxels) > max_voxels
 
 
 def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
@@ -211,151 +369,24 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     """
     if not isinstance(backend, VoxelTTOBackend):
         raise ConfigError("windowed runs need the VoxelTTO model backend (voxeltto.pipeline.load_backend)")
+    check_windows(windows, images.shape[0])
     info = dist or DistInfo()
-    model, dev = backend.model, backend.device
-    n = images.shape[0]
-    seen = sorted({i for w in windows for i in w})
-    if seen != list(range(n)):
-        raise InputError(f"the windows cover views {seen[:3]}..., not all {n}")
-    for k in range(1, len(windows)):
-        if not set(windows[k]) & {i for w in windows[:k] for i in w}:
-            raise InputError(f"window {k} shares no view with the earlier ones; use an overlap >= 1")
-    H, W = images.shape[-2:]
-    depth_all = torch.zeros(n, H, W)
-    conf_all = torch.zeros(n, H, W)
-    w2c_all = torch.zeros(n, 4, 4)
-    K_all = torch.zeros(n, 3, 3)
-    placed = torch.zeros(n, dtype=torch.bool)
-    vcfg = model.head.cfg.voxel
-    acc: VoxelAccumulator | None = None  # its voxel size comes from window 0 (size_unit="footprint")
-    u2h = None
-    if cameras is not None:  # the TTO frame of all given cameras, computed as run_tto computes it
-        _, _, g = first_camera_frame(cameras.w2c.detach().double())
-        u2h = Sim3(g.s.float(), g.R.float(), g.t.float())
-    report: list[dict[str, Any]] = []
-    new_views: dict[int, list[int]] = {}  # posed: the views each window lifts
-    mine_posed: list[_Window] = []  # posed: this rank's windows (their adapters) for the lift pass
-    world = info.world_size
-    for r0 in range(0, len(windows), world):
+    run = _WindowRun(backend, images, windows, cameras, steps, masks, fit_stride, progress and info.is_main)
+    for r0 in range(0, len(windows), info.world_size):
         mine = r0 + info.rank
-        local = (_run_window(backend, images, windows[mine], mine, cameras, steps, masks)
-                 if mine < len(windows) else None)
-        shared = all_gather_object(local.shared() if local is not None else None, info)
-        for win in shared:
-            if win is None:
-                continue
-            k, idx = win.k, windows[win.k]
-            new = [i for i in idx if not placed[i]]
-            old = [i for i in idx if placed[i]]
-            loc_new = [idx.index(i) for i in new]  # where this window's newly placed views sit in it
-            entry = {**win.entry, "lifted": len(new)}
-            sim = None
-            if cameras is None and k > 0:  # window 0 is the frame: left exactly as predicted
-                loc = [idx.index(i) for i in old]
-                src, dst, weights = _overlap_pairs(win.depth[loc], win.conf[loc],
-                                                   Cameras(win.w2c[loc], win.K[loc], H, W), depth_all[old],
-                                                   conf_all[old], Cameras(w2c_all[old], K_all[old], H, W),
-                                                   fit_stride)
-                if len(src) < 3:
-                    raise InputError(f"window {k}: the overlap views have no pixel with a valid depth in "
-                                     "both windows; use a larger overlap", param="overlap")
-                fit = robust_sim3(src.double(), dst.double(), weights.double())
-                sim = Sim3(fit.sim.s.float(), fit.sim.R.float(), fit.sim.t.float())
-                entry["fit"] = {**fit.summary(), "points": int(len(src))}
-            w2c = win.w2c if sim is None else sim.apply_w2c(win.w2c)
-            depth = win.depth if sim is None else win.depth * float(sim.s)
-            if acc is None and cameras is None:
-                first = Cameras(w2c, win.K, H, W).to(dev)[loc_new]
-                acc = VoxelAccumulator(model.head.resolve_voxel_size(depth[loc_new].to(dev), first))
-            if cameras is not None:
-                new_views[k] = new
-            elif local is not None and k == local.k:  # lift this rank's window into its accumulator
-                loc_cams = local.local["cams"]
-                lift_cams = Cameras(loc_cams.w2c.float() if sim is None else
-                                    sim.to(loc_cams.w2c.device).apply_w2c(loc_cams.w2c.float()),
-                                    loc_cams.K, H, W)
-                d_lift = local.local["depth"] if sim is None else local.local["depth"] * float(sim.s)
-                loc = local.local
-                _lift_views(acc, d_lift[loc_new], loc["conf"][loc_new], loc["imgs"][loc_new],
-                            loc["feats"][loc_new], lift_cams[loc_new], vcfg)
-                local.local = None  # the window's activations go here
-            depth_all[new] = depth[loc_new]
-            conf_all[new] = win.conf[loc_new]
-            w2c_all[new] = w2c[loc_new]
-            K_all[new] = win.K[loc_new]  # posed: w2c_all holds the adapted prediction (pose errors)
-            placed[new] = True
-            report.append(entry)
-            note = "" if "fit" not in entry else f", overlap residual {entry['fit']['median_residual']:.3g}"
-            verb = "placed" if cameras is not None else "lifted"
-            say(progress and info.is_main,
-                f"window {k + 1}/{len(windows)}: views {idx[0]}..{idx[-1]}, {len(new)} {verb}{note}")
+        local = run.predict(mine) if mine < len(windows) else None
+        for win in all_gather_object(local.shared() if local is not None else None, info):
+            if win is not None:
+                run.place(win, local)
         if local is not None and cameras is not None:
-            mine_posed.append(local)
+            run.posed_windows.append(local)
         del local
-    lift_report = None
-    if cameras is not None:  # one lift preparation over all views, then each window lifted
-        full = backend.tto_config(steps, progress=False, depth_refine=depth_refine)
-        fits = [w.get("scale_fit") for w in report if w.get("scale_fit") is not None]
-        scale_fitted = {"used": any(f["used"] for f in fits), "per_window": fits}
-        lifted = _posed_lift(images, cameras, depth_all, conf_all, w2c_all, K_all, full, scale_fitted, masks)
-        lift_report = {k: v for k, v in (("depth_scale_fit", lifted.scale_fit),
-                                         ("depth_refine", lifted.depth_refine),
-                                         ("free_space_filter", lifted.free_space)) if v is not None}
-        head_cams, head_depth = lifted.head_inputs(user_to_head=u2h)
-        first = windows[0]
-        acc = VoxelAccumulator(model.head.resolve_voxel_size(head_depth[first].to(dev),
-                                                             head_cams[first].to(dev)))
-        adapters = get_adapters(model.vfm)
-        say(progress and info.is_main, f"lift prepared over all {n} views; lifting the windows ...")
-        for win in mine_posed:  # this rank's windows, again through the VFM with their adapters
-            idx, new = windows[win.k], new_views[win.k]
-            say(progress and info.is_main, f"window {win.k + 1}/{len(windows)}: {len(new)} views lifted")
-            if not new:
-                continue
-            imgs = images[idx].to(dev)
-            if win.local["adapters"] is not None:
-                adapters.load_state_dict(win.local["adapters"])
-                enable_lora(model.vfm)
-            with torch.no_grad():
-                out, _, _, _ = model.run_vfm(imgs)
-                loc_new = [idx.index(i) for i in new]
-                pixel_feats = model.head.feature_dpt([p[0] for p, _ in out.feats], imgs)[loc_new]
-            _lift_views(acc, head_depth[new].to(dev), conf_all[new].to(dev), imgs[loc_new], pixel_feats,
-                        head_cams[new].to(dev), vcfg)
-            if win.local["adapters"] is not None:
-                disable_lora(model.vfm)
-            del out, pixel_feats, imgs
-        pose_w2c, pose_K = w2c_all, K_all  # the adapted prediction, from the window that placed each view
-        depth_all = head_depth.float()  # what was lifted (head frame), NaN where not lifted
-        w2c_all, K_all = head_cams.w2c.float(), head_cams.K.float()  # the cameras it was lifted with
-    assert acc is not None
-    parts = gather_object(acc, info)
-    info_out = {"windows": report, "window": len(windows[0]),
-                "overlap": len(set(windows[0]) & set(windows[1])) if len(windows) > 1 else 0}
-    if info.enabled:
-        info_out["ranks"] = world
-    if lift_report:
-        info_out["lift"] = lift_report
+    if cameras is not None:
+        run.lift_posed(depth_refine)
+    report = run.summary(info)
+    parts = gather_object(run.acc, info)
     if parts is None:  # not rank 0: its share is with rank 0 now
-        return None, info_out
-    for other in parts[1:]:
-        acc.merge(other)
-    voxels = acc.result()
-    if len(voxels) == 0:
-        raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
-    with torch.no_grad():
-        decoded = refine_decode_tiled(model.head, voxels, max_voxels=max_voxels)
-    head_cams = Cameras(w2c_all, K_all, H, W)
-    if u2h is None:  # unposed: the head frame is window 0's frame, the output frame
-        g, cams_out, depth_out = decoded.gaussians, head_cams, depth_all
-        pose = cams_out
-    else:
-        g = gaussians_to_user(decoded.gaussians, u2h)
-        inv = u2h.inverse()
-        cams_out = Cameras(inv.apply_w2c(w2c_all.to(inv.R.dtype)).float(), K_all, H, W)
-        depth_out = depth_all / float(u2h.s)
-        pose = Cameras(pose_w2c, pose_K, H, W)
-    pred = Prediction(g.detach(), cams_out, depth_out, conf_all, voxels=len(voxels), pose_cameras=pose,
-                      gaussian_conf=voxels.conf[decoded.voxel].detach())
-    info_out.update({"voxels": len(voxels), "tiled": max_voxels is not None and len(voxels) > max_voxels})
-    return pred, info_out
+        return None, report
+    pred, voxels, tiled = run.decode(parts, max_voxels)
+    report.update({"voxels": voxels, "tiled": tiled})
+    return pred, report

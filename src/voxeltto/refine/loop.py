@@ -45,7 +45,7 @@ from voxeltto.core.geometry import camera_centers
 from voxeltto.metrics import psnr, ssim
 from voxeltto.render import render
 from voxeltto.render.filter3d import fold, sampling_variance
-from voxeltto.tto.adam import Adam
+from voxeltto.tto import Adam
 
 from .config import RefineConfig
 from .init import recolor_from_views

@@ -119,6 +119,13 @@ class TTOConfig(Config):
                 raise ConfigError(f"{name} must be odd and >= 1, got {getattr(self, name)}")
 
 
+    def window_only(self) -> TTOConfig:
+        """These settings for one window of a long sequence: the TTO and its window-wide
+        depth-scale fit (each window's alignment puts its depth on its own scale), without the
+        lift preparation that runs once over all views (per-view factors, refinement, free-space
+        filter: :func:`voxeltto.tto.prepare_lift_over`)."""
+        return self.replace(scale_per_view=False, depth_refine=False, free_space=False)
+
     def adapted_blocks(self, vfm_cfg) -> list[int]:
         """0-based indices of the blocks TTO adapts in a VFM of config ``vfm_cfg`` (a DA3Config):
         ``blocks`` when set, else the ``lora_layers`` placement (:func:`voxeltto.vfm.lora.lora_block_ids`)."""

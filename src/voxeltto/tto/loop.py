@@ -40,7 +40,7 @@ from .config import TTOConfig
 from .losses import tto_loss
 
 __all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user", "optimize",
-           "prepare_lift"]
+           "prepare_lift", "head_frame", "prepare_lift_over"]
 
 log = logging.getLogger("voxeltto.tto")
 
@@ -156,6 +156,28 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
         log.info("free-space filter: %.1f%% of the pixels not lifted", 100 * res.free_space["dropped"])
     res.cameras_lift, res.depth_lift, res.scale_fit = cams, depth, info
     return res
+
+
+def head_frame(cameras: Cameras) -> Sim3:
+    """The voxel head's frame of the given ``cameras`` (float32 Sim3 user -> head): the TTO
+    normalisation, first camera = identity and unit mean centre distance, as :func:`run_tto`
+    computes it for its own views (a windowed run uses the frame of all its cameras)."""
+    _, _, g = first_camera_frame(cameras.w2c.detach().double())
+    return Sim3(g.s.float(), g.R.float(), g.t.float())
+
+
+def prepare_lift_over(images: Tensor, cameras: Cameras, predicted: Cameras, depth: Tensor, conf: Tensor,
+                      cfg: TTOConfig, *, scale_fitted: dict, mask: Tensor | None = None) -> TTOResult:
+    """:func:`prepare_lift` on a prediction assembled from several TTO runs (the windows of a
+    long sequence, each run with ``cfg.window_only()``): ``predicted`` / ``depth`` / ``conf``
+    are the N views' adapted cameras, depth and confidence in the user frame, ``cameras`` the
+    N given ones, ``scale_fitted`` the report of the runs' own depth-scale fits. Everything the
+    route prepares over all views at once (given-camera lift, per-view factors, refinement,
+    filter) runs here, on the CPU, as in a single pass."""
+    res = TTOResult(output=None, cameras_user=predicted, depth_user=depth, conf=conf, pred_to_user=None,
+                    user_to_head=None, view_ids=list(range(len(depth))))
+    return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted,
+                        mask=None if mask is None else mask.cpu())
 
 
 def pred_to_user_sim(pred_w2c: Tensor, gt_w2c: Tensor) -> tuple[Sim3, Sim3, Sim3]:
