@@ -101,6 +101,44 @@ def test_source_tree_keeps_the_layers():
     assert not bad, "upward imports (README, Layout):\n" + "\n".join(bad)
 
 
+# a package whose layers above may use only its public entry points: the names of its __all__,
+# imported from the package itself (not from its modules)
+PUBLIC_ONLY = {"pipeline": ["tto"]}
+
+
+def _public_names(root: Path, package: str, target: str) -> set[str]:
+    tree = ast.parse((root / package / target / "__init__.py").read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            return {ast.literal_eval(e) for e in node.value.elts}
+    return set()
+
+
+def private_imports(root: Path, package: str = "voxeltto",
+                    public_only: dict[str, list[str]] = PUBLIC_ONLY) -> list[str]:
+    """Every import by a module of ``importer`` of ``target``'s modules, or of a name that is not in
+    ``target``'s ``__all__``, as "file:line: a -> b"."""
+    found = []
+    for importer, targets in public_only.items():
+        for path in sorted((root / package / importer).rglob("*.py")):
+            module = _module_name(path, root)
+            for target in targets:
+                base = f"{package}.{target}"
+                public = _public_names(root, package, target)
+                for line, name in _imports(path, module):
+                    if not name.startswith(base + "."):
+                        continue
+                    rest = name[len(base) + 1:]
+                    if "." in rest or rest not in public:
+                        found.append(f"{path.relative_to(root)}:{line}: {module} -> {name}")
+    return found
+
+
+def test_pipeline_uses_only_the_public_entry_points_of_tto():
+    bad = private_imports(SRC)
+    assert not bad, "imports past voxeltto.tto's __all__:\n" + "\n".join(bad)
+
+
 def _scratch(tmp_path: Path, files: dict[str, str]) -> Path:
     for rel, text in files.items():
         p = tmp_path / "voxeltto" / rel
@@ -126,6 +164,21 @@ def test_checker_finds_an_upward_import(tmp_path):
     bad = violations(root)
     assert bad == ["voxeltto/pipeline/__init__.py:1: voxeltto.pipeline -> voxeltto.cli.d",
                    "voxeltto/render/c.py:2: voxeltto.render.c -> voxeltto.pipeline.run.reconstruct"], bad
+
+
+def test_public_entry_check_finds_a_private_import(tmp_path):
+    root = _scratch(tmp_path, {
+        "__init__.py": "",
+        "tto/__init__.py": "from .loop import run_tto\n__all__ = ['run_tto']\n",
+        "tto/loop.py": "def run_tto(): ...\ndef _inner(): ...\n",
+        "pipeline/__init__.py": "",
+        "pipeline/a.py": "from voxeltto.tto import run_tto\n",  # public: fine
+        "pipeline/b.py": "from voxeltto.tto.loop import run_tto\n",  # a module of tto
+        "pipeline/c.py": "def f():\n    from ..tto import _inner\n",  # not in __all__
+    })
+    assert private_imports(root) == [
+        "voxeltto/pipeline/b.py:1: voxeltto.pipeline.b -> voxeltto.tto.loop.run_tto",
+        "voxeltto/pipeline/c.py:2: voxeltto.pipeline.c -> voxeltto.tto._inner"]
 
 
 def test_checker_flags_a_package_outside_every_layer(tmp_path):

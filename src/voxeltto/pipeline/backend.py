@@ -16,8 +16,7 @@ from voxeltto.build import DEFAULT_PRESET, build_model, bundled_weights
 from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.head.normalize import gaussians_to_user
-from voxeltto.tto import run_tto
-from voxeltto.tto.config import PAPER_CHOICES, TTOConfig
+from voxeltto.tto import PAPER_CHOICES, TTOConfig, run_tto
 from voxeltto.vfm.lora import disable_lora
 
 __all__ = ["ROUTES", "Backend", "Prediction", "Route", "VoxelTTOBackend", "load_backend"]

@@ -4,147 +4,49 @@
     rec = reconstruct(views, ReconstructOptions(preset="tiny"))
     write_reconstruction(rec, "out/")                          # voxeltto.pipeline.outputs
 
-Stages: load the model (a :class:`Backend`, :mod:`voxeltto.pipeline.backend`), predict (VFM ->
-head -> Gaussians), TTO when cameras were given, render the input views. Writing the scene folder
-is :mod:`voxeltto.pipeline.outputs`; building the model and finding its weights :mod:`voxeltto.build`.
+:func:`reconstruct` is wiring, one step after the other: the inputs checked and chosen
+(:func:`prepare_views`), the model loaded (a :class:`Backend`, :mod:`voxeltto.pipeline.backend`),
+the images fitted to its size (:func:`fit_views`), a route run (:mod:`voxeltto.pipeline.routes`:
+unposed, posed with TTO, camera encoder, windows), the input views rendered and scored
+(:mod:`voxeltto.pipeline.scene`), the summary made (:mod:`voxeltto.pipeline.summary`), then the
+refinement (:mod:`voxeltto.pipeline.refinement`) or the held-out views scored. Writing the scene
+folder is :mod:`voxeltto.pipeline.outputs`; building the model and finding its weights
+:mod:`voxeltto.build`.
 
 Frames: without cameras everything is in the model's frame (first camera = identity, DA3's
 scale). With cameras the backend returns Gaussians and cameras in the user's frame and units
-(TTO undoes its normalisation), so test views given by the user render in place. Pose errors
-are those of :func:`voxeltto.metrics.pose_errors` with ``align="first_camera"`` (each
-trajectory in its first camera's frame, unit mean camera-centre distance; errors in the given
-cameras' units), averaged over views.
+(TTO undoes its normalisation), so test views given by the user render in place.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from voxeltto import __version__
 from voxeltto.build import DEFAULT_PRESET, TINY_NOTE
 from voxeltto.core import Cameras
-from voxeltto.core.config import Config
 from voxeltto.core.distributed import DistInfo
-from voxeltto.core.errors import ConfigError, InputError
+from voxeltto.core.errors import InputError
+from voxeltto.core.timing import StageTimer
 from voxeltto.data.views import Views
-from voxeltto.metrics import pose_errors
-from voxeltto.refine import RefineConfig
-from voxeltto.render import RenderMode
 
-from .backend import Backend, Prediction, Route, load_backend, say
+from .backend import Backend, Prediction, load_backend, say
+from .options import ReconstructOptions, check_device
 from .refinement import refine_reconstruction
+from .routes import ROUTE_RUNS, RouteInput, RouteResult, choose_route
 from .scene import Reconstruction, evaluate_views, input_metrics, render_views
-from .windows import DEFAULT_MAX_VOXELS, DEFAULT_WINDOW, plan_windows, predict_windows
+from .summary import run_summary
 
 __all__ = [
     "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
-    "check_intrinsics",
-    "evaluate_views", "fit_size", "fit_views", "reconstruct", "render_views", "select_views", "split_holdout",
+    "check_intrinsics", "evaluate_views", "fit_size", "fit_views", "prepare_views", "reconstruct",
+    "render_views", "select_views", "split_holdout",
 ]
-
-
-@dataclass
-class ReconstructOptions(Config):
-    """How :func:`reconstruct` runs; ``voxeltto reconstruct`` has one flag per field (``--tto-steps``
-    for ``tto_steps``; ``tests/test_layers.py`` holds the two to the same defaults and choices).
-    Invalid values raise :class:`~voxeltto.core.errors.ConfigError` naming the field."""
-
-    preset: str | None = None
-    """Model preset (``voxeltto info``); None: the default preset, ``tiny`` (the bundled demo weights)."""
-    weights: str | None = None
-    """Weights spec (:mod:`voxeltto.build`: file, folder, ``hf:OWNER/NAME``, ``random``); None: bundled."""
-    tto_steps: int = 20
-    """TTO iterations when the views have cameras (0: alignment only)."""
-    renderer: RenderMode = "V"
-    """Renderer of the input-view re-renders: V (stochastic solid) or R (3DGS rasterization)."""
-    max_views: int | None = None
-    """Use at most this many views, evenly spaced (None: all)."""
-    device: str = "cpu"
-    """``cpu`` or ``cuda[:N]``."""
-    progress: bool = True
-    """Progress lines and bars on stderr."""
-    depth_refine: bool | None = None
-    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the route's choice."""
-    window: int | None = None
-    """Views per VFM pass: more views run in windows fused into one voxel grid
-    (:mod:`voxeltto.pipeline.windows`); None: windows of 32 when there are more than 32 views; 0:
-    never (one pass over all views, memory quadratic in them)."""
-    overlap: int = 8
-    """Views shared by consecutive windows (their overlap places each window in the first one's frame)."""
-    route: Route = "default"
-    """Posed route: ``default`` (the preset's TTO settings), ``paper`` (the paper's TTO and lift,
-    ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
-    conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
-    one pass, no windows). Unposed runs are the same under every route."""
-    holdout: int = 0
-    """Hold out this many views (evenly spaced; posed runs): they take no part in the reconstruction
-    and are scored at the end (``summary["metrics"]["test views"]``, and the refinement's curve)."""
-    refine: int = 0
-    """Refinement steps after the feed-forward pass (:mod:`voxeltto.refine`; 0: none): the scene
-    optimised against the input views at their given size (:mod:`voxeltto.pipeline.refinement`)."""
-    refine_mode: RenderMode = "V"
-    """Renderer the refinement optimises through (V or R)."""
-    refine_config: str | None = None
-    """A YAML file of :class:`~voxeltto.refine.RefineConfig` fields (``refine`` and ``refine_mode``
-    set its steps and renderer)."""
-    keep_partial: bool = False
-    """On Ctrl-C during the refinement, keep (and write) the scene refined so far."""
-
-    def validate(self) -> ReconstructOptions:
-        """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
-        # the types and choices of every field
-        type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
-        if self.tto_steps < 0:
-            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
-        if self.max_views is not None and self.max_views < 1:
-            raise ConfigError(f"max_views must be >= 1, got {self.max_views}", param="max_views")
-        check_device(self.device)
-        if self.window is not None and self.window != 0:
-            plan_windows(self.window + 1, self.window, self.overlap)  # window >= 2, 1 <= overlap < window
-        for name in ("holdout", "refine"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}", param=name)
-        self.refine_settings()  # the file reads and its fields check now, before any work
-        return self
-
-    def refine_settings(self) -> RefineConfig:
-        """The refinement's config: ``refine_config``'s file (or the defaults) with ``refine`` steps
-        and ``refine_mode``."""
-        base = RefineConfig() if self.refine_config is None else RefineConfig.load(self.refine_config)
-        return base.replace(steps=self.refine, render_mode=self.refine_mode).validate()
-
-
-def check_device(device: str) -> None:
-    """Refuse a device string torch cannot run here (:class:`ConfigError`)."""
-    if device != "cpu" and not device.startswith("cuda"):
-        raise ConfigError(f"device must be cpu or cuda[:N], got {device!r}", param="device")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here; use cpu (or "
-                          "install a CUDA build of torch, see README.md)", param="device")
-
-
-class StageTimer:
-    """Wall time per named stage: ``with timer("vfm"): ...``; repeated names accumulate."""
-
-    def __init__(self) -> None:
-        self.times: dict[str, float] = {}
-
-    @contextlib.contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
 
 
 def split_holdout(views: Views, k: int) -> tuple[Views, Views]:
@@ -170,30 +72,6 @@ def select_views(views: Views, max_views: int | None) -> Views:
         return views.select([0])
     idx = np.unique(np.round(np.linspace(0, len(views) - 1, max_views)).astype(int))
     return views.select(idx.tolist())
-
-
-def _pose_cams(p: Prediction) -> Cameras:
-    return p.pose_cameras if p.pose_cameras is not None else p.cameras
-
-
-def _mean_errors(pred: Cameras, gt: Cameras) -> tuple[float, float]:
-    e = pose_errors(pred, gt, align="first_camera")
-    return e["rot_err_deg"]["mean"], e["trans_err"]["mean"]
-
-
-def _check_views(views: Views) -> None:
-    if len(views) == 0:
-        raise InputError("no input views")
-    if not torch.isfinite(views.images).all():
-        raise InputError("input images contain NaN or infinite values")
-    if views.meta.get("has_cameras", True):
-        c = views.cameras
-        bad = [views.names[i] for i in range(len(views))
-               if not (torch.isfinite(c.w2c[i]).all() and torch.isfinite(c.K[i]).all())]
-        if bad:
-            raise InputError(f"cameras of view(s) {bad[:5]} contain NaN or infinite values; "
-                             "fix the cameras file")
-        check_intrinsics(c, views.names)
 
 
 def check_intrinsics(cams: Cameras, names: list[str]) -> None:
@@ -262,10 +140,54 @@ def fit_views(views: Views, backend: Backend) -> tuple[Views, dict[str, Any]]:
     return views, plan
 
 
+def _check_views(views: Views) -> None:
+    if len(views) == 0:
+        raise InputError("no input views")
+    if not torch.isfinite(views.images).all():
+        raise InputError("input images contain NaN or infinite values")
+    if views.meta.get("has_cameras", True):
+        c = views.cameras
+        bad = [views.names[i] for i in range(len(views))
+               if not (torch.isfinite(c.w2c[i]).all() and torch.isfinite(c.K[i]).all())]
+        if bad:
+            raise InputError(f"cameras of view(s) {bad[:5]} contain NaN or infinite values; "
+                             "fix the cameras file")
+        check_intrinsics(c, views.names)
+
+
+def prepare_views(views: Views, opt: ReconstructOptions) -> tuple[Views, Views | None, bool]:
+    """(input views, held-out views or None, posed): the views checked (:class:`InputError` for
+    empty or non-finite inputs, implausible intrinsics, too few posed views), ``max_views`` of
+    them chosen and ``holdout`` of them held out."""
+    _check_views(views)
+    views = select_views(views, opt.max_views)
+    posed = bool(views.meta.get("has_cameras", False))
+    test: Views | None = None
+    if opt.holdout:
+        if not posed:
+            raise InputError("--holdout needs --cameras: a held-out view is placed by its given camera, "
+                             "and an unposed run's frame is the model's own")
+        views, test = split_holdout(views, opt.holdout)
+    if posed and len(views) < 2:
+        raise InputError(f"only {len(views)} view with a camera: the given cameras need at least 2 views "
+                         "(test-time optimization aligns the model to them); pass more images, or drop "
+                         "--cameras for an unposed run in the model's frame")
+    return views, test, posed
+
+
+def _load(opt: ReconstructOptions, timer: StageTimer) -> Backend:
+    say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
+    with timer("load_model"):
+        backend = load_backend(opt.preset, opt.weights, opt.device, route=opt.route)
+    if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
+        print(TINY_NOTE, file=sys.stderr)
+    return backend
+
+
 def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
                 backend: Backend | None = None, dist: DistInfo | None = None) -> Reconstruction | None:
-    """Run the pipeline on ``views``; cameras are used when ``views.meta["has_cameras"]`` is true
-    (as :func:`voxeltto.data.load_input` sets it).
+    """Run the pipeline on ``views`` (module docstring); cameras are used when
+    ``views.meta["has_cameras"]`` is true (as :func:`voxeltto.data.load_input` sets it).
 
     dist: the ``torchrun`` process group (:func:`voxeltto.core.distributed.init_distributed`), every
     rank calling with the same views and options: a windowed run spreads its windows over the ranks
@@ -274,172 +196,61 @@ def reconstruct(views: Views, options: ReconstructOptions | None = None, *,
     opt = (options or ReconstructOptions()).validate()
     if dist is not None and dist.enabled and not dist.is_main:
         opt = dataclasses.replace(opt, progress=False)
-    _check_views(views)
-    timer = StageTimer()
-    t_all = time.perf_counter()
-    views = select_views(views, opt.max_views)
-    posed = bool(views.meta.get("has_cameras", False))
-    test: Views | None = None
-    if opt.holdout:
-        if not posed:
-            raise InputError("--holdout needs --cameras: a held-out view is placed by its given camera, and "
-                             "an "
-                             "unposed run's frame is the model's own")
-        views, test = split_holdout(views, opt.holdout)
-    if posed and len(views) < 2:
-        raise InputError(f"only {len(views)} view with a camera: the given cameras need at least 2 views "
-                         "(test-time optimization aligns the model to them); pass more images, or drop "
-                         "--cameras for an unposed run in the model's frame")
-    if backend is None:
-        say(opt.progress, f"loading model (preset {opt.preset or 'default'}) ...")
-        with timer("load_model"):
-            backend = load_backend(opt.preset, opt.weights, opt.device, route=opt.route)
-        if opt.weights is None and (opt.preset or DEFAULT_PRESET) == "tiny":
-            print(TINY_NOTE, file=sys.stderr)
+    timer, t_all = StageTimer(), time.perf_counter()
+    views, test, posed = prepare_views(views, opt)
+    backend = backend if backend is not None else _load(opt, timer)
     full = views  # at the size given: what the refinement fits
     views, sizing = fit_views(views, backend)
     if sizing["resized"] or sizing["cropped"]:
         say(opt.progress, sizing["note"])
-    images = views.images.to(opt.device)
     # the user's masks (reconstruct --masks / --mask-color): masked-out pixels are not lifted, do
     # not vote in the depth-scale fits and are left out of the input-view metrics
     masks = None if views.masks is None else views.masks.to(opt.device)
-    mk = {} if masks is None else {"masks": masks}  # backends without masks support stay callable
-    tto: dict[str, Any] | None = None
-    window = DEFAULT_WINDOW if opt.window is None else opt.window
-    windowed: dict[str, Any] | None = None
-    pred = None
-    windowed_run = bool(window and len(views) > window)
-    camera_enc = posed and opt.route == "camera_enc"
-    if camera_enc and windowed_run:
-        raise ConfigError(f"route camera_enc conditions one VFM pass on all the given cameras and has no "
-                          f"windowed form: {len(views)} views exceed windows of {window}; pass --window 0 "
-                          "(one pass) or --max-views", param="route", value="camera_enc")
-    if dist is not None and dist.enabled and not windowed_run and not dist.is_main:
+    inp = RouteInput(backend, views, views.images.to(opt.device), masks, posed, opt, timer, dist)
+    route = choose_route(inp)
+    if dist is not None and dist.enabled and route != "windows" and not dist.is_main:
         return None  # one pass: rank 0 runs it
-    if windowed_run:
-        wins = plan_windows(len(views), window, opt.overlap)
-        ranks = f" over {dist.world_size} ranks" if dist is not None and dist.enabled else ""
-        say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
-                           f"windows of {window} ({opt.overlap} overlapping){ranks} ...")
-        with timer("windows"):
-            pred, windowed = predict_windows(backend, images, wins, views.cameras if posed else None,
-                                             steps=opt.tto_steps, depth_refine=opt.depth_refine,
-                                             progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS,
-                                             dist=dist, masks=masks)
-        if pred is None:  # another rank decodes and writes
-            return None
-        if posed:
-            tto = _windowed_tto(windowed, opt.tto_steps)
-    else:
-        say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} ...")
-        with timer("predict"):
-            if camera_enc:
-                pred = backend.predict_posed(images, views.cameras.to(opt.device), **mk)
-            elif posed:
-                before = backend.predict_cameras(images)  # the head's output is replaced after TTO
-            else:
-                pred = backend.predict(images, **mk)
-                before = _pose_cams(pred)
-        if pred is not None:
-            _merge(timer, pred.timings_s, "predict")
-    camera_block: dict[str, Any] | None = None
-    if camera_enc:  # no TTO: the pose errors of the VFM's own cameras under the given ones
-        rot, tr = _mean_errors(_pose_cams(pred), views.cameras)
-        camera_block = {"rot_err_deg": rot, "trans_err": tr, "align": "first_camera"}
-    elif posed and windowed is None:
-        gt = views.cameras
-        rot0, tr0 = _mean_errors(before, gt)
-        say(opt.progress, f"TTO: {opt.tto_steps} steps against the given cameras ...")
-        with timer("tto"):
-            pred, losses = backend.optimize(images, gt.to(opt.device), opt.tto_steps,
-                                            progress=opt.progress, depth_refine=opt.depth_refine, **mk)
-        _merge(timer, pred.timings_s, "tto")
-        rot1, tr1 = _mean_errors(_pose_cams(pred), gt)
-        tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
-               "rot_err_deg": {"before": rot0, "after": rot1},
-               "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
-        if pred.tto_choices is not None:
-            tto["choices"] = dict(pred.tto_choices)
-        if pred.scale_fit is not None:
-            tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
-        if pred.depth_refine is not None:
-            tto["depth_refine"] = dict(pred.depth_refine)
-        if pred.free_space is not None:
-            tto["free_space_filter"] = dict(pred.free_space)
-        if pred.tto_log:
-            tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
-    assert pred is not None
-    g = pred.gaussians.detach().to("cpu", torch.float32)
-    cams = pred.cameras.to("cpu", torch.float32)
-    say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
-    with timer("render"):
-        # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
-        renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
-                                               progress=opt.progress)
-    metrics = input_metrics(renders, views.images.float().cpu(), None if masks is None else masks.cpu())
-    summary: dict[str, Any] = {
-        "voxeltto": __version__,
-        "backend": backend.name,
-        "options": {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"},
-        "frame": "user" if posed else "model",
-        "posed": posed,
-        "route": opt.route,
-        "views": list(views.names),
-        "size": [views.height, views.width],
-        "sizing": sizing,
-        "counts": {"views": len(views), "voxels": int(pred.voxels), "gaussians": len(g)},
-        "metrics": {"input views": metrics},
-        "metrics_at": {"size": [views.height, views.width],
-                       "note": "input views: the scene rendered with the output cameras (cameras.json) at "
-                               "the processed size, against the input images resized (and cropped) to it"},
-        "timings_s": {},
-    }
-    if tto is not None:
-        summary["tto"] = tto
-    if camera_block is not None:
-        summary["camera_enc"] = camera_block
-    if windowed is not None:
-        summary["windows"] = windowed
-    if "video" in views.meta:  # the frames kept from a video, with their time stamps
-        kept = set(views.names)
-        v = views.meta["video"]
-        summary["video"] = {**v, "frames": [f for f in v["frames"] if f["name"] in kept]}
-    summary["timings_s"] = {**{k: round(v, 4) for k, v in timer.times.items()},
-                            "total": round(time.perf_counter() - t_all, 4)}
-    if test is not None:
-        summary["holdout"] = list(test.names)
-    kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
-    rec = Reconstruction(views, posed, g, cams, pred.depth.detach().float().cpu(),
-                         pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary, kv)
-    if opt.refine:
-        rec = refine_reconstruction(rec, full.to("cpu"), opt.refine_settings(), test=test,
-                                    keep_partial=opt.keep_partial, progress=opt.progress, device=opt.device,
-                                    renderer=opt.renderer)
-    elif test is not None:
-        m, _, _ = evaluate_views(rec, test, renderer=opt.renderer, progress=opt.progress)
-        summary["metrics"]["test views"] = m
-        summary["metrics_at"]["test views"] = [test.height, test.width]
+    result = ROUTE_RUNS[route](inp)
+    if result is None:  # another rank decodes and writes
+        return None
+    rec = _scene(inp, result, sizing, test, t_all)
+    rec = _after(rec, full, test, opt)
     rec.summary["timings_s"]["total"] = round(time.perf_counter() - t_all, 4)
     return rec
 
 
-def _windowed_tto(windowed: dict[str, Any], steps: int) -> dict[str, Any]:
-    """The summary's TTO block of a windowed posed run: per window its own TTO; the errors before
-    and after are the means over windows (weighted by the views each lifted) of its first and last
-    step, each window in its first camera's frame."""
-    ws = windowed["windows"]
-    n = sum(w["lifted"] for w in ws)
+def _scene(inp: RouteInput, result: RouteResult, sizing: dict[str, Any], test: Views | None,
+           t_all: float) -> Reconstruction:
+    """The route's prediction as a :class:`Reconstruction`: input views rendered and scored,
+    the summary made."""
+    opt, pred, views = inp.opt, result.pred, inp.views
+    g = pred.gaussians.detach().to("cpu", torch.float32)
+    cams = pred.cameras.to("cpu", torch.float32)
+    say(opt.progress, f"rendering {len(cams)} input views ({len(g)} Gaussians, {opt.renderer}) ...")
+    with inp.timer("render"):
+        # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
+        renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
+                                               progress=opt.progress)
+    masks = None if inp.masks is None else inp.masks.cpu()
+    metrics = input_metrics(renders, views.images.float().cpu(), masks)
+    timings = {**inp.timer.rounded(), "total": round(time.perf_counter() - t_all, 4)}
+    options = {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"}
+    summary = run_summary(options, inp.backend.name, views, inp.posed, opt.route, sizing, result, len(g),
+                          metrics, timings, test).to_dict()
+    kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
+    return Reconstruction(views, inp.posed, g, cams, pred.depth.detach().float().cpu(),
+                          pred.conf.detach().float().cpu(), renders, rdepth, ralpha, summary, kv)
 
-    def mean(key: str, i: int) -> float | None:
-        vals = [(w["tto"][key][i], w["lifted"]) for w in ws if key in w.get("tto", {})]
-        return sum(v * k for v, k in vals) / n if vals and n else None
 
-    return {"steps": int(steps), "loss": [], "align": "first_camera, per window",
-            "rot_err_deg": {"before": mean("rot_err_deg", 0), "after": mean("rot_err_deg", -1)},
-            "trans_err": {"before": mean("trans_err", 0), "after": mean("trans_err", -1)}}
-
-
-def _merge(timer: StageTimer, sub: dict[str, float], parent: str) -> None:
-    for k, v in (sub or {}).items():
-        timer.times[f"{parent}.{k}"] = timer.times.get(f"{parent}.{k}", 0.0) + float(v)
+def _after(rec: Reconstruction, full: Views, test: Views | None, opt: ReconstructOptions) -> Reconstruction:
+    """The steps after the feed-forward scene: the refinement (it scores the held-out views
+    itself), else the held-out views scored."""
+    if opt.refine:
+        return refine_reconstruction(rec, full.to("cpu"), opt.refine_settings(), test=test,
+                                     keep_partial=opt.keep_partial, progress=opt.progress, device=opt.device,
+                                     renderer=opt.renderer)
+    if test is not None:
+        m, _, _ = evaluate_views(rec, test, renderer=opt.renderer, progress=opt.progress)
+        rec.summary["metrics"]["test views"] = m
+        rec.summary["metrics_at"]["test views"] = [test.height, test.width]
+    return rec

@@ -1,0 +1,99 @@
+"""The options of :func:`voxeltto.pipeline.reconstruct` (``voxeltto reconstruct`` has one flag per
+field)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+from voxeltto.core.config import Config
+from voxeltto.core.errors import ConfigError
+from voxeltto.refine import RefineConfig
+from voxeltto.render import RenderMode
+
+from .backend import Route
+from .windows import plan_windows
+
+__all__ = ["ReconstructOptions", "check_device"]
+
+
+@dataclass
+class ReconstructOptions(Config):
+    """How :func:`reconstruct` runs; ``voxeltto reconstruct`` has one flag per field (``--tto-steps``
+    for ``tto_steps``; ``tests/test_layers.py`` holds the two to the same defaults and choices).
+    Invalid values raise :class:`~voxeltto.core.errors.ConfigError` naming the field."""
+
+    preset: str | None = None
+    """Model preset (``voxeltto info``); None: the default preset, ``tiny`` (the bundled demo weights)."""
+    weights: str | None = None
+    """Weights spec (:mod:`voxeltto.build`: file, folder, ``hf:OWNER/NAME``, ``random``); None: bundled."""
+    tto_steps: int = 20
+    """TTO iterations when the views have cameras (0: alignment only)."""
+    renderer: RenderMode = "V"
+    """Renderer of the input-view re-renders: V (stochastic solid) or R (3DGS rasterization)."""
+    max_views: int | None = None
+    """Use at most this many views, evenly spaced (None: all)."""
+    device: str = "cpu"
+    """``cpu`` or ``cuda[:N]``."""
+    progress: bool = True
+    """Progress lines and bars on stderr."""
+    depth_refine: bool | None = None
+    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the route's choice."""
+    window: int | None = None
+    """Views per VFM pass: more views run in windows fused into one voxel grid
+    (:mod:`voxeltto.pipeline.windows`); None: windows of 32 when there are more than 32 views; 0:
+    never (one pass over all views, memory quadratic in them)."""
+    overlap: int = 8
+    """Views shared by consecutive windows (their overlap places each window in the first one's frame)."""
+    route: Route = "default"
+    """Posed route: ``default`` (the preset's TTO settings), ``paper`` (the paper's TTO and lift,
+    ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
+    conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
+    one pass, no windows). Unposed runs are the same under every route."""
+    holdout: int = 0
+    """Hold out this many views (evenly spaced; posed runs): they take no part in the reconstruction
+    and are scored at the end (``summary["metrics"]["test views"]``, and the refinement's curve)."""
+    refine: int = 0
+    """Refinement steps after the feed-forward pass (:mod:`voxeltto.refine`; 0: none): the scene
+    optimised against the input views at their given size (:mod:`voxeltto.pipeline.refinement`)."""
+    refine_mode: RenderMode = "V"
+    """Renderer the refinement optimises through (V or R)."""
+    refine_config: str | None = None
+    """A YAML file of :class:`~voxeltto.refine.RefineConfig` fields (``refine`` and ``refine_mode``
+    set its steps and renderer)."""
+    keep_partial: bool = False
+    """On Ctrl-C during the refinement, keep (and write) the scene refined so far."""
+
+    def validate(self) -> ReconstructOptions:
+        """``self`` when every field is valid, else :class:`ConfigError` naming the field."""
+        # the types and choices of every field
+        type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        if self.tto_steps < 0:
+            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
+        if self.max_views is not None and self.max_views < 1:
+            raise ConfigError(f"max_views must be >= 1, got {self.max_views}", param="max_views")
+        check_device(self.device)
+        if self.window is not None and self.window != 0:
+            plan_windows(self.window + 1, self.window, self.overlap)  # window >= 2, 1 <= overlap < window
+        for name in ("holdout", "refine"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}", param=name)
+        self.refine_settings()  # the file reads and its fields check now, before any work
+        return self
+
+    def refine_settings(self) -> RefineConfig:
+        """The refinement's config: ``refine_config``'s file (or the defaults) with ``refine`` steps
+        and ``refine_mode``."""
+        base = RefineConfig() if self.refine_config is None else RefineConfig.load(self.refine_config)
+        return base.replace(steps=self.refine, render_mode=self.refine_mode).validate()
+
+
+def check_device(device: str) -> None:
+    """Refuse a device string torch cannot run here (:class:`ConfigError`)."""
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ConfigError(f"device must be cpu or cuda[:N], got {device!r}", param="device")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA device here; use cpu (or "
+                          "install a CUDA build of torch, see README.md)", param="device")
