@@ -52,6 +52,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+
+from voxeltto.core import look_at_w2c
+from voxeltto.metrics import psnr
 
 GENERATOR = "voxeltto-pathtraced"
 GENERATOR_VERSION = 1
@@ -79,7 +83,6 @@ __all__ = [
     "render_linear",
     "render_depth",
     "linear_to_srgb",
-    "psnr",
     "choose_exposure",
     "render_scene",
     "self_check",
@@ -1001,20 +1004,19 @@ def make_scene_spec(kind: str, seed: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # cameras
 # --------------------------------------------------------------------------------------------
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """:func:`voxeltto.metrics.psnr` of two (H, W, 3) images."""
+    def img(x):
+        return torch.from_numpy(np.asarray(x, np.float64)).permute(2, 0, 1)[None]
+
+    return float(psnr(img(a), img(b), clip=False)[0])
+
+
 def look_at(eye, target, roll: float = 0.0) -> np.ndarray:
-    """OpenCV w2c (4, 4) float64 of a camera at ``eye`` looking at ``target``, world up +y."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    f = target - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, [0.0, 1.0, 0.0])
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    c, s = math.cos(roll), math.sin(roll)
-    r, d = c * r + s * d, -s * r + c * d
-    R = np.stack([r, d, f])
-    w2c = np.eye(4)
-    w2c[:3, :3], w2c[:3, 3] = R, -R @ eye
-    return w2c
+    """OpenCV w2c (4, 4) float64 of a camera at ``eye`` looking at ``target``, world up +y
+    (:func:`voxeltto.core.look_at_w2c`)."""
+    eye, target = torch.as_tensor(np.asarray(eye, float)), torch.as_tensor(np.asarray(target, float))
+    return look_at_w2c(eye, target, roll=float(roll)).numpy()
 
 
 def make_cameras(spec: dict[str, Any], n: int, res: int, seed: int | None = None):
@@ -1198,11 +1200,6 @@ def render_depth(mi, scene, w2c, K, height: int, width: int) -> np.ndarray:
     return depth_from_ray_distance(t.astype(np.float64), np.asarray(K, np.float64))
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
-
-
 def choose_exposure(
     linear: np.ndarray, target: float = TARGET_MEAN, max_clipped: float = 0.03, lit: np.ndarray | None = None
 ) -> float:
@@ -1300,7 +1297,7 @@ def render_scene(
         if noise_view is not None and i == noise_view:
             t1 = time.perf_counter()
             lin2 = render_linear(mi, scene, w2c[i], K[i], res, res, spp=spp, seed=_view_seed(seed, i, 1))
-            noise_db = psnr(rgb, linear_to_srgb(exposure * lin2))
+            noise_db = _psnr(rgb, linear_to_srgb(exposure * lin2))
             msg = f"  noise floor {noise_db:.2f} dB ({time.perf_counter() - t1:.1f} s)"
         log(
             f"[{kind} {seed}] view {i + 1}/{n_views}: {secs[-1]:.1f} s, mean {rgb.mean():.3f}, "

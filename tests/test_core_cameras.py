@@ -184,3 +184,32 @@ def test_rotmat_to_quat_consistent_with_colmap_convention():
     q = rotmat_to_quat(R)
     s = math.sqrt(0.5)
     assert torch.allclose(q, torch.tensor([s, 0, s, 0], dtype=torch.float64), atol=1e-12)
+
+
+def test_look_at_w2c_frame_target_up_and_roll():
+    from voxeltto.core import look_at_w2c
+
+    g = torch.Generator().manual_seed(3)
+    eye, target = torch.randn(16, 3, generator=g, dtype=torch.float64), torch.randn(16, 3, generator=g,
+                                                                                     dtype=torch.float64)
+    w2c = look_at_w2c(eye, target)
+    R = w2c[:, :3, :3]
+    eye3 = torch.eye(3, dtype=torch.float64).expand(16, 3, 3)
+    assert torch.allclose(R @ R.transpose(1, 2), eye3, atol=1e-12)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(16, dtype=torch.float64), atol=1e-12)  # right hand
+    # the eye maps to the origin, the target onto the optical axis at its distance
+    x_eye = (R @ eye[..., None])[..., 0] + w2c[:, :3, 3]
+    x_tgt = (R @ target[..., None])[..., 0] + w2c[:, :3, 3]
+    assert torch.allclose(x_eye, torch.zeros_like(x_eye), atol=1e-12)
+    assert torch.allclose(x_tgt[:, :2], torch.zeros(16, 2, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(x_tgt[:, 2], (target - eye).norm(dim=-1), atol=1e-12)
+    # image y (camera y in world: row 1 of R) points away from world up (+y), image x is horizontal
+    assert bool((R[:, 1, 1] < 0).all()) and torch.allclose(R[:, 0, 1], torch.zeros(16, dtype=torch.float64),
+                                                            atol=1e-12)
+    # roll turns the camera about its axis: x towards y
+    rolled = look_at_w2c(eye[:1], target[:1], roll=math.pi / 2)[0, :3, :3]
+    assert torch.allclose(rolled[0], R[0, 1], atol=1e-12) and torch.allclose(rolled[1], -R[0, 0], atol=1e-12)
+    # a single camera, and a view straight along up
+    assert look_at_w2c(eye[0], target[0]).shape == (4, 4)
+    with pytest.raises(ValueError, match="parallel"):
+        look_at_w2c(torch.zeros(3), torch.tensor([0.0, 2.0, 0.0]))

@@ -8,9 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from voxeltto.core import backproject_depth
+from voxeltto.core import backproject_depth, look_at_w2c
 from voxeltto.data import make_scene, make_trajectory, procedural_views, render_views
-from voxeltto.data.procedural import SCENE_KINDS, TRAJECTORY_KINDS, look_at_w2c, render_rays
+from voxeltto.data.procedural import SCENE_KINDS, TRAJECTORY_KINDS, render_rays
 
 
 def _warp(v, i, j):

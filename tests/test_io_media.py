@@ -9,8 +9,8 @@ import pytest
 import torch
 from PIL import Image
 
-from voxeltto.cli.trajectory import focus_point, interpolate_trajectory, look_at_w2c, orbit_trajectory
-from voxeltto.core import Cameras, intrinsics_matrix, rotation_angle_deg
+from voxeltto.cli.trajectory import focus_point, interpolate_trajectory, orbit_trajectory
+from voxeltto.core import Cameras, intrinsics_matrix, look_at_w2c, rotation_angle_deg
 from voxeltto.io import media
 from voxeltto.io.media import colorize_depth, to_uint8, write_video
 
@@ -18,8 +18,8 @@ from voxeltto.io.media import colorize_depth, to_uint8, write_video
 def ring_cameras(n=6, r=3.0, h=0.5, w=32, hgt=24):
     eyes = [torch.tensor([r * math.cos(a), -h, r * math.sin(a)], dtype=torch.float64)
             for a in torch.linspace(0, 2 * math.pi, n + 1)[:-1].tolist()]
-    w2c = torch.stack([look_at_w2c(e, torch.zeros(3, dtype=torch.float64),
-                                   torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)) for e in eyes])
+    w2c = torch.stack([look_at_w2c(e, torch.zeros(3, dtype=torch.float64),  # world up -y: image y is +y
+                                   up=torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)) for e in eyes])
     K = intrinsics_matrix(*(torch.full((n,), v, dtype=torch.float64) for v in (30.0, 30.0, w / 2, hgt / 2)))
     return Cameras(w2c, K, hgt, w)
 

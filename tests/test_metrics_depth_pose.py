@@ -181,7 +181,7 @@ def test_pose_first_camera_scale_and_units():
 
 def _looking(centres: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """w2c of cameras at ``centres`` looking at ``targets`` (OpenCV axes, world up -y)."""
-    from voxeltto.data.procedural import look_at_w2c
+    from voxeltto.core import look_at_w2c
 
     return look_at_w2c(centres, targets).double()
 

@@ -11,6 +11,7 @@ import torch
 from voxeltto.core.cameras import Cameras, intrinsics_matrix
 from voxeltto.core.geometry import make_w2c, quat_to_rotmat
 from voxeltto.head import HeadConfig, VoxelHead
+from voxeltto.metrics import psnr
 from voxeltto.model import VoxelTTO, VoxelTTOConfig
 from voxeltto.render import render
 
@@ -54,7 +55,7 @@ def _cams(n=2, H=28, W=42, f=40.0):
 
 
 def _psnr(a, b):
-    return -10 * torch.log10(((a - b) ** 2).mean((1, 2, 3)))
+    return psnr(a, b, clip=False)
 
 
 def test_forward_freezes_vfm_and_trains_head():

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from voxeltto.core import Cameras, Gaussians, rgb_to_sh
+from voxeltto.metrics import psnr
 from voxeltto.render import render
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "render"
@@ -54,9 +55,12 @@ def load_expected(folder: Path) -> dict[str, np.ndarray]:
         return {k: e[k] for k in e.files}
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+def pooled_psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """:func:`voxeltto.metrics.psnr` of two (P, 3) pixel sets, their MSE pooled over all P."""
+    def img(x):
+        return torch.from_numpy(np.asarray(x, np.float64)).T[None, :, :, None]
+
+    return float(psnr(img(a), img(b), clip=False)[0])
 
 
 _DIRS = fixture_dirs()
@@ -92,7 +96,7 @@ def test_rgb_alpha_parity(folder, mode, impl):
     rgb = out.rgb[0].permute(1, 2, 0).numpy()
     alpha = out.alpha[0].numpy()
     assert rgb.shape == e[f"rgb_{mode}"].shape
-    p = psnr(rgb[ok], e[f"rgb_{mode}"][ok])
+    p = pooled_psnr(rgb[ok], e[f"rgb_{mode}"][ok])
     assert p >= 40.0, f"{mode} rgb PSNR {p:.2f} dB"
     err = np.abs(alpha - e[f"alpha_{mode}"])[ok].max()
     assert err <= 5e-3, f"{mode} alpha max error {err:.3e}"

@@ -8,25 +8,18 @@ import math
 import torch
 from torch import Tensor
 
-from voxeltto.core import Cameras, make_w2c, quat_to_rotmat, rotmat_to_quat
+from voxeltto.core import Cameras, look_at_w2c, make_w2c, quat_to_rotmat, rotmat_to_quat
 from voxeltto.core.errors import InputError
 
-__all__ = ["look_at_w2c", "orbit_trajectory", "interpolate_trajectory", "slerp", "focus_point"]
+__all__ = ["orbit_trajectory", "interpolate_trajectory", "slerp", "focus_point"]
 
 
-def look_at_w2c(eye: Tensor, target: Tensor, down: Tensor) -> Tensor:
-    """(4, 4) OpenCV world-to-camera looking from ``eye`` at ``target``, image y along ``down``."""
-    z = target - eye
-    z = z / z.norm().clamp_min(1e-12)
-    x = torch.linalg.cross(down, z)
-    if float(x.norm()) < 1e-9:  # looking along ``down``: pick any perpendicular
-        x = torch.linalg.cross(torch.tensor([1.0, 0, 0], dtype=z.dtype), z)
-        if float(x.norm()) < 1e-9:
-            x = torch.linalg.cross(torch.tensor([0, 0, 1.0], dtype=z.dtype), z)
-    x = x / x.norm()
-    y = torch.linalg.cross(z, x)
-    R = torch.stack([x, y, z])
-    return make_w2c(R, -R @ eye)
+def _perpendicular(v: Tensor) -> Tensor:
+    """A unit vector perpendicular to ``v`` (3,)."""
+    x = torch.linalg.cross(torch.tensor([1.0, 0, 0], dtype=v.dtype), v)
+    if float(x.norm()) < 1e-9:
+        x = torch.linalg.cross(torch.tensor([0, 0, 1.0], dtype=v.dtype), v)
+    return x / x.norm()
 
 
 def focus_point(cameras: Cameras) -> Tensor:
@@ -54,13 +47,13 @@ def orbit_trajectory(cameras: Cameras, n_frames: int = 60, *, center: Tensor | N
     radial = rel - (rel @ down)[:, None] * down
     radius = radial.norm(dim=-1).mean().clamp_min(1e-6)
     e1 = radial[0] / radial[0].norm().clamp_min(1e-12) if float(radial[0].norm()) > 1e-9 else \
-        look_at_w2c(torch.zeros(3, dtype=torch.float64), down, torch.tensor([1.0, 0, 0]).double())[0, :3]
+        _perpendicular(down)
     e2 = torch.linalg.cross(down, e1)
     w2c = []
     for k in range(n_frames):
         a = 2 * math.pi * k / n_frames
         eye = ctr + h * down + radius * (math.cos(a) * e1 + math.sin(a) * e2)
-        w2c.append(look_at_w2c(eye, ctr, down))
+        w2c.append(look_at_w2c(eye, ctr, up=-down))
     K = cams.K[:1].expand(n_frames, -1, -1).clone()
     return Cameras(torch.stack(w2c), K, cams.height, cams.width).to(dtype=cameras.dtype)
 

@@ -20,6 +20,7 @@ _LAZY = {
     "covariance_from_scale_rot": "gaussians",
     "eval_sh": "sh",
     "intrinsics_matrix": "cameras",
+    "look_at_w2c": "cameras",
     "make_w2c": "geometry",
     "normalize_quat": "geometry",
     "normalize_to_first_camera": "geometry",
@@ -38,7 +39,7 @@ _LAZY = {
 }
 
 if TYPE_CHECKING:
-    from .cameras import Cameras, intrinsics_matrix
+    from .cameras import Cameras, intrinsics_matrix, look_at_w2c
     from .config import Config, ConfigError, register_preset
     from .gaussians import Gaussians, covariance_from_scale_rot
     from .geometry import (
@@ -65,8 +66,8 @@ if TYPE_CHECKING:
 __all__ = [
     "Cameras", "Config", "ConfigError", "Gaussians", "RobustSim3Fit", "Sim3", "affine_inverse",
     "backproject_depth", "camera_centers", "covariance_from_scale_rot", "eval_sh", "intrinsics_matrix",
-    "make_w2c", "normalize_quat", "normalize_to_first_camera", "quat_to_rotmat", "quat_wxyz_to_xyzw",
-    "quat_xyzw_to_wxyz", "register_preset", "rgb_to_sh", "robust_sim3", "rotation_angle",
+    "look_at_w2c", "make_w2c", "normalize_quat", "normalize_to_first_camera", "quat_to_rotmat",
+    "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz", "register_preset", "rgb_to_sh", "robust_sim3", "rotation_angle",
     "rotation_angle_deg", "rotmat_to_quat", "sh_to_rgb", "umeyama", "umeyama_ransac",
 ]
 

@@ -26,10 +26,42 @@ from .geometry import (
     rotmat_to_quat,
 )
 
-__all__ = ["Cameras", "OPENGL_TO_OPENCV", "intrinsics_matrix"]
+__all__ = ["Cameras", "OPENGL_TO_OPENCV", "intrinsics_matrix", "look_at_w2c"]
 
 # diag(1, -1, -1): flips y and z between OpenGL (x right, y up, z back) and OpenCV camera axes.
 OPENGL_TO_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
+
+
+def look_at_w2c(eye: Tensor, target: Tensor, up: Tensor | None = None,
+                roll: Tensor | float | None = None) -> Tensor:
+    """OpenCV world-to-camera of cameras at ``eye`` looking at ``target``, computed in float64:
+    (N, 4, 4) for (N, 3) points, (4, 4) for (3,) points.
+
+    The camera's z axis points from ``eye`` to ``target``; its x axis (image right) is
+    z x ``up`` normalised and its y axis (image down) z x x, so image y points away from ``up``
+    (the world's up, default +y; (3,) or (N, 3)). ``roll`` (radians, a float or (N,)) then turns the
+    camera about z, x towards y. A view along ``up`` has no such frame: ValueError.
+    """
+    single = eye.dim() == 1
+    eye = torch.as_tensor(eye).to(torch.float64).reshape(-1, 3)
+    target = torch.as_tensor(target).to(torch.float64).reshape(-1, 3).expand_as(eye)
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64) if up is None else up.to(torch.float64)
+    f = target - eye
+    f = f / f.norm(dim=-1, keepdim=True)
+    r = torch.linalg.cross(f, up.expand_as(f), dim=-1)
+    if bool((r.norm(dim=-1) < 1e-8).any()):
+        raise ValueError("look-at direction is parallel to the up vector")
+    r = r / r.norm(dim=-1, keepdim=True)
+    d = torch.linalg.cross(f, r, dim=-1)  # image-down axis
+    if roll is not None:
+        roll = torch.as_tensor(roll, dtype=torch.float64).reshape(-1)
+        c, s = torch.cos(roll)[:, None], torch.sin(roll)[:, None]
+        r, d = c * r + s * d, -s * r + c * d
+    R_c2w = torch.stack([r, d, f], dim=-1)
+    w2c = torch.eye(4, dtype=torch.float64).repeat(eye.shape[0], 1, 1)
+    w2c[:, :3, :3] = R_c2w.transpose(1, 2)
+    w2c[:, :3, 3] = -(R_c2w.transpose(1, 2) @ eye[..., None])[..., 0]
+    return w2c[0] if single else w2c
 
 
 def intrinsics_matrix(fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor) -> Tensor:

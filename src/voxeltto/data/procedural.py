@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from voxeltto.core import Cameras, intrinsics_matrix
+from voxeltto.core import Cameras, intrinsics_matrix, look_at_w2c
 from voxeltto.core.errors import InputError
 
 from .textures import eval_texture, random_texture
@@ -42,7 +42,6 @@ __all__ = [
     "make_trajectory",
     "render_views",
     "procedural_views",
-    "look_at_w2c",
 ]
 
 SCENE_KINDS = ("room", "object", "outdoor")
@@ -370,32 +369,6 @@ def _sky_color(rng: np.random.Generator, zenith: bool) -> list[float]:
 # --------------------------------------------------------------------------------------------
 # trajectories
 # --------------------------------------------------------------------------------------------
-def look_at_w2c(eye: Tensor, target: Tensor, up: Tensor | None = None, roll: Tensor | None = None) -> Tensor:
-    """OpenCV world-to-camera (N, 4, 4) of cameras at eye (N, 3) looking at target (N, 3).
-
-    ``up`` is the world up (+y by default); image y points away from it. ``roll`` (N,) radians
-    rotates the camera about its viewing axis.
-    """
-    eye, target = eye.to(torch.float64), target.to(torch.float64)
-    if up is None:
-        up = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(eye)
-    f = target - eye
-    f = f / f.norm(dim=-1, keepdim=True)
-    r = torch.linalg.cross(f, up.to(torch.float64), dim=-1)
-    if bool((r.norm(dim=-1) < 1e-8).any()):
-        raise ValueError("look-at direction is parallel to the up vector")
-    r = r / r.norm(dim=-1, keepdim=True)
-    d = torch.linalg.cross(f, r, dim=-1)  # image-down axis
-    if roll is not None:
-        c, s = torch.cos(roll.to(torch.float64))[:, None], torch.sin(roll.to(torch.float64))[:, None]
-        r, d = c * r + s * d, -s * r + c * d
-    R_c2w = torch.stack([r, d, f], dim=-1)
-    w2c = torch.eye(4, dtype=torch.float64).repeat(eye.shape[0], 1, 1)
-    w2c[:, :3, :3] = R_c2w.transpose(1, 2)
-    w2c[:, :3, 3] = -(R_c2w.transpose(1, 2) @ eye[..., None])[..., 0]
-    return w2c
-
-
 def make_trajectory(
     scene: Scene,
     n: int,
