@@ -3,25 +3,13 @@
 from __future__ import annotations
 
 import os
-import statistics
 import sys
 import threading
 import time
-from collections.abc import Callable
 
 import torch
 
-
-def median_time(fn: Callable[[], object], repeat: int, reduce: Callable = statistics.median) -> float:
-    """Median (or ``reduce``, e.g. ``min``) wall time of ``repeat`` calls of ``fn`` after one warm-up
-    call (kernels, allocator)."""
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(reduce(ts))
+from voxeltto.core.timing import median_time  # noqa: F401  (re-exported for the bench scripts)
 
 
 def rss() -> int:

@@ -33,8 +33,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from voxeltto.data import procedural_views
+    from voxeltto.eval.options import make_backend
     from voxeltto.eval.protocols import Setting, reconstruct_setting
-    from voxeltto.eval.runner import ModuleTimer, make_backend
+    from voxeltto.eval.runtime import model_timer
     from voxeltto.metrics import depth_metrics, rgb_metrics
     from voxeltto.metrics.lpips import LPIPSVGG
     from voxeltto.pipeline import render_views
@@ -67,7 +68,7 @@ def main() -> None:
     for name, t in rows:
         print(f"| {name} | {t:.4f} |")
 
-    timer = ModuleTimer.for_model(be.model)
+    timer = model_timer(be.model)
     images = ctx.images
 
     def plain():

@@ -18,7 +18,7 @@ from voxeltto.eval.ablations import (
     run_ablation,
     train_config_for,
 )
-from voxeltto.eval.runner import EvalOptions
+from voxeltto.eval.options import EvalOptions
 from voxeltto.model import VoxelTTOConfig
 from voxeltto.train import TrainConfig, latest_checkpoint
 

@@ -221,7 +221,8 @@ def run(
     shift=(0.0, 0.0, 0.0),
     settings: str = SETTINGS,
 ):
-    from voxeltto.eval.runner import EvalOptions, run_eval
+    from voxeltto.eval.options import EvalOptions
+    from voxeltto.eval.runner import run_eval
 
     to_given = _sim(1.0, np.eye(3), np.zeros(3))
     if normalized:

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from voxeltto.eval.ablations import ablation_variants
+from voxeltto.eval.options import EvalOptions, effective_process_res
 from voxeltto.eval.protocols import (
     PAPER_PROCESS_RES,
     PROTOCOLS,
@@ -20,7 +21,8 @@ from voxeltto.eval.protocols import (
     paper_overrides,
     parse_settings,
 )
-from voxeltto.eval.runner import EvalOptions, _prepare, effective_process_res, run_eval, tto_sweep
+from voxeltto.eval.runner import _prepare, run_eval
+from voxeltto.eval.sweep import tto_sweep
 from voxeltto.tto.config import PAPER_CHOICES, TTOConfig
 
 H, W = 28, 42
@@ -198,7 +200,7 @@ def test_paper_size_is_518(tmp_path):
     from voxeltto.data import procedural_views
     from voxeltto.data.datasets import get_dataset, write_replica_copy
     from voxeltto.eval.protocols import frame_selection_for
-    from voxeltto.eval.runner import load_scene
+    from voxeltto.eval.scenes import load_scene
     from voxeltto.pipeline import load_backend
 
     write_replica_copy(procedural_views(3, n_views=3, height=392, width=588, kind="room"), tmp_path, "r")

@@ -284,7 +284,7 @@ def test_figures_missing_matplotlib_message(monkeypatch, tmp_path):
 
 
 def test_lpips_unavailable_reason(monkeypatch, tmp_path):
-    from voxeltto.eval.runner import load_lpips
+    from voxeltto.eval.options import load_lpips
 
     monkeypatch.setenv("VOXELTTO_LPIPS_VGG", str(tmp_path / "nope.pth"))
     monkeypatch.setenv("VOXELTTO_LPIPS_LIN", str(tmp_path / "nope_lin.pth"))
@@ -311,7 +311,8 @@ def test_run_eval_without_depth(tmp_path):
     """A dataset without depth (DL3DV layout): RGB metrics only, depth columns absent, not 0."""
     from voxeltto.data import procedural_views
     from voxeltto.data.datasets import write_dl3dv_copy
-    from voxeltto.eval.runner import EvalOptions, run_eval
+    from voxeltto.eval.options import EvalOptions
+    from voxeltto.eval.runner import run_eval
 
     write_dl3dv_copy(
         procedural_views(4, n_views=4, height=28, width=42, kind="room"), tmp_path / "dl3dv", "s1"

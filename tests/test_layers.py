@@ -258,7 +258,7 @@ EVAL_CLI_ONLY = {"help", "out", "ablation", "train_config", "train_override", "v
 
 
 def test_eval_flags_match_eval_options():
-    from voxeltto.eval.runner import EvalOptions
+    from voxeltto.eval.options import EvalOptions
 
     actions = {a.dest: a for a in _subparser("eval")._actions}
     hints = typing.get_type_hints(EvalOptions)

@@ -169,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.build import check_preset, check_weights
     from voxeltto.core.errors import InputError
     from voxeltto.eval.figures import PlotDependencyMissing
-    from voxeltto.eval.runner import EvalOptions, run_eval
+    from voxeltto.eval.options import EvalOptions
+    from voxeltto.eval.runner import run_eval
     from voxeltto.io.outdir import claim_output_dir
 
     if args.combine:

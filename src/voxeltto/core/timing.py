@@ -5,6 +5,9 @@
         ...
     timer.times  # {"predict": seconds}; a repeated name accumulates
 
+:class:`ModuleTimer` feeds one from forward hooks of groups of ``nn.Module`` s (the evaluation's
+per-module runtime breakdown); :func:`median_time` is the benchmarks' repeat-and-take-the-median.
+
 On CUDA, pass ``sync=True`` (or call :meth:`StageTimer.cuda`) so each stage ends after the GPU work
 it queued: without it a stage would time only the kernel launches.
 """
@@ -12,12 +15,14 @@ it queued: without it a stage would time only the kernel launches.
 from __future__ import annotations
 
 import contextlib
+import statistics
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
+from torch import nn
 
-__all__ = ["StageTimer"]
+__all__ = ["ModuleTimer", "StageTimer", "median_time"]
 
 
 class StageTimer:
@@ -57,3 +62,64 @@ class StageTimer:
     def rounded(self, digits: int = 4) -> dict[str, float]:
         """The times rounded (summary.json's ``timings_s``)."""
         return {k: round(v, digits) for k, v in self.times.items()}
+
+
+class ModuleTimer:
+    """Inclusive wall time of groups of sub-modules, from forward pre/post hooks, kept in a
+    :class:`StageTimer` (one stage per group).
+
+    ``with timer.active(): ...`` records; :meth:`take` returns {group: seconds} and resets.
+    Hooks stay installed only while active.
+    """
+
+    def __init__(self, groups: dict[str, list[nn.Module]], cuda: bool = False) -> None:
+        self.groups = groups
+        self.cuda = cuda
+        self.stages = StageTimer(sync=cuda)
+        self._starts: dict[int, list[float]] = {}
+
+    @property
+    def times(self) -> dict[str, float]:
+        return self.stages.times
+
+    def _pre(self, mod, args) -> None:
+        self._starts.setdefault(id(mod), []).append(self.stages._now())
+
+    def _post_for(self, name: str):
+        def post(mod, args, out) -> None:
+            st = self._starts.get(id(mod))
+            if st:
+                self.stages.add(name, self.stages._now() - st.pop())
+
+        return post
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[ModuleTimer]:
+        handles = []
+        for name, mods in self.groups.items():
+            post = self._post_for(name)
+            for m in mods:
+                handles.append(m.register_forward_pre_hook(self._pre))
+                handles.append(m.register_forward_hook(post))
+        try:
+            yield self
+        finally:
+            for h in handles:
+                h.remove()
+            self._starts.clear()
+
+    def take(self) -> dict[str, float]:
+        t, self.stages.times = self.stages.times, {}
+        return t
+
+
+def median_time(fn: Callable[[], object], repeat: int, reduce: Callable = statistics.median) -> float:
+    """Median (or ``reduce``, e.g. ``min``) wall time of ``repeat`` calls of ``fn`` after one warm-up
+    call (kernels, allocator)."""
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(reduce(ts))

@@ -154,12 +154,14 @@ def run_ablation(
     """Train and evaluate every variant of ``study`` (or the given ``variants``).
 
     base: the :class:`~voxeltto.train.TrainConfig` every variant starts from; eval_options: an
-    :class:`~voxeltto.eval.runner.EvalOptions` (its preset/weights/renderer/method are set per
+    :class:`~voxeltto.eval.options.EvalOptions` (its preset/weights/renderer/method are set per
     variant; figures and the sweep are off per variant). ``train_fn`` defaults to
     :func:`voxeltto.train.train`. Returns the ``ablation.json`` content.
     """
+    from .notes import depth_note
+    from .options import model_overrides_for
     from .protocols import parse_settings
-    from .runner import _depth_note, model_overrides_for, run_eval
+    from .runner import run_eval
 
     if train_fn is None:
         from voxeltto.train import train as train_fn
@@ -190,7 +192,7 @@ def run_ablation(
             "train_overrides": list(group[0].train_overrides),
         }
         # the evaluated model: the training's model plus, under the paper protocol, the paper's TTO
-        # route and size (eval.runner.model_overrides_for; training does not use them)
+        # route and size (eval.options.model_overrides_for; training does not use them)
         eval_cfg = cfg.replace(model=cfg.model.replace(
             overrides=list(cfg.model.overrides) + model_overrides_for(
                 dataclasses.replace(eval_options, model_overrides=[]))))
@@ -226,7 +228,7 @@ def run_ablation(
         rows,
         title=f"Ablation: {study}",
         depth_unit=_unit(eval_options.dataset),
-        depth_scale_note=_depth_note(
+        depth_scale_note=depth_note(
             parse_settings(eval_options.settings, eval_options.tto_steps, eval_options.protocol),
             eval_options.depth_scale,
             _unit(eval_options.dataset),

@@ -54,7 +54,8 @@ def plot_tto_sweep(sweep: dict, path: str | Path, *, title: str = "TTO iteration
     """Two panels: test-view LPIPS and AbsRel against TTO iterations (mean over scenes).
 
     sweep: ``{"iterations": [k...], "lpips": [v or None...], "abs_rel": [...],
-    "lpips_unavailable": reason or None, "protocol": "test"}`` as :func:`runner.tto_sweep` writes.
+    "lpips_unavailable": reason or None, "protocol": "test"}`` as
+    :func:`voxeltto.eval.sweep.tto_sweep` writes.
     A metric without values is drawn as an empty panel that says why.
     """
     plt = require_matplotlib()

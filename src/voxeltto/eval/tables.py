@@ -109,7 +109,8 @@ def load_aggregate(path: str | Path) -> list[dict]:
 
 
 def scene_rows(scene_result: dict, method: str) -> list[dict]:
-    """Flat rows (one per setting x protocol) of one scene's result (see ``runner.evaluate``)."""
+    """Flat rows (one per setting x protocol) of one scene's result (``scenes/<scene>.json`` of
+    :func:`voxeltto.eval.runner.run_eval`)."""
     rows = []
     for st in scene_result["settings"]:
         pose = st.get("pose") or {}

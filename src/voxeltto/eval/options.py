@@ -1,0 +1,132 @@
+"""The options of ``voxeltto eval`` (:class:`EvalOptions`) and what they build: the backend, the
+model overrides of the protocol, the LPIPS network."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from voxeltto import pipeline
+from voxeltto.core.config import Config
+from voxeltto.core.errors import ConfigError, InputNotFoundError
+from voxeltto.render import RenderMode
+
+from .protocols import (
+    PAPER_PROCESS_RES,
+    EvalProtocol,
+    ProtocolConfig,
+    paper_overrides,
+    parse_settings,
+)
+from .surface import SurfaceConfig
+
+__all__ = ["EvalOptions", "effective_process_res", "load_lpips", "make_backend", "model_overrides_for"]
+
+
+@dataclass
+class EvalOptions(Config):
+    """How :func:`run_eval` runs; ``voxeltto eval`` has one flag per field (``tests/test_layers.py``
+    holds the two to the same defaults and choices). Invalid values raise :class:`ConfigError`
+    naming the field."""
+
+    dataset: str
+    root: str
+    scenes: list[str] | None = None  # None: every scene of the dataset
+    preset: str | None = None
+    weights: str | None = None  # a weights spec of voxeltto.build ("random": untrained)
+    model_overrides: list[str] = field(default_factory=list)  # dotted VoxelTTOConfig overrides
+    settings: str = "no-tto,tto"  # comma-separated: no-tto, tto, tto@<steps>, refine@<steps>
+    tto_steps: int = 20
+    renderer: RenderMode = "V"
+    depth_scale: Literal["umeyama", "median"] = "umeyama"  # the no-TTO depth scale policy
+    n_context: int | None = None  # None: the dataset's FRAME_SELECTION
+    n_test: int | None = None
+    window: int | None = None
+    seed: int = 0
+    max_depth: float | None = None
+    device: str = "cpu"
+    lpips: bool = True
+    lpips_weights: str | None = None  # one file with trunk + heads; None: the default lookup
+    sweep: list[int] | None = None  # TTO iterations of the sweep figure
+    figures: bool = True
+    method: str = "VoxelTTO"
+    progress: bool = True
+    dataset_kwargs: dict[str, Any] = field(default_factory=dict)
+    dtu_eval_root: str | None = None  # DTU "MVS Data" (ObsMask/, Points/stl/); None: beside the scenes
+    surface: dict[str, Any] = field(default_factory=dict)  # eval.surface.SurfaceConfig fields
+    protocol: EvalProtocol = "default"
+    """``default`` (ours) or ``paper``: the paper's route and tables. Under ``paper`` the model's TTO
+    config gets :data:`voxeltto.tto.config.PAPER_CHOICES` (model overrides, before
+    ``model_overrides``), every pose row (w/o TTO and TTO) uses the paper's first-camera alignment,
+    the no-TTO setting is the "w/o TTO" row (the frozen VFM's prediction, also the sweep's 0), the
+    depth-loss ablation drops the L1 and the alignment terms, and ``process_res`` defaults to 518."""
+    process_res: int | None = None
+    """Longest image side the model runs at, in pixels (a multiple of the patch size; smaller images
+    are not upscaled); None: the preset's (504 for the DA3 presets, 84 for ``tiny``), or 518 under
+    ``protocol="paper"``. The runtime chart is measured at this size."""
+
+    def validate(self) -> EvalOptions:
+        """``self`` when every field is valid, else :class:`ConfigError` / :class:`InputError`."""
+        type(self).from_dict({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})  # types
+        parse_settings(self.settings, self.tto_steps, self.protocol)
+        ProtocolConfig(renderer=self.renderer, depth_scale=self.depth_scale)
+        if self.process_res is not None and self.process_res < 28:
+            raise ConfigError(f"process_res must be >= 28 px (2 patches), got {self.process_res}",
+                              param="process_res")
+        if self.tto_steps < 0:
+            raise ConfigError(f"tto_steps must be >= 0, got {self.tto_steps}", param="tto_steps")
+        if self.sweep is not None and (not self.sweep or any(int(k) < 0 for k in self.sweep)):
+            raise ConfigError(f"sweep needs TTO iteration counts >= 0, got {self.sweep}", param="sweep")
+        pipeline.check_device(self.device)
+        if not Path(self.root).is_dir():
+            raise InputNotFoundError(f"dataset root {self.root} is not a folder", param="root")
+        if self.dtu_eval_root is not None and not Path(self.dtu_eval_root).is_dir():
+            raise InputNotFoundError(f"dtu_eval_root {self.dtu_eval_root} is not a folder",
+                                     param="dtu_eval_root")
+        if self.surface:
+            SurfaceConfig.from_dict(dict(self.surface))  # unknown or bad fields fail here
+        return self
+
+
+# ------------------------------------------------------------------------------------------------
+# model, LPIPS, timing
+# ------------------------------------------------------------------------------------------------
+def make_backend(
+    preset: str | None, weights: str | None, device: str = "cpu", overrides: list[str] | None = None
+):
+    """:func:`voxeltto.pipeline.load_backend` with config ``overrides`` (e.g.
+    ``head.decoder.gaussians_per_voxel=1``)."""
+    return pipeline.load_backend(preset, weights, device, overrides=overrides or ())
+
+
+def effective_process_res(opts: EvalOptions) -> int | None:
+    """The longest side the evaluation runs at: ``opts.process_res``, 518 under ``paper``, or None
+    (the model's own)."""
+    if opts.process_res is not None:
+        return int(opts.process_res)
+    return PAPER_PROCESS_RES if opts.protocol == "paper" else None
+
+
+def model_overrides_for(opts: EvalOptions) -> list[str]:
+    """The model overrides the evaluated model is built with: under ``paper`` PAPER_CHOICES
+    (``tto.*``) first, then ``process_res`` when it is set (:func:`effective_process_res`), then the
+    user's ``model_overrides`` (which therefore win; ``eval.json`` lists them all)."""
+    out = paper_overrides() if opts.protocol == "paper" else []
+    res = effective_process_res(opts)
+    if res is not None:
+        out.append(f"process_res={res}")
+    return out + list(opts.model_overrides)
+
+
+def load_lpips(enabled: bool = True, weights: str | None = None, device: str = "cpu"):
+    """(LPIPS-VGG network or None, reason it is unavailable or None)."""
+    if not enabled:
+        return None, "disabled with --no-lpips"
+    from voxeltto.metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
+
+    try:
+        return load_lpips_vgg(weights=weights, device=device), None
+    except LPIPSWeightsMissing as e:
+        return None, str(e)
