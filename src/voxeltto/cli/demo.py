@@ -38,7 +38,7 @@ from voxeltto.render import RENDER_MODES
 
 EPILOG = """examples:
   voxeltto demo                       # writes demo_out/
-  voxeltto demo --out /tmp/d --seed 11 --tto-steps 40
+  voxeltto demo --out demo_seed11 --seed 11 --tto-steps 40
 """
 
 

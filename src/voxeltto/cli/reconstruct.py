@@ -24,7 +24,7 @@ EXAMPLES = """examples:
   voxeltto reconstruct --images a.jpg b.jpg c.jpg --preset da3-small --weights runs/small/model.safetensors \\
       --renderer R --device cuda --out out/
   # plumbing check without any weights (an untrained model: the outputs are meaningless)
-  voxeltto reconstruct --images photos/ --weights random --out /tmp/smoke
+  voxeltto reconstruct --images photos/ --weights random --out smoke_out
   # a video: the sharpest frame of every half second (long videos run in windows by themselves)
   voxeltto reconstruct --video clip.mp4 --fps 2 --out out/
 

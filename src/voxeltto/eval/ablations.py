@@ -15,7 +15,8 @@ Studies (:func:`ablation_variants`):
 * ``depth_loss``: the full loss vs ``loss.depth=0`` (the rendered-depth L1 term off; the VFM depth
   alignment term stays, so only ground-truth depth supervision is removed). Under the ``paper``
   protocol the variant is the paper's "w/o L_depth": ``loss.depth=0`` and ``loss.align=0``, since
-  the paper's L_depth is both terms (issue 18, item 5).
+  the paper's L_depth is both terms (§ Training Details, Eq. training_loss: L_depth =
+  lambda_l1d L_depth^l1 + lambda_align L_depth^align).
 
 Each distinct training (model overrides + training overrides) runs once under
 ``<out>/train/<name>`` (resumable: an existing final checkpoint is reused by the trainer's

@@ -90,7 +90,7 @@ __all__ = [
 # 518 px and the paper's TTO route); see the module docstring and docs/evaluation.md.
 EvalProtocol = Literal["default", "paper"]
 PROTOCOLS: tuple[str, ...] = typing.get_args(EvalProtocol)
-# The paper states its runtime at 518^2 (issue 18, item 5); DA3's own default is 504.
+# The paper states its runtime at 518^2 (§ Runtime: "For ten 518x518 images"); DA3's own default is 504.
 PAPER_PROCESS_RES = 518
 # The name of the no-TTO setting under ``paper``: the frozen VFM's prediction (no LoRA step, no
 # TTO alignment of the scene), as the paper's "w/o TTO" rows.
@@ -99,8 +99,9 @@ PAPER_ALIGN_NOTE = (
     "every row (w/o TTO and TTO) uses one alignment, the paper's: the predicted and the given "
     "context cameras are each expressed relative to their first camera (first camera = identity) "
     "with translations divided by their own mean norm, and the prediction is mapped into the given "
-    "world by undoing the given set's normalisation (issue 6 item 1, issue 9: 'after the paper's "
-    "alignment (first camera, scale)'); the w/o TTO row's depth is scaled by that alignment's scale"
+    "world by undoing the given set's normalisation (the alignment § Test-Time Optimization for VFMs "
+    "states: 'We fix the first ground-truth camera pose to the identity matrix', with scale "
+    "ambiguity removed); the w/o TTO row's depth is scaled by that alignment's scale"
 )
 DEFAULT_ALIGN_NOTE = (
     "no-tto: Umeyama Sim(3) of the predicted to the given context camera centres (with points along "

@@ -1,8 +1,9 @@
 """spconv backend (default on CUDA): the same three ops as :mod:`.torch_backend`, same weights.
 
 spconv's regular stride-2 k3 conv dilates the active set, so downsampling uses k2/s2 with an
-``indice_key`` and its ``SparseInverseConv3d``, which restores exactly the input set (research
-note E.6). On machines without an NVIDIA driver spconv's backward calls
+``indice_key`` and its ``SparseInverseConv3d``, which restores exactly the input set
+(``tests/test_sparse.py`` holds it to the torch backend, forward and backward). On machines
+without an NVIDIA driver spconv's backward calls
 ``torch.cuda.current_stream()`` before looking at the device; :func:`_patch_cpu_stream` makes that
 lookup return stream 0 (the verified workaround), and only ``ConvAlgo.Native`` runs on CPU.
 
