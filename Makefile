@@ -26,7 +26,8 @@ demo: install
 	$(BIN)/voxeltto demo
 
 lint: install-dev
-	$(BIN)/ruff check src tests bench
+	$(BIN)/ruff check src tests bench scripts
+	$(PY) scripts/check_docs.py
 
 # The viewer test drives headless Chromium. Under CI (CI=true, Debian, root) Debian's package is
 # installed when missing; elsewhere the viewer tests are skipped, naming the install command.
