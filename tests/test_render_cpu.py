@@ -238,10 +238,10 @@ def test_vectorised_exp_of_the_median_loops():
 
     import numpy as np
 
-    from voxeltto.render import cpu_kernels
+    from voxeltto.render.cpu_kernels import v_median as v
 
-    x = np.linspace(0.0, cpu_kernels.FAR_E2, 4001)
-    rel = max(abs(cpu_kernels._exp_neg(v) - math.exp(-v)) / math.exp(-v) for v in x)
+    x = np.linspace(0.0, v.FAR_E2, 4001)
+    rel = max(abs(v._exp_neg(t) - math.exp(-t)) / math.exp(-t) for t in x)
     assert rel < 2e-12, rel
 
 
@@ -250,7 +250,7 @@ def test_pair_sort_is_the_stable_sort():
     # against numpy's stable argsort: random, tied, clustered (one far outlier), all equal, +-inf
     import numpy as np
 
-    from voxeltto.render import cpu_kernels
+    from voxeltto.render.cpu_kernels import tiles as cpu_kernels
 
     rng = np.random.default_rng(3)
     cases = []
@@ -302,8 +302,8 @@ def test_v_backward_from_the_forward_pairs_matches_recomputing_them(monkeypatch,
 
     monkeypatch.setattr(cpu_kernels, "v_backward_saved", counted("saved", real_saved))
     monkeypatch.setattr(cpu_kernels, "v_backward", counted("recompute", real_recompute))
-    for name, cap in (("saved", cpu_kernels.SAVED_MAX_BYTES), ("recompute", 0)):
-        monkeypatch.setattr(cpu_kernels, "SAVED_MAX_BYTES", cap)
+    for name, cap in (("saved", cpu_kernels.v.SAVED_MAX_BYTES), ("recompute", 0)):
+        monkeypatch.setattr(cpu_kernels.v, "SAVED_MAX_BYTES", cap)
         out = {}
         for output in ("rgb", "alpha", "depth_expected", "median_t"):
             o, g, wts[output] = grads(gs, cams, "V", "numba", output, wts.get(output))
@@ -360,7 +360,7 @@ def test_saved_pairs_fit_their_task_regions():
             ts = pairs[pix_start[i]:pix_start[i] + pix_count[i], 1]
             assert (np.diff(ts) >= 0).all()  # in t* order
     # above the cap there is no layout (the backward then recomputes the pairs)
-    import voxeltto.render.cpu_kernels as k
+    import voxeltto.render.cpu_kernels.v as k
 
     cap = k.SAVED_MAX_BYTES
     try:
@@ -394,7 +394,7 @@ def test_kept_pairs_share_one_budget_across_live_views(monkeypatch):
     first = render(Gaussians(*params), cams, mode="V", impl="numba")
     one = cpu._live_saved[0]
     assert one > 0
-    monkeypatch.setattr(cpu_kernels, "SAVED_MAX_BYTES", one + one // 2)  # room for one view only
+    monkeypatch.setattr(cpu_kernels.v, "SAVED_MAX_BYTES", one + one // 2)  # room for one view only
     second = render(Gaussians(*params), cams, mode="V", impl="numba")
     assert cpu._live_saved[0] == one
     (first.rgb.sum() + first.depth.sum() + second.rgb.sum() + second.depth.sum()).backward()

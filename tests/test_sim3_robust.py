@@ -1,6 +1,6 @@
 """Robust, confidence-weighted Sim(3) (IRLS): known transforms under outliers, exact fits, errors.
 
-Thresholds (issue 19): rotation error < 0.1 deg, scale within 1e-3 relative, translation within
+Thresholds: rotation error < 0.1 deg, scale within 1e-3 relative, translation within
 1e-3 of the scene scale, with 30 % gross outliers and noise 1e-3 of the scene.
 """
 
@@ -9,15 +9,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from voxeltto.core.geometry import (
-    ROBUST_LOSSES,
-    Sim3,
-    quat_to_rotmat,
-    robust_sim3,
-    rotation_angle_deg,
-    umeyama,
-    weighted_median,
-)
+from voxeltto.core.geometry import Sim3, quat_to_rotmat, rotation_angle_deg, umeyama
+from voxeltto.core.sim3_fit import ROBUST_LOSSES, RobustSim3Options, robust_sim3, weighted_median
 
 torch.set_num_threads(1)
 
@@ -146,3 +139,15 @@ def test_weighted_median():
     assert float(weighted_median(x, torch.ones(4))) == float(x.median()) == 2.0
     assert float(weighted_median(x, torch.tensor([0.0, 0.0, 1.0, 5.0]))) == 10.0
     assert float(weighted_median(x, torch.tensor([1.0, 0.0, 0.0, 0.0]))) == 3.0
+
+
+def test_options_object_and_keyword_overrides_agree():
+    x, y, _, _, _ = _problem(seed=4)
+    a = robust_sim3(x, y, options=RobustSim3Options(loss="cauchy", warmup=2))
+    b = robust_sim3(x, y, loss="cauchy", warmup=2)
+    c = robust_sim3(x, y, options=RobustSim3Options(loss="tukey"), loss="cauchy", warmup=2)  # keywords win
+    for f in (b, c):
+        assert torch.equal(a.sim.R, f.sim.R) and torch.equal(a.sim.t, f.sim.t)
+        assert a.iterations == f.iterations
+    with pytest.raises(ValueError, match="init"):
+        robust_sim3(x, y, init="best")

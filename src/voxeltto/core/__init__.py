@@ -12,7 +12,8 @@ _LAZY = {
     "Config": "config",
     "ConfigError": "config",
     "Gaussians": "gaussians",
-    "RobustSim3Fit": "geometry",
+    "RobustSim3Fit": "sim3_fit",
+    "RobustSim3Options": "sim3_fit",
     "Sim3": "geometry",
     "affine_inverse": "geometry",
     "backproject_depth": "geometry",
@@ -29,7 +30,7 @@ _LAZY = {
     "quat_xyzw_to_wxyz": "geometry",
     "register_preset": "config",
     "rgb_to_sh": "sh",
-    "robust_sim3": "geometry",
+    "robust_sim3": "sim3_fit",
     "rotation_angle": "geometry",
     "rotation_angle_deg": "geometry",
     "rotmat_to_quat": "geometry",
@@ -43,7 +44,6 @@ if TYPE_CHECKING:
     from .config import Config, ConfigError, register_preset
     from .gaussians import Gaussians, covariance_from_scale_rot
     from .geometry import (
-        RobustSim3Fit,
         Sim3,
         affine_inverse,
         backproject_depth,
@@ -54,7 +54,6 @@ if TYPE_CHECKING:
         quat_to_rotmat,
         quat_wxyz_to_xyzw,
         quat_xyzw_to_wxyz,
-        robust_sim3,
         rotation_angle,
         rotation_angle_deg,
         rotmat_to_quat,
@@ -62,13 +61,15 @@ if TYPE_CHECKING:
         umeyama_ransac,
     )
     from .sh import eval_sh, rgb_to_sh, sh_to_rgb
+    from .sim3_fit import RobustSim3Fit, RobustSim3Options, robust_sim3
 
 __all__ = [
-    "Cameras", "Config", "ConfigError", "Gaussians", "RobustSim3Fit", "Sim3", "affine_inverse",
-    "backproject_depth", "camera_centers", "covariance_from_scale_rot", "eval_sh", "intrinsics_matrix",
-    "look_at_w2c", "make_w2c", "normalize_quat", "normalize_to_first_camera", "quat_to_rotmat",
-    "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz", "register_preset", "rgb_to_sh", "robust_sim3", "rotation_angle",
-    "rotation_angle_deg", "rotmat_to_quat", "sh_to_rgb", "umeyama", "umeyama_ransac",
+    "Cameras", "Config", "ConfigError", "Gaussians", "RobustSim3Fit", "RobustSim3Options", "Sim3",
+    "affine_inverse", "backproject_depth", "camera_centers", "covariance_from_scale_rot", "eval_sh",
+    "intrinsics_matrix", "look_at_w2c", "make_w2c", "normalize_quat", "normalize_to_first_camera",
+    "quat_to_rotmat", "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz", "register_preset", "rgb_to_sh",
+    "robust_sim3", "rotation_angle", "rotation_angle_deg", "rotmat_to_quat", "sh_to_rgb", "umeyama",
+    "umeyama_ransac",
 ]
 
 

@@ -46,7 +46,8 @@ from torch import Tensor
 from voxeltto.core import Cameras, Sim3
 from voxeltto.core.distributed import DistInfo, all_gather_object, gather_object
 from voxeltto.core.errors import ConfigError, InputError
-from voxeltto.core.geometry import backproject_depth, robust_sim3
+from voxeltto.core.geometry import backproject_depth
+from voxeltto.core.sim3_fit import robust_sim3
 from voxeltto.head.lift import lift_points, masked_depth
 from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.head.tiling import refine_decode_tiled

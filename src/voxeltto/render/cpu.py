@@ -3,7 +3,7 @@
 Forward, all compiled: the per-Gaussian stage (:mod:`.cpu_project`: sanitising, culling, camera
 space, SH colour, EWA for R, conservative boxes, tile lists) and the per-pixel stage
 (:mod:`.cpu_kernels`). Backward, all compiled: the pixel kernels' hand-written backward (V's from
-the sorted pairs its forward kept, when they fit :data:`.cpu_kernels.SAVED_MAX_BYTES`) gives
+the sorted pairs its forward kept, when they fit :data:`.cpu_kernels.v.SAVED_MAX_BYTES`) gives
 the gradients of the packed per-Gaussian quantities the pixels read,
 
     R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
@@ -132,7 +132,7 @@ _live_saved = [0]  # bytes of V's kept pairs alive in all views (their graphs no
 def _saved_layout(offsets, gids, boxes, cfg, tiles_x, dtype):
     """V's buffers for the sorted pairs (:func:`.cpu_kernels.v_saved_layout`) within what is left of
     SAVED_MAX_BYTES for all views together, or None (the backward then evaluates the pairs again)."""
-    left = _k.SAVED_MAX_BYTES - _live_saved[0]
+    left = _k.v.SAVED_MAX_BYTES - _live_saved[0]
     saved = _k.v_saved_layout(offsets, gids, boxes, cfg.width, cfg.height, tiles_x, TILE, _tasks(),
                               np.float32 if dtype == torch.float32 else np.float64, left)
     if saved is not None:

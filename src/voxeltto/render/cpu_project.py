@@ -22,6 +22,24 @@ import numpy as np
 from numba import njit, prange
 
 from ..core.sh import SH_C0, SH_C1, SH_C2, SH_C3
+from .cpu_kernels.rows import (
+    R_COLS,
+    R_CXX,
+    R_CXY,
+    R_CYY,
+    R_LOG_LEVEL,
+    R_MX,
+    R_MY,
+    R_OPACITY,
+    R_RGB,
+    R_Z,
+    V_COLS,
+    V_LEVEL,
+    V_M,
+    V_M0,
+    V_OPACITY,
+    V_RGB,
+)
 from .project import ALPHA_MIN, EPS2D
 from .tiles import _MARGIN_PX
 
@@ -30,8 +48,6 @@ __all__ = ["prepare_v", "prepare_r", "vjp_v", "vjp_r", "V_COLS", "R_COLS"]
 # INLINE: the helpers run once per Gaussian are inlined at numba's IR level (inline="always").
 # As calls they cost ~100 ns each (their array arguments): prepare_r at 300 k Gaussians took 92 ms
 # with them as calls, 50 ms inlined (one thread). LLVM already inlines the pixel kernels' helpers.
-V_COLS = 17
-R_COLS = 11
 C2 = tuple(float(c) for c in SH_C2)
 C3 = tuple(float(c) for c in SH_C3)
 MIN_SCALE = 1e-6
@@ -180,13 +196,16 @@ def _silhouette_v(g, rows, lev, conics):
     """The rays d = (u, v, 1) whose q* <= lev: d^T Q d <= 0 with
     Q = (|m0|^2 - lev) M^T M - (M^T m0)(M^T m0)^T (from |M d x m0|^2 <= lev |M d|^2). Flagged only
     when the camera centre is outside the contour (|m0|^2 > lev); otherwise the box is used."""
-    m2 = rows[g, 9] ** 2 + rows[g, 10] ** 2 + rows[g, 11] ** 2
+    m2 = rows[g, V_M0] ** 2 + rows[g, V_M0 + 1] ** 2 + rows[g, V_M0 + 2] ** 2
     if not (m2 > lev * (1.0 + 1e-6)):
         return
     # w = M^T m0 and G = M^T M (M row-major in rows[g, 0:9])
-    w0 = rows[g, 0] * rows[g, 9] + rows[g, 3] * rows[g, 10] + rows[g, 6] * rows[g, 11]
-    w1 = rows[g, 1] * rows[g, 9] + rows[g, 4] * rows[g, 10] + rows[g, 7] * rows[g, 11]
-    w2 = rows[g, 2] * rows[g, 9] + rows[g, 5] * rows[g, 10] + rows[g, 8] * rows[g, 11]
+    w0 = (rows[g, V_M] * rows[g, V_M0] + rows[g, V_M + 3] * rows[g, V_M0 + 1]
+          + rows[g, V_M + 6] * rows[g, V_M0 + 2])
+    w1 = (rows[g, V_M + 1] * rows[g, V_M0] + rows[g, V_M + 4] * rows[g, V_M0 + 1]
+          + rows[g, V_M + 7] * rows[g, V_M0 + 2])
+    w2 = (rows[g, V_M + 2] * rows[g, V_M0] + rows[g, V_M + 5] * rows[g, V_M0 + 1]
+          + rows[g, V_M + 8] * rows[g, V_M0 + 2])
     f = m2 - lev
     conics[g, 0] = 1.0
     conics[g, 1] = f * _gram(rows, g, 0, 0) - w0 * w0
@@ -200,7 +219,8 @@ def _silhouette_v(g, rows, lev, conics):
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")  # see INLINE
 def _gram(rows, g, j, k):
     """(M^T M)[j, k] of the whitening matrix in rows[g, 0:9]."""
-    return rows[g, j] * rows[g, k] + rows[g, 3 + j] * rows[g, 3 + k] + rows[g, 6 + j] * rows[g, 6 + k]
+    return (rows[g, V_M + j] * rows[g, V_M + k] + rows[g, V_M + 3 + j] * rows[g, V_M + 3 + k]
+            + rows[g, V_M + 6 + j] * rows[g, V_M + 6 + k])
 
 
 def _buffers(n, cols):
@@ -241,19 +261,20 @@ def _prepare_v_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         for g in range(blk * step, min(n, (blk + 1) * step)):
             conics[g, 0] = 0.0
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 12)
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows,
+                         V_OPACITY)
             if o < 0.0:
                 continue
             # whitening M = S^-1 R_g^T, m0 = M mu; covariance R_g S^2 R_g^T
             for r in range(3):
                 acc = 0.0
                 for c in range(3):
-                    rows[g, 3 * r + c] = rg[c, r] / s[r]
-                    acc += rows[g, 3 * r + c] * mc[c]
-                rows[g, 9 + r] = acc
-            rows[g, 12] = o
-            rows[g, 13] = 2.0 * math.log(o / ALPHA_MIN)  # the keep test: q* <= level (alpha >= ALPHA_MIN)
-            _colour(g, means, sh, degree, center, rows, 14, basis)
+                    rows[g, V_M + 3 * r + c] = rg[c, r] / s[r]
+                    acc += rows[g, V_M + 3 * r + c] * mc[c]
+                rows[g, V_M0 + r] = acc
+            rows[g, V_OPACITY] = o
+            rows[g, V_LEVEL] = 2.0 * math.log(o / ALPHA_MIN)  # keep test: q* <= level (alpha >= ALPHA_MIN)
+            _colour(g, means, sh, degree, center, rows, V_RGB, basis)
             _covariance(rg, s, cov)
             # box of the silhouette of the 1/255 ellipsoid (tiles.box_v): C = lev Sigma - mu mu^T
             lev = _level(o)
@@ -348,19 +369,20 @@ def _prepare_r_into(means, quats, scales, opacities, sh, degree, w2c, kmat, near
         mc, rg, s, cov, basis = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty(16)
         j0, j1, sj0, sj1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for g in range(blk * step, min(n, (blk + 1) * step)):
-            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows, 5)
+            o = _visible(g, means, quats, scales, opacities, sh, w2c, near, far, mc, rg, s, boxes, rows,
+                         R_OPACITY)
             if o < 0.0:
                 continue
             _covariance(rg, s, cov)
             zc, _, _, a, b, c = _ewa(mc, cov, fx, fy, lim, j0, j1, sj0, sj1)
             det = max(a * c - b * b, 1e-12)
             mx, my = fx * mc[0] / zc + cx, fy * mc[1] / zc + cy
-            rows[g, 0], rows[g, 1] = mx, my
-            rows[g, 2], rows[g, 3], rows[g, 4] = c / det, -b / det, a / det
-            rows[g, 5] = o
-            rows[g, 6] = math.log(ALPHA_MIN / o) - 1e-6
-            _colour(g, means, sh, degree, center, rows, 7, basis)
-            rows[g, 10] = mc[2]
+            rows[g, R_MX], rows[g, R_MY] = mx, my
+            rows[g, R_CXX], rows[g, R_CXY], rows[g, R_CYY] = c / det, -b / det, a / det
+            rows[g, R_OPACITY] = o
+            rows[g, R_LOG_LEVEL] = math.log(ALPHA_MIN / o) - 1e-6
+            _colour(g, means, sh, degree, center, rows, R_RGB, basis)
+            rows[g, R_Z] = mc[2]
             lev = _level(o)
             ex, ey = math.sqrt(lev * max(a, 0.0)), math.sqrt(lev * max(c, 0.0))
             x0, x1 = _pixel_range(mx - ex, mx + ex, width)
