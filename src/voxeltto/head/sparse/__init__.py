@@ -9,6 +9,7 @@ Layers (:mod:`.modules`) hold weights as (C_out, k, k, k, C_in) and dispatch on
 place a backend is chosen.
 """
 
+from . import spconv_backend  # noqa: F401  (registers the spconv mirror of SparseTensor.from_coords)
 from .modules import DownConv3d, SparseGELU, SparseLayerNorm, SparseLinear, SubMConv3d, UpConv3d
 from .tensor import BACKENDS, SparseTensor, resolve_backend
 

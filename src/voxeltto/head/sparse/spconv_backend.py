@@ -20,7 +20,7 @@ import contextlib
 import torch
 from torch import Tensor
 
-from .tensor import SparseTensor
+from .tensor import SparseTensor, register_mirror
 
 __all__ = ["available", "single_thread", "to_spconv", "subm_conv3d", "down_conv3d", "inverse_conv3d"]
 
@@ -68,6 +68,7 @@ def _patch_cpu_stream() -> None:
     cppcore.get_current_stream = _stream
 
 
+@register_mirror("spconv")
 def to_spconv(feats: Tensor, coords: Tensor, levels: int = 8):
     """(V, C) features and (V, 4) int64 [batch, x, y, z] -> spconv.SparseConvTensor.
 

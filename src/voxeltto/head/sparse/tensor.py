@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["SparseTensor", "BACKENDS", "resolve_backend"]
+__all__ = ["SparseTensor", "BACKENDS", "register_mirror", "resolve_backend"]
 
 BACKENDS = ("torch", "spconv")
+
+# backend -> fn(feats, coords, levels): the backend's own tensor mirroring a SparseTensor (its
+# ``sp``); a backend module registers it when the package imports it (spconv: ``to_spconv``)
+_MIRRORS: dict[str, Callable[[Tensor, Tensor, int], Any]] = {}
+
+
+def register_mirror(backend: str):
+    """Decorator: ``fn(feats, coords, levels)`` builds ``backend``'s mirror in
+    :meth:`SparseTensor.from_coords`."""
+    def deco(fn):
+        _MIRRORS[backend] = fn
+        return fn
+
+    return deco
 
 
 def resolve_backend(name: str, device: torch.device | str) -> str:
@@ -79,8 +94,7 @@ class SparseTensor:
         coords = coords.long()
         backend = resolve_backend(backend, feats.device)
         t = SparseTensor(feats, coords, 1, backend)
-        if backend == "spconv":
-            from . import spconv_backend
-
-            t.sp = spconv_backend.to_spconv(feats, coords, levels)
+        mirror = _MIRRORS.get(backend)
+        if mirror is not None:
+            t.sp = mirror(feats, coords, levels)
         return t
