@@ -219,7 +219,7 @@ def load_colmap_views(
                     f"{f}: camera {cam.id} uses distorted model {cam.model}", param="undistort", value=True,
                     why="to undistort the image",
                 )
-            img, _ = colmap_io.undistort_image(img, K.numpy(), colmap_io._dist_coeffs(cam))
+            img, _ = colmap_io.undistort_image(img, K.numpy(), colmap_io.dist_coeffs(cam))
         imgs.append(img)
         Ks.append(K)
         R = quat_to_rotmat(torch.from_numpy(im.qvec))
