@@ -45,20 +45,20 @@ def main() -> None:
     print(f"device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}, {H}x{W}")
     print("| case | time | frames/s | culling off | speed-up |")
     print("|---|---|---|---|---|")
-    orig = procedural._visible_primitives
+    orig = procedural.raycast._visible_primitives
     for kind in ("room", "object", "outdoor"):
         scene = make_scene(0, kind)
         cams = make_trajectory(scene, args.frames, "video", H, W, seed=0)
         t_on = median_time(
             lambda scene=scene, cams=cams: render_views(scene, cams, device=args.device), args.repeat
         )
-        procedural._visible_primitives = lambda s, c: s.primitives
+        procedural.raycast._visible_primitives = lambda s, c: s.primitives
         try:
             t_off = median_time(
                 lambda scene=scene, cams=cams: render_views(scene, cams, device=args.device), args.repeat
             )
         finally:
-            procedural._visible_primitives = orig
+            procedural.raycast._visible_primitives = orig
         print(
             f"| procedural {kind} ({len(scene.primitives)} prims), {args.frames} frames | {t_on:.3f} s | "
             f"{args.frames / t_on:.1f} | {args.frames / t_off:.1f} fps | {t_off / t_on:.2f}x |"

@@ -123,7 +123,7 @@ def test_frustum_culling_changes_nothing(monkeypatch):
     scene = make_scene(3, "outdoor")
     cams = make_trajectory(scene, 2, "walk", 20, 40, seed=3)
     a = render_views(scene, cams)
-    monkeypatch.setattr(procedural, "_visible_primitives", lambda s, c: s.primitives)
+    monkeypatch.setattr(procedural.raycast, "_visible_primitives", lambda s, c: s.primitives)
     b = render_views(scene, cams)
     assert torch.equal(a.images, b.images) and torch.equal(a.depths, b.depths)
 
@@ -176,7 +176,7 @@ def _ground_and_blocker(with_blocker=True):
 def test_shaded_casts_shadows_by_hand():
     """A point on the ground under a box, light straight above: flat = albedo (ambient + light),
     shaded = albedo * ambient only; a point outside the box's shadow is lit in both."""
-    from voxeltto.data.procedural import _gloss, _shade
+    from voxeltto.data.procedural.raycast import _gloss, _shade
 
     sc = _ground_and_blocker()
     albedo = torch.full((2, 3), 0.5)

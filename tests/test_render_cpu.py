@@ -144,13 +144,13 @@ def _edge_params(n, degree, seed):
 @pytest.mark.parametrize("degree", [0, 1, 2])
 @pytest.mark.parametrize("mode", ["R", "V"])
 def test_compiled_per_gaussian_backward_matches_torch_autograd(mode, degree):
-    # the hand-derived VJP of the per-Gaussian stage (cpu_project.vjp_r / vjp_v) against torch's
+    # the hand-derived VJP of the per-Gaussian stage (cpu_project_vjp.vjp_r / vjp_v) against torch's
     # autograd of the reference's prepare_view (+ ewa_project for R), float64, random upstream
     # gradients on the rows the pixels read (zero on culled rows, as the pixel stage leaves them)
     import numpy as np
 
     from voxeltto.core.geometry import make_w2c
-    from voxeltto.render import cpu_project
+    from voxeltto.render import cpu_project_vjp
     from voxeltto.render.project import ewa_project, prepare_view
 
     n = 64
@@ -172,9 +172,9 @@ def test_compiled_per_gaussian_backward_matches_torch_autograd(mode, degree):
     ref = torch.autograd.grad(outs, params, gouts)
     arrays = [p.detach().numpy() for p in params]
     if mode == "V":
-        got = cpu_project.vjp_v(*arrays, degree, w2c.numpy(), red.numpy())
+        got = cpu_project_vjp.vjp_v(*arrays, degree, w2c.numpy(), red.numpy())
     else:
-        got = cpu_project.vjp_r(*arrays, degree, w2c.numpy(), K.numpy(), 60, 52, red.numpy())
+        got = cpu_project_vjp.vjp_r(*arrays, degree, w2c.numpy(), K.numpy(), 60, 52, red.numpy())
     for name, a, b in zip(FIELDS, ref, got):
         a = torch.nan_to_num(a)  # the non-finite row: torch's select gives 0 there too
         assert a.abs().max() > 0, f"no gradient reaches {name}"

@@ -9,7 +9,7 @@ the gradients of the packed per-Gaussian quantities the pixels read,
     R: means2d (N, 2), conic (N, 3), opacity (N,), colour (N, 3), camera z (N,);
     V: whitening M (N, 3, 3), m0 = M mu (N, 3), opacity (N,), colour (N, 3),
 
-and the per-Gaussian stage's hand-written VJP (:func:`.cpu_project.vjp_r` / ``vjp_v``, held to
+and the per-Gaussian stage's hand-written VJP (:func:`.cpu_project_vjp.vjp_r` / ``vjp_v``, held to
 torch's autograd of :func:`.project.prepare_view` / :func:`.project.ewa_project` by the tests)
 carries them to the Gaussians' parameters. When w2c or K require grad, the reference's own
 per-Gaussian code is recomputed under autograd instead and one vector-Jacobian product gives the
@@ -43,8 +43,9 @@ try:  # the kernels compile on first use (cached on disk afterwards)
 
     from . import cpu_kernels as _k
     from . import cpu_project as _p
+    from . import cpu_project_vjp as _pv
 except Exception as exc:  # pragma: no cover - exercised when numba is missing or broken
-    _k = _p = None
+    _k = _p = _pv = None
     IMPORT_ERROR: Exception | None = exc
 else:
     IMPORT_ERROR = None
@@ -261,9 +262,9 @@ def _params_backward(cfg: _Config, params_np: tuple, w2c_np: np.ndarray, k_np: n
     """The parameters' gradients from the packed rows' (compiled per-Gaussian VJP, camera fixed), on
     the forward's numpy views of the parameters."""
     if cfg.mode == "R":
-        got = _p.vjp_r(*params_np, cfg.degree, w2c_np, k_np, cfg.width, cfg.height, red)
+        got = _pv.vjp_r(*params_np, cfg.degree, w2c_np, k_np, cfg.width, cfg.height, red)
     else:
-        got = _p.vjp_v(*params_np, cfg.degree, w2c_np, red)
+        got = _pv.vjp_v(*params_np, cfg.degree, w2c_np, red)
     res: list[Tensor | None] = [None] * 8
     for i in range(5):
         if needs[i]:
