@@ -207,22 +207,23 @@ def _subparser(name: str):
 
 
 CLI_ONLY = {"reconstruct": {"images", "video", "fps", "frames", "masks", "mask_color", "cameras",
-                            "skip_unmatched", "no_report", "quiet", "out", "help"}}
+                            "skip_unmatched", "no_report", "out", "help"}}
 # flags whose values the CLI spells differently from the option
-SPELLED = {"depth_refine": {"auto": None, "on": True, "off": False}, "progress": None}
+SPELLED = {"depth_refine": {"auto": None, "on": True, "off": False}}
 
 
 def test_reconstruct_flags_match_reconstruct_options():
+    from voxeltto.cli.flags import options_from_args
+    from voxeltto.cli.reconstruct import RECONSTRUCT_FLAGS
     from voxeltto.pipeline import ReconstructOptions
 
-    actions = {a.dest: a for a in _subparser("reconstruct")._actions}
+    parser = _subparser("reconstruct")
+    actions = {a.dest: a for a in parser._actions}
     hints = typing.get_type_hints(ReconstructOptions)
     for f in dataclasses.fields(ReconstructOptions):
-        if f.name == "progress":  # --quiet
-            assert "quiet" in actions
-            continue
-        assert f.name in actions, f"ReconstructOptions.{f.name} has no --{f.name.replace('_', '-')} flag"
+        assert f.name in actions, f"ReconstructOptions.{f.name} has no flag"
         a = actions[f.name]
+        assert a.help, f"--{f.name}: no help (the field has no docstring)"
         if f.name in SPELLED:
             assert SPELLED[f.name][a.default] == f.default
             assert set(a.choices) == set(SPELLED[f.name])
@@ -230,8 +231,18 @@ def test_reconstruct_flags_match_reconstruct_options():
         assert a.default == f.default, f"--{f.name}: default {a.default!r} vs option {f.default!r}"
         if typing.get_origin(hints[f.name]) is typing.Literal:
             assert tuple(a.choices) == typing.get_args(hints[f.name]), f.name
+    assert actions["progress"].option_strings == ["--quiet"] and actions["tto_steps"].option_strings == [
+        "--tto-steps"]
     extra = set(actions) - {f.name for f in dataclasses.fields(ReconstructOptions)} - CLI_ONLY["reconstruct"]
     assert not extra, f"flags without an option: {extra}"
+    # the flags' values come back as the options: defaults, and every kind of flag set
+    base = ["--images", "x", "--out", "o"]
+    default = options_from_args(ReconstructOptions, parser.parse_args(base), RECONSTRUCT_FLAGS)
+    assert default == ReconstructOptions()
+    args = parser.parse_args(base + ["--tto-steps", "7", "--depth-refine", "off", "--quiet", "--route",
+                                     "paper", "--window", "0", "--keep-partial"])
+    assert options_from_args(ReconstructOptions, args, RECONSTRUCT_FLAGS) == ReconstructOptions(
+        tto_steps=7, depth_refine=False, progress=False, route="paper", window=0, keep_partial=True)
 
 
 @pytest.mark.parametrize("command", ["reconstruct", "render", "demo", "eval"])
@@ -249,38 +260,63 @@ def test_export_choices_come_from_the_registry():
     assert tuple(actions["format"].choices) == tuple(EXPORT_FORMATS)
 
 
-# EvalOptions field -> (eval flag dest, how the flag's value maps to the field)
-EVAL_FLAGS = {"n_context": "context_views", "n_test": "test_views", "model_overrides": "override",
-              "lpips": "no_lpips", "figures": "no_figures", "progress": "quiet"}
-NEGATED = {"lpips", "figures", "progress"}  # store_true flags that switch the option off
-NOT_FLAGS = {"dataset_kwargs", "surface"}  # set through the dataset/protocol configs, not flags
+# EvalOptions fields set through the dataset / protocol configs, not flags; flags of eval alone
+NOT_FLAGS = {"dataset_kwargs", "surface"}
 EVAL_CLI_ONLY = {"help", "out", "ablation", "train_config", "train_override", "voxel_sizes", "combine"}
 
 
 def test_eval_flags_match_eval_options():
+    from voxeltto.cli.eval_cmd import EVAL_FLAGS
+    from voxeltto.cli.flags import options_from_args
     from voxeltto.eval.options import EvalOptions
 
-    actions = {a.dest: a for a in _subparser("eval")._actions}
+    parser = _subparser("eval")
+    actions = {a.dest: a for a in parser._actions}
     hints = typing.get_type_hints(EvalOptions)
-    seen = set()
     for f in dataclasses.fields(EvalOptions):
         if f.name in NOT_FLAGS:
+            assert f.name not in actions
             continue
-        dest = EVAL_FLAGS.get(f.name, f.name)
-        assert dest in actions, f"EvalOptions.{f.name} has no flag"
-        seen.add(dest)
-        a = actions[dest]
+        assert f.name in actions, f"EvalOptions.{f.name} has no flag"
+        a = actions[f.name]
+        assert a.help, f"--{f.name}: no help (the field has no docstring)"
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory() \
             if f.default_factory is not dataclasses.MISSING else None
-        if f.name in NEGATED:
-            assert a.default is False and default is True, f.name
-            continue
         if f.name not in ("dataset", "root"):  # required unless --combine: no default on either side
-            assert a.default == default, f"--{dest}: default {a.default!r} vs option {default!r}"
+            assert a.default == default, f"{a.option_strings}: default {a.default!r} vs option {default!r}"
         if typing.get_origin(hints[f.name]) is typing.Literal:
             assert tuple(a.choices) == typing.get_args(hints[f.name]), f.name
-    extra = set(actions) - seen - EVAL_CLI_ONLY
+    spelled = {d: actions[d].option_strings for d in ("n_context", "model_overrides", "lpips", "progress")}
+    assert spelled == {"n_context": ["--context-views"], "model_overrides": ["--override"],
+                       "lpips": ["--no-lpips"], "progress": ["--quiet"]}
+    extra = set(actions) - {f.name for f in dataclasses.fields(EvalOptions)} - EVAL_CLI_ONLY
     assert not extra, f"flags without an option: {extra}"
+    args = parser.parse_args(["--dataset", "dtu", "--root", "r", "--out", "o", "--override", "a=1",
+                              "--override", "b=2", "--no-lpips", "--sweep", "0,5", "--context-views", "3",
+                              "--quiet"])
+    got = options_from_args(EvalOptions, args, EVAL_FLAGS)
+    assert got == EvalOptions(dataset="dtu", root="r", model_overrides=["a=1", "b=2"], lpips=False,
+                              sweep=[0, 5], n_context=3, progress=False)
+
+
+def test_refine_flags_cover_refine_config_and_override_the_config_file():
+    from voxeltto.cli.flags import given_options
+    from voxeltto.cli.refine_cmd import REFINE_FLAGS
+    from voxeltto.refine import RefineConfig
+
+    parser = _subparser("refine")
+    actions = {a.dest: a for a in parser._actions}
+    for f in dataclasses.fields(RefineConfig):
+        assert f.name in actions and actions[f.name].help, f"RefineConfig.{f.name} has no flag"
+    base = ["--scene", "s", "--out", "o"]
+    assert given_options(RefineConfig, parser.parse_args(base), REFINE_FLAGS) == {}  # all from the file
+    args = parser.parse_args(base + ["--steps", "40", "--no-densify", "--pose-opt", "off", "--lr-shN",
+                                     "1e-4"])
+    given = given_options(RefineConfig, args, REFINE_FLAGS)
+    assert given == {"steps": 40, "densify": False, "pose_opt": False, "lr_shN": 1e-4}
+    from_file = RefineConfig(steps=7, ssim_weight=0.5, densify=True)
+    assert from_file.replace(**given) == RefineConfig(steps=40, ssim_weight=0.5, densify=False,
+                                                      pose_opt=False, lr_shN=1e-4)
 
 
 def test_options_refuse_bad_values_naming_the_field():

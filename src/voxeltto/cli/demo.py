@@ -120,10 +120,9 @@ def _fmt(x) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from voxeltto.build import bundled_weights
     from voxeltto.data.procedural import make_scene, make_trajectory, render_views
-    from voxeltto.io.outdir import check_output_dir, staged_output
-    from voxeltto.pipeline import ReconstructOptions, evaluate_views, load_backend, reconstruct, write_outputs
+    from voxeltto.io.outdir import check_output_dir
+    from voxeltto.pipeline import ReconstructOptions
 
     h, w = _parse_size(args.size)
     progress = not args.quiet
@@ -137,11 +136,37 @@ def run(args: argparse.Namespace) -> int:
 
     say(f"[demo] ray-casting procedural room (seed {args.seed}): 12 frames at {h}x{w} ...")
     scene = make_scene(args.seed, "room")
-    cams = make_trajectory(scene, 12, "video", h, w, seed=args.seed)
-    views = render_views(scene, cams)
+    views = render_views(scene, make_trajectory(scene, 12, "video", h, w, seed=args.seed))
     test_idx = [1, 4, 7, 10]
-    in_idx = [i for i in range(12) if i not in test_idx]
-    inputs, test = views.select(in_idx), views.select(test_idx)
+    inputs, test = views.select([i for i in range(12) if i not in test_idx]), views.select(test_idx)
+    backend, weights, trained = _backend(args, say)
+    opts = ReconstructOptions(preset=args.preset, weights=weights, tto_steps=args.tto_steps,
+                              renderer=args.renderer, progress=progress)
+    runs, folders = _runs(args, backend, opts, inputs, test, say)
+    rows, writes = _rows(runs, folders, test)
+    table = _table(rows)
+    stage_times = {name: rec.summary["timings_s"] for name, (rec, _) in runs.items()}
+    summary = {"seed": args.seed, "size": [h, w], "preset": args.preset, "trained_weights": trained,
+               "input_views": len(inputs), "test_views": len(test), "rows": rows, "timings_s": stage_times,
+               "total_s": round(time.perf_counter() - t0, 2)}
+    say(f"[demo] writing {out}/ ...")
+    _write(out, writes, summary, table)
+    print(f"\nVoxelTTO demo: procedural room seed {args.seed}, {len(inputs)} input + {len(test)} test views "
+          f"at {h}x{w}, preset {args.preset}, {'trained' if trained else 'UNTRAINED'} weights, renderer "
+          f"{args.renderer}\n")
+    print(table)
+    print("\ntime per stage (s):")
+    for name, t in stage_times.items():
+        print(f"  {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
+    print(f"\nwrote {out}/ (per run: scene.ply, cameras.json, renders/, depth/, report.html, viewer.html; "
+          f"demo_summary.json, demo_table.md) in {summary['total_s']:.1f} s")
+    return 0
+
+
+def _backend(args: argparse.Namespace, say):
+    """(backend, weights spec, trained): the preset's bundled weights, else an untrained model."""
+    from voxeltto.build import bundled_weights
+    from voxeltto.pipeline import load_backend
 
     weights = args.weights
     trained = weights not in (None, "random") or (weights is None and bundled_weights(args.preset).is_file())
@@ -151,14 +176,17 @@ def run(args: argparse.Namespace) -> int:
             f"(expected {bundled_weights(args.preset)}); the VFM and head are UNTRAINED (seeded). Runs "
             "1-2 then show the pipeline and TTO's pose fit, not reconstruction quality; run 3 feeds the "
             "true depth to the head.")
-    backend = load_backend(args.preset, weights, "cpu")
-    opts = ReconstructOptions(preset=args.preset, weights=weights, tto_steps=args.tto_steps,
-                              renderer=args.renderer, progress=progress)
+    return load_backend(args.preset, weights, "cpu"), weights, trained
+
+
+def _runs(args: argparse.Namespace, backend, opts, inputs, test, say) -> tuple[dict, dict]:
+    """Every run of the demo, {name: (reconstruction, its test-view evaluation)}, and the output
+    folders of the names that do not make their own."""
+    from voxeltto.pipeline import evaluate_views, reconstruct
 
     unposed_in, posed_in = inputs.select(list(range(len(inputs)))), inputs.select(list(range(len(inputs))))
     unposed_in.meta = {**inputs.meta, "has_cameras": False}
     posed_in.meta = {**inputs.meta, "has_cameras": True}
-
     # the photometric depth refinement (tto.refine) is part of the posed run when the preset
     # enables it; the demo then also shows the posed run without it, so its share is visible
     refines = bool(backend.model.cfg.tto.depth_refine)
@@ -179,7 +207,11 @@ def run(args: argparse.Namespace) -> int:
     oracle = GroundTruthDepthBackend(backend.model, posed_in.depths).prepare(posed_in.cameras)
     rec = reconstruct(posed_in, opts, backend=oracle)
     runs["geometry oracle"] = (rec, evaluate_views(rec, test, renderer=args.renderer))
+    return runs, folders
 
+
+def _rows(runs: dict, folders: dict, test) -> tuple[list[dict], list[tuple]]:
+    """The table's rows, and per run (reconstruction, folder, report extras) to write."""
     rows, writes = [], []
     for name, (rec, (m, renders, _)) in runs.items():
         s = rec.summary
@@ -199,33 +231,28 @@ def run(args: argparse.Namespace) -> int:
         extra = {"title": f"VoxelTTO demo: {name}", "test_gt": test.images, "test_renders": renders,
                  "test_names": list(test.names)}
         writes.append((rec, sub, extra))
+    return rows, writes
 
+
+def _table(rows: list[dict]) -> str:
     cols = list(rows[0])
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         lines.append("| " + " | ".join(r["run"] if c == "run" else str(r[c]) if c == "gaussians"
                                        else _fmt(r[c]) for c in cols) + " |")
-    table = "\n".join(lines)
-    stage_times = {name: rec.summary["timings_s"] for name, (rec, _) in runs.items()}
-    summary = {"seed": args.seed, "size": [h, w], "preset": args.preset, "trained_weights": trained,
-               "input_views": len(inputs), "test_views": len(test), "rows": rows, "timings_s": stage_times,
-               "total_s": round(time.perf_counter() - t0, 2)}
-    from voxeltto.io.atomic import atomic_write_text
+    return "\n".join(lines)
 
-    say(f"[demo] writing {out}/ ...")
-    with staged_output(out, command="demo") as stage:  # all or nothing; replaces a previous demo
+
+def _write(out: Path, writes: list[tuple], summary: dict, table: str) -> None:
+    """Every run's folder, demo_summary.json and demo_table.md: all or nothing (replaces a previous
+    demo)."""
+    from voxeltto.io.atomic import atomic_write_text
+    from voxeltto.io.outdir import staged_output
+    from voxeltto.pipeline import write_outputs
+
+    with staged_output(out, command="demo") as stage:
         for rec, sub, extra in writes:
             (stage / sub).mkdir()
             write_outputs(rec, stage / sub, progress=False, report_extra=extra)
         atomic_write_text(stage / "demo_summary.json", json.dumps(summary, indent=2, default=float))
         atomic_write_text(stage / "demo_table.md", table + "\n")
-    print(f"\nVoxelTTO demo: procedural room seed {args.seed}, {len(inputs)} input + {len(test)} test views "
-          f"at {h}x{w}, preset {args.preset}, {'trained' if trained else 'UNTRAINED'} weights, renderer "
-          f"{args.renderer}\n")
-    print(table)
-    print("\ntime per stage (s):")
-    for name, t in stage_times.items():
-        print(f"  {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
-    print(f"\nwrote {out}/ (per run: scene.ply, cameras.json, renders/, depth/, report.html, viewer.html; "
-          f"demo_summary.json, demo_table.md) in {summary['total_s']:.1f} s")
-    return 0

@@ -6,7 +6,9 @@ import argparse
 import sys
 
 from voxeltto.core.errors import InputError
-from voxeltto.render import RENDER_MODES
+from voxeltto.eval.options import EvalOptions
+
+from .flags import Flag, add_option_flags, options_from_args
 
 EXAMPLES = """examples:
   # Replica (NICE-SLAM layout), the bundled tiny model, no-TTO and 20-step TTO
@@ -41,9 +43,29 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+# how EvalOptions' fields are spelled here (every other field: --its-name, its docstring)
+EVAL_FLAGS = {
+    "root": Flag(metavar="PATH", note="(required unless --combine)"),
+    "scenes": Flag(metavar="SCENE"),
+    "weights": Flag(metavar="PATH_OR_HUB_ID"),
+    "model_overrides": Flag(name="override", metavar="KEY=VALUE", repeat=True, note="(repeatable)"),
+    "n_context": Flag(name="context-views", metavar="N"),
+    "n_test": Flag(name="test-views", metavar="N"),
+    "window": Flag(metavar="FRAMES"),
+    "process_res": Flag(metavar="PX"),
+    "lpips_weights": Flag(metavar="FILE"),
+    "dtu_eval_root": Flag(metavar="PATH"),
+    "sweep": Flag(metavar="K1,K2,...", parse=_ints),
+    "lpips": Flag(help="do not compute LPIPS"),
+    "figures": Flag(help="write no PNG figures (no matplotlib needed)"),
+    "progress": Flag(name="quiet", help="no progress output"),
+    "dataset_kwargs": Flag(skip=True),
+    "surface": Flag(skip=True),
+}
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     from voxeltto.data.datasets import DATASETS
-    from voxeltto.eval.protocols import PAPER_PROCESS_RES, PROTOCOLS
 
     p = sub.add_parser(
         "eval",
@@ -54,84 +76,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--dataset", choices=sorted(DATASETS), help="dataset reader (required unless --combine)")
-    p.add_argument("--root", metavar="PATH", help="dataset root, as distributed (required unless --combine)")
-    p.add_argument("--scenes", nargs="+", metavar="SCENE", help="scenes to evaluate (default: all)")
-    p.add_argument(
-        "--weights",
-        metavar="PATH_OR_HUB_ID",
-        help="model weights (as reconstruct --weights; 'random' = untrained, smoke tests only)",
-    )
-    p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
-    p.add_argument(
-        "--override",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model config override, e.g. head.decoder.gaussians_per_voxel=1 (repeatable)",
-    )
-    p.add_argument(
-        "--tto-steps", type=int, default=20, help="TTO iterations of the 'tto' setting (default 20)"
-    )
-    p.add_argument(
-        "--settings", default="no-tto,tto",
-        help="comma-separated: no-tto, camera-enc (the VFM conditioned on the context cameras, no TTO), "
-             "tto, tto@N, refine@N (TTO, then N steps of voxeltto.refine against the context views; "
-             "default no-tto,tto; --protocol paper on DTU adds camera-enc)"
-    )
-    p.add_argument("--renderer", choices=RENDER_MODES, default="V", help="renderer at evaluation (default V)")
-    p.add_argument(
-        "--protocol",
-        choices=PROTOCOLS,
-        default="default",
-        help="default (ours) or paper: the paper's TTO route (PAPER_CHOICES), one first-camera pose "
-        "alignment for every row, 'w/o TTO' = the frozen VFM's prediction, the depth-loss ablation "
-        f"without both depth terms, {PAPER_PROCESS_RES} px (docs/evaluation.md)",
-    )
-    p.add_argument(
-        "--process-res",
-        type=int,
-        metavar="PX",
-        help=f"longest image side the model runs at (default: the preset's; {PAPER_PROCESS_RES} under "
-        "--protocol paper); the runtime chart is measured at it",
-    )
-    p.add_argument(
-        "--depth-scale",
-        choices=("umeyama", "median"),
-        default="umeyama",
-        help="no-TTO depth scale policy (after TTO depth is compared unscaled)",
-    )
-    p.add_argument(
-        "--context-views", type=int, metavar="N", help="context views per scene (default: dataset's)"
-    )
-    p.add_argument("--test-views", type=int, metavar="N", help="test views per scene (default: dataset's)")
-    p.add_argument(
-        "--window", type=int, metavar="FRAMES", help="frame window of the context (video datasets)"
-    )
-    p.add_argument("--seed", type=int, default=0, help="frame-selection seed (default 0)")
-    p.add_argument("--max-depth", type=float, help="ignore ground-truth depth beyond this")
-    p.add_argument(
-        "--lpips-weights",
-        metavar="FILE",
-        help="LPIPS-VGG weights (one file: VGG16 trunk + v0.1 heads); default: the usual lookup",
-    )
-    p.add_argument("--no-lpips", action="store_true", help="do not compute LPIPS")
-    p.add_argument(
-        "--dtu-eval-root",
-        metavar="PATH",
-        help="DTU only: the official evaluation data ('MVS Data' with ObsMask/ and Points/stl/) for "
-        "the Chamfer surface metric; default: looked up in --root and its parent",
-    )
-    p.add_argument(
-        "--sweep",
-        type=_ints,
-        metavar="K1,K2,...",
-        help="also sweep TTO iterations (test-view LPIPS and AbsRel vs iterations)",
-    )
-    p.add_argument("--no-figures", action="store_true", help="write no PNG figures (no matplotlib needed)")
-    p.add_argument("--method", default="VoxelTTO", help="row label in the tables")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_option_flags(p, EvalOptions, {
+        **EVAL_FLAGS, "dataset": Flag(choices=sorted(DATASETS), note="(required unless --combine)")})
     p.add_argument(
         "--ablation",
         choices=("gaussians_per_voxel", "renderer", "voxel_size", "depth_loss"),
@@ -169,7 +115,6 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.build import check_preset, check_weights
     from voxeltto.core.errors import InputError
     from voxeltto.eval.figures import PlotDependencyMissing
-    from voxeltto.eval.options import EvalOptions
     from voxeltto.eval.runner import run_eval
     from voxeltto.io.outdir import claim_output_dir
 
@@ -185,33 +130,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.dataset or not args.root:
         raise InputError("--dataset and --root are required (unless --combine)")
-    opts = EvalOptions(
-        dataset=args.dataset,
-        root=args.root,
-        scenes=args.scenes,
-        preset=args.preset,
-        weights=args.weights,
-        model_overrides=list(args.override),
-        settings=args.settings,
-        tto_steps=args.tto_steps,
-        renderer=args.renderer,
-        depth_scale=args.depth_scale,
-        n_context=args.context_views,
-        n_test=args.test_views,
-        window=args.window,
-        seed=args.seed,
-        max_depth=args.max_depth,
-        device=args.device,
-        lpips=not args.no_lpips,
-        lpips_weights=args.lpips_weights,
-        sweep=args.sweep,
-        figures=not args.no_figures,
-        method=args.method,
-        progress=not args.quiet,
-        dtu_eval_root=args.dtu_eval_root,
-        protocol=args.protocol,
-        process_res=args.process_res,
-    )
+    opts = options_from_args(EvalOptions, args, EVAL_FLAGS)
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)
     # before any work: --out is new, empty or an earlier eval folder (every rank checks; rank 0 claims)
@@ -255,7 +174,7 @@ def _run_ablation(args: argparse.Namespace, opts) -> int:
         opts,
         args.out,
         variants=ablation_variants(args.ablation, voxel_sizes=sizes, protocol=opts.protocol),
-        progress=not args.quiet,
+        progress=args.progress,
     )
     print(
         f"ablation {args.ablation}: {len(res['variants'])} variants, {len(res['trainings'])} trainings -> "

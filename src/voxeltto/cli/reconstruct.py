@@ -7,8 +7,9 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from voxeltto.pipeline.backend import ROUTES
-from voxeltto.render import RENDER_MODES
+from voxeltto.pipeline.options import ReconstructOptions
+
+from .flags import Flag, add_option_flags, options_from_args
 
 EXAMPLES = """examples:
   # unposed photos: cameras are predicted
@@ -41,6 +42,21 @@ succeeded: a failed or interrupted run leaves the previous outputs as they were.
 """
 
 
+# how ReconstructOptions' fields are spelled here (every other field: --its-name, its docstring)
+RECONSTRUCT_FLAGS = {
+    "weights": Flag(metavar="PATH_OR_HUB_ID"),
+    "preset": Flag(note="(see `voxeltto info --preset ...`)"),
+    "max_views": Flag(metavar="N"),
+    "depth_refine": Flag(words={"auto": None, "on": True, "off": False}),
+    "window": Flag(metavar="K"),
+    "overlap": Flag(metavar="O"),
+    "holdout": Flag(metavar="K"),
+    "refine": Flag(metavar="STEPS"),
+    "refine_config": Flag(metavar="FILE"),
+    "progress": Flag(name="quiet", help="no progress output"),
+}
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("reconstruct", help="photos (+ optional cameras) -> 3DGS scene",
                        description="Reconstruct a 3D Gaussian Splatting scene from photos. With --cameras "
@@ -64,48 +80,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="drop the pixels of this constant background colour (0..255 each, within 8)")
     p.add_argument("--cameras", metavar="PATH",
                    help="transforms.json (nerfstudio), a COLMAP model folder, or cameras.json")
-    p.add_argument("--weights", metavar="PATH_OR_HUB_ID",
-                   help="model weights: a .safetensors of the whole model (vfm.* + head.*) or of the "
-                        "head (a training checkpoint), a DA3 checkpoint folder or hub id (VFM only), or "
-                        "'random' (untrained); default: the preset's bundled weights")
-    p.add_argument("--preset", help="model preset (see `voxeltto info --preset ...`)")
-    p.add_argument("--tto-steps", type=int, default=20, help="TTO iterations when cameras are given "
-                                                             "(default 20; 0 = align only)")
-    p.add_argument("--depth-refine", choices=("auto", "on", "off"), default="auto",
-                   help="with --cameras: refine the depth photometrically against the given cameras "
-                        "after TTO (voxeltto.tto.refine; assumes constant brightness across views); "
-                        "auto (default): the preset's choice (on for tiny, off for the DA3 presets)")
-    p.add_argument("--route", choices=ROUTES, default="default",
-                   help="with --cameras: default (this project's TTO settings for the preset: the given "
-                        "cameras lift the depth after a scale fit) or paper (the paper's TTO losses, LoRA "
-                        "placement and lift with the adapted predicted cameras; docs/paper_fidelity.md) or "
-                        "camera_enc (no TTO: the VFM conditioned on the given cameras through its camera "
-                        "encoder, the paper's 'Camera Enc.' comparison; one pass, no windows)")
-    p.add_argument("--renderer", choices=RENDER_MODES, default="V",
-                   help="V: stochastic-solid volume rendering (default), R: 3DGS rasterization")
-    p.add_argument("--max-views", type=int, metavar="N", help="use at most N views, evenly spaced")
-    p.add_argument("--window", type=int, metavar="K",
-                   help="views per VFM pass: more views run in windows of K fused into one voxel grid "
-                        "(default: windows of 32 when there are more than 32 views; 0: never)")
-    p.add_argument("--overlap", type=int, default=8, metavar="O",
-                   help="views shared by consecutive windows, 1..K-1 (default 8)")
-    p.add_argument("--holdout", type=int, default=0, metavar="K",
-                   help="with --cameras: hold out K views (evenly spaced) from the reconstruction and score "
-                        "them at the end (summary.json metrics 'test views'; the --refine curve)")
-    p.add_argument("--refine", type=int, default=0, metavar="STEPS",
-                   help="then refine the scene: STEPS of 3DGS's optimisation against the input views at "
-                        "their "
-                        "given size (voxeltto.refine; default 0: none; see `voxeltto refine --help`)")
-    p.add_argument("--refine-mode", choices=RENDER_MODES, default="V",
-                   help="renderer the refinement optimises through: V (default) or R")
-    p.add_argument("--refine-config", metavar="FILE", help="YAML of voxeltto.refine.RefineConfig fields")
-    p.add_argument("--keep-partial", action="store_true",
-                   help="on Ctrl-C during --refine, write the scene refined so far")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
+    add_option_flags(p, ReconstructOptions, RECONSTRUCT_FLAGS)
     p.add_argument("--skip-unmatched", action="store_true",
                    help="ignore images without a camera (and cameras without an image) instead of failing")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder: new, empty, or an earlier run's --out (replaced as a whole); "
                         "never a folder with other files")
@@ -135,18 +113,11 @@ def load_views(images: list[str], cameras: str | None, *, skip_unmatched: bool =
 def run(args: argparse.Namespace) -> int:
     from voxeltto.build import check_preset, check_weights
     from voxeltto.core.distributed import env_world_size, init_distributed, shutdown_distributed
-    from voxeltto.pipeline import ReconstructOptions, reconstruct, write_reconstruction
-
-    opt = ReconstructOptions(preset=args.preset, weights=args.weights, tto_steps=args.tto_steps,
-                             renderer=args.renderer, max_views=args.max_views, device=args.device,
-                             progress=not args.quiet,
-                             depth_refine={"auto": None, "on": True, "off": False}[args.depth_refine],
-                             route=args.route, window=args.window, overlap=args.overlap,
-                             holdout=args.holdout, refine=args.refine, refine_mode=args.refine_mode,
-                             refine_config=args.refine_config, keep_partial=args.keep_partial).validate()
     from voxeltto.core.errors import InputError
     from voxeltto.io.outdir import check_output_dir
+    from voxeltto.pipeline import reconstruct, write_reconstruction
 
+    opt = options_from_args(ReconstructOptions, args, RECONSTRUCT_FLAGS).validate()
     if args.video is None and (args.fps is not None or args.frames is not None):
         raise InputError("--fps and --frames choose frames of a --video; with --images, pass --max-views")
     if args.video is not None and args.cameras is not None:
@@ -157,25 +128,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, inputs=inputs)  # before any computation: hours may follow
     check_preset(opt.preset)  # before reading any image: fail fast on a typo
     check_weights(opt.weights, opt.preset)
-    if args.video is not None:
-        from voxeltto.data.video import load_video_views
-
-        frames = args.frames if args.frames is not None else (None if args.fps is not None else 32)
-        views = load_video_views(args.video, fps=args.fps, frames=frames)
-        v = views.meta["video"]
-        if not args.quiet:
-            print(f"{args.video}: {len(views)} frames of {v['duration_s'] or 0:.1f} s ({v['selection']})",
-                  file=sys.stderr)
-    else:
-        views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
-    if args.masks is not None or args.mask_color is not None:
-        from voxeltto.data.inputs import apply_masks
-
-        views = apply_masks(views, args.masks, _mask_color(args.mask_color))
-        if not args.quiet:
-            f = views.meta["masked_fraction"]
-            print(f"masks: {100 * sum(f) / len(f):.1f} % of the pixels left out (per view "
-                  f"{100 * min(f):.1f}-{100 * max(f):.1f} %)", file=sys.stderr)
+    views = _input_views(args)
     dist = None
     if env_world_size() > 1:  # under torchrun: the windows are spread over the ranks, rank 0 writes
         dist = init_distributed("cuda" if opt.device.startswith("cuda") else "cpu")
@@ -185,17 +138,52 @@ def run(args: argparse.Namespace) -> int:
         if rec is None:  # not rank 0
             return 0
         if args.images:  # where `voxeltto refine` finds them again
-            rec.summary["inputs"] = {"images": [str(Path(f).resolve()) for f in args.images],
-                                     "cameras": None if args.cameras is None else
-                                     str(Path(args.cameras).resolve()),
-                                     "masks": None if args.masks is None else str(Path(args.masks).resolve()),
-                                     "mask_color": _mask_color(args.mask_color)}
-        files = write_reconstruction(rec, args.out, report=not args.no_report, progress=not args.quiet,
+            rec.summary["inputs"] = _recorded_inputs(args)
+        files = write_reconstruction(rec, args.out, report=not args.no_report, progress=args.progress,
                                      inputs=inputs)
     finally:
         if dist is not None:
             shutdown_distributed(dist)
-    s = rec.summary
+    print("\n".join(summary_lines(rec.summary, files)), file=sys.stdout)
+    return 0
+
+
+def _input_views(args: argparse.Namespace):
+    """The views of ``--images`` / ``--cameras`` or of ``--video``, masked by ``--masks`` /
+    ``--mask-color``."""
+    if args.video is not None:
+        from voxeltto.data.video import load_video_views
+
+        frames = args.frames if args.frames is not None else (None if args.fps is not None else 32)
+        views = load_video_views(args.video, fps=args.fps, frames=frames)
+        v = views.meta["video"]
+        if args.progress:
+            print(f"{args.video}: {len(views)} frames of {v['duration_s'] or 0:.1f} s ({v['selection']})",
+                  file=sys.stderr)
+    else:
+        views = load_views(args.images, args.cameras, skip_unmatched=args.skip_unmatched)
+    if args.masks is not None or args.mask_color is not None:
+        from voxeltto.data.inputs import apply_masks
+
+        views = apply_masks(views, args.masks, _mask_color(args.mask_color))
+        if args.progress:
+            f = views.meta["masked_fraction"]
+            print(f"masks: {100 * sum(f) / len(f):.1f} % of the pixels left out (per view "
+                  f"{100 * min(f):.1f}-{100 * max(f):.1f} %)", file=sys.stderr)
+    return views
+
+
+def _recorded_inputs(args: argparse.Namespace) -> dict:
+    """summary.json's ``inputs``: the input paths, absolute."""
+    def absolute(p: str | None) -> str | None:
+        return None if p is None else str(Path(p).resolve())
+
+    return {"images": [absolute(f) for f in args.images], "cameras": absolute(args.cameras),
+            "masks": absolute(args.masks), "mask_color": _mask_color(args.mask_color)}
+
+
+def summary_lines(s: dict, files: dict) -> list[str]:
+    """What ``reconstruct`` prints at the end: counts, TTO, refinement, the metrics, the files."""
     c = s["counts"]
     lines = [f"reconstructed {c['views']} views -> {c['gaussians']} Gaussians from {c['voxels']} voxels "
              f"in {s['timings_s'].get('total', 0):.1f} s ({s['frame']} frame)"]
@@ -222,8 +210,7 @@ def run(args: argparse.Namespace) -> int:
                      + ", ".join(f"{k} {v:.3f}" for k, v in s["metrics"]["test views"].items()))
     lines.append(f"wrote {files['scene']} (and cameras.json, colmap/, depth/, conf/, renders/, summary.json"
                  + (", report.html)" if "report" in files else ")"))
-    print("\n".join(lines), file=sys.stdout)
-    return 0
+    return lines
 
 
 def _mask_color(text: str | None) -> tuple[float, float, float] | None:

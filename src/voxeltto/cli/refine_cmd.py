@@ -7,7 +7,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from voxeltto.render import RENDER_MODES
+from voxeltto.refine import RefineConfig
+
+from .flags import Flag, add_option_flags, given_options
 
 EXAMPLES = """examples:
   # 300 steps of 3DGS's recipe on the scene of out/ (its images found through out/summary.json)
@@ -26,24 +28,28 @@ the scene refined so far is written.
 """
 
 
+# how RefineConfig's fields are spelled here (every other field: --its-name, its docstring)
+REFINE_FLAGS = {"pose_opt": Flag(words={"auto": None, "on": True, "off": False})}
+
+
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("refine", help="optimise a reconstructed scene against its input views",
                        description="Refine a reconstructed scene: optimise its Gaussians (and, without "
                                    "given cameras, its cameras) against its input views with 3DGS's recipe.",
                        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", required=True, metavar="DIR", help="a reconstruct --out folder (read only)")
-    p.add_argument("--steps", type=int, default=300, help="optimisation steps, one view each (default 300)")
     p.add_argument("--images", nargs="+", metavar="DIR_OR_FILES",
                    help="the scene's input images (default: the paths its summary.json records)")
-    p.add_argument("--render-mode", choices=RENDER_MODES, default="V",
-                   help="renderer to optimise through: V (default) or R")
-    p.add_argument("--config", metavar="FILE", help="YAML of voxeltto.refine.RefineConfig fields")
+    p.add_argument("--config", metavar="FILE",
+                   help="YAML of voxeltto.refine.RefineConfig fields; the flags below override it")
     p.add_argument("--keep-partial", action="store_true", help="on Ctrl-C write the scene refined so far")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder: new, empty, or an earlier output")
+    add_option_flags(p.add_argument_group("the refinement (voxeltto.refine.RefineConfig)"), RefineConfig,
+                     REFINE_FLAGS, over="--config")
     return p
 
 
@@ -71,14 +77,12 @@ def run(args: argparse.Namespace) -> int:
     from voxeltto.io.outdir import check_output_dir
     from voxeltto.pipeline import check_device, check_scene_dir, write_reconstruction
     from voxeltto.pipeline.refinement import load_reconstruction, refine_reconstruction
-    from voxeltto.refine import RefineConfig
-
-    if args.steps < 1:
-        raise InputError(f"--steps must be >= 1, got {args.steps}")
     check_device(args.device)
     scene = check_scene_dir(args.scene)
     cfg = (RefineConfig() if args.config is None else RefineConfig.load(args.config))
-    cfg = cfg.replace(steps=args.steps, render_mode=args.render_mode).validate()
+    cfg = cfg.replace(**given_options(RefineConfig, args, REFINE_FLAGS)).validate()
+    if cfg.steps < 1:
+        raise InputError(f"--steps must be >= 1, got {cfg.steps}", param="steps")
     summary = _summary(scene)
     rec_in = summary.get("inputs") or {}
     images = args.images or rec_in.get("images")

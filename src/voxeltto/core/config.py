@@ -12,10 +12,13 @@ fields whose type is another ``Config``. Unknown keys are errors (a typo must no
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import json
 import os
 import tempfile
+import textwrap
 import types
 import typing
 from collections.abc import Callable
@@ -26,10 +29,30 @@ import yaml
 
 from voxeltto.core.errors import ConfigError
 
-__all__ = ["Config", "register_preset", "ConfigError"]
+__all__ = ["Config", "register_preset", "ConfigError", "field_docs"]
 
 C = TypeVar("C", bound="Config")
 _PRESETS: dict[type, dict[str, Callable[[], Config]]] = {}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """{field: its docstring} of a dataclass: the string literal right under each field, the one way
+    fields are documented (the docstrings of base classes too; whitespace collapsed)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body
+        for node, nxt in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
 
 
 def register_preset(name: str):

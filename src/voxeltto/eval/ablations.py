@@ -159,11 +159,6 @@ def run_ablation(
     variant; figures and the sweep are off per variant). ``train_fn`` defaults to
     :func:`voxeltto.train.train`. Returns the ``ablation.json`` content.
     """
-    from .notes import depth_note
-    from .options import model_overrides_for
-    from .protocols import parse_settings
-    from .runner import run_eval
-
     if train_fn is None:
         from voxeltto.train import train as train_fn
     variants = variants if variants is not None else ablation_variants(
@@ -175,11 +170,10 @@ def run_ablation(
     eval_options.validate()
     out = Path(out_dir)
     claim_output_dir(out, command="eval --ablation")  # new, empty or an earlier ablation folder (resumable)
-    plan = plan_trainings(variants)
     rows: list[dict] = []
     trainings: dict[str, Any] = {}
     evals: dict[str, str] = {}
-    for key, group in plan.items():
+    for key, group in plan_trainings(variants).items():
         tdir = out / "train" / key
         cfg = train_config_for(base, group[0], tdir)
         if progress:
@@ -192,53 +186,58 @@ def run_ablation(
             "model_overrides": list(cfg.model.overrides),
             "train_overrides": list(group[0].train_overrides),
         }
-        # the evaluated model: the training's model plus, under the paper protocol, the paper's TTO
-        # route and size (eval.options.model_overrides_for; training does not use them)
-        eval_cfg = cfg.replace(model=cfg.model.replace(
-            overrides=list(cfg.model.overrides) + model_overrides_for(
-                dataclasses.replace(eval_options, model_overrides=[]))))
         for v in group:
-            backend = backend_from_checkpoint(eval_cfg, ckpt, eval_options.device)
-            opts = dataclasses.replace(
-                eval_options,
-                preset=cfg.model.preset,
-                weights=str(ckpt),
-                model_overrides=list(cfg.model.overrides),
-                renderer=v.eval_renderer,  # run_eval adds the protocol's own overrides to these
-                method=v.name,
-                figures=False,
-                sweep=None,
-                progress=progress,
-            )
             edir = out / "eval" / _safe(v.name)
-            run_eval(opts, edir, backend=backend)
             evals[v.name] = str(edir)
-            agg = tables.load_aggregate(edir / "aggregate.json")
-            for r in agg:
-                rows.append(dict(r, variant=v.name, training=key, eval_renderer=v.eval_renderer))
-    result = {
-        "study": study,
-        "variants": [dataclasses.asdict(v) for v in variants],
-        "trainings": trainings,
-        "evals": evals,
-        "rows": rows,
-    }
+            rows += [dict(r, variant=v.name, training=key, eval_renderer=v.eval_renderer)
+                     for r in _evaluate_variant(v, cfg, ckpt, eval_options, edir, progress)]
+    result = {"study": study, "variants": [dataclasses.asdict(v) for v in variants], "trainings": trainings,
+              "evals": evals, "rows": rows}
     tables.write_json(out / "ablation.json", result)
     tables.write_csv(out / "ablation.csv", rows)
-    md = tables.markdown_tables(
+    atomic_write_text(out / "ablation.md", _ablation_md(study, rows, eval_options, out, variants))
+    return result
+
+
+def _evaluate_variant(v: Variant, cfg, ckpt: Path, eval_options, edir: Path, progress: bool) -> list[dict]:
+    """Evaluate one variant's trained checkpoint into ``edir``; its aggregate rows."""
+    from .options import model_overrides_for
+    from .runner import run_eval
+
+    # the evaluated model: the training's model plus, under the paper protocol, the paper's TTO
+    # route and size (eval.options.model_overrides_for; training does not use them)
+    eval_cfg = cfg.replace(model=cfg.model.replace(
+        overrides=list(cfg.model.overrides) + model_overrides_for(
+            dataclasses.replace(eval_options, model_overrides=[]))))
+    backend = backend_from_checkpoint(eval_cfg, ckpt, eval_options.device)
+    opts = dataclasses.replace(
+        eval_options,
+        preset=cfg.model.preset,
+        weights=str(ckpt),
+        model_overrides=list(cfg.model.overrides),
+        renderer=v.eval_renderer,  # run_eval adds the protocol's own overrides to these
+        method=v.name,
+        figures=False,
+        sweep=None,
+        progress=progress,
+    )
+    run_eval(opts, edir, backend=backend)
+    return tables.load_aggregate(edir / "aggregate.json")
+
+
+def _ablation_md(study: str, rows: list[dict], eval_options, out: Path, variants: list[Variant]) -> str:
+    from .notes import depth_note
+    from .protocols import parse_settings
+
+    o = eval_options
+    return tables.markdown_tables(
         rows,
         title=f"Ablation: {study}",
-        depth_unit=_unit(eval_options.dataset),
-        depth_scale_note=depth_note(
-            parse_settings(eval_options.settings, eval_options.tto_steps, eval_options.protocol),
-            eval_options.depth_scale,
-            _unit(eval_options.dataset),
-            "first_camera" if eval_options.protocol == "paper" else "umeyama",
-        ),
+        depth_unit=_unit(o.dataset),
+        depth_scale_note=depth_note(parse_settings(o.settings, o.tto_steps, o.protocol), o.depth_scale,
+                                    _unit(o.dataset), "first_camera" if o.protocol == "paper" else "umeyama"),
         lpips_note=_lpips_note(out, variants),
     )
-    atomic_write_text(out / "ablation.md", md)
-    return result
 
 
 def _safe(name: str) -> str:

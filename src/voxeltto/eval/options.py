@@ -32,30 +32,59 @@ class EvalOptions(Config):
     naming the field."""
 
     dataset: str
+    """The dataset reader (:data:`voxeltto.data.datasets.DATASETS`)."""
     root: str
-    scenes: list[str] | None = None  # None: every scene of the dataset
+    """The dataset root, as distributed."""
+    scenes: list[str] | None = None
+    """Scenes to evaluate (None: every scene of the dataset)."""
     preset: str | None = None
-    weights: str | None = None  # a weights spec of voxeltto.build ("random": untrained)
-    model_overrides: list[str] = field(default_factory=list)  # dotted VoxelTTOConfig overrides
-    settings: str = "no-tto,tto"  # comma-separated: no-tto, tto, tto@<steps>, refine@<steps>
+    """Model preset (``voxeltto info``); None: the default preset."""
+    weights: str | None = None
+    """Model weights, a spec of :mod:`voxeltto.build` (as reconstruct's; ``random``: untrained,
+    smoke tests only)."""
+    model_overrides: list[str] = field(default_factory=list)
+    """Dotted model config overrides, e.g. ``head.decoder.gaussians_per_voxel=1``."""
+    settings: str = "no-tto,tto"
+    """Comma-separated settings: no-tto, camera-enc (the VFM conditioned on the context cameras, no
+    TTO), tto, tto@N, refine@N (TTO, then N steps of :mod:`voxeltto.refine` against the context
+    views); ``protocol="paper"`` on DTU adds camera-enc."""
     tto_steps: int = 20
+    """TTO iterations of the ``tto`` setting."""
     renderer: RenderMode = "V"
-    depth_scale: Literal["umeyama", "median"] = "umeyama"  # the no-TTO depth scale policy
-    n_context: int | None = None  # None: the dataset's FRAME_SELECTION
+    """Renderer at evaluation."""
+    depth_scale: Literal["umeyama", "median"] = "umeyama"
+    """The no-TTO depth scale policy (after TTO depth is compared unscaled)."""
+    n_context: int | None = None
+    """Context views per scene (None: the dataset's frame selection)."""
     n_test: int | None = None
+    """Test views per scene (None: the dataset's frame selection)."""
     window: int | None = None
+    """Frame window of the context (video datasets)."""
     seed: int = 0
+    """Frame-selection seed."""
     max_depth: float | None = None
+    """Ground-truth depth beyond this is ignored."""
     device: str = "cpu"
+    """``cpu`` or ``cuda[:N]``."""
     lpips: bool = True
-    lpips_weights: str | None = None  # one file with trunk + heads; None: the default lookup
-    sweep: list[int] | None = None  # TTO iterations of the sweep figure
+    """Compute LPIPS."""
+    lpips_weights: str | None = None
+    """LPIPS-VGG weights, one file with the VGG16 trunk and the v0.1 heads; None: the usual lookup."""
+    sweep: list[int] | None = None
+    """Also sweep these TTO iterations (test-view LPIPS and AbsRel against iterations)."""
     figures: bool = True
+    """Write PNG figures (matplotlib)."""
     method: str = "VoxelTTO"
+    """Row label in the tables."""
     progress: bool = True
+    """Progress bars on stderr."""
     dataset_kwargs: dict[str, Any] = field(default_factory=dict)
-    dtu_eval_root: str | None = None  # DTU "MVS Data" (ObsMask/, Points/stl/); None: beside the scenes
-    surface: dict[str, Any] = field(default_factory=dict)  # eval.surface.SurfaceConfig fields
+    """Keyword arguments of the dataset reader."""
+    dtu_eval_root: str | None = None
+    """DTU only: the official evaluation data ("MVS Data" with ObsMask/ and Points/stl/) for the
+    Chamfer surface metric; None: looked up in ``root`` and its parent."""
+    surface: dict[str, Any] = field(default_factory=dict)
+    """:class:`~voxeltto.eval.surface.SurfaceConfig` fields."""
     protocol: EvalProtocol = "default"
     """``default`` (ours) or ``paper``: the paper's route and tables. Under ``paper`` the model's TTO
     config gets :data:`voxeltto.tto.config.PAPER_CHOICES` (model overrides, before

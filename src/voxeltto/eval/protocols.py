@@ -398,70 +398,96 @@ def reconstruct_setting(
 ) -> SceneReconstruction:
     """Reconstruct ``context`` under ``setting`` (see the module docstring). ``align``: the no-TTO
     alignment (``umeyama``; ``first_camera`` as the TTO rows, the ``paper`` protocol)."""
-    from voxeltto.metrics import align_poses, pose_errors
-
-    device = backend.device
-    images = context.images.to(device)
-    gt = context.cameras.to(dtype=torch.float64)
     t0 = time.perf_counter()
     if setting.camera_enc:
-        pred = backend.predict_posed(images, context.cameras.to(device))
+        pred = backend.predict_posed(context.images.to(backend.device), context.cameras.to(backend.device))
         _sync()
-        cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
-        pose = pose_errors(cams.to("cpu", torch.float64), gt, align="first_camera")
-        rec = SceneReconstruction(pred.gaussians, Sim3.identity(torch.float64), pose, "none", 1.0,
+        rec = SceneReconstruction(pred.gaussians, Sim3.identity(torch.float64),
+                                  _own_pose_errors(pred, context), "none", 1.0,
                                   {"reconstruct": time.perf_counter() - t0})
     elif setting.uses_tto:
-        if len(context) < 2:
-            raise InputError("the TTO setting needs >= 2 context views with cameras")
-        pred, losses = backend.optimize(
-            images, context.cameras.to(device), int(setting.tto_steps), progress=progress
-        )
-        _sync()
-        cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
-        pose = pose_errors(cams.to("cpu", torch.float64), gt, align="first_camera")
-        to_frame = Sim3.identity(torch.float64)
-        gaussians = pred.gaussians
-        if setting.refine_steps:
-            from voxeltto.refine import RefineConfig, refine
-
-            t1 = time.perf_counter()
-            res = refine(gaussians.detach(), images, context.cameras.to(device),
-                         RefineConfig(steps=int(setting.refine_steps)), posed=True, progress=progress)
-            gaussians = res.gaussians.to(device)
-            pred.timings_s = {**(pred.timings_s or {}), "refine": time.perf_counter() - t1}
-        rec = SceneReconstruction(
-            gaussians,
-            to_frame,
-            pose,
-            "none",
-            1.0,
-            {"reconstruct": time.perf_counter() - t0},
-            [float(x) for x in losses],
-        )
+        pred, rec = _with_tto(backend, context, setting, progress, t0)
     else:
-        pred = backend.predict(images)
-        _sync()
-        align = align if align == "first_camera" or len(context) >= 3 else "first_camera"
-        cams = pred.cameras.to("cpu", torch.float64)  # the frame the Gaussians are in
-        _, pred_to_gt = align_poses(cams, gt, align)
-        pose = pose_errors(cams, gt, align=align)
-        scale = float(pred_to_gt.s)
-        rec = SceneReconstruction(
-            pred.gaussians,
-            pred_to_gt.inverse(),
-            pose,
-            depth_scale if depth_scale == "median" else ("umeyama" if align == "umeyama" else "first_camera"),
-            scale,
-            {"reconstruct": time.perf_counter() - t0},
-        )
+        pred, rec = _without_tto(backend, context, depth_scale, align, t0)
     rec.timings_s.update({k: float(v) for k, v in (pred.timings_s or {}).items()})
     return rec
+
+
+def _own_pose_errors(pred, context: Views) -> dict:
+    """The pose errors of the cameras the model itself predicted, each set in its first camera's frame."""
+    from voxeltto.metrics import pose_errors
+
+    cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
+    return pose_errors(cams.to("cpu", torch.float64), context.cameras.to(dtype=torch.float64),
+                       align="first_camera")
+
+
+def _with_tto(backend, context: Views, setting: Setting, progress: bool, t0: float):
+    """TTO against the context cameras (then ``setting.refine_steps`` of refinement): the scene in
+    their frame."""
+    if len(context) < 2:
+        raise InputError("the TTO setting needs >= 2 context views with cameras")
+    device = backend.device
+    images = context.images.to(device)
+    pred, losses = backend.optimize(images, context.cameras.to(device), int(setting.tto_steps),
+                                    progress=progress)
+    _sync()
+    pose = _own_pose_errors(pred, context)
+    gaussians = pred.gaussians
+    if setting.refine_steps:
+        from voxeltto.refine import RefineConfig, refine
+
+        t1 = time.perf_counter()
+        res = refine(gaussians.detach(), images, context.cameras.to(device),
+                     RefineConfig(steps=int(setting.refine_steps)), posed=True, progress=progress)
+        gaussians = res.gaussians.to(device)
+        pred.timings_s = {**(pred.timings_s or {}), "refine": time.perf_counter() - t1}
+    return pred, SceneReconstruction(gaussians, Sim3.identity(torch.float64), pose, "none", 1.0,
+                                     {"reconstruct": time.perf_counter() - t0}, [float(x) for x in losses])
+
+
+def _without_tto(backend, context: Views, depth_scale: str, align: str, t0: float):
+    """The model alone, its frame aligned to the context cameras by ``align`` (first camera with
+    fewer than 3 views)."""
+    from voxeltto.metrics import align_poses, pose_errors
+
+    pred = backend.predict(context.images.to(backend.device))
+    _sync()
+    gt = context.cameras.to(dtype=torch.float64)
+    align = align if align == "first_camera" or len(context) >= 3 else "first_camera"
+    cams = pred.cameras.to("cpu", torch.float64)  # the frame the Gaussians are in
+    _, pred_to_gt = align_poses(cams, gt, align)
+    policy = depth_scale if depth_scale == "median" else ("umeyama" if align == "umeyama" else "first_camera")
+    return pred, SceneReconstruction(pred.gaussians, pred_to_gt.inverse(), pose_errors(cams, gt, align=align),
+                                     policy, float(pred_to_gt.s), {"reconstruct": time.perf_counter() - t0})
 
 
 def _frame_cameras(cams: Cameras, to_frame: Sim3) -> Cameras:
     w2c = to_frame.apply_w2c(cams.w2c.double())
     return Cameras(w2c.float(), cams.K.float(), cams.height, cams.width)
+
+
+def _depth_into(out: dict, per_view: dict, rdepth: Tensor, views: Views, depth_scale: str | float,
+                cfg: ProtocolConfig) -> None:
+    """The depth metrics and coverage against ``views.depths`` into ``out`` (means) and ``per_view``
+    (nothing when no ground-truth pixel is valid)."""
+    from voxeltto.metrics import depth_metrics, valid_depth_mask
+
+    gd = views.depths.float().cpu()
+    valid = valid_depth_mask(gd, views.masks, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
+    if not bool(valid.any()):
+        return
+    d = depth_metrics(rdepth.float().cpu(), gd, views.masks, scale=depth_scale, min_depth=cfg.min_depth,
+                      max_depth=cfg.max_depth, rmse_factor=cfg.rmse_factor, per_view=True)
+    cov = [float(((rdepth[i] > 0) & valid[i]).sum() / valid[i].sum()) if bool(valid[i].any())
+           else float("nan") for i in range(len(views))]
+    for k in ("rmse", "abs_rel", "delta_1.05", "delta_1.10", "delta_1.25"):
+        out[k] = d[k]
+        per_view[k] = d["per_view"][k]
+    finite_cov = [c for c in cov if c == c]
+    out["coverage"] = sum(finite_cov) / len(finite_cov)
+    per_view["coverage"] = cov
+    out["depth_scale_factor"] = d["scale"]
 
 
 def protocol_metrics(
@@ -478,7 +504,7 @@ def protocol_metrics(
     Returns per-view lists under ``per_view`` and means at the top: psnr, ssim, lpips (None when
     no LPIPS network), and with ground-truth depth rmse, abs_rel, delta_*, coverage, depth_scale.
     """
-    from voxeltto.metrics import depth_metrics, rgb_metrics, valid_depth_mask
+    from voxeltto.metrics import rgb_metrics
 
     cfg = cfg or ProtocolConfig()
     gt = views.images.float().cpu()
@@ -503,32 +529,7 @@ def protocol_metrics(
         "lpips": rgb.get("lpips", [None] * len(views)),
     }
     if views.depths is not None:
-        gd = views.depths.float().cpu()
-        valid = valid_depth_mask(gd, views.masks, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
-        if bool(valid.any()):
-            d = depth_metrics(
-                rdepth.float().cpu(),
-                gd,
-                views.masks,
-                scale=depth_scale,
-                min_depth=cfg.min_depth,
-                max_depth=cfg.max_depth,
-                rmse_factor=cfg.rmse_factor,
-                per_view=True,
-            )
-            cov = [
-                float(((rdepth[i] > 0) & valid[i]).sum() / valid[i].sum())
-                if bool(valid[i].any())
-                else float("nan")
-                for i in range(len(views))
-            ]
-            for k in ("rmse", "abs_rel", "delta_1.05", "delta_1.10", "delta_1.25"):
-                out[k] = d[k]
-                per_view[k] = d["per_view"][k]
-            finite_cov = [c for c in cov if c == c]
-            out["coverage"] = sum(finite_cov) / len(finite_cov)
-            per_view["coverage"] = cov
-            out["depth_scale_factor"] = d["scale"]
+        _depth_into(out, per_view, rdepth, views, depth_scale, cfg)
     out["per_view"] = per_view
     return out
 

@@ -215,6 +215,75 @@ def format_value(v: Any, decimals: int) -> str:
     return "n/a" if n is None else f"{n:.{decimals}f}"
 
 
+def _metric_header(m: Metric, depth_unit: str) -> str:
+    h = f"{m.header} ({depth_unit})" if m.key == "rmse" else m.header
+    return f"{h} {'↑' if m.higher_is_better else '↓'}"
+
+
+def _protocol_tables(agg: list[dict], depth_unit: str) -> list[str]:
+    """One table per protocol: method / setting rows, the metrics any row has (LPIPS always)."""
+    lines: list[str] = []
+    for proto in ("input", "test"):
+        rs = [r for r in agg if r["protocol"] == proto]
+        if not rs:
+            continue
+        cols = [m for m in METRICS if any(_num(r.get(m.key)) is not None for r in rs) or m.key == "lpips"]
+        cols += _surface_cols(rs)
+        lines += [
+            f"## {PROTOCOL_TITLES[proto]}",
+            "",
+            "| Method | Setting | Scenes | " + " | ".join(_metric_header(m, depth_unit) for m in cols) + " |",
+            "|---|---|---:|" + "---:|" * len(cols),
+        ]
+        for r in rs:
+            cells = [format_value(r.get(m.key), m.decimals) for m in cols]
+            lines.append(f"| {r['method']} | {r['setting']} | {r['scenes']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _pose_table(agg: list[dict]) -> list[str]:
+    """The context poses (the same for both protocols): one row per method and setting."""
+    pose, seen = [], set()
+    for r in agg:
+        if _num(r.get("rot_err_deg_mean")) is not None and (r["method"], r["setting"]) not in seen:
+            seen.add((r["method"], r["setting"]))
+            pose.append(r)
+    if not pose:
+        return []
+    lines = [
+        "## Context camera poses",
+        "",
+        "| Method | Setting | Alignment | Rot. err. mean (°) ↓ | Rot. err. max (°) ↓ | "
+        "Trans. err. mean ↓ | Trans. err. max ↓ |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for r in pose:
+        lines.append(
+            f"| {r['method']} | {r['setting']} | {r.get('pose_align') or 'n/a'} | "
+            + " | ".join(format_value(r.get(k), 3 if k.startswith("rot") else 4) for k in POSE_METRICS)
+            + " |"
+        )
+    return lines + [""]
+
+
+def _per_scene_table(per_scene: list[dict], depth_unit: str) -> list[str]:
+    pcols = list(METRICS) + _surface_cols(per_scene)
+    lines = [
+        "## Per scene",
+        "",
+        "| Scene | Setting | Protocol | " + " | ".join(_metric_header(m, depth_unit) for m in pcols) + " |",
+        "|---|---|---|" + "---:|" * len(pcols),
+    ]
+    for r in per_scene:
+        lines.append(
+            f"| {r['scene']} | {r['setting']} | {r['protocol']} | "
+            + " | ".join(format_value(r.get(m.key), m.decimals) for m in pcols)
+            + " |"
+        )
+    return lines + [""]
+
+
 def markdown_tables(
     agg: list[dict],
     *,
@@ -230,76 +299,17 @@ def markdown_tables(
     optionally a per-scene table. ``lpips_note``: why LPIPS is unavailable (None: it is).
     Rows carrying the DTU Chamfer keys get its columns (n/a when None); ``surface_note`` says how
     it was computed or why it is unavailable."""
-    arrows = {True: "↑", False: "↓"}
-
-    def header(m: Metric) -> str:
-        h = f"{m.header} ({depth_unit})" if m.key == "rmse" else m.header
-        return f"{h} {arrows[m.higher_is_better]}"
-
-    lines = [f"# {title}", ""]
-    for proto in ("input", "test"):
-        rs = [r for r in agg if r["protocol"] == proto]
-        if not rs:
-            continue
-        cols = [m for m in METRICS if any(_num(r.get(m.key)) is not None for r in rs) or m.key == "lpips"]
-        cols += _surface_cols(rs)
-        lines += [
-            f"## {PROTOCOL_TITLES[proto]}",
-            "",
-            "| Method | Setting | Scenes | " + " | ".join(header(m) for m in cols) + " |",
-            "|---|---|---:|" + "---:|" * len(cols),
-        ]
-        for r in rs:
-            cells = [format_value(r.get(m.key), m.decimals) for m in cols]
-            lines.append(f"| {r['method']} | {r['setting']} | {r['scenes']} | " + " | ".join(cells) + " |")
-        lines.append("")
-    pose, seen = [], set()  # the context poses are the same for both protocols: one row per setting
-    for r in agg:
-        if _num(r.get("rot_err_deg_mean")) is not None and (r["method"], r["setting"]) not in seen:
-            seen.add((r["method"], r["setting"]))
-            pose.append(r)
-    if pose:
-        lines += [
-            "## Context camera poses",
-            "",
-            "| Method | Setting | Alignment | Rot. err. mean (°) ↓ | Rot. err. max (°) ↓ | "
-            "Trans. err. mean ↓ | Trans. err. max ↓ |",
-            "|---|---|---|---:|---:|---:|---:|",
-        ]
-        for r in pose:
-            lines.append(
-                f"| {r['method']} | {r['setting']} | {r.get('pose_align') or 'n/a'} | "
-                + " | ".join(format_value(r.get(k), 3 if k.startswith("rot") else 4) for k in POSE_METRICS)
-                + " |"
-            )
-        lines.append("")
-    lines.append(f"Depth scale policy: {depth_scale_note}")
-    lines.append("")
-    lines.append(
-        "LPIPS: VGG (v0.1)."
-        if lpips_note is None
-        else f"LPIPS: unavailable ({lpips_note}); shown as n/a, never as 0."
-    )
+    lines = [f"# {title}", ""] + _protocol_tables(agg, depth_unit) + _pose_table(agg)
+    lines += [f"Depth scale policy: {depth_scale_note}", ""]
+    lines.append("LPIPS: VGG (v0.1)." if lpips_note is None
+                 else f"LPIPS: unavailable ({lpips_note}); shown as n/a, never as 0.")
     if surface_note is not None:
         lines += ["", f"Surface (DTU Chamfer, mm): {surface_note}"]
     for n in notes:
         lines += ["", n]
     lines.append("")
     if per_scene:
-        pcols = list(METRICS) + _surface_cols(per_scene)
-        lines += [
-            "## Per scene",
-            "",
-            "| Scene | Setting | Protocol | " + " | ".join(header(m) for m in pcols) + " |",
-            "|---|---|---|" + "---:|" * len(pcols),
-        ]
-        for r in per_scene:
-            lines.append(
-                f"| {r['scene']} | {r['setting']} | {r['protocol']} | "
-                + " | ".join(format_value(r.get(m.key), m.decimals) for m in pcols)
-                + " |"
-            )
-        lines.append("")
+        lines += _per_scene_table(per_scene, depth_unit)
     return "\n".join(lines)
 
 

@@ -28,11 +28,14 @@ class ReconstructOptions(Config):
     preset: str | None = None
     """Model preset (``voxeltto info``); None: the default preset, ``tiny`` (the bundled demo weights)."""
     weights: str | None = None
-    """Weights spec (:mod:`voxeltto.build`: file, folder, ``hf:OWNER/NAME``, ``random``); None: bundled."""
+    """Model weights (:mod:`voxeltto.build`): a .safetensors of the whole model (vfm.* + head.*) or of
+    the head (a training checkpoint), a DA3 checkpoint folder or hub id ``hf:OWNER/NAME`` (VFM only), or
+    ``random`` (untrained); None: the preset's bundled weights."""
     tto_steps: int = 20
-    """TTO iterations when the views have cameras (0: alignment only)."""
+    """TTO iterations when cameras are given (0: alignment only)."""
     renderer: RenderMode = "V"
-    """Renderer of the input-view re-renders: V (stochastic solid) or R (3DGS rasterization)."""
+    """Renderer of the input-view re-renders: V (stochastic-solid volume rendering) or R (3DGS
+    rasterization)."""
     max_views: int | None = None
     """Use at most this many views, evenly spaced (None: all)."""
     device: str = "cpu"
@@ -40,28 +43,33 @@ class ReconstructOptions(Config):
     progress: bool = True
     """Progress lines and bars on stderr."""
     depth_refine: bool | None = None
-    """Photometric depth refinement after TTO (:mod:`voxeltto.tto.refine`); None: the route's choice."""
+    """With cameras: refine the depth photometrically against the given cameras after TTO
+    (:mod:`voxeltto.tto.refine`; assumes constant brightness across views); None: the preset's choice
+    (on for tiny, off for the DA3 presets)."""
     window: int | None = None
     """Views per VFM pass: more views run in windows fused into one voxel grid
     (:mod:`voxeltto.pipeline.windows`); None: windows of 32 when there are more than 32 views; 0:
     never (one pass over all views, memory quadratic in them)."""
     overlap: int = 8
-    """Views shared by consecutive windows (their overlap places each window in the first one's frame)."""
+    """Views shared by consecutive windows, 1..window-1 (their overlap places each window in the first
+    one's frame)."""
     route: Route = "default"
     """Posed route: ``default`` (the preset's TTO settings), ``paper`` (the paper's TTO and lift,
     ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
     conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
     one pass, no windows). Unposed runs are the same under every route."""
     holdout: int = 0
-    """Hold out this many views (evenly spaced; posed runs): they take no part in the reconstruction
-    and are scored at the end (``summary["metrics"]["test views"]``, and the refinement's curve)."""
+    """With cameras: hold out this many views (evenly spaced); they take no part in the
+    reconstruction and are scored at the end (summary.json metrics "test views", and the
+    refinement's curve)."""
     refine: int = 0
     """Refinement steps after the feed-forward pass (:mod:`voxeltto.refine`; 0: none): the scene
-    optimised against the input views at their given size (:mod:`voxeltto.pipeline.refinement`)."""
+    optimised against the input views at their given size (:mod:`voxeltto.pipeline.refinement`; see
+    ``voxeltto refine --help``)."""
     refine_mode: RenderMode = "V"
     """Renderer the refinement optimises through (V or R)."""
     refine_config: str | None = None
-    """A YAML file of :class:`~voxeltto.refine.RefineConfig` fields (``refine`` and ``refine_mode``
+    """A YAML file of :class:`~voxeltto.refine.RefineConfig` fields (``--refine`` and ``--refine-mode``
     set its steps and renderer)."""
     keep_partial: bool = False
     """On Ctrl-C during the refinement, keep (and write) the scene refined so far."""
