@@ -5,8 +5,8 @@
         ...
     timer.times  # {"predict": seconds}; a repeated name accumulates
 
-:class:`ModuleTimer` feeds one from forward hooks of groups of ``nn.Module`` s (the evaluation's
-per-module runtime breakdown); :func:`median_time` is the benchmarks' repeat-and-take-the-median.
+With module groups it also times the forward passes of ``nn.Module`` s (the evaluation's per-module
+runtime breakdown); :func:`median_time` is the benchmarks' repeat-and-take-the-median.
 
 On CUDA, pass ``sync=True`` (or call :meth:`StageTimer.cuda`) so each stage ends after the GPU work
 it queued: without it a stage would time only the kernel launches.
@@ -22,15 +22,22 @@ from collections.abc import Callable, Iterator
 import torch
 from torch import nn
 
-__all__ = ["ModuleTimer", "StageTimer", "median_time"]
+__all__ = ["StageTimer", "median_time"]
 
 
 class StageTimer:
-    """Wall time per named stage: ``with timer("vfm"): ...``; repeated names accumulate."""
+    """Wall time per named stage: ``with timer("vfm"): ...``; repeated names accumulate.
 
-    def __init__(self, sync: bool = False) -> None:
+    ``groups`` ({stage: [nn.Module, ...]}): while ``with timer.active(): ...`` runs, the forward
+    passes of each group's modules are timed into its stage (inclusive wall time, from forward
+    pre/post hooks installed only while active); :meth:`take` returns the times and resets them.
+    """
+
+    def __init__(self, sync: bool = False, groups: dict[str, list[nn.Module]] | None = None) -> None:
         self.times: dict[str, float] = {}
         self.sync = sync
+        self.groups = groups or {}
+        self._starts: dict[int, list[float]] = {}
 
     @classmethod
     def cuda(cls, device: str | torch.device) -> StageTimer:
@@ -63,38 +70,25 @@ class StageTimer:
         """The times rounded (summary.json's ``timings_s``)."""
         return {k: round(v, digits) for k, v in self.times.items()}
 
-
-class ModuleTimer:
-    """Inclusive wall time of groups of sub-modules, from forward pre/post hooks, kept in a
-    :class:`StageTimer` (one stage per group).
-
-    ``with timer.active(): ...`` records; :meth:`take` returns {group: seconds} and resets.
-    Hooks stay installed only while active.
-    """
-
-    def __init__(self, groups: dict[str, list[nn.Module]], cuda: bool = False) -> None:
-        self.groups = groups
-        self.cuda = cuda
-        self.stages = StageTimer(sync=cuda)
-        self._starts: dict[int, list[float]] = {}
-
-    @property
-    def times(self) -> dict[str, float]:
-        return self.stages.times
+    def take(self) -> dict[str, float]:
+        """The times so far; the timer starts again from nothing."""
+        t, self.times = self.times, {}
+        return t
 
     def _pre(self, mod, args) -> None:
-        self._starts.setdefault(id(mod), []).append(self.stages._now())
+        self._starts.setdefault(id(mod), []).append(self._now())
 
     def _post_for(self, name: str):
         def post(mod, args, out) -> None:
             st = self._starts.get(id(mod))
             if st:
-                self.stages.add(name, self.stages._now() - st.pop())
+                self.add(name, self._now() - st.pop())
 
         return post
 
     @contextlib.contextmanager
-    def active(self) -> Iterator[ModuleTimer]:
+    def active(self) -> Iterator[StageTimer]:
+        """Time the module groups' forward passes while inside (the hooks are removed on exit)."""
         handles = []
         for name, mods in self.groups.items():
             post = self._post_for(name)
@@ -107,10 +101,6 @@ class ModuleTimer:
             for h in handles:
                 h.remove()
             self._starts.clear()
-
-    def take(self) -> dict[str, float]:
-        t, self.stages.times = self.stages.times, {}
-        return t
 
 
 def median_time(fn: Callable[[], object], repeat: int, reduce: Callable = statistics.median) -> float:

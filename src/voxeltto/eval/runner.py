@@ -45,7 +45,7 @@ from voxeltto.core.distributed import (
     shutdown_distributed,
 )
 from voxeltto.core.errors import ConfigError, InputError, VoxelTTOWarning
-from voxeltto.core.timing import ModuleTimer
+from voxeltto.core.timing import StageTimer
 from voxeltto.data.datasets import get_dataset
 from voxeltto.io.atomic import atomic_write_text
 from voxeltto.io.outdir import claim_output_dir
@@ -89,7 +89,7 @@ class _Run:
     backend: Any
     lpips_net: Any
     lpips_reason: str | None
-    timer: ModuleTimer
+    timer: StageTimer
     surface_cfg: SurfaceConfig | None = None
     surface_root: Path | None = None
     surface_root_error: str | None = None
@@ -206,7 +206,7 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
                               + "; build it with eval.options.model_overrides_for(opts)", param="protocol")
     lpips_net, lpips_reason = load_lpips(opts.lpips, opts.lpips_weights, opts.device or "cpu")
     model = getattr(backend, "model", None)  # module timings need the real model; fakes have none
-    timer = model_timer(model) if model is not None else ModuleTimer({})
+    timer = model_timer(model) if model is not None else StageTimer()
     run = _Run(opts, settings, cfg, unit, reader, scenes, sel, backend, lpips_net, lpips_reason, timer)
     if opts.dataset == "dtu":
         run.surface_cfg = SurfaceConfig.from_dict(dict(opts.surface)) if opts.surface else SurfaceConfig()

@@ -1,18 +1,19 @@
-"""The runtime breakdown of an evaluation: seconds per module group of the model
-(:class:`voxeltto.core.timing.ModuleTimer`) and per stage, as ``runtime.json`` and its chart."""
+"""The runtime breakdown of an evaluation: seconds per module group of the model (a
+:class:`voxeltto.core.timing.StageTimer` with module groups) and per stage, as ``runtime.json`` and
+its chart."""
 
 from __future__ import annotations
 
 from torch import nn
 
-from voxeltto.core.timing import ModuleTimer
+from voxeltto.core.timing import StageTimer
 
 __all__ = ["model_timer", "runtime_breakdown"]
 
 
-def model_timer(model) -> ModuleTimer:
-    """A :class:`ModuleTimer` over the groups of a :class:`voxeltto.model.VoxelTTO` (absent parts
-    are skipped)."""
+def model_timer(model) -> StageTimer:
+    """A :class:`StageTimer` over the module groups of a :class:`voxeltto.model.VoxelTTO` (absent
+    parts are skipped)."""
     g: dict[str, list[nn.Module]] = {}
     vfm = getattr(model, "vfm", None)
     if vfm is not None:
@@ -34,7 +35,7 @@ def model_timer(model) -> ModuleTimer:
                 g[name] = [getattr(head, attr)]
         g["_head"] = [head]
     dev = next(iter(model.parameters())).device if any(True for _ in model.parameters()) else None
-    return ModuleTimer({k: v for k, v in g.items() if v}, cuda=dev is not None and dev.type == "cuda")
+    return StageTimer(sync=dev is not None and dev.type == "cuda", groups={k: v for k, v in g.items() if v})
 
 def runtime_breakdown(
     modules: dict[str, float], reconstruct_s: float, render_s: float, uses_tto: bool
