@@ -131,7 +131,7 @@ def _start(name: str, views, inp, test, backend, args):
 
     from voxeltto.cli.demo import GroundTruthDepthBackend
     from voxeltto.pipeline import ReconstructOptions, reconstruct
-    from voxeltto.pipeline.refinement import input_size_cameras
+    from voxeltto.pipeline.sizing import input_size_cameras
     from voxeltto.refine import gaussians_from_points, random_points
 
     t0 = time.perf_counter()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from voxeltto.refine import RefineConfig
 
@@ -53,37 +52,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _summary(scene: Path) -> dict:
-    """The scene's summary.json (InputError when it cannot be read)."""
-    import json
-
-    from voxeltto.core.errors import InputError
-
-    path = scene / "summary.json"
-    try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read the summary of a `voxeltto reconstruct` output "
-                         f"({e})") from None
-    if not isinstance(summary, dict):
-        raise InputError(f"{path}: not the summary of a `voxeltto reconstruct` output")
-    return summary
-
-
 def run(args: argparse.Namespace) -> int:
     from voxeltto.cli.reconstruct import load_views
     from voxeltto.core.errors import InputError
     from voxeltto.data.inputs import apply_masks
     from voxeltto.io.outdir import check_output_dir
     from voxeltto.pipeline import check_device, check_scene_dir, write_reconstruction
-    from voxeltto.pipeline.refinement import load_reconstruction, refine_reconstruction
+    from voxeltto.pipeline.refinement import load_reconstruction, read_summary, refine_reconstruction
     check_device(args.device)
     scene = check_scene_dir(args.scene)
     cfg = (RefineConfig() if args.config is None else RefineConfig.load(args.config))
     cfg = cfg.replace(**given_options(RefineConfig, args, REFINE_FLAGS)).validate()
     if cfg.steps < 1:
         raise InputError(f"--steps must be >= 1, got {cfg.steps}", param="steps")
-    summary = _summary(scene)
+    summary = read_summary(scene)
     rec_in = summary.get("inputs") or {}
     images = args.images or rec_in.get("images")
     if not images:
@@ -107,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     test = views.select([by_name[n] for n in held]) if held and summary.get("posed") else None
     if not summary.get("posed"):
         full.meta["has_cameras"] = False
-    rec = load_reconstruction(scene, full)
+    rec = load_reconstruction(scene, full, summary)
     rec = refine_reconstruction(rec, full, cfg, test=test, keep_partial=args.keep_partial,
                                 progress=not args.quiet, device=args.device)
     rec.summary["refined_from"] = str(scene.resolve())

@@ -28,10 +28,11 @@ from pathlib import Path
 
 import torch
 
-from voxeltto.core.errors import InputError, InputNotFoundError
+from voxeltto.core.errors import InputError
 
 from ..core.cameras import Cameras
 from .atomic import atomic_write_text
+from .jsonfile import read_json
 
 __all__ = ["CameraView", "CamerasFile", "read_cameras_json", "read_camera_views", "write_cameras_json",
            "FORMAT_NAME", "FORMAT_VERSION"]
@@ -155,13 +156,7 @@ def _parse(doc, source: str) -> list[CameraView]:
 def read_camera_views(path: str | Path) -> list[CameraView]:
     """Every view of a cameras.json (sizes may differ), validated."""
     path = Path(path)
-    if not path.is_file():
-        raise InputNotFoundError(f"cameras file {path} does not exist")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path} is not valid JSON: {e}") from e
-    return _parse(doc, str(path))
+    return _parse(read_json(path, "cameras file"), str(path))
 
 
 def read_cameras_json(path: str | Path, *, dtype: torch.dtype = torch.float32) -> CamerasFile:

@@ -22,9 +22,10 @@ import torch
 
 from voxeltto.core import Cameras
 from voxeltto.core.cameras import OPENGL_TO_OPENCV
-from voxeltto.core.errors import InputError, InputNotFoundError
+from voxeltto.core.errors import InputError
 
 from .atomic import atomic_write_text
+from .jsonfile import read_json
 from .poses import rigid_pose_4x4
 
 __all__ = ["NerfstudioFrame", "read_transforms", "parse_transforms", "write_transforms", "frames_to_cameras"]
@@ -72,13 +73,7 @@ def read_transforms(path: str | Path) -> tuple[list[NerfstudioFrame], dict[str, 
     path = Path(path)
     if path.is_dir():
         path = path / "transforms.json"
-    if not path.is_file():
-        raise InputNotFoundError(f"{path}: transforms.json not found")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
-    return parse_transforms(data, path.parent, str(path))
+    return parse_transforms(read_json(path, "transforms.json"), path.parent, str(path))
 
 
 def parse_transforms(

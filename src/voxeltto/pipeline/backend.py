@@ -62,7 +62,7 @@ class Backend(Protocol):
     and the tests' fakes are others).
 
     ``device``: where its inputs go. ``process_res`` / ``patch_size``: the longest image side the
-    model runs at and its patch size (:func:`~voxeltto.pipeline.run.fit_size`); ``None`` for a
+    model runs at and its patch size (:func:`~voxeltto.pipeline.sizing.fit_size`); ``None`` for a
     backend that takes the views at their size.
     """
 

@@ -3,8 +3,9 @@
 The feed-forward scene is made from the views at the model's processed size; refinement fits it to
 the views at the size they were given (the detail the model never saw is what it can add). The
 output cameras, at the processed size, are carried to the input size by undoing the centre crop
-and the scaling that :func:`voxeltto.pipeline.run.fit_size` recorded in ``summary["sizing"]``
-(:func:`input_size_cameras`), and carried back for the outputs (:func:`processed_size_cameras`).
+and the scaling that :func:`voxeltto.pipeline.sizing.fit_size` recorded in ``summary["sizing"]``
+(:func:`~.sizing.input_size_cameras`), and carried back for the outputs
+(:func:`~.sizing.processed_size_cameras`).
 After the optimisation the input views are rendered again at the processed size, so that the
 summary's input-view metrics keep their meaning (``metrics_at``), and the held-out views, when
 there are some, are scored at their own size.
@@ -16,12 +17,10 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from voxeltto.core import Cameras
 from voxeltto.core.errors import InputError
 from voxeltto.data.views import Views
 from voxeltto.refine import RefineConfig, refine
@@ -29,26 +28,9 @@ from voxeltto.refine import RefineConfig, refine
 from .backend import say
 from .outputs import check_scene_dir, load_scene, unique_stems
 from .scene import Reconstruction, evaluate_views, input_metrics, render_views
+from .sizing import apply_sizing, input_size_cameras, processed_size_cameras
 
-__all__ = ["input_size_cameras", "load_reconstruction", "processed_size_cameras", "refine_reconstruction"]
-
-
-def input_size_cameras(cams: Cameras, sizing: dict[str, Any]) -> Cameras:
-    """Cameras of the processed size (``sizing["size"]``) carried to the input size (``sizing["input"]``)."""
-    (h0, w0), (h1, w1), (h2, w2) = sizing["input"], sizing.get("scaled", sizing["input"]), sizing["size"]
-    if (cams.height, cams.width) != (h2, w2):
-        raise InputError(f"the scene's cameras are {cams.height}x{cams.width}, its summary's processed size "
-                         f"{h2}x{w2}: the folder was not written by this version of voxeltto reconstruct")
-    K = cams.K.clone()
-    K[:, 0, 2] += (w1 - w2) // 2
-    K[:, 1, 2] += (h1 - h2) // 2
-    return Cameras(cams.w2c.clone(), K, h1, w1).resize(h0, w0)
-
-
-def processed_size_cameras(cams: Cameras, sizing: dict[str, Any]) -> Cameras:
-    """The inverse of :func:`input_size_cameras`."""
-    (h1, w1), (h2, w2) = sizing.get("scaled", sizing["input"]), sizing["size"]
-    return cams.resize(h1, w1).crop((h1 - h2) // 2, (w1 - w2) // 2, h2, w2)
+__all__ = ["load_reconstruction", "read_summary", "refine_reconstruction"]
 
 
 def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig, *,
@@ -99,18 +81,28 @@ def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig
     return out
 
 
-def load_reconstruction(scene_dir: str | Path, full: Views) -> Reconstruction:
+def read_summary(scene_dir: str | Path) -> dict:
+    """The ``summary.json`` of a ``reconstruct`` output folder (:class:`InputError`, one line, when
+    it cannot be read or is not such a summary)."""
+    path = Path(scene_dir) / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read the summary of a `voxeltto reconstruct` output "
+                         f"({e})") from None
+    if not isinstance(summary, dict) or not isinstance(summary.get("sizing"), dict) or "posed" not in summary:
+        raise InputError(f"{path}: not the summary of a `voxeltto reconstruct` output")
+    return summary
+
+
+def load_reconstruction(scene_dir: str | Path, full: Views, summary: dict | None = None) -> Reconstruction:
     """The :class:`Reconstruction` of a ``reconstruct`` output folder, with ``full`` (its input
     views at their given size, in the scene's view order, cameras or not) behind it: the scene,
     its cameras, the per-view depth and confidence maps, the summary; the renders are left empty
     (:func:`refine_reconstruction` renders them)."""
     d = check_scene_dir(scene_dir)
-    path = d / "summary.json"
-    try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-        sizing, posed = summary["sizing"], bool(summary["posed"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{path}: not the summary of a `voxeltto reconstruct` output ({e})") from None
+    summary = read_summary(d) if summary is None else summary
+    sizing, posed = summary["sizing"], bool(summary["posed"])
     g, cams, names = load_scene(d)
     if cams is None:
         raise InputError(f"{d}: no cameras.json; refinement needs the scene's cameras")
@@ -118,10 +110,7 @@ def load_reconstruction(scene_dir: str | Path, full: Views) -> Reconstruction:
         missing = sorted(set(names) - set(full.names))
         raise InputError(f"{d}: the images do not match the scene's views"
                          + (f" (no image for {missing[:3]})" if missing else " (order or names differ)"))
-    (h1, w1), (h2, w2) = sizing.get("scaled", sizing["input"]), sizing["size"]
-    views = full.resize(h1, w1) if (h1, w1) != (full.height, full.width) else full
-    if (h2, w2) != (h1, w1):
-        views = views.crop((h1 - h2) // 2, (w1 - w2) // 2, h2, w2)
+    views = apply_sizing(full, sizing)
     views = Views(views.images, cams, views.depths, list(views.names), dict(views.meta), views.masks)
     maps = {}
     for sub in ("depth", "conf"):

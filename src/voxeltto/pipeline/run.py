@@ -40,6 +40,7 @@ from .options import ReconstructOptions, check_device
 from .refinement import refine_reconstruction
 from .routes import ROUTE_RUNS, RouteInput, RouteResult, choose_route
 from .scene import Reconstruction, evaluate_views, input_metrics, render_views
+from .sizing import fit_size, fit_views
 from .summary import run_summary
 
 __all__ = [
@@ -92,52 +93,6 @@ def check_intrinsics(cams: Cameras, names: list[str]) -> None:
         if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
             raise InputError(f"{where}: principal point ({cx:g}, {cy:g}) px lies far outside the image; the "
                              "cameras file's intrinsics must be in pixels of these images")
-
-
-def fit_size(height: int, width: int, long_side: int, patch: int = 14) -> dict[str, Any]:
-    """How images of ``height`` x ``width`` are brought to a model that runs at ``long_side``.
-
-    Larger images are scaled down (one factor for both axes) so their longest side is
-    ``long_side``; smaller ones keep their size (no upscaling). Then each side is cropped, centred,
-    down to a multiple of ``patch`` (at most ``patch - 1`` pixels). Images with a side below 2
-    patches, before or after the scaling, are refused with :class:`InputError`.
-    Returns {"input", "scaled", "size", "scale", "resized", "cropped", "note"}.
-    """
-    if min(height, width) < 2 * patch:
-        raise InputError(f"the images are {height}x{width} pixels: too small, every side needs at least "
-                         f"{2 * patch} pixels (2 patches of {patch}); use larger images")
-    s = min(1.0, long_side / max(height, width))
-    h1, w1 = (height, width) if s == 1.0 else (max(1, round(height * s)), max(1, round(width * s)))
-    if min(h1, w1) < 2 * patch:
-        raise InputError(f"the images are {height}x{width} pixels: scaled to the model's {long_side} px they "
-                         f"would be {h1}x{w1}, a side below {2 * patch} pixels (2 patches); crop them to a "
-                         "less extreme aspect ratio")
-    h2, w2 = h1 // patch * patch, w1 // patch * patch
-    notes = []
-    if s < 1.0:
-        notes.append(f"scaled {height}x{width} -> {h1}x{w1} (x{s:.4g}, aspect kept)")
-    if (h2, w2) != (h1, w1):
-        notes.append(f"centre-cropped {h1}x{w1} -> {h2}x{w2} (sides to multiples of the {patch} px patch)")
-    note = (f"images {height}x{width}: " + ", then ".join(notes) + f"; the model runs at a longest side of "
-            f"at most {long_side} px") if notes else f"images {height}x{width}: used as they are"
-    return {"input": [height, width], "scaled": [h1, w1], "size": [h2, w2], "scale": s,
-            "resized": s < 1.0, "cropped": (h2, w2) != (h1, w1), "long_side": long_side, "note": note}
-
-
-def fit_views(views: Views, backend: Backend) -> tuple[Views, dict[str, Any]]:
-    """``views`` at the backend's input size (:func:`fit_size` with its ``process_res`` and patch
-    size; backends without them take the views as they are) and the record of what was done."""
-    long_side, patch = backend.process_res, backend.patch_size
-    if long_side is None or patch is None:
-        return views, {"input": [views.height, views.width], "size": [views.height, views.width],
-                       "resized": False, "cropped": False, "note": "used as given (backend without a size)"}
-    plan = fit_size(views.height, views.width, int(long_side), int(patch))
-    (h1, w1), (h2, w2) = plan["scaled"], plan["size"]
-    if plan["resized"]:
-        views = views.resize(h1, w1)
-    if plan["cropped"]:
-        views = views.crop((h1 - h2) // 2, (w1 - w2) // 2, h2, w2)
-    return views, plan
 
 
 def _check_views(views: Views) -> None:

@@ -2,34 +2,20 @@
 
 from __future__ import annotations
 
-import json
 import math
 import zipfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from voxeltto.core.errors import InputError, InputNotFoundError
-from voxeltto.io.atomic import atomic_path, atomic_write_text
+from voxeltto.io.atomic import atomic_path
+from voxeltto.io.jsonfile import read_json, write_json
 from voxeltto.io.poses import rigid_pose_4x4
 
 __all__ = ["read_json", "write_json", "save_npy", "load_npy", "check_pose", "rodrigues", "rotation_log"]
-
-
-def read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise InputNotFoundError(f"{path}: file not found")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
-
-
-def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def save_npy(path: Path, a: np.ndarray) -> None:
