@@ -245,3 +245,28 @@ def test_no_upward_imports_in_swept_modules():
     assert not [m for m in _voxeltto_imports(SRC / "core" / "config.py") if not m.startswith("voxeltto.core")]
     assert not [m for m in _voxeltto_imports(SRC / "io" / "images.py")
                 if not m.startswith(("voxeltto.core", "voxeltto.io"))]
+
+
+def test_every_exception_and_warning_of_src_is_in_the_hierarchy():
+    """Every exception class defined in src derives from VoxelTTOError, and every warnings.warn in
+    src passes VoxelTTOWarning (the one route of user-facing warnings)."""
+    import ast
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src" / "voxeltto"
+    bad = []
+    for path in sorted(src.rglob("*.py")):
+        if "vendor" in path.parts:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef) and path.name != "errors.py":
+                bases = {ast.unparse(b) for b in node.bases}
+                builtin = {"Exception", "ValueError", "FileNotFoundError", "ImportError", "RuntimeError",
+                           "TypeError", "OSError", "UserWarning", "RuntimeWarning", "Warning"}
+                if bases & builtin:
+                    bad.append(f"{path.relative_to(src)}: class {node.name}({', '.join(sorted(bases))})")
+            if (isinstance(node, ast.Call) and ast.unparse(node.func) == "warnings.warn"
+                    and "VoxelTTOWarning" not in ast.unparse(node)):
+                bad.append(f"{path.relative_to(src)}:{node.lineno}: warnings.warn without VoxelTTOWarning")
+    assert not bad, "\n".join(bad)

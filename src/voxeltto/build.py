@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from voxeltto.core.errors import ConfigError, WeightsError
+from voxeltto.core.errors import ConfigError, VoxelTTOWarning, WeightsError
 from voxeltto.core.state_dict import load_strict
 from voxeltto.io.checkpoint_dir import WEIGHTS, latest_checkpoint
 from voxeltto.model import VoxelTTO, VoxelTTOConfig
@@ -165,7 +165,7 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, *,
             raise WeightsError(f"{vfm_weights} does not fit VFM preset {preset!r}: {rep}")
         if rep.unexpected:
             warnings.warn(f"{vfm_weights}: ignoring {len(rep.unexpected)} key(s) the model does not use, "
-                          f"e.g. {rep.unexpected[:3]}", stacklevel=2)
+                          f"e.g. {rep.unexpected[:3]}", VoxelTTOWarning, stacklevel=2)
         untrained = ["head"]
     if weights is None:
         path = bundled_weights(preset)

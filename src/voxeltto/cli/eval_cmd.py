@@ -114,7 +114,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from voxeltto.build import check_preset, check_weights
     from voxeltto.core.errors import InputError
-    from voxeltto.eval.figures import PlotDependencyMissing
     from voxeltto.eval.runner import run_eval
     from voxeltto.io.outdir import claim_output_dir
 
@@ -138,10 +137,7 @@ def run(args: argparse.Namespace) -> int:
                      inputs=[args.root, args.dtu_eval_root], check_only=True)
     if args.ablation:
         return _run_ablation(args, opts)
-    try:
-        summary = run_eval(opts, args.out)
-    except PlotDependencyMissing as e:
-        raise InputError(str(e)) from None
+    summary = run_eval(opts, args.out)  # a missing matplotlib is a DependencyError (one line)
     if summary is None:  # a torchrun rank other than 0: rank 0 writes and reports
         return 0
     lp = summary["lpips"]

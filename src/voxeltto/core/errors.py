@@ -16,8 +16,8 @@ stacklevel=2)``.
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError", "InputError", "InputNotFoundError", "OutputError", "UserError",
-           "VoxelTTOError", "VoxelTTOWarning", "WeightsError"]
+__all__ = ["CheckpointError", "ConfigError", "DependencyError", "InputError", "InputNotFoundError",
+           "OutputError", "UserError", "VoxelTTOError", "VoxelTTOWarning", "WeightsError"]
 
 
 class VoxelTTOError(Exception):
@@ -64,6 +64,11 @@ class ConfigError(UserError, ValueError):
 
 class WeightsError(UserError, FileNotFoundError):
     """Model weights that are missing, unreadable or do not fit the model."""
+
+
+class DependencyError(UserError, ImportError):
+    """An optional dependency (a pip extra) that is not installed; the message says what to install
+    or how to do without it."""
 
 
 class CheckpointError(UserError, ValueError):

@@ -11,12 +11,13 @@ import math
 from pathlib import Path
 from typing import Any
 
+from voxeltto.core.errors import DependencyError
 from voxeltto.io.atomic import atomic_path
 
 __all__ = ["PlotDependencyMissing", "require_matplotlib", "plot_tto_sweep", "plot_runtime"]
 
 
-class PlotDependencyMissing(ImportError):
+class PlotDependencyMissing(DependencyError):
     """matplotlib is not installed; the message says how to get it (or to skip figures)."""
 
 

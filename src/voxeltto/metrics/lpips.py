@@ -28,6 +28,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.nn.utils import skip_init
 
+from voxeltto.core.errors import WeightsError
+
 __all__ = ["LPIPSVGG", "LPIPSWeightsMissing", "load_lpips_vgg", "lpips_vgg", "VGG16_URL", "LPIPS_VGG_LIN_URL",
            "VGG_CHANNELS", "TV_CONV_INDICES"]
 
@@ -45,7 +47,7 @@ _SHIFT = (-0.030, -0.088, -0.188)
 _SCALE = (0.458, 0.448, 0.450)
 
 
-class LPIPSWeightsMissing(FileNotFoundError):
+class LPIPSWeightsMissing(WeightsError):
     """The VGG16 or LPIPS head weights could not be found; the message says what to download."""
 
 
@@ -137,6 +139,18 @@ def _default_lin_path() -> Path | None:
     return p if p.is_file() else None
 
 
+def _load_part(given, default_path, from_state, missing: str, entries: str):
+    """One part of the network from the file ``given`` or the default lookup: LPIPSWeightsMissing
+    when there is no file, ValueError when the file lacks the part's entries."""
+    p = Path(given) if given is not None else default_path()
+    if p is None:
+        raise LPIPSWeightsMissing(_missing_message(missing))
+    part = from_state(_load_state(p))
+    if part is None:
+        raise ValueError(f"{p} holds no {entries} entries")
+    return part
+
+
 class LPIPSVGG(nn.Module):
     """LPIPS-VGG distance. Frozen parameters; differentiable with respect to the images."""
 
@@ -182,19 +196,12 @@ class LPIPSVGG(nn.Module):
             sd = _load_state(Path(weights))
             vgg, lins = _vgg_from_state(sd), _lins_from_state(sd)
         if vgg is None:
-            p = Path(vgg_weights) if vgg_weights is not None else _default_vgg_path()
-            if p is None:
-                raise LPIPSWeightsMissing(_missing_message("no VGG16 trunk weights"))
-            vgg = _vgg_from_state(_load_state(p))
-            if vgg is None:
-                raise ValueError(f"{p} holds no VGG16 'features.N.weight' entries")
+            vgg = _load_part(vgg_weights, _default_vgg_path, _vgg_from_state, "no VGG16 trunk weights",
+                             "VGG16 'features.N.weight'")
         if lins is None:
-            p = Path(lin_weights) if lin_weights is not None else _default_lin_path()
-            if p is None:
-                raise LPIPSWeightsMissing(_missing_message("no LPIPS linear-head weights"))
-            lins = _lins_from_state(_load_state(p))
-            if lins is None:
-                raise ValueError(f"{p} holds no LPIPS 'lin0..lin4' entries")
+            lins = _load_part(lin_weights, _default_lin_path, _lins_from_state,
+                              "no LPIPS linear-head weights",
+                              "LPIPS 'lin0..lin4'")
         return LPIPSVGG().load_parts(vgg, lins)
 
     def save_safetensors(self, path: str | Path) -> Path:

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from ..core.cameras import Cameras
+from ..core.errors import VoxelTTOWarning
 from ..core.gaussians import Gaussians
 from .project import prepare_view
 from .reference import ReferenceOptions, rasterize_r, rasterize_v
@@ -105,7 +106,7 @@ def _resolve_impl(impl: str, device: torch.device) -> str:
 
         warnings.warn(f"voxeltto.render: the compiled CPU renderer is unavailable ({cpu.IMPORT_ERROR}); "
                       "using the much slower PyTorch reference. Install numba to fix this.",
-                      RuntimeWarning, stacklevel=3)
+                      VoxelTTOWarning, stacklevel=3)
         _warned_fallback = True
     return "torch"
 

@@ -32,6 +32,19 @@ __all__ = ["HAS_TRITON", "INTERPRET", "rasterize_r_triton"]
 if HAS_TRITON:
 
     @triton.jit
+    def _pair(gids, j, means2d, conic, opac, fx, fy):
+        """Entry j's Gaussian k at the pixel centres (fx, fy): (k, dx, dy, conic a, b, c, opacity,
+        power = -1/2 d^T conic d), the loads and the quadratic form both passes share."""
+        k = tl.load(gids + j)
+        dx = fx - tl.load(means2d + 2 * k)
+        dy = fy - tl.load(means2d + 2 * k + 1)
+        ca = tl.load(conic + 3 * k)
+        cb = tl.load(conic + 3 * k + 1)
+        cc = tl.load(conic + 3 * k + 2)
+        power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+        return k, dx, dy, ca, cb, cc, tl.load(opac + k), power
+
+    @triton.jit
     def _r_fwd(offsets, gids, means2d, conic, opac, color, zs, out_rgb, out_logt, out_depth, out_n, out_last,
                width, height, tiles_x, TILE_: tl.constexpr, BLOCK: tl.constexpr, A_MIN: tl.constexpr,
                A_MAX: tl.constexpr, TMIN: tl.constexpr):
@@ -54,16 +67,7 @@ if HAS_TRITON:
         last = tl.zeros((BLOCK,), tl.int32)
         done = inside == 0
         for j in range(start, end):
-            k = tl.load(gids + j)
-            mx = tl.load(means2d + 2 * k)
-            my = tl.load(means2d + 2 * k + 1)
-            ca = tl.load(conic + 3 * k)
-            cb = tl.load(conic + 3 * k + 1)
-            cc = tl.load(conic + 3 * k + 2)
-            o = tl.load(opac + k)
-            dx = fx - mx
-            dy = fy - my
-            power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+            k, dx, dy, ca, cb, cc, o, power = _pair(gids, j, means2d, conic, opac, fx, fy)
             alpha = tl.minimum(o * tl.exp(power), A_MAX)
             ok = (alpha >= A_MIN) & (power <= 0.0) & (done == 0)
             la = tl.log(1.0 - alpha)
@@ -116,20 +120,11 @@ if HAS_TRITON:
         sd = tl.zeros((BLOCK,), tl.float32)
         for jj in range(0, end - start):
             j = end - 1 - jj
-            k = tl.load(gids + j)
-            mx = tl.load(means2d + 2 * k)
-            my = tl.load(means2d + 2 * k + 1)
-            ca = tl.load(conic + 3 * k)
-            cb = tl.load(conic + 3 * k + 1)
-            cc = tl.load(conic + 3 * k + 2)
-            o = tl.load(opac + k)
+            k, dx, dy, ca, cb, cc, o, power = _pair(gids, j, means2d, conic, opac, fx, fy)
             cr = tl.load(color + 3 * k)
             cg = tl.load(color + 3 * k + 1)
             cbl = tl.load(color + 3 * k + 2)
             z = tl.load(zs + k)
-            dx = fx - mx
-            dy = fy - my
-            power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
             e = tl.exp(power)
             raw = o * e
             alpha = tl.minimum(raw, A_MAX)

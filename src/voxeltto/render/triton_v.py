@@ -55,6 +55,12 @@ if HAS_TRITON:
         return q, ts, p, g0, g1, g2, c0, c1, c2, a0, a1, a2
 
     @triton.jit
+    def _kept_alpha(opac, k, q, A_MIN: tl.constexpr, A_MAX: tl.constexpr):
+        """Gaussian k's alpha at the ray's peak, o exp(-q*/2) clamped to A_MAX; 0 below A_MIN."""
+        alpha = tl.minimum(tl.load(opac + k) * tl.exp(-0.5 * q), A_MAX)
+        return tl.where(alpha >= A_MIN, alpha, 0.0)
+
+    @triton.jit
     def _logt_i(t, alpha, ts, p):
         u = t - ts
         G = alpha * tl.exp(-0.5 * p * u * u)
@@ -87,8 +93,7 @@ if HAS_TRITON:
         for j in range(start, end):
             k = tl.load(gids + j)
             q, ts, p, g0, g1, g2, c0, c1, c2, a0, a1, a2 = _ray(whiten, m0, k, dx, dy, dz)
-            alpha = tl.minimum(tl.load(opac + k) * tl.exp(-0.5 * q), A_MAX)
-            alpha = tl.where(alpha >= A_MIN, alpha, 0.0)
+            alpha = _kept_alpha(opac, k, q, A_MIN, A_MAX)
             log_inf += tl.log(1.0 - alpha)
             f_near += _logt_i(t_near, alpha, ts, p)
             hi = tl.where(alpha > 0, tl.maximum(hi, ts + TAIL / tl.sqrt(p)), hi)
@@ -102,8 +107,7 @@ if HAS_TRITON:
             for j in range(start, end):
                 k = tl.load(gids + j)
                 q, ts, p, g0, g1, g2, c0, c1, c2, a0, a1, a2 = _ray(whiten, m0, k, dx, dy, dz)
-                alpha = tl.minimum(tl.load(opac + k) * tl.exp(-0.5 * q), A_MAX)
-                alpha = tl.where(alpha >= A_MIN, alpha, 0.0)
+                alpha = _kept_alpha(opac, k, q, A_MIN, A_MAX)
                 f += _logt_i(mid, alpha, ts, p)
             f = f - LOG_HALF
             pos = f > 0
@@ -133,8 +137,7 @@ if HAS_TRITON:
         for j in range(start, end):
             k = tl.load(gids + j)
             q, ts, p, g0, g1, g2, c0, c1, c2, a0, a1, a2 = _ray(whiten, m0, k, dx, dy, dz)
-            alpha = tl.minimum(tl.load(opac + k) * tl.exp(-0.5 * q), A_MAX)
-            alpha = tl.where(alpha >= A_MIN, alpha, 0.0)
+            alpha = _kept_alpha(opac, k, q, A_MIN, A_MAX)
             u = t - ts
             G = alpha * tl.exp(-0.5 * p * u * u)
             slope += -0.5 * p * tl.abs(u) * G / (1.0 - G)
