@@ -20,12 +20,12 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS: list[tuple[str, ...]] = [
     ("core",),
     ("io",),
+    ("metrics",),
     ("data",),
     ("render", "vfm"),
     ("head",),
     ("tto",),
     ("model", "build"),
-    ("metrics",),
     ("refine",),
     ("report", "viewer"),
     ("pipeline",),

@@ -1,7 +1,8 @@
-"""scripts/make_pathtraced.py at tiny sizes: the OpenCV <-> Mitsuba camera mapping (an emissive sphere's
-centroid against the OpenCV projection, with an off-centre principal point and a non-square image),
-the depth AOV converted to camera z (a tilted plane against analytic z, the sky 0), the sRGB encoding,
-determinism by seed, and the output layout read back by Views.load and the camera-file loader."""
+"""The path-traced generator (voxeltto.data.pathtraced) at tiny sizes: the OpenCV <-> Mitsuba
+camera mapping (an emissive sphere's centroid against the OpenCV projection, with an off-centre
+principal point and a non-square image), the depth AOV converted to camera z (a tilted plane
+against analytic z, the sky 0), the sRGB encoding, determinism by seed, and the output layout read
+back by Views.load and the camera-file loader."""
 
 from __future__ import annotations
 
@@ -14,10 +15,14 @@ import pytest
 
 pytest.importorskip("mitsuba")
 
+from voxeltto.data.pathtraced import generate, glue, shapes  # noqa: E402
+
 
 @pytest.fixture(scope="module")
-def mp(load_script):
-    return load_script("make_pathtraced")
+def mp():
+    from voxeltto.data import pathtraced
+
+    return pathtraced
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +45,7 @@ def test_emissive_sphere_lands_on_the_opencv_projection(mp, mi, dx, dy):
     Xc = w2c[:3, :3] @ X + w2c[:3, 3]
     uv = (K @ Xc)[:2] / Xc[2]
     r = 0.08
-    scene = mp.emissive_ball_scene(mi, X, r)
+    scene = generate.emissive_ball_scene(mi, X, r)
     img = mp.render_linear(mi, scene, w2c, K, H, W, spp=64)[..., 0]
     v, u = np.mgrid[0:H, 0:W] + 0.5
     cen = np.array([(img * u).sum(), (img * v).sum()]) / img.sum()
@@ -70,9 +75,9 @@ def test_depth_aov_is_converted_to_camera_z_on_a_tilted_plane(mp, mi):
     eu = np.cross(n_w, [0.0, 1.0, 0.0])
     eu /= np.linalg.norm(eu)
     ev = np.cross(n_w, eu)
-    quad = mp._quad(p0_w, eu, ev, 1.2, 50.0, {"type": "diffuse"})  # 2.4 m wide: misses the image sides
+    quad = shapes._quad(p0_w, eu, ev, 1.2, 50.0, {"type": "diffuse"})  # 2.4 m wide: misses the image sides
     scene = mi.load_dict(
-        {"type": "scene", "integrator": {"type": "path", "max_depth": 1}, "p": mp._to_mitsuba(mi, quad)}
+        {"type": "scene", "integrator": {"type": "path", "max_depth": 1}, "p": glue._to_mitsuba(mi, quad)}
     )
     z = mp.render_depth(mi, scene, w2c, K, H, W)
     v, u = np.mgrid[0:H, 0:W] + 0.5
@@ -195,4 +200,4 @@ def test_output_layout_reads_back(mp, tmp_path):
     assert torch.allclose(loaded.cameras.w2c.float(), inp.cameras.w2c, atol=1e-6)
     assert (loaded.images - inp.images).abs().max() <= 0.5 / 255 + 1e-6
     # complete: a second run with the same settings skips it
-    assert mp._complete(out, seed, 4, 24, 6) and not mp._complete(out, seed, 8, 24, 6)
+    assert generate._complete(out, seed, 4, 24, 6) and not generate._complete(out, seed, 8, 24, 6)
