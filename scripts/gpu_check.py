@@ -52,8 +52,9 @@ from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
 
+from voxeltto.core import parity  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the test scenes are reused, not copied
 
 GATING = ("PASS", "FAIL", "ERROR")  # statuses of parity checks; ERROR (an exception) counts as FAIL
 # a parity check's sections; the rest (device, timing) report only
@@ -195,8 +196,9 @@ def check_device(rep: Report, dev: torch.device) -> None:
 # 2. renderer: Triton kernels vs the PyTorch reference
 # --------------------------------------------------------------------------------------------------
 
-R_ATOL, R_RTOL, R_GRAD = 2e-5, 1e-4, 1e-4  # tests/test_render_triton.py
-V_ATOL, V_RTOL, V_GRAD = 1e-5, 1e-4, 2e-3
+# the tests' tolerances and scenes (voxeltto.core.parity), not copies
+R_ATOL, R_RTOL, R_GRAD = parity.TRITON_R.atol, parity.TRITON_R.rtol, parity.TRITON_R_GRAD
+V_ATOL, V_RTOL, V_GRAD = parity.TRITON_V.atol, parity.TRITON_V.rtol, parity.TRITON_V_GRAD
 NAMES = ["means", "quats", "scales", "opacities", "sh"]
 
 
@@ -275,8 +277,8 @@ def render_r_case(rep: Report, dev: torch.device, name: str, gs, cam) -> None:
 
 def render_termination(rep: Report, dev: torch.device) -> None:
     """The test's stack of nearly opaque Gaussians on one ray: the 1e-4 rule cuts both lists alike."""
-    from test_render_robust import camera
     from voxeltto.core import Gaussians
+    from voxeltto.core.parity import parity_camera as camera
     from voxeltto.render import render
 
     k = 6
@@ -332,12 +334,13 @@ def render_v_case(rep: Report, dev: torch.device, name: str, gs, cam, min_valid:
 
 def check_render(rep: Report, dev: torch.device, dry: bool) -> None:
     try:
-        from test_render_robust import camera, random_scene
         from voxeltto.core import Gaussians
+        from voxeltto.core.parity import parity_camera as camera
+        from voxeltto.core.parity import parity_scene as random_scene
         from voxeltto.render import triton_available
         from voxeltto.render import triton_r as tr
     except Exception as e:
-        rep.add("render", "imports (tests/test_render_robust.py needs the dev extras)",
+        rep.add("render", "imports (the renderer test scenes need the dev extras)",
                 f"{type(e).__name__}: {e}", "ERROR")
         return
     if not triton_available():
@@ -371,8 +374,8 @@ def check_render(rep: Report, dev: torch.device, dry: bool) -> None:
 # 3. sparse conv: spconv vs the torch backend
 # --------------------------------------------------------------------------------------------------
 
-SP_FWD, SP_BWD = 1e-5, 1e-4  # tests/test_sparse.py: assert_close(atol=rtol=1e-5) fwd, 1e-4 grads
-UNET_TOL = 1e-4  # max|d| / max|ref| per output / gradient group, fwd and bwd
+SP_FWD, SP_BWD = parity.SPARSE_FWD.atol, parity.SPARSE_BWD.atol  # atol = rtol, as the tests
+UNET_TOL = parity.UNET_REL  # max|d| / max|ref| per output / gradient group, fwd and bwd
 
 
 def _sp_backward(loss, dev: torch.device) -> None:
@@ -397,7 +400,7 @@ def sparse_layers(rep: Report, dev: torch.device, seed: int, impl: str, n: int, 
     elementwise: the test's assert_close tolerances (its sizes); else (larger sets, whose weight
     gradients sum tens of thousands of terms in another order) max|d| / max|ref| <= UNET_TOL.
     """
-    from test_sparse import _coords
+    from voxeltto.core.parity import sparse_coords as _coords
     from voxeltto.head.sparse import DownConv3d, SparseTensor, SubMConv3d, UpConv3d
     from voxeltto.head.sparse import torch_backend as tb
 
@@ -452,7 +455,7 @@ def sparse_layers(rep: Report, dev: torch.device, seed: int, impl: str, n: int, 
 
 def sparse_unet(rep: Report, dev: torch.device, n: int, extent: int) -> None:
     """A 3-level SparseUNet (the head's), every weight random (no identity blocks), both backends."""
-    from test_sparse import _coords
+    from voxeltto.core.parity import sparse_coords as _coords
     from voxeltto.head.config import UNetConfig
     from voxeltto.head.sparse import SparseTensor
     from voxeltto.head.unet import SparseUNet

@@ -7,30 +7,12 @@ import math
 import pytest
 import torch
 
-from voxeltto.core import Cameras, Gaussians, intrinsics_matrix, make_w2c, quat_to_rotmat
+from voxeltto.core import Gaussians
+from voxeltto.core.parity import parity_camera as camera
+from voxeltto.core.parity import parity_scene as random_scene
 from voxeltto.render import cpu_project, reference, render
 
 IMPLS = ["torch", "numba"]  # the reference and the compiled CPU kernels: every case holds for both
-
-
-def camera(n=1, h=20, w=24, dtype=torch.float32, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    K = intrinsics_matrix(*(torch.tensor(v) for v in (20.0, 22.0, 11.0, 10.5))).to(dtype)
-    Rs, ts = [torch.eye(3, dtype=dtype)], [torch.zeros(3, dtype=dtype)]
-    for _ in range(n - 1):
-        Rs.append(quat_to_rotmat(torch.tensor([1.0, 0, 0, 0]) + 0.1 * torch.randn(4, generator=g)).to(dtype))
-        ts.append((0.2 * torch.randn(3, generator=g)).to(dtype))
-    return Cameras(make_w2c(torch.stack(Rs), torch.stack(ts)), K.expand(n, 3, 3).clone(), h, w)
-
-
-def random_scene(n=40, seed=0, dtype=torch.float32, spread=1.5, zmin=1.0, zmax=6.0):
-    g = torch.Generator().manual_seed(seed)
-    means = torch.stack([spread * torch.randn(n, generator=g), spread * torch.randn(n, generator=g),
-                         zmin + (zmax - zmin) * torch.rand(n, generator=g)], -1)
-    return Gaussians(means.to(dtype), torch.randn(n, 4, generator=g).to(dtype),
-                     (0.05 + 0.4 * torch.rand(n, 3, generator=g)).to(dtype),
-                     (0.05 + 0.9 * torch.rand(n, generator=g)).to(dtype),
-                     (0.4 * torch.randn(n, 4, 3, generator=g)).to(dtype))
 
 
 def maps(out):

@@ -20,6 +20,7 @@ triton = pytest.importorskip("triton")
 
 from test_render_robust import camera, random_scene  # noqa: E402
 from voxeltto.core import Gaussians  # noqa: E402
+from voxeltto.core.parity import TRITON_R, TRITON_R_GRAD, TRITON_V, TRITON_V_GRAD  # noqa: E402
 from voxeltto.render import render  # noqa: E402
 from voxeltto.render import triton_r as _tr  # noqa: E402
 from voxeltto.render import triton_v as _tv  # noqa: E402
@@ -57,13 +58,13 @@ def test_triton_matches_reference_outputs_and_gradients(seed):
     a, b = outs["torch"], outs["triton"]
     assert a.alpha.max() > 0.5
     for k in ("rgb", "alpha", "depth_expected", "depth"):
-        assert torch.allclose(getattr(a, k), getattr(b, k), atol=2e-5, rtol=1e-4), k
+        assert torch.allclose(getattr(a, k), getattr(b, k), atol=TRITON_R.atol, rtol=TRITON_R.rtol), k
     assert torch.equal(a.n_contrib, b.n_contrib)
     for name, ga, gb in zip(["means", "quats", "scales", "opacities", "sh"], grads["torch"], grads["triton"]):
         scale = ga.abs().max()
         assert scale > 0, name
         diff = (ga - gb).abs().max()
-        assert diff <= 1e-4 * scale + 1e-6, f"{name}: {diff:.3e} of {scale:.3e}"
+        assert diff <= TRITON_R_GRAD * scale + 1e-6, f"{name}: {diff:.3e} of {scale:.3e}"
 
 
 @needs_backend
@@ -79,7 +80,7 @@ def test_triton_terminates_like_the_reference():
     solid = a.alpha > 0.999
     assert (a.n_contrib[solid] < k).any()  # termination happened somewhere
     assert torch.equal(a.n_contrib, b.n_contrib)
-    assert torch.allclose(a.rgb, b.rgb, atol=2e-5)
+    assert torch.allclose(a.rgb, b.rgb, atol=TRITON_R.atol)
 
 
 @needs_backend
@@ -98,10 +99,10 @@ def test_triton_v_median_matches_reference():
     (a, ga), (b, gb) = res["torch"], res["triton"]
     assert a.valid.sum() >= 20
     assert torch.equal(a.valid, b.valid)
-    assert torch.allclose(a.median_t, b.median_t, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(a.median_t, b.median_t, rtol=TRITON_V.rtol, atol=TRITON_V.atol)
     assert torch.allclose(a.rgb, b.rgb)
     for name, x, y in zip(["means", "quats", "scales", "opacities"], ga, gb):
         scale = x.abs().max()
         assert scale > 0, name
         diff = (x - y).abs().max()
-        assert diff <= 2e-3 * scale + 1e-6, f"{name}: {diff:.3e} of {scale:.3e}"
+        assert diff <= TRITON_V_GRAD * scale + 1e-6, f"{name}: {diff:.3e} of {scale:.3e}"

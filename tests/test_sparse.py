@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from voxeltto.core.parity import sparse_coords as _coords
 from voxeltto.head.sparse import (
     DownConv3d,
     SparseTensor,
@@ -18,14 +19,6 @@ from voxeltto.head.sparse import torch_backend as tb
 from voxeltto.head.sparse.modules import dense_reference
 
 needs_spconv = pytest.mark.skipif(not spconv_backend.available(), reason="spconv not installed")
-
-
-def _coords(n=300, extent=9, seed=0, batch=1):
-    g = torch.Generator().manual_seed(seed)
-    c = torch.randint(-extent // 2, extent - extent // 2, (n, 3), generator=g)
-    b = torch.randint(0, batch, (n, 1), generator=g)
-    c = torch.unique(torch.cat([b, c], 1), dim=0)
-    return c[torch.randperm(len(c), generator=g)]  # unsorted on purpose
 
 
 def _dense(feats, coords, lo, ext):
