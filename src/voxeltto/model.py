@@ -20,8 +20,10 @@ from torch import Tensor, nn
 
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.config import Config, register_preset
+from voxeltto.core.errors import WeightsError
 from voxeltto.core.gaussians import Gaussians
 from voxeltto.core.geometry import Sim3
+from voxeltto.core.state_dict import compare
 from voxeltto.head.config import HeadConfig
 from voxeltto.head.decoder import DecodedGaussians
 from voxeltto.head.head import VoxelHead
@@ -29,7 +31,9 @@ from voxeltto.head.lift import masked_depth
 from voxeltto.head.normalize import gaussians_to_user, normalize_cameras
 from voxeltto.head.voxelize import Voxels
 from voxeltto.tto.config import TTOConfig
+from voxeltto.tto.loop import align_to_user, prepare_lift
 from voxeltto.vfm import DA3Config, DA3Net, VFMOutput
+from voxeltto.vfm.checkpoint import read_safetensors, resolve_checkpoint
 from voxeltto.vfm.preprocess import imagenet_normalize, normalize_extrinsics
 
 __all__ = ["VoxelTTOConfig", "VoxelTTO", "VoxelTTOOutput"]
@@ -153,9 +157,6 @@ class VoxelTTO(nn.Module):
         DA3-GIANT checkpoints carry DA3's own GS head, which VoxelTTO replaces and does not build:
         those ``gs_head.*`` tensors are skipped; any other mismatch raises.
         """
-        from voxeltto.core.errors import WeightsError
-        from voxeltto.core.state_dict import compare
-        from voxeltto.vfm.checkpoint import read_safetensors, resolve_checkpoint
 
         weights, _ = resolve_checkpoint(source)
         sd = read_safetensors(weights)
@@ -227,7 +228,6 @@ class VoxelTTO(nn.Module):
 
     def _run_vfm_unposed_lift(self, images: Tensor, cameras: Cameras
                               ) -> tuple[VFMOutput, Cameras, Tensor, Sim3]:
-        from voxeltto.tto.loop import align_to_user, prepare_lift
 
         n = images.shape[0]
         if len(cameras) != n or (cameras.height, cameras.width) != tuple(images.shape[-2:]):

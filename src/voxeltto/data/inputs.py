@@ -32,6 +32,8 @@ from voxeltto.io.images import (
     load_depth_png,
     load_image,
     natural_key,
+    save_depth_png,
+    save_image,
     transform_K,
     transform_map,
 )
@@ -520,7 +522,6 @@ def load_cameras_file(path: str | Path) -> tuple[Cameras, list[str]]:
 def write_colmap_scene(views: Views, root: str | Path, *, binary: bool = True, ext: str = "png") -> Path:
     """Write ``views`` as ``root/images/*`` + ``root/sparse/0`` (PINHOLE), the layout COLMAP and
     3DGS use; returns ``root``. For tests and demos."""
-    from voxeltto.io.images import save_image
 
     root = Path(root)
     names = [f"{i:05d}.{ext}" for i in range(len(views))]
@@ -535,7 +536,6 @@ def write_colmap_scene(views: Views, root: str | Path, *, binary: bool = True, e
 def write_nerfstudio_scene(views: Views, root: str | Path, *, depth: bool = True) -> Path:
     """Write ``views`` as ``root/images/*.png`` + ``root/transforms.json`` (depth as 16-bit mm
     PNGs in ``root/depth`` when present); returns the transforms.json path."""
-    from voxeltto.io.images import save_depth_png, save_image
 
     root = Path(root)
     names = [f"images/frame_{i:05d}.png" for i in range(len(views))]

@@ -40,8 +40,13 @@ from voxeltto.core.errors import CheckpointError, ConfigError
 from voxeltto.io.atomic import atomic_write_text
 from voxeltto.io.outdir import claim_output_dir
 from voxeltto.pipeline import VoxelTTOBackend
+from voxeltto.train import latest_checkpoint
 
 from . import tables
+from .notes import depth_note
+from .options import model_overrides_for
+from .protocols import DEPTH_UNITS, parse_settings
+from .runner import run_eval
 
 __all__ = [
     "STUDIES",
@@ -134,7 +139,6 @@ def backend_from_checkpoint(cfg, checkpoint: str | Path, device: str = "cpu"):
 
 
 def _final_checkpoint(out_dir: Path) -> Path:
-    from voxeltto.train import latest_checkpoint
 
     ck = latest_checkpoint(out_dir / "checkpoints")
     if ck is None:
@@ -201,8 +205,6 @@ def run_ablation(
 
 def _evaluate_variant(v: Variant, cfg, ckpt: Path, eval_options, edir: Path, progress: bool) -> list[dict]:
     """Evaluate one variant's trained checkpoint into ``edir``; its aggregate rows."""
-    from .options import model_overrides_for
-    from .runner import run_eval
 
     # the evaluated model: the training's model plus, under the paper protocol, the paper's TTO
     # route and size (eval.options.model_overrides_for; training does not use them)
@@ -226,8 +228,6 @@ def _evaluate_variant(v: Variant, cfg, ckpt: Path, eval_options, edir: Path, pro
 
 
 def _ablation_md(study: str, rows: list[dict], eval_options, out: Path, variants: list[Variant]) -> str:
-    from .notes import depth_note
-    from .protocols import parse_settings
 
     o = eval_options
     return tables.markdown_tables(
@@ -245,7 +245,6 @@ def _safe(name: str) -> str:
 
 
 def _unit(dataset: str) -> str:
-    from .protocols import DEPTH_UNITS
 
     return DEPTH_UNITS.get(dataset, (1.0, "gt units"))[1]
 

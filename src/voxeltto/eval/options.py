@@ -11,6 +11,7 @@ from typing import Any, Literal
 from voxeltto import pipeline
 from voxeltto.core.config import Config
 from voxeltto.core.errors import ConfigError, InputNotFoundError
+from voxeltto.metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
 from voxeltto.render import RenderMode
 
 from .protocols import (
@@ -153,7 +154,6 @@ def load_lpips(enabled: bool = True, weights: str | None = None, device: str = "
     """(LPIPS-VGG network or None, reason it is unavailable or None)."""
     if not enabled:
         return None, "disabled with --no-lpips"
-    from voxeltto.metrics.lpips import LPIPSWeightsMissing, load_lpips_vgg
 
     try:
         return load_lpips_vgg(weights=weights, device=device), None

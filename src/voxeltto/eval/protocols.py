@@ -56,7 +56,10 @@ from voxeltto.core.config import Config
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import Sim3
 from voxeltto.data.views import Views
+from voxeltto.metrics import align_poses, depth_metrics, pose_errors, rgb_metrics, valid_depth_mask
+from voxeltto.pipeline import render_views
 from voxeltto.render import RENDER_MODES, RenderMode
+from voxeltto.tto.config import PAPER_CHOICES
 
 __all__ = [
     "PROTOCOLS",
@@ -121,7 +124,6 @@ TNT_DEPTH_NOTE = (
 
 def paper_overrides() -> list[str]:
     """:data:`voxeltto.tto.config.PAPER_CHOICES` as dotted model overrides (``tto.<field>=<value>``)."""
-    from voxeltto.tto.config import PAPER_CHOICES
 
     def text(v: object) -> str:
         return ("true" if v else "false") if isinstance(v, bool) else str(v)
@@ -131,7 +133,6 @@ def paper_overrides() -> list[str]:
 
 def paper_mismatches(tto_cfg) -> dict[str, tuple[object, object]]:
     """{field: (value, paper's value)} where a TTOConfig differs from PAPER_CHOICES."""
-    from voxeltto.tto.config import PAPER_CHOICES
 
     return {k: (getattr(tto_cfg, k), v) for k, v in PAPER_CHOICES.items() if getattr(tto_cfg, k) != v}
 
@@ -415,7 +416,6 @@ def reconstruct_setting(
 
 def _own_pose_errors(pred, context: Views) -> dict:
     """The pose errors of the cameras the model itself predicted, each set in its first camera's frame."""
-    from voxeltto.metrics import pose_errors
 
     cams = pred.pose_cameras if pred.pose_cameras is not None else pred.cameras
     return pose_errors(cams.to("cpu", torch.float64), context.cameras.to(dtype=torch.float64),
@@ -449,7 +449,6 @@ def _with_tto(backend, context: Views, setting: Setting, progress: bool, t0: flo
 def _without_tto(backend, context: Views, depth_scale: str, align: str, t0: float):
     """The model alone, its frame aligned to the context cameras by ``align`` (first camera with
     fewer than 3 views)."""
-    from voxeltto.metrics import align_poses, pose_errors
 
     pred = backend.predict(context.images.to(backend.device))
     _sync()
@@ -471,7 +470,6 @@ def _depth_into(out: dict, per_view: dict, rdepth: Tensor, views: Views, depth_s
                 cfg: ProtocolConfig) -> None:
     """The depth metrics and coverage against ``views.depths`` into ``out`` (means) and ``per_view``
     (nothing when no ground-truth pixel is valid)."""
-    from voxeltto.metrics import depth_metrics, valid_depth_mask
 
     gd = views.depths.float().cpu()
     valid = valid_depth_mask(gd, views.masks, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
@@ -504,7 +502,6 @@ def protocol_metrics(
     Returns per-view lists under ``per_view`` and means at the top: psnr, ssim, lpips (None when
     no LPIPS network), and with ground-truth depth rmse, abs_rel, delta_*, coverage, depth_scale.
     """
-    from voxeltto.metrics import rgb_metrics
 
     cfg = cfg or ProtocolConfig()
     gt = views.images.float().cpu()
@@ -551,7 +548,6 @@ def evaluate_scene(
     ``surface``: optional callable (depth (N, H, W) in ground-truth units, alpha (N, H, W), views)
     -> dict, e.g. :class:`voxeltto.eval.surface.DTUSurface`; its result goes under each protocol's
     ``surface`` and its ``chamfer_*`` values next to the image metrics."""
-    from voxeltto.pipeline import render_views
 
     rec = reconstruct_setting(backend, context, setting, progress=progress, depth_scale=cfg.depth_scale,
                               align=cfg.no_tto_align)

@@ -33,6 +33,8 @@ from torch import Tensor
 from voxeltto.core import Cameras
 from voxeltto.core.config import Config
 from voxeltto.core.errors import ConfigError, InputError
+from voxeltto.data.datasets.dtu import DTUEvaluation
+from voxeltto.metrics.chamfer import depth_to_points, dtu_chamfer, load_dtu_mask
 
 __all__ = [
     "SURFACE_KEYS",
@@ -81,7 +83,6 @@ def dtu_scan_id(scene: str) -> int:
 def find_dtu_eval_root(dataset_root: str | Path, explicit: str | Path | None = None) -> Path:
     """The "MVS Data" folder of the DTU evaluation data (see the module docstring). Raises
     ``ValueError`` saying where it looked when there is none."""
-    from voxeltto.data.datasets.dtu import DTUEvaluation
 
     cands = [Path(explicit)] if explicit is not None else [Path(dataset_root), Path(dataset_root).parent]
     for c in cands:
@@ -108,7 +109,6 @@ def fuse_rendered_depth(
     depth: (N, H, W) camera z (0 = no depth); alpha: (N, H, W) rendered alpha; cameras: the N
     cameras the depth was rendered at; masks: optional (N, H, W) bool (True = fuse).
     """
-    from voxeltto.metrics.chamfer import depth_to_points
 
     n, h, w = depth.shape
     if alpha.shape != depth.shape:
@@ -184,8 +184,6 @@ class DTUSurface:
 
     @classmethod
     def load(cls, eval_root: str | Path, scan: int, cfg: SurfaceConfig | None = None) -> DTUSurface:
-        from voxeltto.data.datasets.dtu import DTUEvaluation
-        from voxeltto.metrics.chamfer import load_dtu_mask
 
         ev = DTUEvaluation(eval_root)
         data = ev.load(scan)  # STL points (and a check of every file)
@@ -201,7 +199,6 @@ class DTUSurface:
         }
 
     def __call__(self, depth: Tensor, alpha: Tensor, views) -> dict:
-        from voxeltto.metrics.chamfer import dtu_chamfer
 
         cfg = self.cfg
         masks = views.masks if cfg.use_masks else None

@@ -27,6 +27,7 @@ from torch import Tensor
 from voxeltto.core.errors import InputError
 
 from ..core.gaussians import Gaussians
+from ..core.sh import sh_to_rgb
 from .atomic import atomic_write_bytes
 
 __all__ = ["glb_points_bytes", "write_glb_points", "write_glb_gaussians", "read_glb_points"]
@@ -112,7 +113,6 @@ def write_glb_gaussians(path: str | Path, gaussians: Gaussians, *, min_opacity: 
                         opencv_to_gltf: bool = True) -> Path:
     """Gaussian means as points coloured by their DC colour (alpha = opacity); Gaussians with
     opacity below ``min_opacity`` are left out."""
-    from ..core.sh import sh_to_rgb
 
     g = gaussians.detach()
     keep = g.opacities >= min_opacity

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from voxeltto.core.geometry import backproject_depth
+
 __all__ = ["DTUMask", "chamfer_distance", "dtu_chamfer", "load_dtu_mask", "nearest_distances",
            "radius_downsample", "depth_to_points"]
 
@@ -189,7 +191,6 @@ def depth_to_points(depth: Tensor, K: Tensor, w2c: Tensor, mask: Tensor | None =
     with depth <= 0 or non-finite are always dropped); colors: optional (N, 3, H, W).
     Returns points (P, 3) and colours (P, 3) (or None).
     """
-    from voxeltto.core.geometry import backproject_depth
 
     pts = backproject_depth(depth, K, w2c)
     keep = torch.isfinite(depth) & (depth > 0)

@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from torch.nn.utils import skip_init
 
 from voxeltto.core.errors import WeightsError
+from voxeltto.io.atomic import atomic_path
 
 __all__ = ["LPIPSVGG", "LPIPSWeightsMissing", "load_lpips_vgg", "lpips_vgg", "VGG16_URL", "LPIPS_VGG_LIN_URL",
            "VGG_CHANNELS", "TV_CONV_INDICES"]
@@ -209,7 +210,6 @@ class LPIPSVGG(nn.Module):
         atomically."""
         from safetensors.torch import save_file
 
-        from voxeltto.io.atomic import atomic_path
 
         path = Path(path)
         with atomic_path(path) as tmp:

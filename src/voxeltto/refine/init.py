@@ -14,6 +14,7 @@ from torch import Tensor
 
 from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.sh import rgb_to_sh
+from voxeltto.render import render
 
 __all__ = ["gaussians_from_points", "knn_rms_distance", "random_points", "recolor_from_views"]
 
@@ -65,7 +66,6 @@ def recolor_from_views(g: Gaussians, images: Tensor, cameras: Cameras, *, mode: 
     (camera z within ``tolerance`` of the scene's own rendered depth there: not occluded); the DC
     band set to that colour and the higher bands zeroed (a view-independent start). Gaussians that
     no view sees keep their SH. Returns (Gaussians, (N,) views that saw each)."""
-    from voxeltto.render import render
 
     n = len(g)
     acc = torch.zeros(n, 3, dtype=torch.float64)

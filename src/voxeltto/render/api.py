@@ -12,6 +12,7 @@ from torch import Tensor
 from ..core.cameras import Cameras
 from ..core.errors import VoxelTTOWarning
 from ..core.gaussians import Gaussians
+from . import cpu
 from .project import prepare_view
 from .reference import ReferenceOptions, rasterize_r, rasterize_v
 
@@ -73,7 +74,6 @@ def triton_available() -> bool:
 
 def compiled_cpu_available() -> bool:
     """True when the numba CPU kernels import (``impl="numba"``; what ``auto`` picks on the CPU)."""
-    from . import cpu
 
     return cpu.AVAILABLE
 

@@ -28,9 +28,15 @@ from pathlib import Path
 import torch
 
 from voxeltto.core.errors import UserError
+from voxeltto.data import procedural_views  # noqa: F401 (fail early if missing)
+from voxeltto.data.datasets import DATASETS, get_dataset
+from voxeltto.data.procedural import STYLES
+from voxeltto.data.sampling import ClipSampler
+from voxeltto.data.sampling import ClipSource as DataSource
 from voxeltto.data.views import Views
 
 from .config import ConfigError, DataConfig, DatasetSpec
+from .toy import toy_views
 
 __all__ = ["ClipRef", "ClipSource", "build_sources", "clip_plan", "val_plan", "VAL_SEED_OFFSET"]
 
@@ -59,7 +65,6 @@ class ToySource(ClipSource):
     name = "toy"
 
     def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
-        from .toy import toy_views
 
         return toy_views(seed, n_frames, height, width)
 
@@ -68,8 +73,6 @@ class ProceduralSource(ClipSource):
     name = "procedural"
 
     def __init__(self, cache_dir: str | None = None, scenes: list[str] | None = None, style: str = "flat"):
-        from voxeltto.data import procedural_views  # noqa: F401 (fail early if missing)
-        from voxeltto.data.procedural import STYLES
 
         if style not in STYLES:
             raise ConfigError(f"procedural style {style!r}: expected one of {list(STYLES)}")
@@ -82,7 +85,6 @@ class ProceduralSource(ClipSource):
             raise ConfigError(f"procedural scenes {bad}: expected a subset of {list(_SCENE_KINDS)}")
 
     def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
-        from voxeltto.data import procedural_views
 
         kind = self.scenes[seed % len(self.scenes)]
         return procedural_views(seed, n_frames, height, width, kind=kind, trajectory="video",
@@ -141,7 +143,6 @@ def _dataset_reader_source(spec: DatasetSpec, i: int) -> ClipSource:
     """A dataset registered in :mod:`voxeltto.data.datasets` (dl3dv, scannetpp, arkitscenes, ...),
     sampled with :class:`voxeltto.data.sampling.ClipSampler` (its per-dataset frame-gap rules, a
     centred crop to the training size)."""
-    from voxeltto.data.datasets import DATASETS, get_dataset
 
     if spec.kind not in DATASETS:
         raise ConfigError(f"data.datasets[{i}]: unknown dataset kind {spec.kind!r}; readers: "
@@ -165,8 +166,6 @@ class ReaderSource(ClipSource):
         self._samplers: dict[tuple[int, int, int], object] = {}
 
     def clip(self, seed: int, n_frames: int, height: int, width: int) -> Views:
-        from voxeltto.data.sampling import ClipSampler
-        from voxeltto.data.sampling import ClipSource as DataSource
 
         key = (n_frames, height, width)
         if key not in self._samplers:

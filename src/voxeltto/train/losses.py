@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from voxeltto.metrics.image import ssim_loss
+
 from .config import LossConfig
 
 __all__ = ["TrainPrediction", "masked_l1", "align_depth", "head_loss"]
@@ -113,7 +115,6 @@ def head_loss(pred: TrainPrediction, images: Tensor, gt_depth: Tensor | None, cf
     images: (N, 3, H, W) in [0, 1]; gt_depth: (N, H, W) camera z with 0 = missing, or None
     (then the depth term is 0). Computed in float32 when the model ran in bf16/fp16.
     """
-    from voxeltto.metrics.image import ssim_loss
 
     def f32(x: Tensor) -> Tensor:  # bf16/fp16 outputs of autocast -> float32; float64 stays (gradcheck)
         return x if x.dtype in (torch.float32, torch.float64) else x.float()

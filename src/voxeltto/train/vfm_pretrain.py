@@ -31,6 +31,9 @@ from voxeltto.core.cameras import Cameras
 from voxeltto.core.errors import InputError
 from voxeltto.core.geometry import normalize_to_first_camera
 from voxeltto.data.views import Views
+from voxeltto.model import VoxelTTOConfig
+from voxeltto.vfm import DA3Config, DA3Net
+from voxeltto.vfm.preprocess import imagenet_normalize
 
 from .config import ConfigError, ModelSpec, VFMLossConfig
 
@@ -40,8 +43,6 @@ SMALL_VFM_PRESETS = ("tiny", "da3-small")
 
 
 def _vfm_config(name: str):
-    from voxeltto.model import VoxelTTOConfig
-    from voxeltto.vfm import DA3Config
 
     if name not in SMALL_VFM_PRESETS:
         raise ConfigError(f"VFM mode trains small presets only {SMALL_VFM_PRESETS}, got {name!r}; the paper "
@@ -119,7 +120,6 @@ class VFMTask(nn.Module):
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, loss: VFMLossConfig) -> VFMTask:
-        from voxeltto.vfm import DA3Net
 
         cfg = _vfm_config(spec.preset)
         if spec.overrides:  # e.g. ["embed_dim=64", "num_heads=4"]: a resized VFM of the same design
@@ -133,7 +133,6 @@ class VFMTask(nn.Module):
         self.vfm.set_gradient_checkpointing(on)
 
     def forward(self, views: Views) -> tuple[Tensor, dict[str, Tensor]]:
-        from voxeltto.vfm.preprocess import imagenet_normalize
 
         ps = self.vfm.cfg.patch_size if hasattr(self.vfm, "cfg") else 14
         if views.height % ps or views.width % ps:

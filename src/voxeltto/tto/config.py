@@ -6,7 +6,8 @@ import typing
 from dataclasses import dataclass
 from typing import Literal
 
-from voxeltto.core.config import Config, register_preset
+from voxeltto.core.config import Config, ConfigError, register_preset
+from voxeltto.vfm.lora import lora_block_ids
 
 __all__ = ["TTOConfig", "PAPER_CHOICES"]
 
@@ -87,7 +88,6 @@ class TTOConfig(Config):
     free_space_views: int = 1  # dropped when in front in at least this many other views
 
     def __post_init__(self) -> None:
-        from voxeltto.core.config import ConfigError
 
         hints = typing.get_type_hints(type(self))
         for name in ("lora_layers", "trans_target", "intrinsics_units"):
@@ -129,7 +129,6 @@ class TTOConfig(Config):
     def adapted_blocks(self, vfm_cfg) -> list[int]:
         """0-based indices of the blocks TTO adapts in a VFM of config ``vfm_cfg`` (a DA3Config):
         ``blocks`` when set, else the ``lora_layers`` placement (:func:`voxeltto.vfm.lora.lora_block_ids`)."""
-        from voxeltto.vfm.lora import lora_block_ids
 
         if self.blocks is not None:
             return list(self.blocks)

@@ -23,6 +23,7 @@ from torch import Tensor
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import Sim3
 from voxeltto.head.lift import masked_depth
+from voxeltto.head.normalize import gaussians_to_user
 from voxeltto.vfm.lora import (
     LoRAAdapters,
     add_lora,
@@ -38,6 +39,7 @@ from .adam import Adam, cosine_lr
 from .align import first_camera_frame, pose_errors, to_homogeneous
 from .config import TTOConfig
 from .losses import tto_loss
+from .scale import fit_depth_scale, fit_view_scales
 
 __all__ = ["TTOResult", "run_tto", "gaussians_after_tto", "pred_to_user_sim", "align_to_user", "optimize",
            "prepare_lift", "head_frame", "prepare_lift_over"]
@@ -105,7 +107,6 @@ def prepare_lift(res: TTOResult, images: Tensor, gt: Cameras | None, cfg: TTOCon
     scale_fitted: the depth is already at its fitted scale (the report of that fit, e.g. one fit
     per window of a long sequence, :mod:`voxeltto.pipeline.windows`): the common factor is not
     fitted again; the per-view factors and the rest follow as usual."""
-    from .scale import fit_depth_scale, fit_view_scales
 
     if mask is not None:
         res.depth_user = masked_depth(res.depth_user, mask)
@@ -332,7 +333,6 @@ def gaussians_after_tto(model, images: Tensor, res: TTOResult):
     (:meth:`TTOResult.lift_inputs`) are mapped there, and the Gaussians are mapped back to the
     user's units.
     """
-    from voxeltto.head.normalize import gaussians_to_user
 
     cams_h, depth_h = res.head_inputs()
     feats = [p[0] for p, _ in res.output.feats]

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .align import first_camera_frame
+from .config import TTOConfig
 
 __all__ = ["rotation_loss", "rotation_angle_loss", "translation_loss", "camera_translations",
            "intrinsics_loss", "tto_loss"]
@@ -80,7 +81,6 @@ def tto_loss(pred_w2c: Tensor, pred_K: Tensor, gt_w2c: Tensor, gt_K: Tensor | No
 
     Returns (L_TTO, {"loss", "rot", "trans", "K"} as floats). ``cfg``: a TTOConfig (defaults if None).
     """
-    from .config import TTOConfig
 
     cfg = cfg or TTOConfig()
     if pred_w2c.shape[0] != gt_w2c.shape[0]:

@@ -26,6 +26,7 @@ from voxeltto.core.errors import ConfigError, WeightsError
 from voxeltto.core.state_dict import StateDictReport, compare
 
 from .config import HUB_IDS, DA3Config
+from .net import DA3Net
 
 __all__ = ["LoadReport", "WeightsError", "load_state_dict_file", "load_da3", "read_safetensors",
            "resolve_checkpoint"]
@@ -156,7 +157,6 @@ def resolve_checkpoint(source: str | Path,
 def load_da3(source: str | Path, cfg: DA3Config | str | None = None, *, strict: bool = True,
              dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu"):
     """Build a :class:`~voxeltto.vfm.DA3Net` and load a checkpoint into it (eval mode, frozen)."""
-    from .net import DA3Net
 
     weights, found_cfg = resolve_checkpoint(source)
     if isinstance(cfg, str):

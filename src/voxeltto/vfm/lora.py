@@ -27,6 +27,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from voxeltto.io.atomic import atomic_write_bytes
+
 __all__ = ["LoRAQKV", "LoRAAdapters", "add_lora", "remove_lora", "get_adapters", "enable_lora",
            "disable_lora", "reset_lora", "save_adapters", "load_adapters", "lora_param_count",
            "count_lora_params_for", "frozen_prefix", "forward_from_prefix", "gradient_probe",
@@ -219,7 +221,6 @@ def save_adapters(net_or_adapters, path: str | Path) -> None:
     """Adapters only, as safetensors (atomic write), with rank/alpha/blocks in the metadata."""
     from safetensors.torch import save
 
-    from voxeltto.io.atomic import atomic_write_bytes
 
     a = net_or_adapters if isinstance(net_or_adapters, LoRAAdapters) else _require(net_or_adapters)
     tensors = {k: v.detach().float().cpu().contiguous() for k, v in a.state_dict().items()}

@@ -21,6 +21,7 @@ import torch
 from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import InputError
 from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.ply import write_ply
 
 from .page import BUNDLE_NAME, bundle_js, viewer_page
 
@@ -62,7 +63,6 @@ def scene_bytes(g: Gaussians, fmt: str = "ply") -> bytes:
         return gaussians_to_spz_bytes(g)
     if fmt != "ply":
         raise InputError(f"viewer scene format must be one of {VIEWER_FORMATS}, got {fmt!r}")
-    from voxeltto.io.ply import write_ply
 
     with tempfile.TemporaryDirectory(prefix="voxeltto-view-") as d:
         return write_ply(Path(d) / "scene.ply", g).read_bytes()

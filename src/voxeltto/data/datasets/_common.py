@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from voxeltto.core.errors import InputError, InputNotFoundError
+from voxeltto.core.geometry import rotmat_to_quat
 from voxeltto.io.atomic import atomic_path
 from voxeltto.io.jsonfile import read_json, write_json
 from voxeltto.io.poses import rigid_pose_4x4
@@ -50,7 +51,6 @@ def rodrigues(r: np.ndarray) -> np.ndarray:
 
 def rotation_log(R: np.ndarray) -> np.ndarray:
     """Angle-axis vector (3,) of a rotation matrix (inverse of :func:`rodrigues`)."""
-    from voxeltto.core.geometry import rotmat_to_quat
 
     q = rotmat_to_quat(torch.from_numpy(np.asarray(R, dtype=np.float64))).numpy()
     w, v = q[0], q[1:]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from voxeltto.core.errors import InputError
 from voxeltto.io.images import save_image
-from voxeltto.io.nerfstudio import write_transforms
+from voxeltto.io.nerfstudio import read_transforms, write_transforms
 
 from ..inputs import load_nerfstudio_views
 from ..views import Views
@@ -71,7 +71,6 @@ class DL3DV(SceneDataset):
         raise InputError(f"dl3dv: {d} has none of the image folders {self.image_folders}")
 
     def frames(self, scene: str) -> list[str]:
-        from voxeltto.io.nerfstudio import read_transforms
 
         if scene not in self._frames:
             d = self._dir(scene)

@@ -14,6 +14,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from voxeltto.core import Cameras
+from voxeltto.data.views import Views
+from voxeltto.io.atomic import atomic_write_text
+from voxeltto.io.cameras_json import write_cameras_json
+from voxeltto.io.images import save_image
 from voxeltto.metrics import psnr
 
 from .cameras import look_at, make_cameras
@@ -68,10 +73,6 @@ def render_scene(
     ``views.safetensors``, so a folder with one is complete."""
     import torch
 
-    from voxeltto.core import Cameras
-    from voxeltto.data.views import Views
-    from voxeltto.io.cameras_json import write_cameras_json
-    from voxeltto.io.images import save_image
 
     mi = setup_mitsuba(threads)
     out_dir = Path(out_dir)
@@ -322,7 +323,6 @@ def main(argv: list[str] | None = None, description: str | None = None) -> int:
         p.error("need --views >= 2, --res >= 8, --spp >= 1, --per-kind >= 1")
     out = Path(a.out)
     t0 = time.perf_counter()
-    from voxeltto.io.atomic import atomic_write_text
 
     index_path = out / "index.json"
     index = json.loads(index_path.read_text()) if index_path.is_file() else {}
