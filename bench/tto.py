@@ -25,8 +25,9 @@ from _common import PeakMem, ensure_exact_rss  # noqa: E402
 from vfm import _sync  # noqa: E402
 from voxeltto.core.cameras import Cameras, intrinsics_matrix  # noqa: E402
 from voxeltto.core.geometry import make_w2c, quat_to_rotmat  # noqa: E402
-from voxeltto.tto import TTOConfig, tto_loss  # noqa: E402
+from voxeltto.tto import TTOConfig  # noqa: E402
 from voxeltto.tto.align import to_homogeneous  # noqa: E402
+from voxeltto.tto.losses import tto_loss  # noqa: E402
 from voxeltto.vfm import DA3Config, DA3Net  # noqa: E402
 from voxeltto.vfm.lora import add_lora, frozen_prefix  # noqa: E402
 

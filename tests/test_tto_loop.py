@@ -12,7 +12,8 @@ import torch
 from test_vfm_units import random_net
 from voxeltto.core.cameras import Cameras, intrinsics_matrix
 from voxeltto.core.geometry import Sim3, backproject_depth, make_w2c, quat_to_rotmat
-from voxeltto.tto import TTOConfig, align_to_user, run_tto
+from voxeltto.tto import TTOConfig, run_tto
+from voxeltto.tto.loop import align_to_user
 from voxeltto.vfm.lora import disable_lora, enable_lora
 from voxeltto.vfm.net import VFMOutput
 
@@ -158,7 +159,7 @@ def test_held_back_camera_renders_the_scene_in_place():
 
     from voxeltto.model import VoxelTTO
     from voxeltto.render import render
-    from voxeltto.tto import gaussians_after_tto
+    from voxeltto.tto.loop import gaussians_after_tto
     from voxeltto.vfm.preprocess import imagenet_normalize
 
     torch.manual_seed(0)
@@ -198,7 +199,7 @@ def test_held_back_camera_renders_the_scene_in_place():
 
 def test_optimize_with_the_assembled_model():
     from voxeltto.model import VoxelTTO
-    from voxeltto.tto import optimize
+    from voxeltto.tto.loop import optimize
 
     model = VoxelTTO.from_preset("tiny").eval()
     cams = orbit(3)

@@ -9,7 +9,9 @@ import torch
 
 from voxeltto.core.cameras import intrinsics_matrix
 from voxeltto.core.geometry import Sim3, make_w2c, quat_to_rotmat
-from voxeltto.tto import TTOConfig, first_camera_frame, pose_errors, rotation_loss, tto_loss
+from voxeltto.tto import TTOConfig
+from voxeltto.tto.align import first_camera_frame, pose_errors
+from voxeltto.tto.losses import rotation_loss, tto_loss
 
 
 def cams(m=5, seed=0, dtype=torch.float64):

@@ -13,9 +13,9 @@ from test_tto_loop import images, orbit, tto_net
 from voxeltto.core.cameras import intrinsics_matrix
 from voxeltto.core.config import ConfigError
 from voxeltto.core.geometry import Sim3, make_w2c, quat_to_rotmat
-from voxeltto.tto import TTOConfig, run_tto, tto_loss
+from voxeltto.tto import TTOConfig, run_tto
 from voxeltto.tto.config import PAPER_CHOICES
-from voxeltto.tto.losses import intrinsics_loss, rotation_loss
+from voxeltto.tto.losses import intrinsics_loss, rotation_loss, tto_loss
 from voxeltto.vfm.config import DA3Config
 from voxeltto.vfm.lora import count_lora_params_for, lora_block_ids
 

@@ -58,6 +58,13 @@ __all__ = [
 ]
 
 
+def _posed_meta(source: str, skipped, paths, **extra) -> dict:
+    """``Views.meta`` of views read with a camera file: where from, what was skipped, the image
+    paths, and the format's own keys."""
+    return {"source": source, **extra, "has_cameras": True, "skipped": skipped,
+            "paths": [str(f) for f in paths]}
+
+
 def placeholder_cameras(n: int, height: int, width: int, hfov_deg: float = 60.0) -> Cameras:
     f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
     K = torch.tensor([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]]).expand(n, 3, 3).clone()
@@ -226,13 +233,7 @@ def load_colmap_views(
         Ks.append(K)
         R = quat_to_rotmat(torch.from_numpy(im.qvec))
         w2cs.append(make_w2c(R, torch.from_numpy(im.tvec)))
-    meta = {
-        "source": "colmap",
-        "model_dir": str(model_dir),
-        "has_cameras": True,
-        "skipped": skipped,
-        "paths": [str(f) for _, f in pairs],
-    }
+    meta = _posed_meta("colmap", skipped, [f for _, f in pairs], model_dir=str(model_dir))
     return assemble_views(
         imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=size_policy, size=size, meta=meta
     )
@@ -314,14 +315,8 @@ def load_nerfstudio_views(
                 raise InputError(f"{fr.depth_path}: depth is {tuple(d.shape)} but its image is {(h, w)}")
         depths.append(d)
         names.append(f.name)
-    meta = {
-        "source": "nerfstudio",
-        "transforms": str(transforms),
-        "has_cameras": True,
-        "skipped": skipped,
-        "paths": [str(f) for _, f in sel],
-        "top": {k: v for k, v in top.items() if isinstance(v, str | int | float)},
-    }
+    meta = {**_posed_meta("nerfstudio", skipped, [f for _, f in sel], transforms=str(transforms)),
+            "top": {k: v for k, v in top.items() if isinstance(v, str | int | float)}}
     has_d = any(d is not None for d in depths)
     return assemble_views(
         imgs, Ks, w2cs, names, depths=depths if has_d else None, size_policy=size_policy, size=size, meta=meta
@@ -443,12 +438,7 @@ def load_cameras_json_views(images: str | Path | list, path: str | Path, *, skip
             _scaled_K(cams.K[i].double().numpy(), (cams.height, cams.width), tuple(img.shape[-2:]), str(f))
         )
         w2cs.append(cams.w2c[i].double())
-    meta = {
-        "source": "cameras_json",
-        "has_cameras": True,
-        "skipped": skipped,
-        "paths": [str(f) for _, f in pairs],
-    }
+    meta = _posed_meta("cameras_json", skipped, [f for _, f in pairs])
     return assemble_views(
         imgs, Ks, w2cs, [n for n, _ in pairs], size_policy=size_policy, size=size, meta=meta
     )

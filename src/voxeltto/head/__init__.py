@@ -1,4 +1,7 @@
-"""Voxel-aligned Gaussian head: feature DPT, lift, voxelize, sparse U-Net, self-splitting decoder."""
+"""Voxel-aligned Gaussian head: feature DPT, lift, voxelize, sparse U-Net, self-splitting decoder.
+
+The spatial tiling of large grids (the U-Net and decoder run tile by tile) is
+:mod:`voxeltto.head.tiling`."""
 
 from .config import DecoderConfig, FeatureDPTConfig, HeadConfig, UNetConfig, VoxelConfig
 from .decoder import DecodedGaussians, SelfSplittingDecoder
@@ -6,15 +9,6 @@ from .feature_dpt import FeatureDPT
 from .head import HeadOutput, VoxelHead
 from .lift import PointCloud, confidence_to_weight, lift_points
 from .normalize import gaussians_to_user, normalize_cameras, transform_gaussians
-from .tiling import (
-    decode_chunked,
-    plan_tile_size,
-    refine_decode_tiled,
-    refine_tiled,
-    run_tiled,
-    run_unet_tiled,
-    unet_halo,
-)
 from .unet import SparseUNet
 from .voxelize import VoxelAccumulator, Voxels, lift_and_voxelize, voxelize
 
@@ -23,6 +17,4 @@ __all__ = [
     "PointCloud", "SelfSplittingDecoder", "SparseUNet", "UNetConfig", "VoxelAccumulator", "VoxelConfig",
     "VoxelHead", "Voxels", "confidence_to_weight", "gaussians_to_user", "lift_and_voxelize", "lift_points",
     "normalize_cameras", "transform_gaussians", "voxelize",
-    "decode_chunked", "plan_tile_size", "refine_decode_tiled", "refine_tiled", "run_tiled", "run_unet_tiled",
-    "unet_halo",
 ]

@@ -14,23 +14,14 @@ reconstruction), :mod:`.backend` (the :class:`Backend` protocol and the real mod
 """
 
 from .backend import Backend, Prediction, VoxelTTOBackend, load_backend
+from .options import ReconstructOptions, check_device
 from .outputs import check_scene_dir, load_scene, unique_stems, view_stem, write_outputs, write_reconstruction
-from .run import (
-    Reconstruction,
-    ReconstructOptions,
-    StageTimer,
-    check_device,
-    check_intrinsics,
-    evaluate_views,
-    fit_size,
-    fit_views,
-    reconstruct,
-    render_views,
-    select_views,
-)
+from .run import check_intrinsics, reconstruct, select_views
+from .scene import Reconstruction, evaluate_views, render_views
+from .sizing import fit_size, fit_views
 
 __all__ = [
-    "Backend", "Prediction", "ReconstructOptions", "Reconstruction", "StageTimer", "VoxelTTOBackend",
+    "Backend", "Prediction", "ReconstructOptions", "Reconstruction", "VoxelTTOBackend",
     "check_device", "check_intrinsics", "check_scene_dir", "evaluate_views", "fit_size", "fit_views",
     "load_backend", "load_scene", "reconstruct", "render_views", "select_views", "unique_stems", "view_stem",
     "write_outputs", "write_reconstruction",

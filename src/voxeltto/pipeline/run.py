@@ -35,18 +35,16 @@ from voxeltto.core.errors import InputError
 from voxeltto.core.timing import StageTimer
 from voxeltto.data.views import Views
 
-from .backend import Backend, Prediction, load_backend, say
-from .options import ReconstructOptions, check_device
+from .backend import Backend, load_backend, say
+from .options import ReconstructOptions
 from .refinement import refine_reconstruction
 from .routes import ROUTE_RUNS, RouteInput, RouteResult, choose_route
 from .scene import Reconstruction, evaluate_views, input_metrics, render_views
-from .sizing import fit_size, fit_views
+from .sizing import fit_views
 from .summary import run_summary
 
 __all__ = [
-    "Backend", "Prediction", "Reconstruction", "ReconstructOptions", "StageTimer", "check_device",
-    "check_intrinsics", "evaluate_views", "fit_size", "fit_views", "prepare_views", "reconstruct",
-    "render_views", "select_views", "split_holdout",
+    "check_intrinsics", "prepare_views", "reconstruct", "select_views", "split_holdout",
 ]
 
 

@@ -10,17 +10,8 @@ LoRA in :mod:`voxeltto.vfm.lora`; inputs in :mod:`voxeltto.vfm.preprocess`.
 
 from .checkpoint import load_da3, load_state_dict_file
 from .config import HUB_IDS, DA3Config
-from .dpt_blocks import (
-    FusionBlock,
-    ResidualConvUnit,
-    make_projections,
-    make_resizers,
-    make_scratch,
-    uv_pos_embed,
-)
 from .net import DA3Net, VFMOutput
 
 __all__ = [
     "DA3Config", "DA3Net", "VFMOutput", "HUB_IDS", "load_da3", "load_state_dict_file",
-    "FusionBlock", "ResidualConvUnit", "make_projections", "make_resizers", "make_scratch", "uv_pos_embed",
 ]
