@@ -43,11 +43,13 @@ __all__ = ["VoxelTTOConfig", "VoxelTTO", "VoxelTTOOutput"]
 class VoxelTTOConfig(Config):
     vfm: DA3Config = field(default_factory=DA3Config)
     head: HeadConfig = field(default_factory=HeadConfig)
-    ref_view_strategy: str = "first"  # the predicted world frame is input view 0
-    tto: TTOConfig = field(default_factory=TTOConfig)  # the preset's TTO defaults (lr, rank, ...)
-    # the size the preset runs at: the longest image side, in pixels (a multiple of the patch
-    # size); larger images are scaled down to it with the aspect kept (voxeltto.pipeline.fit_size)
+    ref_view_strategy: str = "first"
+    """The predicted world frame is input view 0."""
+    tto: TTOConfig = field(default_factory=TTOConfig)
+    """The preset's TTO defaults (lr, rank, ...)"""
     process_res: int = 504
+    """The size the preset runs at: the longest image side, in pixels (a multiple of the patch size);
+    larger images are scaled down to it with the aspect kept (voxeltto.pipeline.fit_size)"""
 
 
 def _vfm(name: str) -> DA3Config:

@@ -139,6 +139,21 @@ class Config:
     """Base class of all configs."""
 
     # -- dict / file round trips -----------------------------------------------------------
+    def check_choices(self) -> None:
+        """:class:`ConfigError` naming the field unless every ``Literal`` field holds one of its
+        choices (the one check of choices; a config's ``__post_init__`` calls it)."""
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            tp = hints[f.name]
+            args = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
+            lits = [a for a in args if typing.get_origin(a) is typing.Literal]
+            if not lits:
+                continue
+            choices = tuple(c for a in lits for c in typing.get_args(a))
+            value = getattr(self, f.name)
+            if value not in choices and not (value is None and type(None) in args):
+                raise ConfigError(f"{f.name} must be one of {choices}, got {value!r}", param=f.name)
+
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):

@@ -20,13 +20,17 @@ __all__ = ["FeatureDPTConfig", "VoxelConfig", "UNetConfig", "DecoderConfig", "He
 class FeatureDPTConfig(Config):
     """Trainable DPT on the VFM's four out layers -> dense per-pixel features at input resolution."""
 
-    dim_in: int = 768  # 2C of the VFM (patch tokens are concat(local, global))
+    dim_in: int = 768
+    """2C of the VFM (patch tokens are concat(local, global))"""
     features: int = 64
     out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
-    feature_dim: int = 32  # C of the lifted per-pixel feature
-    image_channels: int = 16  # full-resolution RGB branch, fused 1x1 with the upsampled features
+    feature_dim: int = 32
+    """C of the lifted per-pixel feature."""
+    image_channels: int = 16
+    """Full-resolution RGB branch, fused 1x1 with the upsampled features."""
     patch_size: int = 14
-    chunk: int = 8  # views per chunk (memory)
+    chunk: int = 8
+    """Views per chunk (memory)"""
 
 
 @dataclass
@@ -40,7 +44,8 @@ class VoxelConfig(Config):
     """
 
     voxel_size: float = 0.002
-    conf_percentile: float | None = None  # drop each view's least confident pixels first
+    conf_percentile: float | None = None
+    """Drop each view's least confident pixels first."""
     chunk_views: int = 4
     size_unit: str = "frame"
 
@@ -54,8 +59,10 @@ class VoxelConfig(Config):
 @dataclass
 class UNetConfig(Config):
     channels: list[int] = field(default_factory=lambda: [32, 64])
-    blocks: int = 1  # residual blocks (two SubM k3 convs each) per level and side
-    backend: str = "auto"  # "torch", "spconv" or "auto" (spconv on CUDA, torch elsewhere)
+    blocks: int = 1
+    """Residual blocks (two SubM k3 convs each) per level and side."""
+    backend: str = "auto"
+    """"torch", "spconv" or "auto" (spconv on CUDA, torch elsewhere)"""
 
 
 @dataclass
@@ -70,12 +77,16 @@ class DecoderConfig(Config):
     gaussians_per_voxel: int = 2
     hidden: int = 64
     sh_degree: int = 2
-    offset_voxels: float = 2.0  # |centre - x_v| <= this many voxel sizes per axis
+    offset_voxels: float = 2.0
+    """|centre - x_v| <= this many voxel sizes per axis."""
     scale_min_voxels: float = 0.05
     scale_max_voxels: float = 4.0
-    scale_prior_voxels: float = 1.0  # the untrained head's scale
-    opacity_prior: float = 0.9  # the untrained head's opacity
-    split_spread_voxels: float = 0.25  # fixed offsets that tell the n children apart at init
+    scale_prior_voxels: float = 1.0
+    """The untrained head's scale."""
+    opacity_prior: float = 0.9
+    """The untrained head's opacity."""
+    split_spread_voxels: float = 0.25
+    """Fixed offsets that tell the n children apart at init."""
     scale_unit: str = "voxel"
 
     def __post_init__(self) -> None:

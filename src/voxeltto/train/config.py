@@ -33,26 +33,35 @@ __all__ = [
 class LossConfig(Config):
     """Weights of the four head losses (see :func:`voxeltto.train.losses.head_loss`)."""
 
-    depth: float = 0.25          # rendered depth vs ground-truth depth, L1
-    align: float = 0.25          # rendered depth vs the frozen VFM's depth after per-view alignment, L1
-    rgb: float = 0.9             # rendered RGB vs the image, L1
-    ssim: float = 1.0            # 1 - SSIM(rendered RGB, image)
+    depth: float = 0.25
+    """Rendered depth vs ground-truth depth, L1."""
+    align: float = 0.25
+    """Rendered depth vs the frozen VFM's depth after per-view alignment, L1."""
+    rgb: float = 0.9
+    """Rendered RGB vs the image, L1."""
+    ssim: float = 1.0
+    """1 - SSIM(rendered RGB, image)"""
     align_mode: Literal["scale", "scale_shift", "none"] = "scale"
     render_mode: RenderMode = "V"
-    # "none": depth L1s in the clip's units (the paper's form); "mean": both depth terms divided by
-    # the clip's mean valid ground-truth depth, so clips of metres and of tens of metres weigh alike
     depth_norm: Literal["none", "mean"] = "none"
+    """"none": depth L1s in the clip's units (the paper's form); "mean": both depth terms divided by the
+    clip's mean valid ground-truth depth, so clips of metres and of tens of metres weigh alike."""
 
 
 @dataclass
 class VFMLossConfig(Config):
     """Weights of the VFM-from-scratch losses (see :mod:`voxeltto.train.vfm_pretrain`)."""
 
-    depth: float = 1.0           # scale-invariant log-depth L1 vs ground truth
-    depth_grad: float = 0.5      # L1 of the log-depth x/y gradients (sharp edges)
-    camera: float = 1.0          # L1 on the DA3 pose encoding (translation, quaternion, fov)
-    ray: float = 0.5             # L1 on per-pixel ray directions derived from predicted cameras
-    cond_prob: float = 0.0       # share of clips run with the true cameras given (camera encoder)
+    depth: float = 1.0
+    """Scale-invariant log-depth L1 vs ground truth."""
+    depth_grad: float = 0.5
+    """L1 of the log-depth x/y gradients (sharp edges)"""
+    camera: float = 1.0
+    """L1 on the DA3 pose encoding (translation, quaternion, fov)"""
+    ray: float = 0.5
+    """L1 on per-pixel ray directions derived from predicted cameras."""
+    cond_prob: float = 0.0
+    """Share of clips run with the true cameras given (camera encoder)"""
 
 
 @dataclass
@@ -60,12 +69,15 @@ class OptimConfig(Config):
     lr: float = 3e-6
     min_lr: float = 1e-8
     warmup_steps: int = 2000
-    steps: int = 30000                 # total optimizer steps (cosine reaches min_lr here)
+    steps: int = 30000
+    """Total optimizer steps (cosine reaches min_lr here)"""
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
     weight_decay: float = 0.0
-    grad_clip: float = 1.0             # max global grad norm; <= 0 disables clipping
-    accum_steps: int = 1               # micro-batches per optimizer step (per rank)
+    grad_clip: float = 1.0
+    """Max global grad norm; <= 0 disables clipping."""
+    accum_steps: int = 1
+    """Micro-batches per optimizer step (per rank)"""
 
 
 @dataclass
@@ -87,16 +99,20 @@ class DatasetSpec(Config):
 @dataclass
 class DataConfig(Config):
     datasets: list[DatasetSpec] = field(default_factory=lambda: [DatasetSpec()])
-    batch_size: int = 1                # clips per optimizer step, over all ranks and micro-batches
+    batch_size: int = 1
+    """Clips per optimizer step, over all ranks and micro-batches."""
     min_frames: int = 3
     max_frames: int = 16
     height: int = 224
     width: int = 448
-    val_clips: int = 2                 # held-out clips (distinct seeds) for validation
+    val_clips: int = 2
+    """Held-out clips (distinct seeds) for validation."""
     val_frames: int = 4
     seed: int = 0
-    workers: int = 0                   # background threads loading the next step's clips (0: inline)
-    target_views: int = 0              # head mode: views per clip held out of the model's input and
+    workers: int = 0
+    """Background threads loading the next step's clips (0: inline)"""
+    target_views: int = 0
+    """Head mode: views per clip held out of the model's input and."""
                                        # rendered for the loss (novel-view supervision); 0: none
 
 
@@ -121,14 +137,19 @@ class ModelSpec(Config):
 class RunConfig(Config):
     out_dir: str = "runs/train"
     seed: int = 0
-    device: str = "auto"               # auto | cpu | cuda
-    bf16: bool = True                  # bf16 autocast, only ever enabled on CUDA
+    device: str = "auto"
+    """Auto | cpu | cuda."""
+    bf16: bool = True
+    """Bf16 autocast, only ever enabled on CUDA."""
     grad_checkpointing: bool = False
     log_every: int = 10
-    val_every: int = 1000              # validation renders (PNG) + PSNR; 0 disables
-    ckpt_every: int = 1000             # 0: only the final checkpoint
+    val_every: int = 1000
+    """Validation renders (PNG) + PSNR; 0 disables."""
+    ckpt_every: int = 1000
+    """0: only the final checkpoint."""
     keep_last: int = 3
-    resume: str = "auto"               # auto (latest in out_dir if any) | none | path to a checkpoint dir
+    resume: str = "auto"
+    """Auto (latest in out_dir if any) | none | path to a checkpoint dir."""
     tensorboard: bool = False
     progress: bool = True
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,76 +33,90 @@ class TTOConfig(Config):
     the last step, the lift with the adapted predicted cameras and none of the additions above.
     """
 
-    steps: int = 20  # Adam steps on the adapters (the paper's budget)
-    lr: float = 1e-3  # Adam learning rate of the adapters
-    rank: int = 8  # LoRA rank
-    alpha: float | None = None  # LoRA scale alpha / rank (None: 1)
-    # LoRA down-projections A: "random" (kaiming-uniform) or "gradient" (the top-rank right-singular
-    # vectors of the first step's loss gradient w.r.t. each adapted qkv weight; no extra pass)
-    lora_init: str = "random"
-    train_A: bool = True  # False: only the up-projections B are fitted (A stays at its init)
-    blocks: list[int] | None = None  # adapted blocks, 0-based (None: the ``lora_layers`` placement)
-    # Named placement of the adapters when ``blocks`` is None (vfm.lora.lora_block_ids):
-    # "alternating": blocks alt_start..depth-1, the alternating-attention part (13..39, 27 blocks,
-    # for DA3-GIANT); "paper": the paper's "layers 13-40 of 40" read as 1-based, i.e. 0-based
-    # alt_start-1..depth-1 (12..39, 28 blocks): also the last per-view block before the camera tokens
+    steps: int = 20
+    """Adam steps on the adapters (the paper's budget)"""
+    lr: float = 1e-3
+    """Adam learning rate of the adapters."""
+    rank: int = 8
+    """LoRA rank."""
+    alpha: float | None = None
+    """LoRA scale alpha / rank (None: 1)"""
+    lora_init: Literal["random", "gradient"] = "random"
+    """LoRA down-projections A: "random" (kaiming-uniform) or "gradient" (the top-rank right-singular
+    vectors of the first step's loss gradient w.r.t. each adapted qkv weight; no extra pass)"""
+    train_A: bool = True
+    """False: only the up-projections B are fitted (A stays at its init)"""
+    blocks: list[int] | None = None
+    """Adapted blocks, 0-based (None: the ``lora_layers`` placement)"""
     lora_layers: Literal["alternating", "paper"] = "alternating"
-    # "chordal": 1/(2M) sum [3 - tr(R_p^T R_g)], the paper's rotation loss itself (no separate "trace"
-    # option: it would be this one), or "angle" (geodesic, steady gradient near the optimum). Default
-    # chordal since the toggle ablation (docs/paper_fidelity.md, 21 unseen procedural scenes, bundled
-    # tiny weights): against "angle" translation error 3.05 -> 1.87, test PSNR +0.18 dB, AbsRel
-    # -0.011, rotation +0.74 deg (the same direction as the session-5 weights: -1.18, +0.30 dB)
-    rot_loss: str = "chordal"
-    # What L_trans compares, both in the first-camera frame with each set divided by its own mean
-    # norm (the same number for both choices: |t_i| = |c_i| there): "centres" the camera centres
-    # (= the c2w translations); "translations" the w2c translations t_i = -R_i c_i (the paper's text
-    # read as the extrinsics DA3 outputs; rotation errors then enter the translation term too)
+    """Named placement of the adapters when ``blocks`` is None (vfm.lora.lora_block_ids): "alternating":
+    blocks alt_start..depth-1, the alternating-attention part (13..39, 27 blocks, for DA3-GIANT);
+    "paper": the paper's "layers 13-40 of 40" read as 1-based, i.e. 0-based alt_start-1..depth-1
+    (12..39, 28 blocks): also the last per-view block before the camera tokens."""
+    rot_loss: Literal["chordal", "angle"] = "chordal"
+    """"chordal": 1/(2M) sum [3 - tr(R_p^T R_g)], the paper's rotation loss itself (no separate "trace"
+    option: it would be this one), or "angle" (geodesic, steady gradient near the optimum). Default
+    chordal since the toggle ablation (docs/paper_fidelity.md, 21 unseen procedural scenes, bundled
+    tiny weights): against "angle" translation error 3.05 -> 1.87, test PSNR +0.18 dB, AbsRel -0.011,
+    rotation +0.74 deg (the same direction as the previous bundled weights: -1.18, +0.30 dB)."""
     trans_target: Literal["centres", "translations"] = "centres"
+    """What L_trans compares, both in the first-camera frame with each set divided by its own mean norm
+    (the same number for both choices: |t_i| = |c_i| there): "centres" the camera centres (= the c2w
+    translations); "translations" the w2c translations t_i = -R_i c_i (the paper's text read as the
+    extrinsics DA3 outputs; rotation errors then enter the translation term too)"""
     lambda_pose: float = 1.0
-    w_t: float = 1.0  # translation weight inside the pose term
-    lambda_K: float = 0.1  # intrinsics term (0 disables it)
-    beta_t: float = 0.1  # SmoothL1 transition of the (unit-mean-distance) translations
-    beta_K: float = 0.01  # SmoothL1 transition of the intrinsics (in the units of ``intrinsics_units``)
-    # L_K's units: "normalised" (fx/W, fy/H, cx/W, cy/H: independent of the resolution) or "pixels"
-    # (raw fx, fy, cx, cy, as the paper writes it; the term then grows with the image size)
+    w_t: float = 1.0
+    """Translation weight inside the pose term."""
+    lambda_K: float = 0.1
+    """Intrinsics term (0 disables it)"""
+    beta_t: float = 0.1
+    """SmoothL1 transition of the (unit-mean-distance) translations."""
+    beta_K: float = 0.01
+    """SmoothL1 transition of the intrinsics (in the units of ``intrinsics_units``)"""
     intrinsics_units: Literal["normalised", "pixels"] = "normalised"
-    schedule: str = "constant"  # "constant" or "cosine" (to 0.1 lr over the steps)
-    keep_best: bool = True  # end on the adapters with the lowest loss seen (Adam at a high lr oscillates)
-    early_stop_loss: float = 0.0  # stop once the loss is below this (0: never)
-    early_stop_patience: int = 0  # stop after this many steps without a 1% improvement (0: never)
-    ref_view_strategy: str = "first"  # predicted world = input view 0
-    seed: int = 0  # LoRA A initialisation
-    progress: bool = True  # tqdm bar with the per-step log
-    lift_cameras: str = "given"  # "given" or "predicted" (see the class docstring)
-    scale_fit: str = "rgb"  # "rgb", "depth", "rgb+depth" or "none": the consistency terms used
-    scale_span: float = 32.0  # search the depth scale within [1/span, span] x the alignment's
-    scale_per_view: bool = True  # then one factor per view in [1/1.5, 1.5] (tto.scale.fit_view_scales)
-    depth_refine: bool = False  # then a per-pixel photometric sweep of the depth (tto.refine)
-    refine_span: float = 1.5  # the sweep's band: [1/span, span] x the scale-fitted depth
-    refine_steps: int = 41  # candidate factors in the band (odd)
-    refine_window: int = 3  # side of the patch the colour error is averaged over (odd)
-    refine_smooth: int = 5  # side of the median filter of the per-pixel factors (odd; 1: none)
-    free_space: bool = False  # lift only points in front of no other view's surface (opt-in: mixed results)
-    free_space_tau: float = 0.05  # "in front": nearer than (1 - tau) x the other view's depth
-    free_space_views: int = 1  # dropped when in front in at least this many other views
+    """L_K's units: "normalised" (fx/W, fy/H, cx/W, cy/H: independent of the resolution) or "pixels" (raw
+    fx, fy, cx, cy, as the paper writes it; the term then grows with the image size)"""
+    schedule: Literal["constant", "cosine"] = "constant"
+    """"constant" or "cosine" (to 0.1 lr over the steps)"""
+    keep_best: bool = True
+    """End on the adapters with the lowest loss seen (Adam at a high lr oscillates)"""
+    early_stop_loss: float = 0.0
+    """Stop once the loss is below this (0: never)"""
+    early_stop_patience: int = 0
+    """Stop after this many steps without a 1% improvement (0: never)"""
+    ref_view_strategy: str = "first"
+    """Predicted world = input view 0."""
+    seed: int = 0
+    """LoRA A initialisation."""
+    progress: bool = True
+    """Tqdm bar with the per-step log."""
+    lift_cameras: Literal["given", "predicted"] = "given"
+    """"given" or "predicted" (see the class docstring)"""
+    scale_fit: Literal["rgb", "depth", "rgb+depth", "none"] = "rgb"
+    """"rgb", "depth", "rgb+depth" or "none": the consistency terms used."""
+    scale_span: float = 32.0
+    """Search the depth scale within [1/span, span] x the alignment's."""
+    scale_per_view: bool = True
+    """Then one factor per view in [1/1.5, 1.5] (tto.scale.fit_view_scales)"""
+    depth_refine: bool = False
+    """Then a per-pixel photometric sweep of the depth (tto.refine)"""
+    refine_span: float = 1.5
+    """The sweep's band: [1/span, span] x the scale-fitted depth."""
+    refine_steps: int = 41
+    """Candidate factors in the band (odd)"""
+    refine_window: int = 3
+    """Side of the patch the colour error is averaged over (odd)"""
+    refine_smooth: int = 5
+    """Side of the median filter of the per-pixel factors (odd; 1: none)"""
+    free_space: bool = False
+    """Lift only points in front of no other view's surface (opt-in: mixed results)"""
+    free_space_tau: float = 0.05
+    """"in front": nearer than (1 - tau) x the other view's depth."""
+    free_space_views: int = 1
+    """Dropped when in front in at least this many other views."""
 
     def __post_init__(self) -> None:
-
-        hints = typing.get_type_hints(type(self))
-        for name in ("lora_layers", "trans_target", "intrinsics_units"):
-            choices = typing.get_args(hints[name])
-            if getattr(self, name) not in choices:
-                raise ConfigError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
-        if self.schedule not in ("constant", "cosine"):
-            raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.lora_init not in ("random", "gradient"):
-            raise ConfigError(f"lora_init must be 'random' or 'gradient', got {self.lora_init!r}")
-        if self.rot_loss not in ("angle", "chordal"):
-            raise ConfigError(f"rot_loss must be 'angle' or 'chordal', got {self.rot_loss!r}")
-        if self.lift_cameras not in ("given", "predicted"):
-            raise ConfigError(f"lift_cameras must be 'given' or 'predicted', got {self.lift_cameras!r}")
-        if self.scale_fit not in ("rgb", "depth", "rgb+depth", "none"):
-            raise ConfigError(f"scale_fit must be rgb, depth, rgb+depth or none, got {self.scale_fit!r}")
+        self.check_choices()
         if not self.scale_span > 1:
             raise ConfigError(f"scale_span must be > 1, got {self.scale_span}")
         if not self.refine_span > 1:

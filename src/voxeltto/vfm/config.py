@@ -29,27 +29,33 @@ HUB_IDS = {
 class DA3Config(Config):
     """DA3 any-view network (DinoV2 ViT + camera encoder/decoder + DualDPT)."""
 
-    name: str = "vits"  # vits / vitb / vitl / vitg: only a label (the fields below decide)
+    name: str = "vits"
+    """Vits / vitb / vitl / vitg: only a label (the fields below decide)"""
     embed_dim: int = 384
     depth: int = 12
     num_heads: int = 6
-    ffn_layer: str = "mlp"  # "mlp" (GELU) or "swiglufused" (DA3-GIANT)
-    alt_start: int = 4  # first block with camera tokens / alternating attention (-1: none)
+    ffn_layer: str = "mlp"
+    """"mlp" (GELU) or "swiglufused" (DA3-GIANT)"""
+    alt_start: int = 4
+    """First block with camera tokens / alternating attention (-1: none)"""
     qknorm_start: int = 4
     rope_start: int = 4
     out_layers: list[int] = field(default_factory=lambda: [5, 7, 9, 11])
     head_features: int = 64
     head_out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
     cam_enc_heads: int = 16
-    # DA3 defaults (not in fixture configs)
     patch_size: int = 14
-    img_size: int = 518  # pos_embed grid: 37 x 37 + the class slot
+    """DA3 defaults (not in fixture configs)"""
+    img_size: int = 518
+    """Pos_embed grid: 37 x 37 + the class slot."""
     mlp_ratio: float = 4.0
     rope_freq: float = 100.0
     cat_token: bool = True
     cam_enc_depth: int = 4
-    gs_head: bool = False  # DA3-GIANT ships GSDPT weights: build them so checkpoints load strictly
-    dpt_chunk: int = 8  # views per DualDPT chunk (memory), as DA3
+    gs_head: bool = False
+    """DA3-GIANT ships GSDPT weights: build them so checkpoints load strictly."""
+    dpt_chunk: int = 8
+    """Views per DualDPT chunk (memory), as DA3."""
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:
