@@ -117,7 +117,7 @@ def _random_sim3(seed: int = 1) -> Sim3:
     return Sim3(torch.tensor(2.7, dtype=torch.float64), R, t)
 
 
-@pytest.mark.parametrize("align", ["umeyama", "first_camera"])
+@pytest.mark.parametrize("align", ["umeyama", "umeyama_axes", "first_camera"])
 def test_pose_zero_after_sim3(align):
     gt = _trajectory()
     pred = _random_sim3().apply_w2c(gt)  # same trajectory in another similarity frame
@@ -221,3 +221,32 @@ def test_umeyama_on_degenerate_trajectories_uses_the_camera_axes(kind):
         assert float(old.max()) > 5.0
     # a well-spread trajectory keeps the plain centre fit (evo's)
     assert _umeyama_poses(_random_sim3().apply_w2c(_trajectory()), _trajectory())[1] == "centres"
+
+
+def test_pose_aware_umeyama_keeps_cameras_that_centres_alone_turn_around():
+    # a forward walk with a little sideways wander (not degenerate by the 1e-2 test), the cameras
+    # looking along the walk; the prediction has the same orientations, but its centres wander
+    # the other way (noise mirrored about the walk's line): on the centres alone a rotation of 180
+    # degrees about the line fits them exactly and turns every camera around
+    g = torch.Generator().manual_seed(5)
+    n = 8
+    x = torch.linspace(0.0, 2.0, n, dtype=torch.float64)
+    wander = 0.08 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    c_gt = torch.stack([x, wander[:, 0], wander[:, 1]], -1)
+    c_pred = torch.stack([x, -wander[:, 0], -wander[:, 1]], -1)
+    yaw = 0.05 * torch.randn(n, generator=g, dtype=torch.float64)
+    q = torch.stack([torch.cos(yaw / 2), torch.zeros(n, dtype=torch.float64), torch.sin(yaw / 2),
+                     torch.zeros(n, dtype=torch.float64)], -1)
+    R = quat_to_rotmat(q)  # camera z along the walk, give or take a little yaw
+
+    def w2c(c):
+        return make_w2c(R, -(R @ c[..., None])[..., 0])
+
+    from voxeltto.metrics.pose import degeneracy
+
+    assert degeneracy(w2c(c_gt)) is None  # the paper's alignment uses the centres alone here
+    centres = pose_errors(w2c(c_pred), w2c(c_gt), align="umeyama")
+    axes = pose_errors(w2c(c_pred), w2c(c_gt), align="umeyama_axes")
+    assert centres["align_note"] == "centres" and centres["rot_err_deg"]["mean"] > 170.0
+    assert axes["align_note"] == "centres + camera axes (always)" and axes["rot_err_deg"]["max"] < 15.0
+    assert axes["trans_err"]["mean"] < 0.2

@@ -14,7 +14,13 @@ Both trajectories are world-to-camera (M, 4, 4) OpenCV matrices (or :class:`Came
   is arbitrary there. When the ground-truth centres' singular values say so (s3 / s1 < 1e-2:
   planar; s2 / s1 < 1e-2: collinear), the fit also matches three points per camera along its own
   axes, c + sigma R^T e_k, with sigma each trajectory's own centre spread (so the offsets scale with
-  the trajectory), which pins the rotation; the result says so (``align_note``).
+  the trajectory), which pins the rotation; the result says so (``align_note``). This is the
+  alignment the paper names (§ Preliminaries and Challenges: "Even after Umeyama SIM(3)
+  alignment").
+* ``"umeyama_axes"`` (pose-aware): the same fit on the centres and the three axis points of every
+  camera, always. Near-degenerate noisy trajectories (a pan with a small translation) pass the
+  degeneracy test, and there the centres alone can fit a rotation that turns every camera around
+  (180 degrees off); the axis points weigh each camera's orientation as much as its position.
 * ``"none"``: compared as given.
 
 Translation error = ||c_pred - c_gt|| of the aligned camera centres (ground-truth units).
@@ -36,7 +42,9 @@ from voxeltto.core.geometry import (
     umeyama,
 )
 
-__all__ = ["align_poses", "pose_errors", "degeneracy"]
+__all__ = ["ALIGNS", "align_poses", "pose_errors", "degeneracy"]
+
+ALIGNS = ("first_camera", "umeyama", "umeyama_axes", "none")
 
 
 def _as_w2c(name: str, x: Tensor | Cameras) -> Tensor:
@@ -62,13 +70,13 @@ def align_poses(pred: Tensor | Cameras, gt: Tensor | Cameras, align: str = "umey
         _, sim_p = normalize_to_first_camera(p)
         _, sim_g = normalize_to_first_camera(g)
         sim = sim_g.inverse().compose(sim_p)
-    elif align == "umeyama":
+    elif align in ("umeyama", "umeyama_axes"):
         if p.shape[0] < 3:
             raise ValueError(f"Umeyama Sim(3) alignment needs >= 3 views, got {p.shape[0]}; "
                              "use align='first_camera'")
-        sim = _umeyama_poses(p, g)[0]
+        sim = _umeyama_poses(p, g, axes=align == "umeyama_axes")[0]
     else:
-        raise ValueError(f"align must be 'first_camera', 'umeyama' or 'none', got {align!r}")
+        raise ValueError(f"align must be one of {ALIGNS}, got {align!r}")
     return sim.apply_w2c(p), sim
 
 
@@ -88,11 +96,12 @@ def degeneracy(w2c: Tensor) -> str | None:
 DEGENERATE_RATIO = 1e-2
 
 
-def _umeyama_poses(p: Tensor, g: Tensor) -> tuple[Sim3, str]:
-    """Umeyama Sim(3) on the centres, with each camera's axes added when the centres are degenerate."""
+def _umeyama_poses(p: Tensor, g: Tensor, axes: bool = False) -> tuple[Sim3, str]:
+    """Umeyama Sim(3) on the centres, with each camera's axes added when the centres are degenerate
+    (or always, ``axes``)."""
     cp, cg = camera_centers(p), camera_centers(g)
     kind = degeneracy(g)
-    if kind is None:
+    if kind is None and not axes:
         return umeyama(cp, cg, with_scale=True), "centres"
     sp = (cp - cp.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
     sg = (cg - cg.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
@@ -103,7 +112,8 @@ def _umeyama_poses(p: Tensor, g: Tensor) -> tuple[Sim3, str]:
     ag = cg[:, None, :] + sg * g[:, :3, :3]
     src = torch.cat([cp, ap.reshape(-1, 3)])
     dst = torch.cat([cg, ag.reshape(-1, 3)])
-    return umeyama(src, dst, with_scale=True), f"centres + camera axes (ground-truth centres {kind})"
+    why = "always" if kind is None else f"ground-truth centres {kind}"
+    return umeyama(src, dst, with_scale=True), f"centres + camera axes ({why})"
 
 
 def pose_errors(pred: Tensor | Cameras, gt: Tensor | Cameras, *, align: str = "umeyama") -> dict:
@@ -124,6 +134,7 @@ def pose_errors(pred: Tensor | Cameras, gt: Tensor | Cameras, *, align: str = "u
         "trans_err_per_view": trans.tolist(),
         "align": align,
         "scale": float(sim.s),
-        **({"align_note": _umeyama_poses(_as_w2c("predicted poses", pred).to(g.device), g)[1]}
-           if align == "umeyama" else {}),
+        **({"align_note": _umeyama_poses(_as_w2c("predicted poses", pred).to(g.device), g,
+                                         axes=align == "umeyama_axes")[1]}
+           if align in ("umeyama", "umeyama_axes") else {}),
     }
