@@ -42,7 +42,9 @@ __all__ = ["VoxelTTOConfig", "VoxelTTO", "VoxelTTOOutput"]
 @dataclass
 class VoxelTTOConfig(Config):
     vfm: DA3Config = field(default_factory=DA3Config)
+    """Architecture of the frozen DA3 backbone."""
     head: HeadConfig = field(default_factory=HeadConfig)
+    """The trainable voxel-aligned Gaussian head."""
     ref_view_strategy: str = "first"
     """The predicted world frame is input view 0."""
     tto: TTOConfig = field(default_factory=TTOConfig)

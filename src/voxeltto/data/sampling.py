@@ -274,14 +274,26 @@ class SamplingConfig(Config):
     "eval" (8 frames, 336x504: DA3's 504 long side, both sides multiples of 14, centred crop)."""
 
     min_frames: int = 3
+    """Fewest frames per clip; scenes with fewer frames are never drawn."""
     max_frames: int = 16
+    """Most frames per clip; a clip's count is uniform in [min_frames, max_frames], clipped to its scene's."""
     n_context: int | None = None
+    """Context views per clip, spread evenly over it with the first and last included (None:
+    n - max(1, n // 3) of a clip's n frames, so at least one target from 2 frames on)."""
     targets_include_context: bool = False
+    """True: every frame of the clip is a target, the context frames too; False: only the other frames."""
     size: list[int] | None = field(default_factory=lambda: [224, 448])
+    """Output [H, W] in pixels, reached by a crop to that aspect (``crop``) and a resize (None: the frames as
+    loaded, no crop or resize)."""
     crop: str = "center"
+    """"center" (the largest centred crop of the output aspect) or "random" (a window of 80-100 % of that
+    crop's size at a random place, same aspect), then resized to ``size``."""
     seed: int = 0
+    """Clip i depends only on (seed, i): its source, scene, frames and random crop."""
     on_error: str = "raise"
+    """"raise" (a failing scene raises) or "resample" (warn, draw another clip; 20 tries at most)."""
     load_depth: bool = True
+    """Load the ground-truth depth maps (False: the views come without depth)."""
 
     def build(self, sources: list[ClipSource] | ClipSource | SceneDataset) -> ClipSampler:
         return ClipSampler(

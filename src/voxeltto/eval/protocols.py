@@ -182,11 +182,18 @@ class FrameSelection(Config):
     """
 
     strategy: str = "window"
+    """"window" (video sequences: a seeded window of consecutive frames) or "fixed" (the listed ids)."""
     n_context: int = 8
+    """Context views (the model's input); >= 1."""
     n_test: int = 4
+    """Test views: "window" draws up to this many (<= 0: none); "fixed" takes ``test_ids[:n_test]`` (<= 0:
+    all of them)."""
     window: int = 60
+    """"window" only: frames from the first to the last context frame (clipped to the scene's length - 1)."""
     context_ids: list[int] = field(default_factory=list)
+    """"fixed" only: frame ids of the context views, in order of use (the first ``n_context`` are taken)."""
     test_ids: list[int] = field(default_factory=list)
+    """"fixed" only: frame ids of the test views (the first ``n_test`` are taken)."""
 
     def __post_init__(self) -> None:
         if self.strategy not in ("window", "fixed"):
@@ -358,12 +365,21 @@ class ProtocolConfig(Config):
     TTO rows and the paper); min/max_depth: the valid ground-truth range."""
 
     renderer: RenderMode = "V"
+    """Evaluation renderer: "V" (stochastic-solid volume rendering) or "R" (3DGS rasterization)."""
     depth_scale: Literal["umeyama", "median"] = "umeyama"
+    """No-TTO rendered depth into ground-truth units: "umeyama" (the pose alignment's scale, whichever
+    ``no_tto_align`` picks) or "median" (per-protocol median scaling); after TTO no scale is applied."""
     no_tto_align: Literal["umeyama", "first_camera"] = "umeyama"
+    """No-TTO alignment of the predicted to the given context cameras: "umeyama" (Sim(3) of the camera
+    centres; first camera below 3 views) or "first_camera" (as the TTO rows and the paper)."""
     min_depth: float = 0.0
+    """Ground-truth depth counts as valid only above this (ground-truth units)."""
     max_depth: float | None = None
+    """Ground-truth depth counts as valid only below this (ground-truth units; None: no upper bound)."""
     rmse_factor: float = 1.0
+    """Factor on the reported depth RMSE (100: metres -> cm); the other depth metrics are unit-free."""
     depth_unit: str = "gt units"
+    """Name of the reported RMSE's unit after ``rmse_factor`` (e.g. "cm"); a label only."""
 
     def __post_init__(self) -> None:
         if self.renderer not in RENDER_MODES:

@@ -59,11 +59,17 @@ class SurfaceConfig(Config):
     official protocol's thinning radius, box margin and outlier cap (mm)."""
 
     min_alpha: float = 0.5
+    """Rendered alpha a pixel needs (>=) to be fused, in [0, 1] (0.5: V's median-depth validity)."""
     stride: int = 1
+    """Fuse every stride-th pixel along each image axis (1: all)."""
     use_masks: bool = True
+    """Fuse only the pixels on the dataset's object masks, when it has them."""
     downsample: float = 0.2
+    """Thinning radius (mm) of the fused cloud before scoring: kept points are this far apart (<= 0: none)."""
     patch: float = 60.0
+    """Box margin (mm): predicted points outside [bb_min - patch, bb_max + 2 patch) of the ObsMask box go."""
     max_dist: float = 20.0
+    """Outlier cap: nearest distances of this or more are left out of the accuracy and completeness (mm)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_alpha <= 1.0:

@@ -23,12 +23,15 @@ class FeatureDPTConfig(Config):
     dim_in: int = 768
     """2C of the VFM (patch tokens are concat(local, global))"""
     features: int = 64
+    """Width of the fusion (RefineNet) blocks that all four levels are mapped to."""
     out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
+    """Channels of the four out layers' 1x1 projections, resized to x4, x2, x1 and x1/2 of the token grid."""
     feature_dim: int = 32
     """C of the lifted per-pixel feature."""
     image_channels: int = 16
     """Full-resolution RGB branch, fused 1x1 with the upsampled features."""
     patch_size: int = 14
+    """The VFM's patch edge in pixels (must equal ``vfm.patch_size``; image sides are multiples of it)."""
     chunk: int = 8
     """Views per chunk (memory)"""
 
@@ -44,10 +47,14 @@ class VoxelConfig(Config):
     """
 
     voxel_size: float = 0.002
+    """Voxel edge (> 0): a length in the normalised frame, or a multiple of the median pixel footprint (see
+    ``size_unit``)."""
     conf_percentile: float | None = None
     """Drop each view's least confident pixels first."""
     chunk_views: int = 4
+    """Views lifted into the voxel grid at a time (memory)."""
     size_unit: str = "frame"
+    """What ``voxel_size`` counts in: "frame" or "footprint" (see the class docstring)."""
 
     def __post_init__(self) -> None:
         if self.size_unit not in ("frame", "footprint"):
@@ -59,6 +66,8 @@ class VoxelConfig(Config):
 @dataclass
 class UNetConfig(Config):
     channels: list[int] = field(default_factory=lambda: [32, 64])
+    """Feature width of each level, finest first: one level per entry, each next one on a grid of half the
+    resolution (k2/s2); the output has ``channels[0]`` features per voxel."""
     blocks: int = 1
     """Residual blocks (two SubM k3 convs each) per level and side."""
     backend: str = "auto"
@@ -75,12 +84,17 @@ class DecoderConfig(Config):
     """
 
     gaussians_per_voxel: int = 2
+    """Gaussians each voxel splits into: 1, 2 or 4."""
     hidden: int = 64
+    """Hidden width of the geometry and the appearance MLP."""
     sh_degree: int = 2
+    """Spherical-harmonics degree of the Gaussians' colours, 0..3."""
     offset_voxels: float = 2.0
     """|centre - x_v| <= this many voxel sizes per axis."""
     scale_min_voxels: float = 0.05
+    """Lower bound of a Gaussian's per-axis scale, in ``scale_unit`` lengths."""
     scale_max_voxels: float = 4.0
+    """Upper bound of a Gaussian's per-axis scale, in ``scale_unit`` lengths."""
     scale_prior_voxels: float = 1.0
     """The untrained head's scale."""
     opacity_prior: float = 0.9
@@ -88,6 +102,7 @@ class DecoderConfig(Config):
     split_spread_voxels: float = 0.25
     """Fixed offsets that tell the n children apart at init."""
     scale_unit: str = "voxel"
+    """What the ``scale_*_voxels`` bounds and prior count in: "voxel" or "footprint" (see above)."""
 
     def __post_init__(self) -> None:
         if self.scale_unit not in ("voxel", "footprint"):
@@ -107,9 +122,13 @@ class DecoderConfig(Config):
 @dataclass
 class HeadConfig(Config):
     dpt: FeatureDPTConfig = field(default_factory=FeatureDPTConfig)
+    """The trainable feature DPT: the VFM's out layers -> per-pixel features."""
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    """Lifting of the pixels and their voxelisation."""
     unet: UNetConfig = field(default_factory=UNetConfig)
+    """The sparse 3D U-Net over the occupied voxels."""
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    """The self-splitting decoder: voxel features -> Gaussians."""
 
 
 def _head(dim_in, features, out_channels, feature_dim, unet, blocks, hidden, image_channels=32) -> HeadConfig:

@@ -42,7 +42,11 @@ class LossConfig(Config):
     ssim: float = 1.0
     """1 - SSIM(rendered RGB, image)"""
     align_mode: Literal["scale", "scale_shift", "none"] = "scale"
+    """How the VFM's depth is fitted per view onto the rendered depth for ``align`` (least squares, no
+    gradient): "scale" (s d), "scale_shift" (s d + b) or "none" (as it is)."""
     render_mode: RenderMode = "V"
+    """Training renderer: "V" (stochastic-solid volume rendering, median depth) or "R" (3DGS rasterization,
+    normalised expected depth)."""
     depth_norm: Literal["none", "mean"] = "none"
     """"none": depth L1s in the clip's units (the paper's form); "mean": both depth terms divided by the
     clip's mean valid ground-truth depth, so clips of metres and of tens of metres weigh alike."""
@@ -67,13 +71,19 @@ class VFMLossConfig(Config):
 @dataclass
 class OptimConfig(Config):
     lr: float = 3e-6
+    """Peak learning rate, reached at the end of the warm-up (> 0)."""
     min_lr: float = 1e-8
+    """Learning rate the cosine decays to, reached at the last step (0 <= min_lr <= lr)."""
     warmup_steps: int = 2000
+    """Optimizer steps of linear warm-up: step i (0-based) uses lr (i + 1) / warmup_steps (0: none)."""
     steps: int = 30000
     """Total optimizer steps (cosine reaches min_lr here)"""
     betas: tuple[float, float] = (0.9, 0.999)
+    """Adam's (beta1, beta2), each in [0, 1)."""
     eps: float = 1e-8
+    """Adam's epsilon."""
     weight_decay: float = 0.0
+    """Decoupled weight decay: > 0 uses AdamW (0: plain Adam, no decay)."""
     grad_clip: float = 1.0
     """Max global grad norm; <= 0 disables clipping."""
     accum_steps: int = 1
@@ -90,30 +100,43 @@ class DatasetSpec(Config):
     highlights, exposure changes: :mod:`voxeltto.data.procedural`)."""
 
     kind: str = "procedural"
+    """"procedural", "views", "toy" or a reader registered in :mod:`voxeltto.data.datasets` (e.g. "dl3dv")."""
     path: str | None = None
+    """The dataset folder, needed by every kind but procedural and toy; procedural: an optional disk cache
+    folder (None: no cache)."""
     weight: float = 1.0
+    """Relative share of this source's clips in the mix (> 0)."""
     scenes: list[str] | None = None
+    """Procedural only: the scene kinds drawn, a subset of "room", "object", "outdoor" (None: all three)."""
     style: str = "flat"
+    """Procedural only: "flat" or "shaded" (see the class docstring)."""
 
 
 @dataclass
 class DataConfig(Config):
     datasets: list[DatasetSpec] = field(default_factory=lambda: [DatasetSpec()])
+    """The training sources, each clip's drawn by their weights."""
     batch_size: int = 1
     """Clips per optimizer step, over all ranks and micro-batches."""
     min_frames: int = 3
+    """Fewest frames per clip; a clip's count is uniform in [min_frames, max_frames]."""
     max_frames: int = 16
+    """Most frames per clip."""
     height: int = 224
+    """Clip image height in pixels (>= 16)."""
     width: int = 448
+    """Clip image width in pixels (>= 16)."""
     val_clips: int = 2
     """Held-out clips (distinct seeds) for validation."""
     val_frames: int = 4
+    """Frames per validation clip."""
     seed: int = 0
+    """Seed of the clip plan: step s's clips depend only on (seed, s); the validation clips' seeds too."""
     workers: int = 0
     """Background threads loading the next step's clips (0: inline)"""
     target_views: int = 0
-    """Head mode: views per clip held out of the model's input and."""
-                                       # rendered for the loss (novel-view supervision); 0: none
+    """Head mode: views per clip held out of the model's input and rendered for the loss (novel-view
+    supervision); 0: none."""
 
 
 @dataclass
@@ -126,43 +149,67 @@ class ModelSpec(Config):
     inference path, see :meth:`voxeltto.model.VoxelTTO.forward`)."""
 
     kind: Literal["voxeltto", "toy", "vfm"] = "voxeltto"
+    """"voxeltto" (frozen VFM + trainable head), "toy" (:mod:`voxeltto.train.toy`) or "vfm" (a small VFM
+    trained from scratch, ``mode: vfm``)."""
     preset: str = "tiny"
+    """Model preset: a VoxelTTO preset (voxeltto), "toy" or "toy-wide" (toy), "tiny" or "da3-small" (vfm)."""
     overrides: list[str] = field(default_factory=list)
+    """Dotted overrides of the preset's config (VoxelTTOConfig; DA3Config for vfm), e.g. "head.unet.blocks=2";
+    toy ignores them."""
     init: str | None = None
+    """Safetensors of the trainable part's weights that a fresh run starts from (ignored when resuming; None:
+    the random initialisation)."""
     vfm_weights: str | None = None
+    """voxeltto only: safetensors of the frozen VFM's weights (None: the VFM stays random)."""
     vfm_input: Literal["cameras", "unposed"] = "cameras"
+    """voxeltto only: "cameras" or "unposed" (see the class docstring)."""
 
 
 @dataclass
 class RunConfig(Config):
     out_dir: str = "runs/train"
+    """The run folder: config.yaml, metrics.jsonl, checkpoints/, val/ and tensorboard/."""
     seed: int = 0
+    """Seed of the initial weights and, with the step and clip index, of each clip's forward pass."""
     device: str = "auto"
     """Auto | cpu | cuda."""
     bf16: bool = True
     """Bf16 autocast, only ever enabled on CUDA."""
     grad_checkpointing: bool = False
+    """Recompute the trained model's activations in backward to save memory (the task must support it)."""
     log_every: int = 10
+    """Write the training metrics every this many steps, and at the first and the last (>= 1)."""
     val_every: int = 1000
     """Validation renders (PNG) + PSNR; 0 disables."""
     ckpt_every: int = 1000
     """0: only the final checkpoint."""
     keep_last: int = 3
+    """Checkpoints kept; older ones are deleted (>= 1)."""
     resume: str = "auto"
     """Auto (latest in out_dir if any) | none | path to a checkpoint dir."""
     tensorboard: bool = False
+    """Also log to TensorBoard, under out_dir/tensorboard (needs the tensorboard package)."""
     progress: bool = True
+    """Tqdm bar on the main rank."""
 
 
 @dataclass
 class TrainConfig(Config):
     mode: Literal["head", "vfm"] = "head"
+    """"head": train model.kind voxeltto or toy with ``loss``; "vfm": train a VFM from scratch (model.kind
+    vfm) with ``vfm_loss``."""
     model: ModelSpec = field(default_factory=ModelSpec)
+    """The model that is trained."""
     loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights of head mode."""
     vfm_loss: VFMLossConfig = field(default_factory=VFMLossConfig)
+    """Loss weights of VFM mode."""
     optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimizer and learning-rate schedule."""
     data: DataConfig = field(default_factory=DataConfig)
+    """Training and validation clips."""
     run: RunConfig = field(default_factory=RunConfig)
+    """Output folder, device, logging, validation and checkpoints."""
 
     def check(self, world_size: int = 1) -> TrainConfig:
         """Raise :class:`ConfigError` naming every problem a config has (before anything runs)."""

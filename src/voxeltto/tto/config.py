@@ -65,6 +65,7 @@ class TTOConfig(Config):
     translations); "translations" the w2c translations t_i = -R_i c_i (the paper's text read as the
     extrinsics DA3 outputs; rotation errors then enter the translation term too)"""
     lambda_pose: float = 1.0
+    """Weight of the pose term (L_rot + w_t L_trans)."""
     w_t: float = 1.0
     """Translation weight inside the pose term."""
     lambda_K: float = 0.1

@@ -32,26 +32,41 @@ class DA3Config(Config):
     name: str = "vits"
     """Vits / vitb / vitl / vitg: only a label (the fields below decide)"""
     embed_dim: int = 384
+    """Token width C of the ViT (the out layers' patch features are 2C wide)."""
     depth: int = 12
+    """Number of transformer blocks."""
     num_heads: int = 6
+    """Attention heads per block: must divide embed_dim into a head width that is a multiple of 4 (RoPE)."""
     ffn_layer: str = "mlp"
     """"mlp" (GELU) or "swiglufused" (DA3-GIANT)"""
     alt_start: int = 4
     """First block with camera tokens / alternating attention (-1: none)"""
     qknorm_start: int = 4
+    """First block with LayerNorm on queries and keys (-1: none)."""
     rope_start: int = 4
+    """First block with 2D rotary position embedding (-1: none)."""
     out_layers: list[int] = field(default_factory=lambda: [5, 7, 9, 11])
+    """The four 0-based blocks whose tokens are output: DualDPT's (and the voxel head's) levels, resized x4,
+    x2, x1 and x1/2 in that order; the camera decoder reads the last one's camera token."""
     head_features: int = 64
+    """Width of DualDPT's fusion blocks (and of the GS head's)."""
     head_out_channels: list[int] = field(default_factory=lambda: [48, 96, 192, 384])
+    """Channels of DualDPT's 1x1 projections of the four out layers (and of the GS head's)."""
     cam_enc_heads: int = 16
+    """Attention heads of the camera encoder's blocks."""
     patch_size: int = 14
-    """DA3 defaults (not in fixture configs)"""
+    """Patch edge in pixels; image sides must be multiples of it (this field and those below: DA3's defaults,
+    not in the fixture configs)."""
     img_size: int = 518
     """Pos_embed grid: 37 x 37 + the class slot."""
     mlp_ratio: float = 4.0
+    """FFN hidden width / embed_dim (SwiGLU: 2/3 of that width, rounded up to a multiple of 8)."""
     rope_freq: float = 100.0
+    """RoPE base frequency (<= 0: no RoPE)."""
     cat_token: bool = True
+    """Out layers give concat(local, global) tokens, 2C wide as the heads expect (False: the block's, C)."""
     cam_enc_depth: int = 4
+    """Transformer blocks of the camera encoder."""
     gs_head: bool = False
     """DA3-GIANT ships GSDPT weights: build them so checkpoints load strictly."""
     dpt_chunk: int = 8
