@@ -74,3 +74,32 @@ def test_missing_file_and_bad_yaml(tmp_path):
     p.write_text("lr: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         _Outer.load(p)
+
+
+def test_every_config_field_has_a_docstring():
+    """Fields are documented one way: a docstring under each field of every Config subclass
+    (what the CLI shows as help, voxeltto.core.config.field_docs)."""
+    import dataclasses
+    import importlib
+    import pkgutil
+
+    import voxeltto
+    from voxeltto.core.config import Config, field_docs
+
+    for m in pkgutil.walk_packages(voxeltto.__path__, "voxeltto."):
+        if "pathtraced" not in m.name and "vendor" not in m.name:
+            importlib.import_module(m.name)
+
+    def subclasses(c):
+        for s in c.__subclasses__():
+            yield s
+            yield from subclasses(s)
+
+    missing = []
+    for cls in set(subclasses(Config)):
+        if not cls.__module__.startswith("voxeltto."):
+            continue  # a test's own configs
+        docs = field_docs(cls)
+        missing += [f"{cls.__module__}.{cls.__name__}.{f.name}" for f in dataclasses.fields(cls)
+                    if f.name not in docs]
+    assert not missing, "fields without a docstring:\n" + "\n".join(sorted(missing))
