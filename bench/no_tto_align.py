@@ -53,7 +53,7 @@ def main() -> int:
     from voxeltto.pipeline import fit_views, load_backend
 
     backend = load_backend("tiny", None)
-    aligns = ("umeyama", "umeyama_axes")
+    aligns = ("umeyama", "umeyama_axes", "first_camera")
     rows = []
     print("| scene | align | points | rot err (deg) | trans err | test PSNR |\n|---|---|---|---|---|---|")
     for name, ctx, test in scenes(a):

@@ -73,7 +73,7 @@ def test_paper_protocol_builds_the_paper_tto_config(replica_root):
     with pytest.warns(Warning):
         base = _prepare(_opts(replica_root), None)
     assert base.backend.model.cfg.tto.lift_cameras == "given" and base.backend.model.cfg.process_res == 112
-    assert base.cfg.no_tto_align == "umeyama"
+    assert base.cfg.no_tto_align == "umeyama_axes"  # pose-aware (docs/evaluation.md)
     # a user override still wins, and the result says so through eval.json's model_overrides
     opts = _opts(replica_root, protocol="paper", model_overrides=["tto.keep_best=true"], process_res=56)
     with pytest.warns(Warning):
@@ -122,7 +122,8 @@ def test_one_alignment_per_row_under_paper(paper_run):
     # the default protocol mixes them, as documented
     dscene = json.loads((out / "default" / "scenes" / "room0.json").read_text())
     drows = {s["setting"]: s for s in dscene["settings"]}
-    assert drows["no-tto"]["pose"]["align"] == "umeyama" and drows["tto@1"]["pose"]["align"] == "first_camera"
+    assert drows["no-tto"]["pose"]["align"] == "umeyama_axes"
+    assert drows["tto@1"]["pose"]["align"] == "first_camera"
     # the tables say which alignment each pose row used, and why
     md = (out / "paper" / "tables.md").read_text()
     pose_rows = [ln for ln in md.splitlines() if ln.startswith("| VoxelTTO |") and "first_camera" in ln]

@@ -13,6 +13,7 @@ import torch
 
 from test_render_robust import camera, random_scene
 from voxeltto.core import Cameras, Gaussians
+from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.core.geometry import quat_to_rotmat
 from voxeltto.render import api, cpu, render
 
@@ -87,7 +88,7 @@ def test_auto_falls_back_with_one_warning(monkeypatch):
     monkeypatch.setattr(cpu, "IMPORT_ERROR", ImportError("No module named 'numba'"))
     monkeypatch.setattr(api, "_warned_fallback", False)
     gs = random_scene(20)
-    with pytest.warns(RuntimeWarning, match="compiled CPU renderer is unavailable.*numba"):
+    with pytest.warns(VoxelTTOWarning, match="compiled CPU renderer is unavailable.*numba"):
         out = render(gs, camera(), mode="V")
     assert out.impl == "torch"
     import warnings

@@ -107,9 +107,9 @@ PAPER_ALIGN_NOTE = (
     "ambiguity removed); the w/o TTO row's depth is scaled by that alignment's scale"
 )
 DEFAULT_ALIGN_NOTE = (
-    "no-tto: Umeyama Sim(3) of the predicted to the given context camera centres (with points along "
-    "each camera's axes when the centres are planar or collinear; first camera below 3 views); TTO "
-    "rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
+    "no-tto: pose-aware Umeyama Sim(3) of the predicted to the given context cameras, fitted on the "
+    "camera centres and three points along each camera's axes (umeyama_axes; first camera below 3 "
+    "views); TTO rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
     "--protocol paper uses the first-camera one for both"
 )
 TNT_DEPTH_NOTE = (
@@ -369,9 +369,11 @@ class ProtocolConfig(Config):
     depth_scale: Literal["umeyama", "median"] = "umeyama"
     """No-TTO rendered depth into ground-truth units: "umeyama" (the pose alignment's scale, whichever
     ``no_tto_align`` picks) or "median" (per-protocol median scaling); after TTO no scale is applied."""
-    no_tto_align: Literal["umeyama", "first_camera"] = "umeyama"
-    """No-TTO alignment of the predicted to the given context cameras: "umeyama" (Sim(3) of the camera
-    centres; first camera below 3 views) or "first_camera" (as the TTO rows and the paper)."""
+    no_tto_align: Literal["umeyama", "umeyama_axes", "first_camera"] = "umeyama"
+    """No-TTO alignment of the predicted to the given context cameras (``metrics.pose_errors``):
+    "umeyama" (Sim(3) of the camera centres, the camera axes added when the centres are degenerate),
+    "umeyama_axes" (pose-aware: centres and camera axes, always) or "first_camera" (as the TTO
+    rows); first camera below 3 views."""
     min_depth: float = 0.0
     """Ground-truth depth counts as valid only above this (ground-truth units)."""
     max_depth: float | None = None
@@ -386,8 +388,7 @@ class ProtocolConfig(Config):
             raise ConfigError(f"renderer must be one of {RENDER_MODES}, got {self.renderer!r}")
         if self.depth_scale not in ("umeyama", "median"):
             raise ConfigError(f"depth_scale must be 'umeyama' or 'median', got {self.depth_scale!r}")
-        if self.no_tto_align not in ("umeyama", "first_camera"):
-            raise ConfigError(f"no_tto_align must be 'umeyama' or 'first_camera', got {self.no_tto_align!r}")
+        self.check_choices()
 
 
 @dataclass
@@ -472,7 +473,8 @@ def _without_tto(backend, context: Views, depth_scale: str, align: str, t0: floa
     align = align if align == "first_camera" or len(context) >= 3 else "first_camera"
     cams = pred.cameras.to("cpu", torch.float64)  # the frame the Gaussians are in
     _, pred_to_gt = align_poses(cams, gt, align)
-    policy = depth_scale if depth_scale == "median" else ("umeyama" if align == "umeyama" else "first_camera")
+    policy = depth_scale if depth_scale == "median" else (
+        "first_camera" if align == "first_camera" else "umeyama")
     return pred, SceneReconstruction(pred.gaussians, pred_to_gt.inverse(), pose_errors(cams, gt, align=align),
                                      policy, float(pred_to_gt.s), {"reconstruct": time.perf_counter() - t0})
 

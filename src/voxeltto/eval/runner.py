@@ -183,7 +183,7 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
     cfg = ProtocolConfig(renderer=opts.renderer, depth_scale=opts.depth_scale, max_depth=opts.max_depth,
                          rmse_factor=rmse_factor, depth_unit=unit,
-                         no_tto_align="first_camera" if opts.protocol == "paper" else "umeyama")
+                         no_tto_align="first_camera" if opts.protocol == "paper" else "umeyama_axes")
     reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
     all_scenes = reader.scenes()
     if not all_scenes:
