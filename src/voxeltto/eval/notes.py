@@ -8,7 +8,30 @@ from .protocols import (
 )
 from .surface import SurfaceConfig
 
-__all__ = ["depth_note", "surface_note"]
+__all__ = ["DEFAULT_ALIGN_NOTE", "PAPER_ALIGN_NOTE", "TNT_DEPTH_NOTE", "depth_note", "surface_note"]
+
+PAPER_ALIGN_NOTE = (
+    "every row (w/o TTO and TTO) uses one alignment, the paper's: the predicted and the given "
+    "context cameras are each expressed relative to their first camera (first camera = identity) "
+    "with translations divided by their own mean norm, and the prediction is mapped into the given "
+    "world by undoing the given set's normalisation (the alignment § Test-Time Optimization for VFMs "
+    "states: 'We fix the first ground-truth camera pose to the identity matrix', with scale "
+    "ambiguity removed); the w/o TTO row's depth is scaled by that alignment's scale"
+)
+DEFAULT_ALIGN_NOTE = (
+    "no-tto: pose-aware Umeyama Sim(3) of the predicted to the given context cameras, fitted on the "
+    "camera centres and three points along each camera's axes (umeyama_axes; first camera below 3 "
+    "views); TTO rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
+    "--protocol paper uses the first-camera one for both"
+)
+TNT_DEPTH_NOTE = (
+    "Tanks and Temples has no depth maps, so its depth rows are n/a. Its ground truth is a laser "
+    "scan (FARO) point cloud per scene with the transform into the COLMAP frame "
+    "(<scene>.ply, <scene>_trans.txt, <scene>_COLMAP_SfM.log); the paper could have had depth by "
+    "rendering that scan, aligned into the cameras' frame, into each test camera (z-buffered "
+    "points, holes left invalid). The reader here reads the 3DGS tandt_db layout (images + COLMAP "
+    "model), which holds no scan, so no depth is computed: RGB metrics only."
+)
 
 
 def depth_note(settings: list[Setting], depth_scale: str, unit: str, align: str = "umeyama") -> str:

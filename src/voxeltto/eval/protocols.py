@@ -28,7 +28,7 @@ Protocols of the whole evaluation (:data:`PROTOCOLS`, ``voxeltto eval --protocol
   :data:`voxeltto.tto.config.PAPER_CHOICES` (:func:`paper_overrides`); every row, "w/o TTO" and
   TTO alike, uses ONE alignment, the one the paper states: both camera sets in their first
   camera's frame with translations over their own mean norm (``align="first_camera"``, the TTO
-  frame; :data:`PAPER_ALIGN_NOTE`); the no-TTO setting is called "w/o TTO" and is the frozen
+  frame; :data:`voxeltto.eval.notes.PAPER_ALIGN_NOTE`); the no-TTO setting, "w/o TTO", is the frozen
   VFM's prediction (``tto_steps`` None, never "0 TTO steps"), also at iteration 0 of the sweep;
   the model runs at a longest side of :data:`PAPER_PROCESS_RES` = 518 px (the paper's 518^2).
 
@@ -65,11 +65,8 @@ __all__ = [
     "PROTOCOLS",
     "EvalProtocol",
     "PAPER_PROCESS_RES",
-    "PAPER_ALIGN_NOTE",
-    "DEFAULT_ALIGN_NOTE",
     "WITHOUT_TTO",
     "CAMERA_ENC",
-    "TNT_DEPTH_NOTE",
     "paper_overrides",
     "paper_mismatches",
     "FrameSelection",
@@ -98,28 +95,6 @@ PAPER_PROCESS_RES = 518
 # The name of the no-TTO setting under ``paper``: the frozen VFM's prediction (no LoRA step, no
 # TTO alignment of the scene), as the paper's "w/o TTO" rows.
 WITHOUT_TTO = "w/o TTO"
-PAPER_ALIGN_NOTE = (
-    "every row (w/o TTO and TTO) uses one alignment, the paper's: the predicted and the given "
-    "context cameras are each expressed relative to their first camera (first camera = identity) "
-    "with translations divided by their own mean norm, and the prediction is mapped into the given "
-    "world by undoing the given set's normalisation (the alignment § Test-Time Optimization for VFMs "
-    "states: 'We fix the first ground-truth camera pose to the identity matrix', with scale "
-    "ambiguity removed); the w/o TTO row's depth is scaled by that alignment's scale"
-)
-DEFAULT_ALIGN_NOTE = (
-    "no-tto: pose-aware Umeyama Sim(3) of the predicted to the given context cameras, fitted on the "
-    "camera centres and three points along each camera's axes (umeyama_axes; first camera below 3 "
-    "views); TTO rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
-    "--protocol paper uses the first-camera one for both"
-)
-TNT_DEPTH_NOTE = (
-    "Tanks and Temples has no depth maps, so its depth rows are n/a. Its ground truth is a laser "
-    "scan (FARO) point cloud per scene with the transform into the COLMAP frame "
-    "(<scene>.ply, <scene>_trans.txt, <scene>_COLMAP_SfM.log); the paper could have had depth by "
-    "rendering that scan, aligned into the cameras' frame, into each test camera (z-buffered "
-    "points, holes left invalid). The reader here reads the 3DGS tandt_db layout (images + COLMAP "
-    "model), which holds no scan, so no depth is computed: RGB metrics only."
-)
 
 
 def paper_overrides() -> list[str]:

@@ -52,13 +52,11 @@ from voxeltto.io.outdir import claim_output_dir
 
 from . import notes, tables
 from .figures import plot_runtime, plot_tto_sweep, require_matplotlib
+from .notes import DEFAULT_ALIGN_NOTE, PAPER_ALIGN_NOTE, TNT_DEPTH_NOTE
 from .options import EvalOptions, effective_process_res, load_lpips, make_backend, model_overrides_for
 from .protocols import (
     CAMERA_ENC,
-    DEFAULT_ALIGN_NOTE,
     DEPTH_UNITS,
-    PAPER_ALIGN_NOTE,
-    TNT_DEPTH_NOTE,
     WITHOUT_TTO,
     ProtocolConfig,
     Setting,
