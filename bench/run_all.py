@@ -21,8 +21,8 @@ HERE = Path(__file__).resolve().parent
 # minutes or less each on a 2-core CPU with their defaults
 QUICK = ["render", "sparse", "head", "vfm", "tto", "tto_scale", "metrics", "data", "cli"]
 # long runs (training steps, evaluation sweeps, 400-view sequences, refinement): hours on a CPU
-LONG = ["train", "eval", "eval_dtu", "long", "long_quality", "refine", "filter3d", "render_tools",
-        "render_simd"]
+LONG = ["train", "eval", "eval_dtu", "long", "long_quality", "refine", "filter3d", "no_tto_align",
+        "render_tools", "render_simd"]
 
 
 def main(argv: list[str] | None = None) -> int:
