@@ -314,27 +314,30 @@ def _paper() -> TrainConfig:
     )
 
 
+def _smoke(name: str, kind: str, data: DataConfig, *, min_lr: float, every: int, **run) -> TrainConfig:
+    """A 10-step preset that checks the training plumbing in seconds: model ``kind`` at its ``tiny`` /
+    ``toy`` preset, lr 1e-2 with 2 warm-up steps, validation and a checkpoint every ``every`` steps."""
+    return TrainConfig(
+        model=ModelSpec(kind=kind, preset="tiny" if kind == "voxeltto" else kind),
+        optim=OptimConfig(lr=1e-2, min_lr=min_lr, warmup_steps=2, steps=10),
+        data=data,
+        run=RunConfig(out_dir=f"runs/{name}", log_every=1, val_every=every, ckpt_every=every, keep_last=2,
+                      **run),
+    )
+
+
 @register_preset("tiny-head")
 def _tiny_head() -> TrainConfig:
-    return TrainConfig(
-        model=ModelSpec(kind="voxeltto", preset="tiny"),
-        optim=OptimConfig(lr=1e-2, min_lr=1e-5, warmup_steps=2, steps=10),
-        data=DataConfig(datasets=[DatasetSpec(kind="procedural")], batch_size=1, min_frames=2,
-                        max_frames=2, height=28, width=28, val_clips=2, val_frames=2),
-        run=RunConfig(out_dir="runs/tiny-head", log_every=1, val_every=10, ckpt_every=10, keep_last=2),
-    )
+    return _smoke("tiny-head", "voxeltto", DataConfig(
+        datasets=[DatasetSpec(kind="procedural")], batch_size=1, min_frames=2, max_frames=2, height=28,
+        width=28, val_clips=2, val_frames=2), min_lr=1e-5, every=10)
 
 
 @register_preset("toy")
 def _toy() -> TrainConfig:
-    return TrainConfig(
-        model=ModelSpec(kind="toy", preset="toy"),
-        optim=OptimConfig(lr=1e-2, min_lr=1e-4, warmup_steps=2, steps=10),
-        data=DataConfig(datasets=[DatasetSpec(kind="toy")], batch_size=4, min_frames=1, max_frames=3,
-                        height=16, width=16, val_clips=1, val_frames=2),
-        run=RunConfig(out_dir="runs/toy", log_every=1, val_every=5, ckpt_every=5, keep_last=2,
-                      progress=False),
-    )
+    return _smoke("toy", "toy", DataConfig(
+        datasets=[DatasetSpec(kind="toy")], batch_size=4, min_frames=1, max_frames=3, height=16, width=16,
+        val_clips=1, val_frames=2), min_lr=1e-4, every=5, progress=False)
 
 
 @register_preset("vfm-tiny")
