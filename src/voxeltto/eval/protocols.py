@@ -287,6 +287,17 @@ class Setting:
         return self.tto_steps is not None
 
 
+def _steps(name: str, prefix: str, least: int, what: str) -> int:
+    """N of a ``prefix@N`` setting (:class:`ConfigError` unless an integer >= ``least``)."""
+    try:
+        k = int(name[len(prefix) + 1:])
+    except ValueError:
+        raise ConfigError(f"setting {name!r}: expected {prefix}@<steps>") from None
+    if k < least:
+        raise ConfigError(f"setting {name!r}: {what} must be >= {least}")
+    return k
+
+
 def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "default") -> list[Setting]:
     """``"no-tto,tto"`` -> settings; ``tto`` uses ``tto_steps``, ``tto@N`` N steps, ``camera-enc``
     the camera-encoder route, ``refine@N`` TTO (``tto_steps``) then N refinement steps. Under the
@@ -307,21 +318,9 @@ def parse_settings(spec: str | list[str], tto_steps: int = 20, protocol: str = "
         elif n == "tto":
             out.append(Setting(f"tto@{int(tto_steps)}", int(tto_steps)))
         elif n.startswith("tto@"):
-            try:
-                k = int(n[4:])
-            except ValueError:
-                raise ConfigError(f"setting {n!r}: expected tto@<steps>") from None
-            if k < 0:
-                raise ConfigError(f"setting {n!r}: TTO steps must be >= 0")
-            out.append(Setting(n, k))
+            out.append(Setting(n, _steps(n, "tto", 0, "TTO steps")))
         elif n.startswith("refine@"):
-            try:
-                k = int(n[7:])
-            except ValueError:
-                raise ConfigError(f"setting {n!r}: expected refine@<steps>") from None
-            if k < 1:
-                raise ConfigError(f"setting {n!r}: refinement steps must be >= 1")
-            out.append(Setting(n, int(tto_steps), refine_steps=k))
+            out.append(Setting(n, int(tto_steps), refine_steps=_steps(n, "refine", 1, "refinement steps")))
         else:
             raise ConfigError(f"unknown setting {n!r}; use no-tto, camera-enc, tto, tto@<steps> or "
                               "refine@<steps>")
