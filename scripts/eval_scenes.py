@@ -66,8 +66,7 @@ def _scenes(args):
 def _run_row(row, backend, inputs, test, opts):
     from voxeltto.cli.demo import GroundTruthDepthBackend
     from voxeltto.metrics.image import psnr
-    from voxeltto.pipeline import reconstruct
-    from voxeltto.pipeline import evaluate_views
+    from voxeltto.pipeline import evaluate_views, reconstruct
 
     posed_in = inputs.select(list(range(len(inputs))))
     posed_in.meta = {**inputs.meta, "has_cameras": row != "unposed"}
