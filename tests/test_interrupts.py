@@ -155,3 +155,36 @@ def test_an_interrupt_swallowed_as_unraisable_is_raised_again():
     p = subprocess.run([sys.executable, "-c", SWALLOWED], capture_output=True, text=True, timeout=60)
     assert p.stdout.strip() == "interrupted True", (p.stdout, p.stderr)
     assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr
+
+
+FINALIZER_AFTER_INTERRUPT = r"""
+import gc, signal, sys
+from voxeltto.core import interrupts
+interrupts.install("t")
+interrupts.running()
+class Half:  # a finalizer that fails on an object an interrupt left half-built (llvmlite's ObjectRef)
+    def __del__(self):
+        del self.handle
+class Before:
+    def __del__(self):
+        raise AttributeError("before the interrupt: reported")
+b = Before(); del b; gc.collect()
+try:
+    h = Half()
+    signal.raise_signal(signal.SIGINT)
+except KeyboardInterrupt:
+    del h
+    gc.collect()
+    print("interrupted", interrupts.requested())
+"""
+
+
+def test_finalizer_errors_after_an_interrupt_are_not_printed():
+    """Ctrl-C during numba's first compile left its compiler objects half-built; their finalizers
+    printed "Exception ignored ... AttributeError" under the one interrupted line. After an
+    interrupt such errors are dropped; before it they are reported as usual."""
+    p = subprocess.run([sys.executable, "-c", FINALIZER_AFTER_INTERRUPT], capture_output=True, text=True,
+                       timeout=60)
+    assert p.stdout.strip() == "interrupted True", (p.stdout, p.stderr)
+    assert "before the interrupt: reported" in p.stderr  # the hook still reports the others
+    assert "self.handle" not in p.stderr and p.stderr.count("Exception ignored") == 1, p.stderr

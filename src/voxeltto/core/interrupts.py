@@ -56,6 +56,7 @@ class _State:
         self.depth = 0  # nesting of critical()
         self.written: list[Path] = []
         self.redelivered = 0  # signals sent again after being swallowed (_unraisable)
+        self.interrupted = False  # a signal arrived in the running phase (the run is unwinding)
 
 
 _state = _State()
@@ -73,14 +74,17 @@ def _handler(signum, frame) -> None:
         st.held = signum
         return
     st.requested = signum
+    st.interrupted = True
     raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def _unraisable(info) -> None:
     """``sys.unraisablehook``: our own interrupt, swallowed where it could not propagate, is sent
     again (at most 3 times) to the main thread by a helper thread once this hook has returned
-    (50 ms later), so that the handler raises it at an ordinary step; anything else goes to the
-    previous hook."""
+    (50 ms later), so that the handler raises it at an ordinary step. Once a run was interrupted,
+    the errors of finalizers it cut short (e.g. numba's compiler objects, freed half-built while
+    the interrupt unwinds a first compile) are dropped: the command says "interrupted" in one
+    line and nothing else. Anything else goes to the previous hook."""
     st = _state
     if isinstance(info.exc_value, KeyboardInterrupt) and st.requested is not None and st.redelivered < 3:
         signum, st.requested = st.requested, None
@@ -89,6 +93,8 @@ def _unraisable(info) -> None:
         t = threading.Timer(0.05, signal.pthread_kill, (main, signum))
         t.daemon = True
         t.start()
+        return
+    if st.interrupted:
         return
     _previous_unraisable(info)
 
