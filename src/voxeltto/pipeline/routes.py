@@ -113,22 +113,16 @@ def run_posed(inp: RouteInput) -> RouteResult:
     tto = {"steps": int(opt.tto_steps), "loss": [float(x) for x in losses],
            "rot_err_deg": {"before": rot0, "after": rot1},
            "trans_err": {"before": tr0, "after": tr1}, "align": "first_camera"}
-    for key, value in (("choices", pred.tto_choices), ("depth_refine", pred.depth_refine),
-                       ("free_space_filter", pred.free_space)):
-        if value is not None:
-            tto[key] = dict(value)
+    if pred.tto_choices is not None:
+        tto["choices"] = dict(pred.tto_choices)
     if pred.scale_fit is not None:
         tto["depth_scale_fit"] = {k: v for k, v in pred.scale_fit.items() if v is not None}
+    for key, value in (("depth_refine", pred.depth_refine), ("free_space_filter", pred.free_space)):
+        if value is not None:
+            tto[key] = dict(value)
     if pred.tto_log:
         tto["log"] = [{k: v for k, v in r.items() if isinstance(v, int | float)} for r in pred.tto_log]
-    return RouteResult(pred, tto=_ordered(tto))
-
-
-def _ordered(tto: dict[str, Any]) -> dict[str, Any]:
-    """summary.json's key order of the TTO block."""
-    order = ["steps", "loss", "rot_err_deg", "trans_err", "align", "choices", "depth_scale_fit",
-             "depth_refine", "free_space_filter", "log"]
-    return {k: tto[k] for k in order if k in tto}
+    return RouteResult(pred, tto=tto)
 
 
 def run_windows(inp: RouteInput) -> RouteResult | None:
