@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol, get_args, runtime_checkable
 
 import torch
@@ -16,6 +16,7 @@ from voxeltto.build import DEFAULT_PRESET, build_model, bundled_weights
 from voxeltto.core import Cameras, Gaussians
 from voxeltto.core.errors import VoxelTTOWarning
 from voxeltto.head.normalize import gaussians_to_user
+from voxeltto.head.out_of_core import SceneOnDisk
 from voxeltto.tto import PAPER_CHOICES, TTOConfig, run_tto
 from voxeltto.vfm.lora import disable_lora
 
@@ -40,9 +41,9 @@ class Prediction:
     given cameras the outputs use those, so ``cameras`` would show no error).
     """
 
-    gaussians: Gaussians
+    gaussians: Gaussians | None  # None while the scene is on disk (``scene``)
     cameras: Cameras
-    depth: Tensor
+    depth: Tensor  # or a ViewStack (out-of-core windows)
     conf: Tensor
     voxels: int
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -53,6 +54,19 @@ class Prediction:
     free_space: dict | None = None  # the free-space filter's report (voxeltto.tto.refine)
     tto_choices: dict | None = None  # the route-defining TTO settings that ran (PAPER_CHOICES' fields)
     gaussian_conf: Tensor | None = None  # (G,) the confidence k_v of each Gaussian's voxel (export filters)
+    scene: SceneOnDisk | None = None  # the Gaussians on disk (out-of-core windows; gaussians is None then)
+
+    def loaded(self) -> Prediction:
+        """This prediction with everything in memory: the Gaussians (and their voxel confidence)
+        read from ``scene``, depth and conf from their view stacks. Itself when nothing is on disk."""
+        if self.scene is None and isinstance(self.depth, Tensor) and isinstance(self.conf, Tensor):
+            return self
+        out = replace(self, depth=self.depth[:] if not isinstance(self.depth, Tensor) else self.depth,
+                      conf=self.conf[:] if not isinstance(self.conf, Tensor) else self.conf)
+        if self.scene is not None:
+            out = replace(out, gaussians=self.scene.load(), gaussian_conf=self.scene.field("conf"),
+                          scene=None)
+        return out
 
 
 @runtime_checkable

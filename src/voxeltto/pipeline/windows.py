@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -48,20 +49,32 @@ from voxeltto.core.distributed import DistInfo, all_gather_object, gather_object
 from voxeltto.core.errors import ConfigError, InputError
 from voxeltto.core.geometry import backproject_depth
 from voxeltto.core.sim3_fit import robust_sim3
+from voxeltto.core.viewstack import ViewStack
 from voxeltto.head.lift import lift_points, masked_depth
 from voxeltto.head.normalize import gaussians_to_user
-from voxeltto.head.tiling import refine_decode_tiled
+from voxeltto.head.out_of_core import SpilledGrid, decode_spilled
+from voxeltto.head.tiling import refine_decode_tiled, unet_alignment, unet_halo
 from voxeltto.head.voxelize import VoxelAccumulator
 from voxeltto.tto import head_frame, prepare_lift_over, run_tto
 from voxeltto.vfm.lora import disable_lora, enable_lora, get_adapters
 
 from .backend import Prediction, VoxelTTOBackend, say
 
-__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "plan_windows", "predict_windows"]
+__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "SPILL_TILE", "plan_windows",
+           "predict_windows", "spill_tiling"]
 
 DEFAULT_WINDOW = 32  # views per VFM pass when a run has more (reconstruct --window)
 DEFAULT_OVERLAP = 8  # views shared by consecutive windows (DA3-Streaming's choice)
 DEFAULT_MAX_VOXELS = 2_000_000  # the fused grid's U-Net runs in spatial tiles beyond this many voxels
+SPILL_TILE = 64  # with a spill folder: the on-disk grid's buckets (U-Net tiles), voxels per side
+
+
+def spill_tiling(unet) -> tuple[int, int]:
+    """(tile size, halo) of the on-disk grid for this U-Net: SPILL_TILE rounded up to the U-Net's
+    coarsest stride and to at least its halo (:mod:`voxeltto.head.tiling`)."""
+    al = unet_alignment(unet)
+    size = max(-(-SPILL_TILE // al), -(-unet_halo(unet) // al)) * al
+    return size, unet_halo(unet, size)
 
 
 def plan_windows(n: int, window: int, overlap: int) -> list[list[int]]:
@@ -193,11 +206,16 @@ class _WindowRun:
 
     def __init__(self, backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
                  cameras: Cameras | None, steps: int, masks: Tensor | None, fit_stride: int,
-                 progress: bool) -> None:
+                 progress: bool, spill=None) -> None:
         self.backend, self.images, self.windows, self.cameras = backend, images, windows, cameras
         self.steps, self.masks, self.fit_stride, self.progress = steps, masks, fit_stride, progress
         n, _, self.H, self.W = images.shape
-        self.depth, self.conf = torch.zeros(n, self.H, self.W), torch.zeros(n, self.H, self.W)
+        self.spill = spill
+        if spill is None:
+            self.depth, self.conf = torch.zeros(n, self.H, self.W), torch.zeros(n, self.H, self.W)
+        else:  # per-view state on disk (module doc)
+            self.depth = ViewStack(spill, "depth_placed", n, (self.H, self.W))
+            self.conf = ViewStack(spill, "conf", n, (self.H, self.W))
         self.w2c, self.K = torch.zeros(n, 4, 4), torch.zeros(n, 3, 3)
         self.placed = torch.zeros(n, dtype=torch.bool)
         self.acc: VoxelAccumulator | None = None  # unposed: its voxel size comes from window 0
@@ -208,6 +226,11 @@ class _WindowRun:
         self.posed_windows: list[_Window] = []  # posed: this rank's windows (their adapters)
         self.lift_report: dict[str, Any] | None = None
         self.pose: Cameras | None = None  # posed: the adapted prediction (pose errors)
+
+    def _new_grid(self, voxel_size: float) -> VoxelAccumulator | SpilledGrid:
+        if self.spill is None:
+            return VoxelAccumulator(voxel_size)
+        return SpilledGrid(self.spill / "grid", voxel_size, spill_tiling(self.backend.model.head.unet)[0])
 
     def predict(self, k: int) -> _Window:
         return _run_window(self.backend, self.images, self.windows[k], k, self.cameras, self.steps,
@@ -243,7 +266,7 @@ class _WindowRun:
         depth = win.depth if sim is None else win.depth * float(sim.s)
         if self.acc is None and self.cameras is None:
             first = Cameras(w2c, win.K, self.H, self.W).to(self.backend.device)[loc_new]
-            self.acc = VoxelAccumulator(self.backend.model.head.resolve_voxel_size(
+            self.acc = self._new_grid(self.backend.model.head.resolve_voxel_size(
                 depth[loc_new].to(self.backend.device), first))
         if self.cameras is not None:
             self.new_views[k] = new
@@ -283,13 +306,14 @@ class _WindowRun:
                                               ("free_space_filter", lifted.free_space)) if v is not None}
         head_cams, head_depth = lifted.head_inputs(user_to_head=self.u2h)
         first, dev = self.windows[0], backend.device
-        self.acc = VoxelAccumulator(backend.model.head.resolve_voxel_size(head_depth[first].to(dev),
-                                                                          head_cams[first].to(dev)))
+        self.acc = self._new_grid(backend.model.head.resolve_voxel_size(head_depth[first].to(dev),
+                                                                        head_cams[first].to(dev)))
         say(self.progress, f"lift prepared over all {n} views; lifting the windows ...")
         for win in self.posed_windows:
             self._lift_posed_window(win, head_cams, head_depth)
         self.pose = Cameras(self.w2c, self.K, self.H, self.W)  # from the window that placed each view
-        self.depth = head_depth.float()  # what was lifted (head frame), NaN where not lifted
+        # what was lifted (head frame), NaN where not lifted
+        self.depth = head_depth.float() if isinstance(head_depth, Tensor) else head_depth
         self.w2c, self.K = head_cams.w2c.float(), head_cams.K.float()  # the cameras it was lifted with
 
     def _lift_posed_window(self, win: _Window, head_cams: Cameras, head_depth: Tensor) -> None:
@@ -326,6 +350,8 @@ class _WindowRun:
         """Rank 0: the accumulators merged, the U-Net and decoder on the fused grid (tiled beyond
         ``max_voxels``), the prediction in the output frame; (prediction, voxels, tiled)."""
         acc = self.acc
+        if isinstance(acc, SpilledGrid):
+            return self._decode_spilled(acc)
         for other in parts[1:]:
             acc.merge(other)
         voxels = acc.result()
@@ -346,11 +372,36 @@ class _WindowRun:
                           gaussian_conf=voxels.conf[decoded.voxel].detach())
         return pred, len(voxels), max_voxels is not None and len(voxels) > max_voxels
 
+    def _decode_spilled(self, grid: SpilledGrid) -> tuple[Prediction, int, bool]:
+        """:meth:`decode` with the grid, the scene and the per-view depth on disk: the prediction's
+        ``scene`` holds the Gaussians (``gaussians`` is None), its depth and conf are stacks."""
+        head = self.backend.model.head
+        grid.finish(spill_tiling(head.unet)[1])
+        if grid.num_voxels == 0:
+            raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
+        say(self.progress, f"decoding {grid.num_voxels} voxels in {len(grid.buckets())} tiles from disk ...")
+        u2h, H, W = self.u2h, self.H, self.W
+        with torch.no_grad():
+            scene = decode_spilled(head, grid, self.spill / "scene",
+                                   to_user=None if u2h is None else (lambda g: gaussians_to_user(g, u2h)))
+        if u2h is None:
+            cams = pose = Cameras(self.w2c, self.K, H, W)
+            depth = self.depth
+        else:
+            inv = u2h.inverse()
+            cams = Cameras(inv.apply_w2c(self.w2c.to(inv.R.dtype)).float(), self.K, H, W)
+            depth, pose = self.depth.like("depth"), self.pose
+            for i in range(len(depth)):
+                depth[i] = self.depth[i] / float(u2h.s)
+        pred = Prediction(None, cams, depth, self.conf, voxels=grid.num_voxels, pose_cameras=pose,
+                          scene=scene)
+        return pred, grid.num_voxels, True
+
 
 def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list[int]],
                     cameras: Cameras | None = None, *, steps: int = 20, depth_refine: bool | None = None,
                     progress: bool = True, max_voxels: int | None = None, fit_stride: int = 4,
-                    dist: DistInfo | None = None, masks: Tensor | None = None
+                    dist: DistInfo | None = None, masks: Tensor | None = None, spill=None
                     ) -> tuple[Prediction | None, dict[str, Any]]:
     """Run the windows (module docstring) and decode the fused grid.
 
@@ -367,12 +418,22 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
     in order exactly as one process does (the same Sim(3) fits on the same numbers), and lifts its
     own window into its own accumulator. Rank 0 then merges the accumulators (order-independent:
     float64 sums) and decodes the grid; the other ranks return ``(None, report)``.
+
+    spill: a folder of the caller's (empty or new) for what grows with the views: the per-view
+    depth and confidence (:class:`~voxeltto.core.viewstack.ViewStack`), the fused grid and the
+    decoded scene (:mod:`voxeltto.head.out_of_core`, tiles of :func:`spill_tiling`), so memory
+    holds a window, a tile and a few views, not N. ``images`` may then be a stack too. The
+    prediction's Gaussians are then on disk (``pred.scene``; :meth:`Prediction.loaded` reads
+    them), in tile order; one process only (no ``dist``).
     """
     if not isinstance(backend, VoxelTTOBackend):
         raise ConfigError("windowed runs need the VoxelTTO model backend (voxeltto.pipeline.load_backend)")
     check_windows(windows, images.shape[0])
     info = dist or DistInfo()
-    run = _WindowRun(backend, images, windows, cameras, steps, masks, fit_stride, progress and info.is_main)
+    if spill is not None and info.enabled:
+        raise ConfigError("a spill folder (out-of-core windows) runs in one process, not under torchrun")
+    run = _WindowRun(backend, images, windows, cameras, steps, masks, fit_stride, progress and info.is_main,
+                     None if spill is None else Path(spill))
     for r0 in range(0, len(windows), info.world_size):
         mine = r0 + info.rank
         local = run.predict(mine) if mine < len(windows) else None

@@ -92,6 +92,11 @@ class TTOResult:
         ``lift_mask``."""
         cams, depth = self.lift_inputs()
         u2h = self.user_to_head if user_to_head is None else user_to_head
+        if not isinstance(depth, Tensor):  # views on disk (prepare_lift_over of ViewStacks)
+            from .lift_views import head_depth_views
+
+            return (Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width),
+                    head_depth_views(depth, self.lift_mask, u2h))
         if self.lift_mask is not None:
             depth = masked_depth(depth, self.lift_mask)
         return Cameras(u2h.apply_w2c(cams.w2c), cams.K, cams.height, cams.width), depth * u2h.s
@@ -174,7 +179,23 @@ def prepare_lift_over(images: Tensor, cameras: Cameras, predicted: Cameras, dept
     are the N views' adapted cameras, depth and confidence in the user frame, ``cameras`` the
     N given ones, ``scale_fitted`` the report of the runs' own depth-scale fits. Everything the
     route prepares over all views at once (given-camera lift, per-view factors, refinement,
-    filter) runs here, on the CPU, as in a single pass."""
+    filter) runs here, on the CPU, as in a single pass.
+
+    ``depth`` may be a :class:`~voxeltto.core.viewstack.ViewStack` (and ``conf``, ``images``,
+    ``mask`` stacks or tensors): the same steps then run view by view from and to disk
+    (:mod:`voxeltto.tto.lift_views`), ``depth_lift`` and ``lift_mask`` are stacks, and
+    :meth:`TTOResult.head_inputs` writes the head-frame depth to one more."""
+    if not isinstance(depth, Tensor):
+        from .lift_views import prepare_lift_views
+
+        got = prepare_lift_views(images, cameras, predicted, depth, conf, cfg, scale_fitted=scale_fitted,
+                                 mask=mask)
+        res = TTOResult(output=None, cameras_user=predicted, depth_user=depth, conf=conf, pred_to_user=None,
+                        user_to_head=None, view_ids=list(range(len(depth))))
+        res.cameras_lift, res.depth_lift, res.lift_mask = got["cameras"], got["depth"], got["keep"]
+        res.scale_fit, res.depth_refine = got["scale_fit"], got["depth_refine"]
+        res.free_space = got["free_space"]
+        return res
     res = TTOResult(output=None, cameras_user=predicted, depth_user=depth, conf=conf, pred_to_user=None,
                     user_to_head=None, view_ids=list(range(len(depth))))
     return prepare_lift(res, images.float().cpu(), cameras.to("cpu"), cfg, scale_fitted=scale_fitted,

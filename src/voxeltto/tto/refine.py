@@ -55,6 +55,15 @@ from .scale import MAX_PARTNERS, _partners, project_points
 __all__ = ["free_space_filter", "refine_depth"]
 
 
+def _copy_views(depth, out):
+    """``depth`` copied: a tensor's clone, or every view of a stack into the stack ``out``."""
+    if out is None:
+        return depth.clone()
+    for i in range(len(depth)):
+        out[i] = depth[i]
+    return out
+
+
 def _box(x: Tensor, k: int, H: int, W: int) -> Tensor:
     """(S, H * W) maps -> their k x k means (at the borders over the pixels that exist)."""
     return F.avg_pool2d(x.reshape(-1, 1, H, W), k, 1, k // 2, count_include_pad=False).reshape(x.shape)
@@ -71,7 +80,7 @@ def _median_filter(x: Tensor, k: int) -> Tensor:
 
 def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float = 1.5, steps: int = 41,
                  window: int = 3, smooth: int = 5, trunc: float = 0.3, distinct: float = 1e-3,
-                 partners: int = MAX_PARTNERS, max_samples: int = 1 << 22) -> tuple[Tensor, dict]:
+                 partners: int = MAX_PARTNERS, max_samples: int = 1 << 22, out=None) -> tuple[Tensor, dict]:
     """Per-pixel photometric refinement of ``depth`` within ``[depth / span, depth * span]``.
 
     depth: (V, H, W) camera z, already at the cameras' scale (NaN / <= 0: invalid, kept);
@@ -84,8 +93,12 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
     Returns (refined depth (V, H, W), same dtype and device, and info {"changed": fraction of
     the valid pixels moved, "mean_abs_log": mean |log f| over the moved pixels, and the
     settings}).
+
+    The views are read one at a time (``depth[i]``, ``images[j]``), so ``depth`` and ``images`` may
+    also be :class:`~voxeltto.core.viewstack.ViewStack` s of the views on disk; then ``out`` (a
+    stack of the same shape) receives the refined depth and is returned.
     """
-    if depth.dim() != 3:
+    if len(depth.shape) != 3:
         raise ValueError(f"depth must be (V, H, W), got {tuple(depth.shape)}")
     V, H, W = depth.shape
     if images.shape != (V, 3, H, W):
@@ -104,30 +117,29 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
             "smooth": smooth}
     if V < 2:
         info["reason"] = "a single view has no partner"
-        return depth.clone(), info
+        return _copy_views(depth, out), info
 
-    dev = depth.device
-    d = depth.detach().float()
-    img = images.detach().float().to(dev)
+    dev = depth.device if isinstance(depth, Tensor) else torch.device("cpu")
     cams = cameras.to(device=dev, dtype=torch.float32)
-    origins, dirs = cams.rays(normalize=False)  # (V, H, W, 3): X = o + z * dir
     R, t, K = cams.w2c[:, :3, :3], cams.w2c[:, :3, 3], cams.K
     centres = cams.centers
     logf = torch.linspace(-math.log(span), math.log(span), steps, device=dev)
     P = H * W
     chunk = max(1, min(steps, max_samples // P))
-    out = depth.clone()
+    out = depth.clone() if out is None else out
     moved, total, abs_log = 0, 0, 0.0
     for i in range(V):
-        di = d[i].reshape(-1)
+        di = depth[i].detach().float().reshape(-1)
         valid = torch.isfinite(di) & (di > 0)
         if not bool(valid.any()):
+            out[i] = depth[i]
             continue
         z = torch.where(valid, di, torch.ones_like(di))
-        ray = dirs[i].reshape(-1, 3) * z[:, None]
-        origin = origins[i].reshape(-1, 3)[None]
+        origin, ray = cams[i].rays(normalize=False)  # one view's rays (memory flat in V): X = o + z * dir
+        ray = ray.reshape(-1, 3) * z[:, None]
+        origin = origin.reshape(-1, 3)[None]
         js = _partners(centres, i, partners)
-        colour = img[i].reshape(3, 1, P)
+        colour = images[i].detach().float().to(dev).reshape(3, 1, P)
         cost = torch.empty(steps, P, device=dev)
         seen = torch.zeros(steps, P, dtype=torch.bool, device=dev)  # by at least one partner
         for s0 in range(0, steps, chunk):
@@ -137,7 +149,8 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
             for j in js:
                 u, v, _, inside = project_points(X, R[j], t[j], K[j], H, W)
                 grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)[None]  # (1, s, P, 2)
-                cj = F.grid_sample(img[j:j + 1], grid, mode="bilinear", padding_mode="border",
+                img_j = images[j].detach().float().to(dev)[None]
+                cj = F.grid_sample(img_j, grid, mode="bilinear", padding_mode="border",
                                    align_corners=False)[0]  # (3, s, P)
                 e = (cj - colour).abs().mean(0).clamp_max(trunc)
                 best = torch.minimum(best, torch.where(inside, e, torch.full_like(e, trunc)))
@@ -179,7 +192,7 @@ def refine_depth(depth: Tensor, cameras: Cameras, images: Tensor, *, span: float
 
 
 def free_space_filter(depth: Tensor, cameras: Cameras, *, tau: float = 0.05, min_views: int = 1,
-                      partners: int = MAX_PARTNERS) -> tuple[Tensor, dict]:
+                      partners: int = MAX_PARTNERS, out=None) -> tuple[Tensor, dict]:
     """Which pixels to lift: those whose point violates the free space of fewer than ``min_views``
     other views.
 
@@ -189,9 +202,10 @@ def free_space_filter(depth: Tensor, cameras: Cameras, *, tau: float = 0.05, min
     projection (the 3x3 minimum, so a point on a depth edge is not blamed for a one-pixel
     misregistration). Points behind j's surface are merely occluded there and never count.
     Returns ((V, H, W) bool keep, info {"dropped": fraction of the valid pixels dropped, "tau",
-    "min_views"}).
+    "min_views"}). As :func:`refine_depth`, ``depth`` may be a view stack; then ``out`` (a bool
+    stack) receives the keep mask and is returned.
     """
-    if depth.dim() != 3:
+    if len(depth.shape) != 3:
         raise ValueError(f"depth must be (V, H, W), got {tuple(depth.shape)}")
     V, H, W = depth.shape
     if len(cameras) != V or (cameras.height, cameras.width) != (H, W):
@@ -201,26 +215,42 @@ def free_space_filter(depth: Tensor, cameras: Cameras, *, tau: float = 0.05, min
         raise ValueError(f"tau must be in (0, 1), got {tau}")
     if min_views < 1:
         raise ValueError(f"min_views must be >= 1, got {min_views}")
-    dev = depth.device
-    d = depth.detach().float()
-    valid = torch.isfinite(d) & (d > 0)
+    dev = depth.device if isinstance(depth, Tensor) else torch.device("cpu")
+
+    def view(j: int) -> tuple[Tensor, Tensor]:  # (depth, valid) of one view
+        dj = depth[j].detach().float().to(dev)
+        return dj, torch.isfinite(dj) & (dj > 0)
+
+    def near(j: int) -> Tensor:  # nearest surface within one pixel; invalid pixels see nothing
+        dj, vj = view(j)
+        far = torch.where(vj, dj, torch.full_like(dj, float("inf")))
+        return -F.max_pool2d(-far[None, None], 3, 1, 1)[0, 0]
+
     info = {"dropped": 0.0, "tau": tau, "min_views": min_views}
+    keep = torch.zeros((V, H, W), dtype=torch.bool, device=dev) if out is None else out
     if V < 2:
-        return valid, info
+        for i in range(V):
+            keep[i] = view(i)[1]
+        return keep, info
     cams = cameras.to(device=dev, dtype=torch.float32)
-    origins, dirs = cams.rays(normalize=False)
     R, t, K = cams.w2c[:, :3, :3], cams.w2c[:, :3, 3], cams.K
-    # nearest surface within one pixel; invalid pixels see nothing (infinitely far)
-    near = -F.max_pool2d(-torch.where(valid, d, torch.full_like(d, float("inf")))[:, None], 3, 1, 1)[:, 0]
-    votes = torch.zeros(V, H * W, device=dev)
+    # one view's rays and votes at a time, partners' nearest surfaces on the fly: beyond the
+    # input and the output, memory does not grow with the number of views
     centres = cams.centers
+    n_valid = n_dropped = 0
     for i in range(V):
-        z_i = torch.where(valid[i], d[i], torch.ones_like(d[i])).reshape(-1, 1)
-        X = origins[i].reshape(-1, 3) + dirs[i].reshape(-1, 3) * z_i
+        d_i, valid_i = view(i)
+        z_i = torch.where(valid_i, d_i, torch.ones_like(d_i)).reshape(-1, 1)
+        origin, ray = cams[i].rays(normalize=False)
+        X = origin.reshape(-1, 3) + ray.reshape(-1, 3) * z_i
+        votes = torch.zeros(H * W, device=dev)
         for j in _partners(centres, i, partners):
             u, v, z, inside = project_points(X, R[j], t[j], K[j], H, W)
-            seen = near[j][v.clamp(0, H - 1).long(), u.clamp(0, W - 1).long()]
-            votes[i] += (inside & (z < (1 - tau) * seen)).float()
-    keep = valid & (votes.reshape(V, H, W) < min_views)
-    info["dropped"] = float((valid & ~keep).sum()) / max(int(valid.sum()), 1)
+            seen = near(j)[v.clamp(0, H - 1).long(), u.clamp(0, W - 1).long()]
+            votes += (inside & (z < (1 - tau) * seen)).float()
+        k_i = valid_i & (votes.reshape(H, W) < min_views)
+        keep[i] = k_i
+        n_valid += int(valid_i.sum())
+        n_dropped += int((valid_i & ~k_i).sum())
+    info["dropped"] = n_dropped / max(n_valid, 1)
     return keep, info

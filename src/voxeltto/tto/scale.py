@@ -40,16 +40,19 @@ def _samples(depth: Tensor, conf: Tensor | None, n: int, gen: torch.Generator) -
     """Up to ``n`` valid pixel indices per view (the most confident half when conf is given).
     Returns (V, n) flat indices and a (V, n) validity mask."""
     V = depth.shape[0]
-    flat = depth.reshape(V, -1)
-    valid = torch.isfinite(flat) & (flat > 0)
-    score = torch.rand(flat.shape, generator=gen, dtype=torch.float64).to(flat.device)
-    if conf is not None:  # prefer confident pixels: rank by confidence, break ties randomly
-        c = conf.reshape(V, -1).double()
-        score = score + (c >= c.nanmedian(dim=1, keepdim=True).values).double()
-    score = torch.where(valid, score, torch.full_like(score, -1.0))
-    k = min(n, flat.shape[1])
-    top = score.topk(k, dim=1)
-    return top.indices, top.values >= 0
+    k = min(n, math.prod(depth.shape[1:]))
+    idx, ok = [], []
+    for v in range(V):  # one view at a time (the generator's stream is the same): memory flat in V
+        flat = depth[v].reshape(-1)
+        valid = torch.isfinite(flat) & (flat > 0)
+        score = torch.rand(flat.shape[0], generator=gen, dtype=torch.float64).to(flat.device)
+        if conf is not None:  # prefer confident pixels: rank by confidence, break ties randomly
+            c = conf[v].reshape(-1).double()
+            score = score + (c >= c.nanmedian()).double()
+        top = torch.where(valid, score, torch.full_like(score, -1.0)).topk(k)
+        idx.append(top.indices)
+        ok.append(top.values >= 0)
+    return torch.stack(idx), torch.stack(ok)
 
 
 def depth_consistency_cost(depth: Tensor, cameras: Cameras, scales: Tensor, *, conf: Tensor | None = None,
@@ -107,6 +110,11 @@ def project_points(X: Tensor, R: Tensor, t: Tensor, K: Tensor, H: int, W: int
     return u, v, zs, front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
 
 
+def _detached(x):
+    """A tensor detached, or a view-indexed stack (read per view) as it is."""
+    return x.detach() if isinstance(x, Tensor) else x
+
+
 def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, trunc, trunc_rgb, seed):
     """Yields (i, j, cost (S, P), sampled (P,)) for every view i and its partners j: the capped terms of
     the sampled pixels of view i in view j, NaN where the point is not seen by j at that scale
@@ -120,28 +128,30 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
     scales = scales.to(torch.float64).reshape(-1)
     if not bool((scales > 0).all()):
         raise ValueError("scales must be positive")
-    d = depth.detach().to(torch.float64)
-    w2c = cameras.w2c.detach().to(torch.float64).to(d.device)
-    K = cameras.K.detach().to(torch.float64).to(d.device)
-    scales = scales.to(d.device)
+    # depth, conf and images are read one view at a time (``d[i]``), in float64 only there (exact):
+    # a tensor or a :class:`~voxeltto.core.viewstack.ViewStack` of the views on disk
+    d = _detached(depth)
+    dev = d[0].device
+    w2c = cameras.w2c.detach().to(torch.float64).to(dev)
+    K = cameras.K.detach().to(torch.float64).to(dev)
+    scales = scales.to(dev)
     gen = torch.Generator().manual_seed(seed)
-    idx, ok = _samples(d, None if conf is None else conf.detach(), pixels, gen)
+    idx, ok = _samples(d, None if conf is None else _detached(conf), pixels, gen)
     ys = (idx // W).to(torch.float64) + 0.5
     xs = (idx % W).to(torch.float64) + 0.5
-    di = torch.gather(d.reshape(V, -1), 1, idx)  # (V, P)
+    di = torch.stack([d[v].reshape(-1)[idx[v]] for v in range(V)]).to(torch.float64)  # (V, P)
     # camera-z rays of the sampled pixels, in the world frame: X(k) = C_i + k * d_i * ray
     pix = torch.stack([xs, ys, torch.ones_like(xs)], -1)  # (V, P, 3)
     rays_c = torch.einsum("vij,vpj->vpi", torch.linalg.inv(K), pix)
     R, t = w2c[:, :3, :3], w2c[:, :3, 3]
     C = -torch.einsum("vji,vj->vi", R, t)  # centres
     rays_w = torch.einsum("vji,vpj->vpi", R, rays_c)  # R^T ray
-    dflat = d.reshape(V, -1)
     use_rgb = images is not None and w_rgb > 0
     if use_rgb:  # one view at a time in float64: no float64 copy of every image at once
-        img = images.detach()
+        img = _detached(images)
 
         def view64(j: int) -> Tensor:
-            return img[j:j + 1].to(device=d.device, dtype=torch.float64)
+            return img[j][None].to(device=dev, dtype=torch.float64)
     for i in range(V):
         if use_rgb:
             col_i = torch.gather(view64(i).reshape(3, -1), 1, idx[i][None].expand(3, -1))  # (3, P)
@@ -151,7 +161,8 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
             cost = torch.zeros_like(zs)
             seen = inside
             if w_depth > 0:
-                dj = dflat[j][v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()]
+                pix_j = v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()
+                dj = d[j].reshape(-1)[pix_j].to(torch.float64)
                 seen = seen & torch.isfinite(dj) & (dj > 0)
                 dj = torch.where(seen, dj, torch.ones_like(dj))
                 r = (torch.log(zs) - torch.log(dj * scales[:, None])).abs()
