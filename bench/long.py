@@ -4,16 +4,21 @@
     .venv/bin/python bench/long.py --views 50 100 --preset da3-small --weights random --size 112x168
 
 Each row runs in a fresh process (peak RSS is per process): a procedural video-like trajectory
-of N views of one room is ray-cast, then :func:`voxeltto.pipeline.windows.predict_windows` runs
-the windowed stages (VFM per window, TTO when ``--posed``, lift into the streaming accumulator)
-and the U-Net + decoder on the fused grid. Reported:
+of N views of one room is ray-cast in one process and written to disk (a
+:class:`~voxeltto.core.viewstack.ViewStack`), then, in another,
+:func:`voxeltto.pipeline.windows.predict_windows` runs the windowed stages (VFM per window, TTO
+when ``--posed``, lift into the streaming accumulator) and the U-Net + decoder on the fused grid.
+In memory (the default) the views are read into one tensor first, as ``reconstruct`` loads them;
+``--out-of-core`` passes the stack itself and a spill folder, so the images, the per-view depth
+and confidence, the fused grid and the decoded scene stay on disk. Reported:
 
 * ``s`` wall time of predict_windows, and s / view;
 * ``window MB``: the largest RSS rise *within* one window over the RSS at the window's start (the
   window's working memory: VFM activations, features, points), sampled every 5 ms; flat in N is the
   claim;
 * ``kept MB``: what grows with N by design, at the end of the loop: the accumulator state (the
-  fused grid) plus the per-view depth / confidence / cameras kept for the outputs;
+  fused grid) plus the per-view depth / confidence / cameras kept for the outputs; out of core,
+  ``disk MB``: the spill folder's size at the end (the same state, and the decoded scene);
 * ``peak MB``: the process's peak RSS (everything, the decoded scene included);
 * ``voxels``: the fused grid's size.
 """
@@ -25,59 +30,77 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
+
+RENDER = r"""
+import json, os, sys
+import numpy as np, torch
+torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
+from voxeltto.core.viewstack import ViewStack
+from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+n, h, w, folder = json.loads(sys.argv[1])
+scene = make_scene(2027, "room")
+views = render_views(scene, make_trajectory(scene, n, "video", h, w, seed=2027))
+stack = ViewStack(folder, "images", n, (3, h, w))
+stack[list(range(n))] = views.images.float()
+np.save(os.path.join(folder, "w2c.npy"), views.cameras.w2c.double().numpy())
+np.save(os.path.join(folder, "K.npy"), views.cameras.K.double().numpy())
+"""
 
 CHILD = r"""
 import json, os, sys, threading, time, resource
-import torch
+import numpy as np, torch
 torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
-from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+from voxeltto.core import Cameras
+from voxeltto.core.viewstack import ViewStack
 from voxeltto.pipeline import load_backend
 from voxeltto.pipeline import windows as W
 from voxeltto.head.voxelize import VoxelAccumulator
 
-n, h, w, K, O, preset, weights, posed = json.loads(sys.argv[1])
+n, h, w, K, O, preset, weights, posed, folder, ooc = json.loads(sys.argv[1])
 def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-scene = make_scene(2027, "room")
-views = render_views(scene, make_trajectory(scene, n, "video", h, w, seed=2027))
+images = ViewStack(folder, "images", n, (3, h, w))
+if not ooc:  # in memory: all views as one tensor, as reconstruct loads them
+    images = images[:]
+cams = Cameras(torch.from_numpy(np.load(os.path.join(folder, "w2c.npy"))).float(),
+               torch.from_numpy(np.load(os.path.join(folder, "K.npy"))).float(), h, w)
 backend = load_backend(preset, None if weights == "none" else weights)
-samples, stop = [], threading.Event()
+stop = threading.Event()
+marks = []  # rss at each window's start
+highs = {}  # the highest rss sampled after each mark (no sample list: it would grow with the run)
 def sample():
     while not stop.is_set():
-        samples.append((time.perf_counter(), rss()))
+        k = len(marks) - 1
+        highs[k] = max(highs.get(k, 0.0), rss())
         time.sleep(0.005)
-marks = []  # (time, rss) at each window's start
 real_add = VoxelAccumulator.add
 state = {}
 def add(self, cloud):
     real_add(self, cloud)
     state["acc"] = self
 VoxelAccumulator.add = add
-real_say = W.say
 def say(progress, msg):
-    marks.append((time.perf_counter(), rss()))
+    marks.append(rss())
 W.say = say
 wins = W.plan_windows(n, K, O)
-base = rss()
 th = threading.Thread(target=sample, daemon=True); th.start()
 t0 = time.perf_counter()
-marks.append((t0, rss()))
-pred, info = W.predict_windows(backend, views.images, wins, views.cameras if posed else None, steps=5,
-                               progress=True, max_voxels=int(os.environ["BENCH_MAX_VOXELS"]))
+marks.append(rss())
+spill = os.path.join(folder, "spill") if ooc else None
+pred, info = W.predict_windows(backend, images, wins, cams if posed else None, steps=5,
+                               progress=True, max_voxels=int(os.environ["BENCH_MAX_VOXELS"]), spill=spill)
 t1 = time.perf_counter()
 stop.set(); th.join()
-# per window: the samples between its start mark and the next mark
-peaks = []
-for (ta, ra), (tb, _) in zip(marks, marks[1:]):
-    inside = [r for t, r in samples if ta <= t < tb]
-    if inside:
-        peaks.append(max(inside) - ra)
-acc = state["acc"]
-kept = acc.state_nbytes() / 2**20 + (pred.depth.numel() + pred.conf.numel()) * 4 / 2**20
+peaks = [highs[k] - marks[k] for k in range(len(marks) - 1) if k in highs]  # per window, over its start
+if ooc:
+    kept = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(spill) for f in fs) / 2**20
+else:
+    kept = state["acc"].state_nbytes() / 2**20 + (pred.depth.numel() + pred.conf.numel()) * 4 / 2**20
 print(json.dumps({"views": n, "windows": len(wins), "s": t1 - t0, "window_mb": max(peaks) if peaks else None,
                   "kept_mb": kept, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "voxels": info["voxels"], "gaussians": len(pred.gaussians)}))
+                  "voxels": info["voxels"], "gaussians": len(pred.scene) if ooc else len(pred.gaussians)}))
 """
 
 
@@ -93,6 +116,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-voxels", type=int, default=None,
                     help="U-Net tile budget in voxels (default: the pipeline's DEFAULT_MAX_VOXELS)")
+    ap.add_argument("--out-of-core", action="store_true",
+                    help="predict_windows(spill=...): images, per-view state, grid and scene on disk")
     ap.add_argument("--table", help="also write the rows as JSON here")
     a = ap.parse_args()
     if a.max_voxels is None:
@@ -102,13 +127,20 @@ def main() -> int:
     h, w = (int(x) for x in a.size.lower().split("x"))
     env = dict(os.environ, BENCH_THREADS=str(a.threads), BENCH_MAX_VOXELS=str(a.max_voxels))
     rows = []
-    print(f"| views | windows | s | s / view | window MB | kept MB | peak MB | voxels |  "
-          f"({a.preset}, {h}x{w}, "
-          f"K={a.window}, O={a.overlap}, {'posed' if a.posed else 'unposed'}, {a.threads} thread(s))")
+    kept = "disk MB" if a.out_of_core else "kept MB"
+    print(f"| views | windows | s | s / view | window MB | {kept} | peak MB | voxels |  "
+          f"({a.preset}, {h}x{w}, K={a.window}, O={a.overlap}, {'posed' if a.posed else 'unposed'}, "
+          f"{'out of core' if a.out_of_core else 'in memory'}, {a.threads} thread(s))")
     print("|---|---|---|---|---|---|---|---|")
     for n in a.views:
-        arg = json.dumps([n, h, w, a.window, a.overlap, a.preset, a.weights, a.posed])
-        r = subprocess.run([sys.executable, "-c", CHILD, arg], capture_output=True, text=True, env=env)
+        with tempfile.TemporaryDirectory(prefix="voxeltto-long-") as folder:
+            r = subprocess.run([sys.executable, "-c", RENDER, json.dumps([n, h, w, folder])],
+                               capture_output=True, text=True, env=env)
+            if r.returncode == 0:
+                arg = json.dumps([n, h, w, a.window, a.overlap, a.preset, a.weights, a.posed, folder,
+                                  a.out_of_core])
+                r = subprocess.run([sys.executable, "-c", CHILD, arg], capture_output=True, text=True,
+                                   env=env)
         if r.returncode != 0:
             print(r.stderr[-3000:], file=sys.stderr)
             return 1
@@ -121,7 +153,9 @@ def main() -> int:
         ns = sorted(by)
         print(f"\ntime {ns[-1]} / {ns[-2]} views: {by[ns[-1]]['s'] / by[ns[-2]]['s']:.2f}x "
               f"(views {ns[-1] / ns[-2]:.2f}x); window MB {ns[-1]} / {ns[0]}: "
-              f"{by[ns[-1]]['window_mb'] / by[ns[0]]['window_mb']:.2f}x")
+              f"{by[ns[-1]]['window_mb'] / by[ns[0]]['window_mb']:.2f}x; peak MB {ns[-1]} / {ns[0]}: "
+              f"{by[ns[-1]]['peak_mb'] / by[ns[0]]['peak_mb']:.2f}x; time {ns[-1]} / {ns[0]}: "
+              f"{by[ns[-1]]['s'] / by[ns[0]]['s']:.2f}x (views {ns[-1] / ns[0]:.0f}x)")
     if a.table:
         with open(a.table, "w") as f:
             json.dump(rows, f, indent=1)

@@ -440,7 +440,8 @@ def predict_windows(backend: VoxelTTOBackend, images: Tensor, windows: list[list
         for win in all_gather_object(local.shared() if local is not None else None, info):
             if win is not None:
                 run.place(win, local)
-        if local is not None and cameras is not None:
+        if local is not None and cameras is not None:  # placed: only its adapters are needed now
+            local.depth = local.conf = None
             run.posed_windows.append(local)
         del local
     if cameras is not None:

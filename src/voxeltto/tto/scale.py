@@ -140,12 +140,14 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
     ys = (idx // W).to(torch.float64) + 0.5
     xs = (idx % W).to(torch.float64) + 0.5
     di = torch.stack([d[v].reshape(-1)[idx[v]] for v in range(V)]).to(torch.float64)  # (V, P)
-    # camera-z rays of the sampled pixels, in the world frame: X(k) = C_i + k * d_i * ray
-    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1)  # (V, P, 3)
-    rays_c = torch.einsum("vij,vpj->vpi", torch.linalg.inv(K), pix)
     R, t = w2c[:, :3, :3], w2c[:, :3, 3]
     C = -torch.einsum("vji,vj->vi", R, t)  # centres
-    rays_w = torch.einsum("vji,vpj->vpi", R, rays_c)  # R^T ray
+    K_inv = torch.linalg.inv(K)
+
+    def rays_w(i: int) -> Tensor:  # camera-z rays of view i's samples, world frame: X(k) = C_i + k d_i ray
+        pix = torch.stack([xs[i:i + 1], ys[i:i + 1], torch.ones_like(xs[i:i + 1])], -1)  # (1, P, 3)
+        rays_c = torch.einsum("vij,vpj->vpi", K_inv[i:i + 1], pix)
+        return torch.einsum("vji,vpj->vpi", R[i:i + 1], rays_c)[0]  # R^T ray
     use_rgb = images is not None and w_rgb > 0
     if use_rgb:  # one view at a time in float64: no float64 copy of every image at once
         img = _detached(images)
@@ -155,7 +157,7 @@ def _pair_terms(depth, cameras, scales, conf, images, w_depth, w_rgb, pixels, tr
     for i in range(V):
         if use_rgb:
             col_i = torch.gather(view64(i).reshape(3, -1), 1, idx[i][None].expand(3, -1))  # (3, P)
-        X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w[i])[None]  # (S, P, 3)
+        X = C[i] + scales[:, None, None] * (di[i, :, None] * rays_w(i))[None]  # (S, P, 3)
         for j in _partners(C, i, MAX_PARTNERS):
             u, v, zs, inside = project_points(X, R[j], t[j], K[j], H, W)
             cost = torch.zeros_like(zs)
