@@ -118,3 +118,50 @@ def test_spilled_windows_equal_the_in_memory_run(tmp_path, seq, backend, posed):
     torch.testing.assert_close(full.conf, ref.conf)
     torch.testing.assert_close(full.cameras.w2c, ref.cameras.w2c, atol=1e-5, rtol=0)
     assert [w.get("lifted") for w in rep["windows"]] == [w.get("lifted") for w in rep2["windows"]]
+
+
+def test_reconstruct_out_of_core_writes_the_in_memory_scene(tmp_path, capsys, monkeypatch):
+    """`reconstruct --out-of-core`: the same Gaussians (as a set of rows) and the same summary
+    metrics as the in-memory windowed run, and no spill folder left behind."""
+    import json
+    import tempfile
+
+    from voxeltto.cli.main import main
+    from voxeltto.data.inputs import write_nerfstudio_scene
+    from voxeltto.io.ply import read_ply
+
+    scene = make_scene(SEED + 1, "room")
+    views = render_views(scene, make_trajectory(scene, 12, "video", 28, 42, seed=SEED + 1))
+    tj = write_nerfstudio_scene(views, tmp_path / "in", depth=False)
+    spill_root = tmp_path / "tmp"
+    spill_root.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(spill_root))
+    rows, metrics = [], []
+    for extra, out in (([], tmp_path / "mem"), (["--out-of-core"], tmp_path / "ooc")):
+        argv = ["reconstruct", "--images", str(tmp_path / "in" / "images"), "--cameras", str(tj),
+                "--window", "6", "--overlap", "2", "--tto-steps", "1", "--renderer", "R", "--no-report",
+                "--quiet", "--out", str(out), *extra]
+        assert main(argv) == 0, capsys.readouterr().err
+        g = read_ply(out / "scene.ply")
+        r = torch.cat([g.means, g.scales, g.opacities[:, None], g.sh.reshape(len(g.means), -1)], 1)
+        rows.append(r.sort(0).values)  # each column sorted: order-free, and 1-Lipschitz in the values
+        metrics.append(json.loads((out / "summary.json").read_text())["metrics"])
+    assert len(rows[0]) == len(rows[1]) > 1000
+    torch.testing.assert_close(rows[1], rows[0], atol=1e-4, rtol=1e-4)
+    assert json.dumps(metrics[0]).count("PSNR") >= 1
+    psnr = [m["input views"]["PSNR"] for m in metrics]
+    assert abs(psnr[0] - psnr[1]) < 1e-3, psnr
+    assert list(spill_root.iterdir()) == []  # the run's spill folder is gone
+
+
+def test_out_of_core_without_windows_warns(seq):
+    from voxeltto.core.errors import VoxelTTOWarning
+    from voxeltto.pipeline.options import ReconstructOptions
+    from voxeltto.pipeline.routes import RouteInput, choose_route
+
+    def route(**kw):
+        return choose_route(RouteInput(None, seq, seq.images, None, False, ReconstructOptions(**kw), None))
+
+    with pytest.warns(VoxelTTOWarning, match="one pass"):
+        assert route(out_of_core=True) == "unposed"  # 14 views: one window of 32
+    assert route(out_of_core=True, window=6, overlap=2) == "windows"

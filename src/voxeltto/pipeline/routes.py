@@ -17,6 +17,9 @@ over views.
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -25,7 +28,7 @@ from torch import Tensor
 
 from voxeltto.core import Cameras
 from voxeltto.core.distributed import DistInfo
-from voxeltto.core.errors import ConfigError
+from voxeltto.core.errors import ConfigError, VoxelTTOWarning
 from voxeltto.core.timing import StageTimer
 from voxeltto.data.views import Views
 from voxeltto.metrics import pose_errors
@@ -133,11 +136,16 @@ def run_windows(inp: RouteInput) -> RouteResult | None:
     ranks = f" over {dist.world_size} ranks" if dist is not None and dist.enabled else ""
     say(opt.progress, f"predicting {len(views)} views at {views.height}x{views.width} in {len(wins)} "
                       f"windows of {window} ({opt.overlap} overlapping){ranks} ...")
-    with inp.timer("windows"):
+    with inp.timer("windows"), contextlib.ExitStack() as stack:
+        spill = None
+        if opt.out_of_core:  # a token-named folder of this run's, removed when the block ends
+            spill = stack.enter_context(tempfile.TemporaryDirectory(prefix="voxeltto-spill-"))
         pred, report = predict_windows(inp.backend, inp.images, wins, views.cameras if inp.posed else None,
                                        steps=opt.tto_steps, depth_refine=opt.depth_refine,
                                        progress=opt.progress, max_voxels=DEFAULT_MAX_VOXELS, dist=dist,
-                                       masks=inp.masks)
+                                       masks=inp.masks, spill=spill)
+        if pred is not None:
+            pred = pred.loaded()  # the outputs take the scene in memory (the spill folder goes now)
     if pred is None:
         return None
     tto = _windowed_tto(report, opt.tto_steps) if inp.posed else None
@@ -179,4 +187,7 @@ def choose_route(inp: RouteInput) -> str:
         return "camera_enc"
     if windowed:
         return "windows"
+    if opt.out_of_core:
+        warnings.warn(f"--out-of-core applies to windowed runs; these {n} views run in one pass (windows of "
+                      f"{window}), in memory", VoxelTTOWarning, stacklevel=2)
     return "posed" if inp.posed else "unposed"
