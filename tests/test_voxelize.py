@@ -155,3 +155,39 @@ def test_ten_million_points():
     want = (w[sel, None].double() * p[sel].double()).sum(0) / w[sel].double().sum()
     torch.testing.assert_close(v.centers[12345].double(), want, atol=1e-6, rtol=0)
     assert float(v.conf[12345]) == float(w[sel].min())
+
+
+def test_paper_weighting_weights_the_means_with_kappa():
+    """head.voxel.weighting="paper": x_v, a_v, f_v are kappa-weighted means (paper § Network
+    Architecture), k_v = min(1 - 1/kappa) as under the default, checked against numpy by hand."""
+    import numpy as np
+
+    from voxeltto.core.cameras import Cameras
+    from voxeltto.head.lift import lift_points
+    from voxeltto.head.voxelize import voxelize
+
+    g = torch.Generator().manual_seed(3)
+    H, W = 4, 6
+    depth = torch.full((1, H, W), 2.0)
+    conf = 1 + 20 * torch.rand(1, H, W, generator=g)
+    images = torch.rand(1, 3, H, W, generator=g)
+    feats = torch.randn(1, 5, H, W, generator=g)
+    K = torch.tensor([[[3.0, 0, 3.0], [0, 3.0, 2.0], [0, 0, 1]]])
+    w2c = torch.eye(4)
+    w2c[:3, 3] = -5.0  # world = camera + 5: every point in the voxel [0, 10)^3
+    cams = Cameras(w2c[None], K, H, W)
+    out = {}
+    for mode in ("sigmoid", "paper"):
+        out[mode] = voxelize(lift_points(depth, conf, images, feats, cams, weighting=mode), 10.0)  # one voxel
+    assert len(out["paper"]) == 1
+    k = conf.reshape(-1).double().numpy()
+    f = feats[0].permute(1, 2, 0).reshape(-1, 5).double().numpy()
+    a = images[0].permute(1, 2, 0).reshape(-1, 3).double().numpy()
+    for mode, w in (("sigmoid", 1 - 1 / k), ("paper", k)):
+        v = out[mode]
+        np.testing.assert_allclose(v.feats[0].double().numpy(), (w[:, None] * f).sum(0) / w.sum(), rtol=1e-5)
+        np.testing.assert_allclose(v.colors[0].double().numpy(), (w[:, None] * a).sum(0) / w.sum(), rtol=1e-5)
+        np.testing.assert_allclose(float(v.conf[0]), (1 - 1 / k).min(), rtol=1e-6)
+    assert not torch.allclose(out["paper"].feats, out["sigmoid"].feats, rtol=1e-3)
+    with pytest.raises(ValueError, match="weighting"):
+        lift_points(depth, conf, images, feats, cams, weighting="mean")

@@ -55,8 +55,13 @@ class VoxelConfig(Config):
     """Views lifted into the voxel grid at a time (memory)."""
     size_unit: str = "frame"
     """What ``voxel_size`` counts in: "frame" or "footprint" (see the class docstring)."""
+    weighting: str = "sigmoid"
+    """What weights the voxel means x_v, a_v, f_v: "sigmoid" (1 - 1/kappa_l, in (0, 1)) or "paper" (kappa_l
+    itself, § Network Architecture); k_v is min_l (1 - 1/kappa_l) under both (head.lift)."""
 
     def __post_init__(self) -> None:
+        if self.weighting not in ("sigmoid", "paper"):
+            raise ConfigError(f"voxel.weighting must be 'sigmoid' or 'paper', got {self.weighting!r}")
         if self.size_unit not in ("frame", "footprint"):
             raise ConfigError(f"voxel.size_unit must be 'frame' or 'footprint', got {self.size_unit!r}")
         if not self.voxel_size > 0:

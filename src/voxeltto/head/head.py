@@ -62,7 +62,8 @@ class VoxelHead(nn.Module):
         c = self.cfg.voxel
         vs = self.resolve_voxel_size(depth, cameras) if voxel_size is None else voxel_size
         return lift_and_voxelize(depth, conf, images, pixel_feats, cameras, vs,
-                                 chunk_views=c.chunk_views, conf_percentile=c.conf_percentile)
+                                 chunk_views=c.chunk_views, conf_percentile=c.conf_percentile,
+                                 weighting=c.weighting)
 
     def refine(self, voxels: Voxels) -> Tensor:
         """(V, channels[0]) U-Net features of the voxels, rows in the voxels' order."""

@@ -1,8 +1,12 @@
 """Lift every pixel into world space: points with colour, feature and confidence weight.
 
 The confidence DA3 predicts is ``1 + exp(x)`` (unbounded, >= 1). Weighting voxel means with it
-directly would let one over-confident pixel dominate a voxel, so it is mapped to
-``w = 1 - 1 / conf = sigmoid(x)`` in (0, 1) first (:func:`confidence_to_weight`).
+directly would let one over-confident pixel dominate a voxel, so by default
+(``head.voxel.weighting="sigmoid"``) it is mapped to ``w = 1 - 1 / conf = sigmoid(x)`` in (0, 1)
+first (:func:`confidence_to_weight`). The paper's § Network Architecture weights the means with
+kappa_l itself (``weighting="paper"``: the points' ``mean_weights``). Either way a voxel's
+confidence k_v is the minimum over its points of ``1 - 1 / conf``: the paper's kappa_v = min kappa_l
+under a monotone map, so the same point decides and the U-Net sees a value in (0, 1).
 """
 
 from __future__ import annotations
@@ -15,8 +19,8 @@ from torch import Tensor
 from voxeltto.core.cameras import Cameras
 from voxeltto.core.geometry import backproject_depth, check_shape
 
-__all__ = ["PointCloud", "confidence_to_weight", "lift_points", "masked_depth", "percentile_mask",
-           "pixel_footprint"]
+__all__ = ["WEIGHTINGS", "PointCloud", "confidence_to_weight", "lift_points", "masked_depth",
+           "percentile_mask", "pixel_footprint"]
 
 
 def masked_depth(depth: Tensor, keep: Tensor) -> Tensor:
@@ -25,6 +29,7 @@ def masked_depth(depth: Tensor, keep: Tensor) -> Tensor:
     return torch.where(keep.to(depth.device), depth, torch.full_like(depth, float("nan")))
 
 MIN_WEIGHT = 1e-6
+WEIGHTINGS = ("sigmoid", "paper")  # what weights the voxel means (module doc)
 
 
 @dataclass
@@ -38,6 +43,10 @@ class PointCloud:
     feats: Tensor
     weights: Tensor
     footprints: Tensor | None = None
+    mean_weights: Tensor | None = None
+    """(P,) > 0: the weights of the voxel means (x_v, a_v, f_v, u_v) where they differ from
+    ``weights`` (whose minimum stays k_v): the raw confidence kappa_l under
+    ``head.voxel.weighting="paper"``; None: ``weights``."""
 
     def __len__(self) -> int:
         return self.points.shape[0]
@@ -76,6 +85,7 @@ def lift_points(
     *,
     conf_percentile: float | None = None,
     mask: Tensor | None = None,
+    weighting: str = "sigmoid",
 ) -> PointCloud:
     """Back-project the pixels of N views.
 
@@ -85,7 +95,10 @@ def lift_points(
     mask: optional (N, H, W) bool of pixels to keep. Pixels with non-finite or non-positive
     depth are always dropped. Points are ordered view-major, then row-major. Every point carries
     its pixel footprint (:func:`pixel_footprint`, detached: a unit, not a quantity to train).
+    weighting: "sigmoid" (the means weighted by ``1 - 1 / conf``) or "paper" (by conf; module doc).
     """
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
     check_shape("depth", depth, None, None, None)
     if depth.dim() != 3:
         raise ValueError(f"depth must be (N, H, W), got {tuple(depth.shape)}")
@@ -117,4 +130,5 @@ def lift_points(
         feats=feats.permute(0, 2, 3, 1).reshape(-1, feats.shape[1])[idx],
         weights=confidence_to_weight(conf).reshape(-1)[idx],
         footprints=pixel_footprint(depth.detach(), cameras.K).reshape(-1)[idx],
+        mean_weights=conf.clamp_min(1.0).reshape(-1)[idx] if weighting == "paper" else None,
     )

@@ -5,6 +5,8 @@ For every occupied voxel v (grid index floor(p / voxel_size)):
 * x_v = sum(w p) / sum(w)  (the weighted mean point, not the voxel centre),
 * a_v, f_v: the same weighted means of colour and feature,
 * k_v = min of w over its points (a voxel is as trustworthy as its worst pixel),
+* with the points' ``mean_weights`` (``head.voxel.weighting="paper"``) those weight the means
+  instead of w; k_v stays the minimum of w,
 * u_v = sum(w u) / sum(w): the weighted mean pixel footprint u = z / sqrt(fx fy) of its points
   (the world length a pixel of the views that made the voxel spans; when the clouds carry it).
 
@@ -125,10 +127,13 @@ class VoxelAccumulator:
             return
         if bool((w <= 0).any()):
             raise ValueError("point weights must be positive")
+        wm = w if cloud.mean_weights is None else cloud.mean_weights  # the means' weights
+        if cloud.mean_weights is not None and bool((wm <= 0).any()):
+            raise ValueError("point mean weights must be positive")
         coords = torch.floor(p.detach().double() / self.voxel_size).long()
         keys = voxel_keys(coords)
         dt = self.accum_dtype
-        wd = w.to(dt)[:, None]
+        wd = wm.to(dt)[:, None]
         fp = [wd * cloud.footprints.detach().to(dt)[:, None]] if has_fp else []
         data = torch.cat([wd, wd * p.to(dt), wd * a.to(dt), *fp, wd * f.to(dt)], dim=1)
         uniq, order, lengths = _segments(keys)
@@ -272,6 +277,7 @@ def lift_and_voxelize(
     chunk_views: int = 4,
     conf_percentile: float | None = None,
     mask: Tensor | None = None,
+    weighting: str = "sigmoid",
 ) -> Voxels:
     """Lift ``chunk_views`` views at a time and stream them into voxels (shapes as :func:`lift_points`)."""
     if chunk_views < 1:
@@ -281,5 +287,6 @@ def lift_and_voxelize(
     for s in range(0, n, chunk_views):
         e = min(n, s + chunk_views)
         acc.add(lift_points(depth[s:e], conf[s:e], images[s:e], feats[s:e], cameras[list(range(s, e))],
-                            conf_percentile=conf_percentile, mask=None if mask is None else mask[s:e]))
+                            conf_percentile=conf_percentile, mask=None if mask is None else mask[s:e],
+                            weighting=weighting))
     return acc.result()

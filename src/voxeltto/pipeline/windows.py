@@ -140,7 +140,7 @@ def _lift_views(acc: VoxelAccumulator, depth: Tensor, conf: Tensor, imgs: Tensor
         for a in range(0, len(depth), vcfg.chunk_views):
             c = slice(a, a + vcfg.chunk_views)
             acc.add(lift_points(depth[c], conf[c], imgs[c], feats[c], cams[c],
-                                conf_percentile=vcfg.conf_percentile))
+                                conf_percentile=vcfg.conf_percentile, weighting=vcfg.weighting))
 
 
 def _on_cpu(k: int, cams: Cameras, depth: Tensor, conf: Tensor, entry: dict[str, Any],
