@@ -13,6 +13,7 @@ loss:
   ssim: 1.0
   align_mode: scale
   render_mode: V
+  median_bisect: 12
 vfm_loss:
   depth: 1.0
   depth_grad: 0.5

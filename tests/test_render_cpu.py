@@ -438,3 +438,31 @@ def _tiny_args():
     w2c = torch.eye(4)
     K = torch.tensor([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]])
     return means, quats, scales, opac, sh, w2c, K, 32, 24
+
+
+@pytest.mark.parametrize("iters", [4, 12])
+def test_fixed_bisection_median_matches_the_reference_bisection(iters):
+    """median_newton=False (the paper's fixed bisection steps): the compiled kernel takes the
+    reference's halvings and interpolation, so the two agree; few steps stay visibly off the
+    converged median, and its gradients still match the reference's."""
+    gs = random_scene(120, seed=13, spread=1.0)
+    cams = camera(n=2, h=24, w=28, seed=13)
+    kw = dict(median_newton=False, median_iters=iters)
+    ref, g_ref, wts = grads(gs, cams, "V", "torch", "median_t", **kw)
+    got, g_got, _ = grads(gs, cams, "V", "numba", "median_t", wts, **kw)
+    conv = render(gs, cams, mode="V", impl="numba")
+    ok = got.valid & ref.valid
+    assert ok.float().mean() > 0.3 and torch.equal(got.valid, ref.valid)
+    err = float((got.median_t - ref.median_t).detach()[ok].abs().max())
+    off = float((got.median_t - conv.median_t).detach()[ok].abs().max())
+    assert err <= 1e-4 * float(ref.median_t[ok].abs().max()), err
+    if iters == 4:
+        assert off > 10 * max(err, 1e-7), (off, err)  # 4 halvings: not converged, and both say so
+    for name, a, b in zip(FIELDS, g_ref, g_got):
+        if name == "sh":
+            continue
+        rel = float((a - b).norm() / a.norm())
+        assert rel <= 1e-3, f"d/d{name} relative error {rel:.2e}"
+    with pytest.raises(ValueError, match="median_bisect"):
+        cpu.render_view_cpu(gs.means, gs.quats, gs.scales, gs.opacities, gs.sh, cams.w2c[0], cams.K[0], 28,
+                            24, mode="V", near=0.01, far=1e10, sh_degree=None, median_bisect=-1)

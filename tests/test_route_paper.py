@@ -140,3 +140,27 @@ def test_camera_enc_route_conditions_the_vfm_and_lifts_with_the_given_cameras(po
     # windows: refused with the reason (a one-line CLI error, exit 2)
     assert main([*argv[:-1], str(tmp_path / "w"), "--window", "3", "--overlap", "1"]) == 2
     assert "no windowed form" in capsys.readouterr().err
+
+
+def test_paper_route_renders_the_median_by_fixed_bisection(posed, runs):
+    """The paper's "fixed number of bisection iterations" (§ Stochastic Solid Volume Rendering):
+    the posed paper route's depth renders take PAPER_MEDIAN_BISECT bisection steps, summary.json
+    records the count, every other route solves the median to convergence."""
+    from voxeltto.pipeline.options import PAPER_MEDIAN_BISECT
+    from voxeltto.pipeline.scene import render_views as render_scene
+
+    assert PAPER_MEDIAN_BISECT == 12
+    assert ReconstructOptions(route="paper").median_steps(True) == 12
+    assert ReconstructOptions(route="paper").median_steps(False) == 0  # unposed: the same on every route
+    assert ReconstructOptions(route="default").median_steps(True) == 0
+    assert ReconstructOptions(route="paper", median_bisect=3).median_steps(True) == 3
+    backend, _ = runs["paper"]
+    opt = ReconstructOptions(preset="tiny", tto_steps=0, renderer="V", progress=False, route="paper")
+    rec = reconstruct(posed, opt, backend=backend)
+    assert rec.summary["options"]["median_bisect"] == 12
+    _, d12, _ = render_scene(rec.gaussians, rec.cameras, "V", median_bisect=12)
+    _, d0, _ = render_scene(rec.gaussians, rec.cameras, "V")
+    assert torch.equal(rec.render_depth, d12)
+    ok = (d0 > 0) & (d12 > 0)
+    diff = (d12 - d0)[ok].abs() / d0[ok]
+    assert ok.float().mean() > 0.5 and float(diff.max()) > 0 and float(diff.median()) < 1e-3

@@ -16,6 +16,8 @@ from voxeltto.render import RenderMode
 from .backend import Route
 from .windows import plan_windows
 
+PAPER_MEDIAN_BISECT = 12  # the median's bisection steps on the posed paper route (the paper gives no count)
+
 __all__ = ["ReconstructOptions", "check_device"]
 
 
@@ -63,6 +65,11 @@ class ReconstructOptions(Config):
     ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
     conditioned on the given cameras through DA3's camera encoder, the paper's "Camera Enc." row;
     one pass, no windows). Unposed runs are the same under every route."""
+    median_bisect: int | None = None
+    """V's median depth in the depth renders: that many fixed bisection steps and one interpolation
+    (the paper's § Stochastic Solid Volume Rendering: "a fixed number of bisection iterations"; the count is
+    not stated there); 0: Newton-bisection to convergence; None: the route's (posed ``--route paper``:
+    PAPER_MEDIAN_BISECT = 12, otherwise 0)."""
     holdout: int = 0
     """With cameras: hold out this many views (evenly spaced); they take no part in the
     reconstruction and are scored at the end (summary.json metrics "test views", and the
@@ -90,11 +97,17 @@ class ReconstructOptions(Config):
         check_device(self.device)
         if self.window is not None and self.window != 0:
             plan_windows(self.window + 1, self.window, self.overlap)  # window >= 2, 1 <= overlap < window
-        for name in ("holdout", "refine"):
-            if getattr(self, name) < 0:
+        for name in ("holdout", "refine", "median_bisect"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}", param=name)
         self.refine_settings()  # the file reads and its fields check now, before any work
         return self
+
+    def median_steps(self, posed: bool) -> int:
+        """``median_bisect`` resolved for a posed or unposed run (the field's doc)."""
+        if self.median_bisect is not None:
+            return int(self.median_bisect)
+        return PAPER_MEDIAN_BISECT if posed and self.route == "paper" else 0
 
     def refine_settings(self) -> RefineConfig:
         """The refinement's config: ``refine_config``'s file (or the defaults) with ``refine`` steps

@@ -36,7 +36,7 @@ __all__ = ["load_reconstruction", "read_summary", "refine_reconstruction"]
 def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig, *,
                           test: Views | None = None,
                           keep_partial: bool = False, progress: bool = True, device: str = "cpu",
-                          renderer: str = "V") -> Reconstruction:
+                          renderer: str = "V", median_bisect: int = 0) -> Reconstruction:
     """``rec`` with its scene (and, unposed, its cameras) refined against ``full``: the same views
     as ``rec.views`` at their input size (module doc). ``test``: held-out views (user frame,
     posed runs only) for the curve and the summary's test-view metrics. Returns a new
@@ -63,7 +63,8 @@ def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig
     cams = processed_size_cameras(res.cameras.to("cpu"), sizing)
     gauss = res.gaussians
     say(progress, f"rendering {len(cams)} input views ({len(gauss)} Gaussians, {renderer}) ...")
-    renders, rdepth, ralpha = render_views(gauss.to(device), cams.to(device), renderer, progress=progress)
+    renders, rdepth, ralpha = render_views(gauss.to(device), cams.to(device), renderer, progress=progress,
+                                           median_bisect=median_bisect)
     summary = dict(rec.summary)
     summary["refine"] = res.summary()
     before = summary["metrics"]["input views"]
@@ -74,7 +75,7 @@ def refine_reconstruction(rec: Reconstruction, full: Views, config: RefineConfig
     out = dataclasses.replace(rec, gaussians=gauss, cameras=cams, renders=renders, render_depth=rdepth,
                               render_alpha=ralpha, summary=summary, gaussian_conf=None)
     if test is not None:
-        m, _, _ = evaluate_views(out, test, renderer=renderer)
+        m, _, _ = evaluate_views(out, test, renderer=renderer, median_bisect=median_bisect)
         summary["metrics"]["test views"] = m
         summary["metrics_at"] = {**summary.get("metrics_at", {}), "test views": [test.height, test.width]}
     summary["timings_s"] = {**summary.get("timings_s", {}), "refine": round(time.perf_counter() - t0, 4)}

@@ -183,11 +183,13 @@ def _scene(inp: RouteInput, result: RouteResult, sizing: dict[str, Any], test: V
     with inp.timer("render"):
         # on the run's device (the renderer's CUDA paths); the maps come back on the CPU
         renders, rdepth, ralpha = render_views(g.to(opt.device), cams.to(opt.device), opt.renderer,
-                                               progress=opt.progress)
+                                               progress=opt.progress,
+                                               median_bisect=opt.median_steps(inp.posed))
     masks = None if inp.masks is None else inp.masks.cpu()
     metrics = input_metrics(renders, views.images.float().cpu(), masks)
     timings = {**inp.timer.rounded(), "total": round(time.perf_counter() - t_all, 4)}
     options = {k: v for k, v in dataclasses.asdict(opt).items() if k != "progress"}
+    options["median_bisect"] = opt.median_steps(inp.posed)  # the value the depth renders used
     summary = run_summary(options, inp.backend.name, views, inp.posed, opt.route, sizing, result, len(g),
                           metrics, timings, test).to_dict()
     kv = None if pred.gaussian_conf is None else pred.gaussian_conf.detach().float().cpu()
@@ -201,9 +203,10 @@ def _after(rec: Reconstruction, full: Views, test: Views | None, opt: Reconstruc
     if opt.refine:
         return refine_reconstruction(rec, full.to("cpu"), opt.refine_settings(), test=test,
                                      keep_partial=opt.keep_partial, progress=opt.progress, device=opt.device,
-                                     renderer=opt.renderer)
+                                     renderer=opt.renderer, median_bisect=opt.median_steps(rec.posed))
     if test is not None:
-        m, _, _ = evaluate_views(rec, test, renderer=opt.renderer, progress=opt.progress)
+        m, _, _ = evaluate_views(rec, test, renderer=opt.renderer, progress=opt.progress,
+                                 median_bisect=opt.median_steps(rec.posed))
         rec.summary["metrics"]["test views"] = m
         rec.summary["metrics_at"]["test views"] = [test.height, test.width]
     return rec

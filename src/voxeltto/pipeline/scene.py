@@ -42,13 +42,16 @@ class Reconstruction:
 
 
 def render_views(gaussians: Gaussians, cameras: Cameras, mode: RenderMode = "V", *,
-                 progress: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+                 progress: bool = False, median_bisect: int = 0) -> tuple[Tensor, Tensor, Tensor]:
     """RGB (N, 3, H, W), depth (N, H, W) camera z (0 = invalid) and alpha (N, H, W), one view at a
-    time so memory stays bounded by one image."""
+    time so memory stays bounded by one image. ``median_bisect`` > 0: V's median depth by that
+    many bisection steps (the paper's; :func:`voxeltto.render.render` ``median_newton=False``),
+    0: Newton-bisection to convergence."""
+    kw = {} if median_bisect == 0 else {"median_newton": False, "median_iters": int(median_bisect)}
     rgb, depth, alpha = [], [], []
     with torch.no_grad():
         for i in tqdm(range(len(cameras)), desc=f"render ({mode})", disable=not progress, leave=False):
-            out = render(gaussians, cameras[i], mode=mode)
+            out = render(gaussians, cameras[i], mode=mode, **kw)
             rgb.append(out.rgb.clamp(0, 1).float().cpu())
             d = out.depth
             if out.valid is not None:
@@ -79,8 +82,8 @@ def input_metrics(renders: Tensor, images: Tensor, mask: Tensor | None = None) -
 
 
 def evaluate_views(rec: Reconstruction, test: Views, *, input_cameras: Cameras | None = None,
-                   renderer: RenderMode = "V",
-                   progress: bool = False) -> tuple[dict[str, float], Tensor, Tensor]:
+                   renderer: RenderMode = "V", progress: bool = False,
+                   median_bisect: int = 0) -> tuple[dict[str, float], Tensor, Tensor]:
     """Render ``test`` views (cameras in the user's frame) from ``rec`` and score them.
 
     Posed runs are already in the user's frame. An unposed run is in the model's frame: give the
@@ -97,7 +100,8 @@ def evaluate_views(rec: Reconstruction, test: Views, *, input_cameras: Cameras |
         _, sim = align_poses(rec.cameras, input_cameras, "first_camera")  # model -> user
         cams = Cameras(sim.inverse().apply_w2c(cams.w2c.double()).float(), cams.K, cams.height, cams.width)
         s = float(sim.s)
-    renders, depth, _ = render_views(rec.gaussians, cams, renderer, progress=progress)
+    renders, depth, _ = render_views(rec.gaussians, cams, renderer, progress=progress,
+                                     median_bisect=median_bisect)
     depth = depth * s
     m = rgb_metrics(renders, test.images.float().cpu())["mean"]
     out = {"PSNR": float(m["psnr"]), "SSIM": float(m["ssim"])}

@@ -142,8 +142,9 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     each mean (V also starts its median search at the ray point with z = near).
     sh_degree: SH bands used (default: all stored). impl: "torch" (the reference, the definition),
     "numba" (compiled CPU kernels of both modes, forward and backward, :mod:`.cpu`; the median is
-    solved to convergence in float64, so ``median_iters``/``median_newton``/``chunk_elems``/
-    ``checkpoint`` do not apply), "triton" (fused kernels: CUDA, or the CPU under
+    solved to convergence in float64, or with ``median_newton=False`` by ``median_iters`` (default
+    40) bisection steps and one interpolation, as the reference; ``chunk_elems``/``checkpoint`` do
+    not apply), "triton" (fused kernels: CUDA, or the CPU under
     TRITON_INTERPRET=1; R fully, V for the median depth, by bisection with ``median_iters``
     (default 40) steps, its colour from the reference) or "auto": "numba" for CPU tensors (the
     reference, with one warning, when numba cannot be imported), the reference on CUDA (the Triton
@@ -170,9 +171,11 @@ def render(gaussians: Gaussians, cameras: Cameras, *, mode: str = "V", backgroun
     for i in range(len(cams)):
         if impl == "numba":
             g = gaussians
+            bisect = 0 if median_newton else (40 if median_iters is None else int(median_iters))
             views.append(render_view_cpu(g.means, g.quats, g.scales, g.opacities, g.sh, cams.w2c[i],
                                          cams.K[i], W, H, mode=mode, near=near, far=far,
-                                         sh_degree=sh_degree, min_slope=median_min_slope))
+                                         sh_degree=sh_degree, min_slope=median_min_slope,
+                                         median_bisect=bisect))
             continue
         vg = prepare_view(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
                           gaussians.sh, cams.w2c[i], near=near, far=far, sh_degree=sh_degree)

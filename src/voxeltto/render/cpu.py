@@ -17,7 +17,8 @@ parameters' and the camera's gradients.
 
 The outputs are the reference's flat maps (same keys), so :func:`.api.render` assembles both the
 same way. The V median is solved to convergence in float64 (the reference takes a fixed number of
-Newton-bisection steps), so ``median_iters`` / ``median_newton`` do not apply here.
+Newton-bisection steps), or, with ``median_bisect`` > 0, by that many bisection steps and one
+linear interpolation, the reference's ``median_newton=False``.
 """
 
 from __future__ import annotations
@@ -157,10 +158,10 @@ def _tile_order(boxes: np.ndarray, tiles_x: int) -> np.ndarray:
 class _Config:
     """The non-tensor arguments of one view (passed to the autograd function as one object)."""
 
-    def __init__(self, mode, width, height, near, far, degree, min_slope, with_median):
+    def __init__(self, mode, width, height, near, far, degree, min_slope, with_median, bisect=0):
         self.mode, self.width, self.height = mode, width, height
         self.near, self.far, self.degree = near, far, degree
-        self.min_slope, self.with_median = min_slope, with_median
+        self.min_slope, self.with_median, self.bisect = min_slope, with_median, bisect
 
 
 class _RenderView(torch.autograd.Function):
@@ -196,7 +197,8 @@ class _RenderView(torch.autograd.Function):
             saved = _saved_layout(offsets, gids, boxes, cfg, tiles_x, means.dtype) \
                 if any(ctx.needs_input_grad[:7]) else None
             out = _k.v_forward(offsets, gids, boxes, conics, rows, kvec, float(cfg.near),
-                               bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks(), saved)
+                               bool(cfg.with_median), cfg.width, cfg.height, tiles_x, TILE, _tasks(), saved,
+                               cfg.bisect)
         if any(ctx.needs_input_grad[:7]):
             ctx.save_for_backward(means, quats, scales, opacities, sh, w2c, K)
             v = cfg.mode == "V"
@@ -275,16 +277,19 @@ def _params_backward(cfg: _Config, params_np: tuple, w2c_np: np.ndarray, k_np: n
 def render_view_cpu(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
                     w2c: Tensor, K: Tensor, width: int, height: int, *, mode: str, near: float, far: float,
                     sh_degree: int | None, min_slope: float = 1e-6,
-                    with_median: bool = True) -> dict[str, Tensor]:
+                    with_median: bool = True, median_bisect: int = 0) -> dict[str, Tensor]:
     """One view through the compiled kernels: the flat maps of :func:`.reference.rasterize_r` /
     :func:`.reference.rasterize_v` (rgb without background, log_T, depth_expected, n_contrib; V also
-    median_t and valid). Differentiable in every tensor argument."""
+    median_t and valid). Differentiable in every tensor argument. ``median_bisect`` > 0: the V
+    median by that many bisection steps and one interpolation (0: Newton-bisection to convergence)."""
+    if median_bisect < 0:
+        raise ValueError(f"median_bisect must be >= 0, got {median_bisect}")
     stored = sh_degree_of(sh.shape[-2])
     degree = stored if sh_degree is None else int(sh_degree)
     if degree > stored:
         raise ValueError(f"asked for SH degree {degree} but only {stored} is stored")
     cfg = _Config(mode, int(width), int(height), float(near), float(far), degree, float(min_slope),
-                  bool(with_median))
+                  bool(with_median), int(median_bisect))
     t0 = _note_compile()
     out = _RenderView.apply(means, quats, scales, opacities, sh, w2c, K, cfg)
     if t0 is not None:

@@ -5,7 +5,8 @@ Presets (``TrainConfig.preset(name)``, also written to ``configs/<name>.yaml``):
 * ``paper``: the paper's head recipe. Adam, lr 3e-6, 2 K linear warm-up, cosine to 1e-8 over
   30 K iterations, clips of 3-16 frames at 224x448 from four training datasets mixed with equal
   weights (DL3DV, ScanNet++, ARKitScenes, Infinigen: the training readers in ``voxeltto.data``),
-  loss 0.25 depth-L1 + 0.25 VFM-depth alignment + 0.9 RGB-L1 + 1.0 SSIM, V renderer.
+  loss 0.25 depth-L1 + 0.25 VFM-depth alignment + 0.9 RGB-L1 + 1.0 SSIM, V renderer (median depth
+  by 12 bisection steps).
 * ``tiny-head``: the same loss on procedural clips with the tiny VoxelTTO model (random, untrained
   VFM unless ``model.vfm_weights`` is set), 28x28 images, 10 steps at lr 1e-2, for CPU smoke
   runs and the convergence test.
@@ -47,6 +48,10 @@ class LossConfig(Config):
     render_mode: RenderMode = "V"
     """Training renderer: "V" (stochastic-solid volume rendering, median depth) or "R" (3DGS rasterization,
     normalised expected depth)."""
+    median_bisect: int = 0
+    """V's median depth: that many fixed bisection steps and one interpolation (the paper's "fixed number
+    of bisection iterations", § Stochastic Solid Volume Rendering; configs/paper.yaml: 12, the count is not
+    stated); 0: Newton-bisection to convergence."""
     depth_norm: Literal["none", "mean"] = "none"
     """"none": depth L1s in the clip's units (the paper's form); "mean": both depth terms divided by the
     clip's mean valid ground-truth depth, so clips of metres and of tens of metres weigh alike."""
@@ -308,6 +313,7 @@ def _paper() -> TrainConfig:
         model=ModelSpec(kind="voxeltto", preset="da3-giant",
                         vfm_weights="checkpoints/da3-giant-1.1/model.safetensors", vfm_input="unposed"),
         optim=OptimConfig(lr=3e-6, min_lr=1e-8, warmup_steps=2000, steps=30000),
+        loss=LossConfig(median_bisect=12),  # "a fixed number of bisection iterations" (no count given)
         data=DataConfig(datasets=datasets, batch_size=8, min_frames=3, max_frames=16, height=224,
                         width=448, workers=4),
         run=RunConfig(out_dir="runs/paper", log_every=20, val_every=1000, ckpt_every=1000, keep_last=3),

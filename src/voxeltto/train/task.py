@@ -33,7 +33,7 @@ class VoxelTTOTask(nn.Module):
     find_unused_parameters = True  # a clip may leave parts of the sparse U-Net unused
 
     def __init__(self, model: nn.Module, render_mode: str = "V", *, near: float = 0.01,
-                 vfm_input: str = "cameras", target_views: int = 0):
+                 vfm_input: str = "cameras", target_views: int = 0, median_bisect: int = 0):
         super().__init__()
         if render_mode not in RENDER_MODES:
             raise ConfigError(f"loss.render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
@@ -46,6 +46,9 @@ class VoxelTTOTask(nn.Module):
         if target_views < 0:
             raise ConfigError(f"data.target_views must be >= 0, got {target_views}")
         self.target_views = int(target_views)
+        if median_bisect < 0:
+            raise ConfigError(f"loss.median_bisect must be >= 0, got {median_bisect}")
+        self.median_bisect = int(median_bisect)
 
     @property
     def trainable(self) -> nn.Module:
@@ -65,7 +68,8 @@ class VoxelTTOTask(nn.Module):
         model.train()
         if spec.vfm_weights:
             model.vfm.requires_grad_(False)
-        return cls(model, loss.render_mode, vfm_input=spec.vfm_input, target_views=target_views)
+        return cls(model, loss.render_mode, vfm_input=spec.vfm_input, target_views=target_views,
+                   median_bisect=loss.median_bisect)
 
     def set_grad_checkpointing(self, on: bool) -> None:
         """Recompute the head's activations in backward (the renderer checkpoints its own chunks)."""
@@ -108,7 +112,8 @@ class VoxelTTOTask(nn.Module):
             vfm_depth = torch.full((len(views), views.height, views.width), float("nan"),
                                    dtype=out.depth.dtype, device=out.depth.device)
             vfm_depth[ctx] = out.depth
-        r = render(out.gaussians, cams, mode=self.render_mode, near=self.near)
+        kw = {"median_newton": False, "median_iters": self.median_bisect} if self.median_bisect else {}
+        r = render(out.gaussians, cams, mode=self.render_mode, near=self.near, **kw)
         s = out.normalization.s.to(r.depth)  # user -> head frame scale; camera z scales by it
         if self.render_mode == "V":
             depth, valid = r.depth, r.valid

@@ -168,13 +168,14 @@ def _v_scratch(kept):
 
 
 def v_forward(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-              n_tasks, saved=None):
+              n_tasks, saved=None, bisect=0):
     """(H*W, 8) float64: rgb, log T, expected depth (z of the peaks), n, median t, valid.
 
-    ``saved``: a :func:`v_saved_layout` to fill with every pixel's sorted pairs for the backward."""
+    ``saved``: a :func:`v_saved_layout` to fill with every pixel's sorted pairs for the backward;
+    ``bisect``: the median's fixed bisection steps (0: Newton-bisection to convergence)."""
     out = np.zeros((width * height, 8))
     _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out, saved is not None, *(_NO_SAVE if saved is None else saved))
+                    n_tasks, int(bisect), out, saved is not None, *(_NO_SAVE if saved is None else saved))
     return out
 
 
@@ -228,7 +229,7 @@ def v_saved_layout(offsets, gids, boxes, width, height, tiles_x, tile, n_tasks, 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median, width, height, tiles_x, tile,
-                    n_tasks, out, save, pairs, region, pix_start, pix_count):
+                    n_tasks, bisect, out, save, pairs, region, pix_start, pix_count):
     """:func:`v_forward` into the caller's zeroed ``out`` (and, with ``save``, the kept pairs)."""
     n_tiles = len(offsets) - 1
     nw = max(1, min(n_tiles, n_tasks))
@@ -270,7 +271,7 @@ def _v_forward_into(offsets, gids, boxes, conics, rows, kvec, near, with_median,
                     out[i, 0], out[i, 1], out[i, 2] = r, gg, b
                     out[i, 3], out[i, 4], out[i, 5] = math.log(pr[n]), dep * d2, n
                     if with_median and m > 0:
-                        tm = _median(m, sv, pr, near / d2)
+                        tm = _median(m, sv, pr, near / d2, bisect)
                         if tm >= 0.0:
                             out[i, 6] = tm
                             out[i, 7] = 1.0

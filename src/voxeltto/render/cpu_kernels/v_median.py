@@ -165,8 +165,12 @@ def _median_vjp(tm, gm, min_slope, m, ts, prec, alpha, g_a, g_p, g_t, ex):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _median(m, sv, pr, t_near):
-    """Ray distance where T = 1/2, or -1 when the bracket [t_near, far] does not hold the root."""
+def _median(m, sv, pr, t_near, bisect=0):
+    """Ray distance where T = 1/2, or -1 when the bracket [t_near, far] does not hold the root.
+
+    ``bisect`` > 0: that many bisection halvings of the bracket, then one linear interpolation
+    (the paper's "fixed number of bisection iterations"; the reference's ``newton=False``);
+    0: safeguarded Newton-bisection to convergence."""
     prec_min = sv[3, 0]
     for i in range(1, m):
         prec_min = min(prec_min, sv[3, i])
@@ -177,8 +181,11 @@ def _median(m, sv, pr, t_near):
     lo = t_near
     # T(t_near) > 1/2 is the bracket's other end; with every peak beyond reach of t_near, _log_t
     # would return exactly log 1 = 0 there (no window, no pair before t), so it is not evaluated
-    if not (lo + reach < sv[2, 0]) and not (_log_t(lo, m, sv, pr, reach)[0] - LOG_HALF > 0.0):
-        return -1.0
+    f_lo = -LOG_HALF  # T(t_near) = 1 when every peak is beyond reach of t_near
+    if not (lo + reach < sv[2, 0]):
+        f_lo = _log_t(lo, m, sv, pr, reach)[0] - LOG_HALF
+        if not (f_lo > 0.0):
+            return -1.0
     # start at the pair where the step transmittance (alphas in t* order) drops below 1/2
     hi = lo
     first = 0
@@ -186,6 +193,18 @@ def _median(m, sv, pr, t_near):
         hi = max(hi, sv[2, i] + TAIL_SIGMAS / math.sqrt(sv[3, i]))
         if pr[i + 1] >= 0.5:
             first += 1
+    if bisect > 0:
+        f_hi = f_inf
+        for _ in range(bisect):
+            mid = 0.5 * (lo + hi)
+            f = _log_t(mid, m, sv, pr, reach)[0] - LOG_HALF
+            if f > 0.0:
+                lo, f_lo = mid, f
+            else:
+                hi, f_hi = mid, f
+        d = f_lo - f_hi
+        w = f_lo / d if d > 0.0 else 0.5
+        return lo + min(max(w, 0.0), 1.0) * (hi - lo)
     t = sv[2, min(first, m - 1)]
     if not (lo < t < hi):
         t = 0.5 * (lo + hi)
