@@ -125,3 +125,35 @@ def test_presets_units():
     giant = VoxelTTOConfig.preset("da3-giant").head  # the paper's: 0.002 in the normalised frame
     got = (giant.voxel.size_unit, giant.voxel.voxel_size, giant.decoder.scale_unit)
     assert got == ("frame", 0.002, "voxel")
+
+
+def test_metric_voxel_size_is_a_length_in_the_given_cameras_units():
+    """size_unit="metric": 0.002 in the given cameras' units (metres), i.e. voxel_size * s in the
+    head frame (s: user -> head scale); the same scene given in other units gets another grid,
+    while "frame" is blind to the units. Without given cameras: the frame's length."""
+    from voxeltto.build import build_model
+    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
+
+    head = VoxelHead(HeadConfig.preset("tiny"))
+    head.cfg.voxel.size_unit, head.cfg.voxel.voxel_size = "metric", 0.002
+    d, cams = torch.ones(1, 4, 4), _cams(1, 4, 4)
+    assert head.resolve_voxel_size(d, cams, user_scale=0.25) == pytest.approx(0.0005)
+    assert head.resolve_voxel_size(d, cams) == pytest.approx(0.002)  # no units: the frame's length
+    with pytest.raises(ValueError, match="user_scale"):
+        head.resolve_voxel_size(d, cams, user_scale=0.0)
+    scene = make_scene(31, "room")
+    views = render_views(scene, make_trajectory(scene, 3, "video", 28, 28, seed=31))
+    counts = {}
+    for unit in ("frame", "metric"):
+        model, _ = build_model("tiny", "random", overrides=[f"head.voxel.size_unit={unit}",
+                                                              "head.voxel.voxel_size=0.3"], seed=0)
+        model.eval()
+        for c in (1.0, 4.0):  # the same room in metres and in quarter-metres
+            cams = Cameras(views.cameras.w2c.clone(), views.cameras.K, 28, 28)
+            cams.w2c[:, :3, 3] *= c
+            with torch.no_grad():
+                out = model(views.images, cams)
+            counts[unit, c] = len(out.voxels)
+    assert counts["frame", 1.0] == counts["frame", 4.0]  # normalised: the units do not matter
+    assert counts["metric", 1.0] < 1500  # voxels of 0.3 m merge pixels
+    assert counts["metric", 4.0] > 1.5 * counts["metric", 1.0]  # a finer grid in the smaller units

@@ -226,7 +226,8 @@ class VoxelTTO(nn.Module):
         feats = [p[0] for p, _ in out.feats]
         if lift_mask is not None:
             depth = masked_depth(depth, lift_mask)
-        h = self.head(feats, images, depth, out.depth_conf[0], cams)
+        h = self.head(feats, images, depth, out.depth_conf[0], cams,
+                      user_scale=None if cameras is None else float(sim.s))
         d = h.decoded
         return VoxelTTOOutput(out, cams, depth, sim, h.voxels, d.gaussians, d.voxel, d.child, h.pixel_feats)
 

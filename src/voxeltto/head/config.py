@@ -40,10 +40,12 @@ class FeatureDPTConfig(Config):
 class VoxelConfig(Config):
     """Lifting and voxelisation; lengths are in the normalised scene units (see head.normalize).
 
-    ``size_unit``: ``"frame"`` (the paper's: ``voxel_size`` is a length in the normalised frame)
-    or ``"footprint"`` (``voxel_size`` is a multiple of the input views' median pixel footprint
-    z / sqrt(fx fy), so the grid follows the image resolution and is the same in every frame:
-    training, posed and unposed runs alike).
+    ``size_unit``: ``"frame"`` (``voxel_size`` is a length in the normalised frame), ``"footprint"``
+    (``voxel_size`` is a multiple of the input views' median pixel footprint z / sqrt(fx fy), so
+    the grid follows the image resolution and is the same in every frame: training, posed and
+    unposed runs alike) or ``"metric"`` (the paper's 0.002 m, § Ablation Studies: a length in
+    the given cameras' units, metres for ScanNet++ / Replica / ARKitScenes; runs without given
+    cameras have no units and use the frame's length).
     """
 
     voxel_size: float = 0.002
@@ -54,7 +56,7 @@ class VoxelConfig(Config):
     chunk_views: int = 4
     """Views lifted into the voxel grid at a time (memory)."""
     size_unit: str = "frame"
-    """What ``voxel_size`` counts in: "frame" or "footprint" (see the class docstring)."""
+    """What ``voxel_size`` counts in: "frame", "footprint" or "metric" (see the class docstring)."""
     weighting: str = "sigmoid"
     """What weights the voxel means x_v, a_v, f_v: "sigmoid" (1 - 1/kappa_l, in (0, 1)) or "paper" (kappa_l
     itself, § Network Architecture); k_v is min_l (1 - 1/kappa_l) under both (head.lift)."""
@@ -62,8 +64,9 @@ class VoxelConfig(Config):
     def __post_init__(self) -> None:
         if self.weighting not in ("sigmoid", "paper"):
             raise ConfigError(f"voxel.weighting must be 'sigmoid' or 'paper', got {self.weighting!r}")
-        if self.size_unit not in ("frame", "footprint"):
-            raise ConfigError(f"voxel.size_unit must be 'frame' or 'footprint', got {self.size_unit!r}")
+        if self.size_unit not in ("frame", "footprint", "metric"):
+            raise ConfigError(f"voxel.size_unit must be 'frame', 'footprint' or 'metric', got "
+                              f"{self.size_unit!r}")
         if not self.voxel_size > 0:
             raise ConfigError(f"voxel.voxel_size must be positive, got {self.voxel_size}")
 

@@ -45,12 +45,19 @@ class VoxelHead(nn.Module):
         self.unet = SparseUNet(cfg.dpt.feature_dim + 7, cfg.unet)
         self.decoder = SelfSplittingDecoder(cfg.unet.channels[0], cfg.decoder)
 
-    def resolve_voxel_size(self, depth: Tensor, cameras: Cameras) -> float:
+    def resolve_voxel_size(self, depth: Tensor, cameras: Cameras, user_scale: float | None = None) -> float:
         """The voxel edge in the frame of ``depth`` / ``cameras``: ``voxel.voxel_size`` itself, or with
-        ``voxel.size_unit="footprint"`` that many times the median pixel footprint of the valid pixels."""
+        ``voxel.size_unit="footprint"`` that many times the median pixel footprint of the valid pixels,
+        or with ``"metric"`` a length in the user's units (metres for metric cameras), times
+        ``user_scale`` (the user -> head frame scale of a run with given cameras); without one (no
+        given cameras: no units to be metric in) the frame's length, as ``"frame"``."""
         c = self.cfg.voxel
-        if c.size_unit == "frame":
+        if c.size_unit == "frame" or (c.size_unit == "metric" and user_scale is None):
             return float(c.voxel_size)
+        if c.size_unit == "metric":
+            if not user_scale > 0:
+                raise ValueError(f"user_scale must be positive, got {user_scale}")
+            return float(c.voxel_size * user_scale)
         fp = pixel_footprint(depth.detach(), cameras.K.to(depth))
         ok = torch.isfinite(fp) & (fp > 0)
         if not bool(ok.any()):
@@ -58,9 +65,9 @@ class VoxelHead(nn.Module):
         return float(c.voxel_size * fp[ok].median())
 
     def voxelize(self, pixel_feats: Tensor, images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
-                 voxel_size: float | None = None) -> Voxels:
+                 voxel_size: float | None = None, user_scale: float | None = None) -> Voxels:
         c = self.cfg.voxel
-        vs = self.resolve_voxel_size(depth, cameras) if voxel_size is None else voxel_size
+        vs = self.resolve_voxel_size(depth, cameras, user_scale) if voxel_size is None else voxel_size
         return lift_and_voxelize(depth, conf, images, pixel_feats, cameras, vs,
                                  chunk_views=c.chunk_views, conf_percentile=c.conf_percentile,
                                  weighting=c.weighting)
@@ -75,12 +82,12 @@ class VoxelHead(nn.Module):
         return self.decoder(feats, voxels.centers, voxels.colors, voxels.voxel_size, voxels.footprint)
 
     def forward(self, feats: list[Tensor], images: Tensor, depth: Tensor, conf: Tensor, cameras: Cameras,
-                voxel_size: float | None = None) -> HeadOutput:
+                voxel_size: float | None = None, user_scale: float | None = None) -> HeadOutput:
         """feats: 4 x (N, h*w, 2C) VFM patch tokens; images: (N, 3, H, W) in [0, 1];
         depth, conf: (N, H, W) (camera z in the normalised frame, DA3 confidence >= 1);
         cameras: the N cameras in the normalised frame."""
         pixel_feats = self.feature_dpt(feats, images)
-        voxels = self.voxelize(pixel_feats, images, depth, conf, cameras, voxel_size)
+        voxels = self.voxelize(pixel_feats, images, depth, conf, cameras, voxel_size, user_scale)
         if len(voxels) == 0:
             raise ValueError("no valid pixels to lift (all depths non-finite or non-positive)")
         return HeadOutput(voxels, self.decode(self.refine(voxels), voxels), pixel_feats)

@@ -307,7 +307,8 @@ class _WindowRun:
         head_cams, head_depth = lifted.head_inputs(user_to_head=self.u2h)
         first, dev = self.windows[0], backend.device
         self.acc = self._new_grid(backend.model.head.resolve_voxel_size(head_depth[first].to(dev),
-                                                                        head_cams[first].to(dev)))
+                                                                        head_cams[first].to(dev),
+                                                                        user_scale=float(self.u2h.s)))
         say(self.progress, f"lift prepared over all {n} views; lifting the windows ...")
         for win in self.posed_windows:
             self._lift_posed_window(win, head_cams, head_depth)

@@ -357,7 +357,8 @@ def gaussians_after_tto(model, images: Tensor, res: TTOResult):
 
     cams_h, depth_h = res.head_inputs()
     feats = [p[0] for p, _ in res.output.feats]
-    h = model.head(feats, images, depth_h, res.conf, cams_h)
+    scale = float(res.user_to_head.s) if res.view_ids else None  # given cameras: the units are theirs
+    h = model.head(feats, images, depth_h, res.conf, cams_h, user_scale=scale)
     return gaussians_to_user(h.decoded.gaussians, res.user_to_head), res.lift_inputs()[0]
 
 
