@@ -293,3 +293,22 @@ def test_paper_protocol_on_dtu_adds_the_camera_enc_row(tmp_path):
     with pytest.warns(Warning):  # the default protocol: only what --settings names
         base = _prepare(EvalOptions(**{**opts.to_dict(), "protocol": "default"}), None)
     assert [s.name for s in base.settings] == ["no-tto", "tto@20"]
+
+
+def test_paper_protocol_voxels_are_metric_on_metric_datasets(tmp_path):
+    """The paper's 0.002 m: under ``paper``, on datasets with metric cameras, a preset whose voxel is a
+    frame length gets head.voxel.size_unit=metric; other datasets, the default protocol and the
+    footprint-unit tiny preset keep their voxels."""
+    from voxeltto.eval.options import metric_voxels, model_overrides_for
+
+    def opts(**kw):
+        return _opts(tmp_path, **{"preset": "da3-small", **kw})
+
+    assert metric_voxels(opts(protocol="paper"))
+    assert "head.voxel.size_unit=metric" in model_overrides_for(opts(protocol="paper"))
+    assert not metric_voxels(opts(protocol="paper", dataset="tnt"))
+    assert not metric_voxels(opts(protocol="default"))
+    assert not metric_voxels(opts(protocol="paper", preset="tiny"))
+    # the user's overrides come last and win
+    got = model_overrides_for(opts(protocol="paper", model_overrides=["head.voxel.size_unit=frame"]))
+    assert got.index("head.voxel.size_unit=metric") < got.index("head.voxel.size_unit=frame")

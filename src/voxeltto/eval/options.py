@@ -23,7 +23,11 @@ from .protocols import (
 )
 from .surface import SurfaceConfig
 
-__all__ = ["EvalOptions", "effective_process_res", "load_lpips", "make_backend", "model_overrides_for"]
+__all__ = ["METRIC_DATASETS", "EvalOptions", "effective_process_res", "load_lpips", "make_backend",
+           "metric_voxels", "model_overrides_for"]
+
+# datasets whose given cameras are in metres (their depth tables print cm, DEPTH_UNITS)
+METRIC_DATASETS = ("replica", "scannetpp", "arkitscenes", "infinigen")
 
 
 @dataclass
@@ -139,11 +143,27 @@ def effective_process_res(opts: EvalOptions) -> int | None:
     return PAPER_PROCESS_RES if opts.protocol == "paper" else None
 
 
+def metric_voxels(opts: EvalOptions) -> bool:
+    """Whether the evaluated model's voxels are metric: under ``paper``, on a dataset whose cameras
+    are in metres (:data:`METRIC_DATASETS`), for a preset whose voxel size is a length in the
+    normalised frame (the DA3 presets' 0.002; the paper's 0.002 m, § Ablation Studies). The tiny
+    demo preset counts its voxels in pixel footprints and keeps them."""
+    if opts.protocol != "paper" or opts.dataset not in METRIC_DATASETS:
+        return False
+    from voxeltto.build import DEFAULT_PRESET
+    from voxeltto.model import VoxelTTOConfig
+
+    return VoxelTTOConfig.preset(opts.preset or DEFAULT_PRESET).head.voxel.size_unit == "frame"
+
+
 def model_overrides_for(opts: EvalOptions) -> list[str]:
     """The model overrides the evaluated model is built with: under ``paper`` PAPER_CHOICES
-    (``tto.*``) first, then ``process_res`` when it is set (:func:`effective_process_res`), then the
-    user's ``model_overrides`` (which therefore win; ``eval.json`` lists them all)."""
+    (``tto.*``) and, where :func:`metric_voxels`, ``head.voxel.size_unit=metric`` first, then
+    ``process_res`` when it is set (:func:`effective_process_res`), then the user's
+    ``model_overrides`` (which therefore win; ``eval.json`` lists them all)."""
     out = paper_overrides() if opts.protocol == "paper" else []
+    if metric_voxels(opts):
+        out.append("head.voxel.size_unit=metric")
     res = effective_process_res(opts)
     if res is not None:
         out.append(f"process_res={res}")
