@@ -107,6 +107,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
         metavar="EVAL_DIR",
         help="instead of evaluating: one table (combined.md/.csv/.json) from earlier --out folders",
     )
+    p.add_argument(
+        "--paper-tables",
+        nargs="+",
+        metavar="DIR",
+        help="instead of evaluating: the paper's Tables 1-5 (paper_tables.md/.json) from earlier eval and "
+             "--ablation folders, the paper's own rows beside ours (voxeltto.eval.paper_tables)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     return p
 
@@ -127,8 +134,10 @@ def run(args: argparse.Namespace) -> int:
             f"combined {len(args.combine)} runs ({len(rows)} rows) -> {args.out}/combined.md", file=sys.stdout
         )
         return 0
+    if args.paper_tables:
+        return _paper_tables(args)
     if not args.dataset or not args.root:
-        raise InputError("--dataset and --root are required (unless --combine)")
+        raise InputError("--dataset and --root are required (unless --combine or --paper-tables)")
     opts = options_from_args(EvalOptions, args, EVAL_FLAGS)
     check_preset(opts.preset)
     check_weights(opts.weights, opts.preset)
@@ -177,4 +186,24 @@ def _run_ablation(args: argparse.Namespace, opts) -> int:
         f"{args.out}/ablation.md",
         file=sys.stdout,
     )
+    return 0
+
+
+def _paper_tables(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from voxeltto.eval.paper_tables import load_runs, paper_tables_markdown
+    from voxeltto.eval.tables import write_json
+    from voxeltto.io.atomic import atomic_write_text
+    from voxeltto.io.outdir import staged_output
+
+    runs, ablations = load_runs(args.paper_tables)  # every folder read and checked before --out is touched
+    with staged_output(args.out, inputs=args.paper_tables, command="eval --paper-tables") as stage:
+        atomic_write_text(stage / "paper_tables.md", paper_tables_markdown(runs, ablations))
+        write_json(stage / "paper_tables.json", {
+            "runs": [{k: str(v) if k == "path" else v for k, v in dataclasses.asdict(r).items()}
+                     for r in runs],
+            "ablations": ablations})
+    print(f"the paper's tables from {len(runs)} runs and {len(ablations)} ablations -> "
+          f"{args.out}/paper_tables.md", file=sys.stdout)
     return 0
