@@ -1,7 +1,6 @@
-"""The paper's aggregation and median solver against ours, on held-out scenes, both settings per scene.
+"""The paper's head choices against ours (voxel-mean weighting, median solver) on held-out scenes.
 
-    .venv/bin/python bench/paper_toggles.py --pathtraced data/pathtraced --procedural room:2,object:2,\
-        outdoor:2
+    .venv/bin/python bench/paper_head.py --pathtraced data/pathtraced --procedural room:2,object:2,outdoor:2
 
 1. ``head.voxel.weighting``: "sigmoid" (ours, voxel means weighted by 1 - 1/kappa) against "paper"
    (by kappa itself, § Network Architecture). Per scene the bundled tiny model reconstructs the
