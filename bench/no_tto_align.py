@@ -19,33 +19,12 @@ from pathlib import Path
 
 import torch
 
-
-def scenes(args):
-    from voxeltto.data.procedural import make_scene, make_trajectory, render_views
-    from voxeltto.data.views import Views
-
-    if args.pathtraced:
-        for d in sorted(p for p in Path(args.pathtraced).iterdir() if (p / "views.safetensors").is_file()):
-            v = Views.load(d / "views.safetensors")
-            ii = v.meta.get("input_views") or list(range(0, len(v), 2))
-            tt = v.meta.get("test_views") or list(range(1, len(v), 2))
-            yield f"pt/{d.name}", v.select([int(i) for i in ii]), v.select([int(i) for i in tt])
-    for k, part in enumerate(p for p in args.procedural.split(",") if p):
-        kind, cnt = part.split(":")
-        for j in range(int(cnt)):
-            seed = args.seed_base + 1000 * k + j
-            sc = make_scene(seed, kind)
-            v = render_views(sc, make_trajectory(sc, 16, "video", args.size, args.size, seed=seed))
-            yield f"proc/{kind}_{seed}", v.select(list(range(0, 16, 2))), v.select(list(range(1, 16, 2)))
+from _common import add_held_out_args, held_out_scenes
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--pathtraced", help="folder of path-traced scenes (scripts/make_pathtraced.py)")
-    ap.add_argument("--procedural", default="room:2,object:2,outdoor:2", help="kind:count,...")
-    ap.add_argument("--seed-base", type=int, default=9100, help="procedural seeds (unseen in training)")
-    ap.add_argument("--size", type=int, default=112)
-    ap.add_argument("--threads", type=int, default=1)
+    add_held_out_args(ap)
     ap.add_argument("--out", help="write the rows as JSON here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -56,7 +35,7 @@ def main() -> int:
     aligns = ("umeyama", "umeyama_axes", "first_camera")
     rows = []
     print("| scene | align | points | rot err (deg) | trans err | test PSNR |\n|---|---|---|---|---|---|")
-    for name, ctx, test in scenes(a):
+    for name, ctx, test in held_out_scenes(a):
         ctx, _ = fit_views(ctx, backend)
         test, _ = fit_views(test, backend)
         for align in aligns:

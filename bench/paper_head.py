@@ -23,16 +23,12 @@ from pathlib import Path
 
 import torch
 
-from no_tto_align import scenes
+from _common import add_held_out_args, held_out_scenes
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--pathtraced", help="folder of path-traced scenes (scripts/make_pathtraced.py)")
-    ap.add_argument("--procedural", default="room:2,object:2,outdoor:2", help="kind:count,...")
-    ap.add_argument("--seed-base", type=int, default=9100, help="procedural seeds (unseen in training)")
-    ap.add_argument("--size", type=int, default=112)
-    ap.add_argument("--threads", type=int, default=1)
+    add_held_out_args(ap)
     ap.add_argument("--out", help="write the rows as JSON here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -45,7 +41,7 @@ def main() -> int:
     cfg = ProtocolConfig(renderer="V", no_tto_align="umeyama_axes")  # the default protocol's
     rows, med = [], []
     print("| scene | weighting | setting | test PSNR | test AbsRel |\n|---|---|---|---|---|")
-    for name, ctx, test in scenes(a):
+    for name, ctx, test in held_out_scenes(a):
         ctx, _ = fit_views(ctx, backends["sigmoid"])
         test, _ = fit_views(test, backends["sigmoid"])
         for w, be in backends.items():
