@@ -68,7 +68,7 @@ def test_paper_protocol_builds_the_paper_tto_config(replica_root):
     assert cfg.tto.lift_cameras == "predicted" and cfg.tto.scale_fit == "none"
     # the paper's size: the model and the backend run at 518
     assert cfg.process_res == PAPER_PROCESS_RES == 518 and run.backend.process_res == 518
-    assert run.cfg.no_tto_align == "first_camera"
+    assert run.cfg.no_tto_align == "umeyama"  # the w/o TTO rows: Umeyama on the centres, as stated
     # the default protocol keeps the preset's route (the tiny preset differs from the paper's)
     with pytest.warns(Warning):
         base = _prepare(_opts(replica_root), None)
@@ -112,13 +112,16 @@ def paper_run(replica_root, tmp_path_factory):
     return out, paper, default
 
 
-def test_one_alignment_per_row_under_paper(paper_run):
+def test_the_papers_alignment_per_row_under_paper(paper_run):
+    """w/o TTO: Umeyama Sim(3) on the camera centres (§ Preliminaries and Challenges); TTO rows: the
+    first-camera frame of the TTO loss (§ Test-Time Optimization for VFMs)."""
     out, paper, default = paper_run
     scene = json.loads((out / "paper" / "scenes" / "room0.json").read_text())
     rows = {s["setting"]: s for s in scene["settings"]}
     assert set(rows) == {WITHOUT_TTO, "tto@1"}
-    assert rows[WITHOUT_TTO]["pose"]["align"] == "first_camera" == rows["tto@1"]["pose"]["align"]
-    assert rows[WITHOUT_TTO]["depth_scale"] == "first_camera"
+    assert rows[WITHOUT_TTO]["pose"]["align"] == "umeyama"
+    assert rows["tto@1"]["pose"]["align"] == "first_camera"
+    assert rows[WITHOUT_TTO]["depth_scale"] == "umeyama"
     # the default protocol mixes them, as documented
     dscene = json.loads((out / "default" / "scenes" / "room0.json").read_text())
     drows = {s["setting"]: s for s in dscene["settings"]}
@@ -126,11 +129,12 @@ def test_one_alignment_per_row_under_paper(paper_run):
     assert drows["tto@1"]["pose"]["align"] == "first_camera"
     # the tables say which alignment each pose row used, and why
     md = (out / "paper" / "tables.md").read_text()
-    pose_rows = [ln for ln in md.splitlines() if ln.startswith("| VoxelTTO |") and "first_camera" in ln]
-    assert len(pose_rows) == 2 and "umeyama" not in md.split("## Context camera poses")[1].split("\n\n")[1]
-    assert "one alignment, the paper's" in md and "Protocol: paper" in md
+    pose = md.split("## Context camera poses")[1].split("\n\n")[1]
+    assert [ln.split("|")[3].strip() for ln in pose.splitlines() if ln.startswith("| VoxelTTO |")] == \
+        ["umeyama", "first_camera"]
+    assert "the alignments the paper states" in md and "Protocol: paper" in md
     agg = json.loads((out / "paper" / "aggregate.json").read_text())["rows"]
-    assert {r["pose_align"] for r in agg} == {"first_camera"}
+    assert {r["pose_align"] for r in agg} == {"umeyama", "first_camera"}
 
 
 def test_eval_json_records_the_protocol(paper_run):
@@ -139,7 +143,7 @@ def test_eval_json_records_the_protocol(paper_run):
     assert paper["options"]["protocol"] == "paper"
     assert paper["protocol"]["process_res"] == 518 and default["protocol"]["process_res"] is None
     assert set(paper_overrides()) <= set(paper["protocol"]["model_overrides"])
-    assert paper["protocol"]["no_tto_align"] == "first_camera"
+    assert paper["protocol"]["no_tto_align"] == "umeyama"
     on_disk = json.loads((out / "paper" / "eval.json").read_text())
     assert on_disk["protocol"]["name"] == "paper"
     rt = json.loads((out / "paper" / "runtime.json").read_text())

@@ -235,7 +235,7 @@ def _ablation_md(study: str, rows: list[dict], eval_options, out: Path, variants
         title=f"Ablation: {study}",
         depth_unit=_unit(o.dataset),
         depth_scale_note=depth_note(parse_settings(o.settings, o.tto_steps, o.protocol), o.depth_scale,
-                                    _unit(o.dataset), "first_camera" if o.protocol == "paper" else "umeyama"),
+                                    _unit(o.dataset), "umeyama"),
         lpips_note=_lpips_note(out, variants),
     )
 

@@ -11,18 +11,18 @@ from .surface import SurfaceConfig
 __all__ = ["DEFAULT_ALIGN_NOTE", "PAPER_ALIGN_NOTE", "TNT_DEPTH_NOTE", "depth_note", "surface_note"]
 
 PAPER_ALIGN_NOTE = (
-    "every row (w/o TTO and TTO) uses one alignment, the paper's: the predicted and the given "
-    "context cameras are each expressed relative to their first camera (first camera = identity) "
-    "with translations divided by their own mean norm, and the prediction is mapped into the given "
-    "world by undoing the given set's normalisation (the alignment § Test-Time Optimization for VFMs "
-    "states: 'We fix the first ground-truth camera pose to the identity matrix', with scale "
-    "ambiguity removed); the w/o TTO row's depth is scaled by that alignment's scale"
+    "the alignments the paper states: w/o TTO, the Umeyama Sim(3) of the predicted to the given "
+    "context camera centres (§ Preliminaries and Challenges: the VFM's cameras 'even after Umeyama "
+    "SIM(3) alignment'; centres only, with the project's fallback to the camera axes for collinear or "
+    "planar centres, and the first camera below 3 views), its scale also the w/o TTO depth's; TTO "
+    "rows, the first-camera alignment of the TTO loss (§ Test-Time Optimization for VFMs: 'We fix "
+    "the first ground-truth camera pose to the identity matrix', translations over their mean norm)"
 )
 DEFAULT_ALIGN_NOTE = (
     "no-tto: pose-aware Umeyama Sim(3) of the predicted to the given context cameras, fitted on the "
     "camera centres and three points along each camera's axes (umeyama_axes; first camera below 3 "
-    "views); TTO rows: first camera + unit mean distance (the TTO frame). The two alignments differ: "
-    "--protocol paper uses the first-camera one for both"
+    "views); TTO rows: first camera + unit mean distance (the TTO frame). --protocol paper fits the "
+    "no-TTO rows on the centres alone, as the paper states"
 )
 TNT_DEPTH_NOTE = (
     "Tanks and Temples has no depth maps, so its depth rows are n/a. Its ground truth is a laser "

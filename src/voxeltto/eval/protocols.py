@@ -25,11 +25,11 @@ Protocols of the whole evaluation (:data:`PROTOCOLS`, ``voxeltto eval --protocol
 * ``default``: as above; the no-TTO pose table row and its mapping use Umeyama Sim(3), the TTO rows
   the first camera.
 * ``paper``: the paper's route and tables. The model's TTO config gets
-  :data:`voxeltto.tto.config.PAPER_CHOICES` (:func:`paper_overrides`); every row, "w/o TTO" and
-  TTO alike, uses ONE alignment, the one the paper states: both camera sets in their first
-  camera's frame with translations over their own mean norm (``align="first_camera"``, the TTO
-  frame; :data:`voxeltto.eval.notes.PAPER_ALIGN_NOTE`); the no-TTO setting, "w/o TTO", is the frozen
-  VFM's prediction (``tto_steps`` None, never "0 TTO steps"), also at iteration 0 of the sweep;
+  :data:`voxeltto.tto.config.PAPER_CHOICES` (:func:`paper_overrides`); each row uses the alignment
+  the paper states for it (:data:`voxeltto.eval.notes.PAPER_ALIGN_NOTE`): "w/o TTO" the Umeyama
+  Sim(3) on the camera centres alone (``no_tto_align="umeyama"``, § Preliminaries and
+  Challenges), TTO rows the first-camera frame of the TTO loss; the no-TTO setting, "w/o TTO", is
+  the frozen VFM's prediction (``tto_steps`` None, never "0 TTO steps"), also at iteration 0 of the sweep;
   the model runs at a longest side of :data:`PAPER_PROCESS_RES` = 518 px (the paper's 518^2).
 
 Per view: PSNR, SSIM, LPIPS-VGG (when its weights load; otherwise ``None`` plus the reason,

@@ -181,7 +181,7 @@ def _prepare(opts: EvalOptions, backend) -> _Run:
     rmse_factor, unit = DEPTH_UNITS.get(opts.dataset, (1.0, "gt units"))
     cfg = ProtocolConfig(renderer=opts.renderer, depth_scale=opts.depth_scale, max_depth=opts.max_depth,
                          rmse_factor=rmse_factor, depth_unit=unit,
-                         no_tto_align="first_camera" if opts.protocol == "paper" else "umeyama_axes")
+                         no_tto_align="umeyama" if opts.protocol == "paper" else "umeyama_axes")
     reader = get_dataset(opts.dataset, opts.root, **opts.dataset_kwargs)
     all_scenes = reader.scenes()
     if not all_scenes:
@@ -303,7 +303,7 @@ def _notes(run: _Run, res: _Results) -> dict[str, str | None]:
         depth = f"{opts.dataset} has no ground-truth depth: RGB metrics only."
     surface = None if run.surface_cfg is None else notes.surface_note(res.surface_status, run.surface_cfg,
                                                                       run.surface_root, res.surface_failures)
-    align = PAPER_ALIGN_NOTE if run.cfg.no_tto_align == "first_camera" else DEFAULT_ALIGN_NOTE
+    align = PAPER_ALIGN_NOTE if opts.protocol == "paper" else DEFAULT_ALIGN_NOTE
     return {"depth": depth, "surface": surface, "align": align}
 
 
