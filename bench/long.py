@@ -19,6 +19,8 @@ and confidence, the fused grid and the decoded scene stay on disk. Reported:
 * ``kept MB``: what grows with N by design, at the end of the loop: the accumulator state (the
   fused grid) plus the per-view depth / confidence / cameras kept for the outputs; out of core,
   ``disk MB``: the spill folder's size at the end (the same state, and the decoded scene);
+* ``decode MB``: the RSS rise during the U-Net + decoder of the fused grid (after the last
+  progress line), over the RSS when it starts;
 * ``peak MB``: the process's peak RSS (everything, the decoded scene included);
 * ``voxels``: the fused grid's size.
 """
@@ -94,12 +96,15 @@ pred, info = W.predict_windows(backend, images, wins, cams if posed else None, s
 t1 = time.perf_counter()
 stop.set(); th.join()
 peaks = [highs[k] - marks[k] for k in range(len(marks) - 1) if k in highs]  # per window, over its start
+last = len(marks) - 1  # after the last progress line: the decode (U-Net + decoder)
+decode = highs.get(last, marks[last]) - marks[last]
 if ooc:
     kept = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(spill) for f in fs) / 2**20
 else:
     kept = state["acc"].state_nbytes() / 2**20 + (pred.depth.numel() + pred.conf.numel()) * 4 / 2**20
 print(json.dumps({"views": n, "windows": len(wins), "s": t1 - t0, "window_mb": max(peaks) if peaks else None,
-                  "kept_mb": kept, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "kept_mb": kept, "decode_mb": decode,
+                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "voxels": info["voxels"], "gaussians": len(pred.scene) if ooc else len(pred.gaussians)}))
 """
 
@@ -128,10 +133,10 @@ def main() -> int:
     env = dict(os.environ, BENCH_THREADS=str(a.threads), BENCH_MAX_VOXELS=str(a.max_voxels))
     rows = []
     kept = "disk MB" if a.out_of_core else "kept MB"
-    print(f"| views | windows | s | s / view | window MB | {kept} | peak MB | voxels |  "
+    print(f"| views | windows | s | s / view | window MB | decode MB | {kept} | peak MB | voxels |  "
           f"({a.preset}, {h}x{w}, K={a.window}, O={a.overlap}, {'posed' if a.posed else 'unposed'}, "
           f"{'out of core' if a.out_of_core else 'in memory'}, {a.threads} thread(s))")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for n in a.views:
         with tempfile.TemporaryDirectory(prefix="voxeltto-long-") as folder:
             r = subprocess.run([sys.executable, "-c", RENDER, json.dumps([n, h, w, folder])],
@@ -147,7 +152,8 @@ def main() -> int:
         row = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"| {n} | {row['windows']} | {row['s']:.1f} | {row['s'] / n:.3f} | {row['window_mb']:.0f} | "
-              f"{row['kept_mb']:.0f} | {row['peak_mb']:.0f} | {row['voxels']} |", flush=True)
+              f"{row['decode_mb']:.0f} | {row['kept_mb']:.0f} | {row['peak_mb']:.0f} | {row['voxels']} |",
+              flush=True)
     if len(rows) >= 2:
         by = {r["views"]: r for r in rows}
         ns = sorted(by)

@@ -162,3 +162,30 @@ def test_scene_on_disk_round_trip_and_bad_use(tmp_path):
     grid.finish(2)
     with pytest.raises(RuntimeError, match="finished"):
         grid.add(_clouds(n=1)[0])
+
+
+def test_dense_buckets_run_in_sub_tiles_within_the_budget(tmp_path, monkeypatch):
+    """max_voxels below a bucket's members: aligned sub-tiles of the bucket, each U-Net run within
+    the budget, the same Gaussians as the whole-bucket runs (float rounding of other row counts)."""
+    head = _head()
+    clouds = _clouds(seed=2)
+    S = 16
+    halo = unet_halo(head.unet, S)
+    grid = _grid(tmp_path, clouds, tile=S, buffer=0, halo=halo)
+    biggest = max(len(grid.bucket_voxels(b)[1]) for b in grid.buckets())
+    sizes = []
+    real = head.unet.forward
+    monkeypatch.setattr(head.unet, "forward", lambda x: (sizes.append(len(x.feats)), real(x))[1])
+    budget = int(0.8 * biggest)  # below the densest bucket, above what its smallest sub-tile holds
+    with torch.no_grad():
+        whole = decode_spilled(head, grid, tmp_path / "whole")
+        n_whole = len(sizes)
+        sizes.clear()
+        split = decode_spilled(head, grid, tmp_path / "split", max_voxels=budget)
+    assert len(sizes) > n_whole and max(sizes) <= budget
+    a, b = _order(whole.field("key"), whole.field("child")), _order(split.field("key"), split.field("child"))
+    assert torch.equal(whole.field("key")[a], split.field("key")[b])
+    ga, gb = whole.load(), split.load()
+    for name in ("means", "quats", "scales", "opacities", "sh"):
+        x, y = getattr(ga, name)[a], getattr(gb, name)[b]
+        assert float((x - y).abs().max()) <= 1e-4 * (1 + float(x.abs().max())), name

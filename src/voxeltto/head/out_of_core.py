@@ -26,7 +26,9 @@ Decoding. :func:`decode_spilled` takes the buckets in lexicographic order: the b
 and its halo, sorted by voxel key, are the members of that tile as
 :func:`~voxeltto.head.tiling.iter_tiles` finds them, so the U-Net runs on the same inputs in the
 same row order as ``refine_decode_tiled(head, voxels, tile_size=S)``; its own rows are decoded and
-appended to the :class:`SceneOnDisk`. The Gaussians come out in bucket order (the untiled call's
+appended to the :class:`SceneOnDisk`; a bucket with more members than ``max_voxels`` (many views
+observing it densely) runs in aligned sub-tiles of the bucket's own voxels, each with its halo cut
+from the bucket's members. The Gaussians come out in bucket order (the untiled call's
 are in voxel-key order); each carries its voxel's key and child index, so the two can be matched
 (the tests do, and find them equal). Memory: one bucket, its halo and its run.
 
@@ -227,11 +229,42 @@ class SceneOnDisk:
         return Gaussians(*(self.field(f) for f in ("means", "quats", "scales", "opacities", "sh")))
 
 
+def _subset(v: Voxels, rows: Tensor) -> Voxels:
+    return Voxels(v.coords[rows], v.centers[rows], v.colors[rows], v.feats[rows], v.conf[rows],
+                  v.weight_sum[rows], v.counts[rows], v.voxel_size,
+                  None if v.footprint is None else v.footprint[rows])
+
+
+def _runs(grid: SpilledGrid, key, unet, max_voxels: int | None):
+    """(members, rows of members to decode) of one bucket: the whole bucket, or with more than
+    ``max_voxels`` members, aligned sub-tiles of it (:func:`~voxeltto.head.tiling.plan_tile_size`),
+    each with its own halo taken from the bucket's members. Exact: an own voxel's receptive field
+    lies in the bucket's halo box, whose voxels the members hold (module doc)."""
+    from .tiling import iter_tiles, plan_tile_size, unet_alignment, unet_halo
+
+    own, members = grid.bucket_voxels(key)
+    keys = voxel_keys(members.coords)
+    mine = torch.isin(keys, voxel_keys(own.coords))
+    del own
+    if max_voxels is None or len(members) <= max_voxels:
+        yield members, torch.nonzero(mine).reshape(-1)
+        return
+    halo = unet_halo(unet)
+    size = plan_tile_size(members.coords, max_voxels, halo=halo, align=unet_alignment(unet))
+    for t in iter_tiles(members.coords, size, unet_halo(unet, size)):
+        take = mine[t.own]
+        if bool(take.any()):
+            sub = _subset(members, t.members)
+            yield sub, t.own_pos[take]
+
+
 def decode_spilled(head, grid: SpilledGrid, folder: str | os.PathLike, *, to_user=None,
-                   levels: int | None = None) -> SceneOnDisk:
+                   levels: int | None = None, max_voxels: int | None = None) -> SceneOnDisk:
     """The U-Net and decoder on a finished :class:`SpilledGrid`, bucket by bucket (module doc),
     the Gaussians (``to_user``: a function applied to each tile's Gaussians, e.g. the head ->
-    user frame map) appended to a :class:`SceneOnDisk` in ``folder``."""
+    user frame map) appended to a :class:`SceneOnDisk` in ``folder``. ``max_voxels``: a bucket
+    whose members (own plus halo) exceed it runs in aligned sub-tiles of at most that many, so a
+    bucket that many views observe densely still runs within the budget."""
     from .head import voxel_inputs
     from .sparse import SparseTensor
 
@@ -240,15 +273,15 @@ def decode_spilled(head, grid: SpilledGrid, folder: str | os.PathLike, *, to_use
     levels = max(8, head.unet.levels) if levels is None else levels
     scene = SceneOnDisk(folder)
     for key in grid.buckets():
-        own, members = grid.bucket_voxels(key)
-        sub = SparseTensor.from_coords(voxel_inputs(members), members.coords, backend=head.cfg.unet.backend,
-                                       levels=levels)
-        own_keys = voxel_keys(own.coords)
-        pos = torch.searchsorted(voxel_keys(members.coords), own_keys)
-        feats = head.unet(sub).feats[pos]
-        del sub, members
-        d = head.decoder(feats, own.centers, own.colors, own.voxel_size, own.footprint)
-        g = d.gaussians if to_user is None else to_user(d.gaussians)
-        scene.append(g, own.conf[d.voxel], own_keys[d.voxel], d.child)
-        del feats, d, g
+        for members, rows in _runs(grid, key, head.unet, max_voxels):
+            sub = SparseTensor.from_coords(voxel_inputs(members), members.coords,
+                                           backend=head.cfg.unet.backend, levels=levels)
+            feats = head.unet(sub).feats[rows]
+            del sub
+            v = _subset(members, rows)
+            del members
+            d = head.decoder(feats, v.centers, v.colors, v.voxel_size, v.footprint)
+            g = d.gaussians if to_user is None else to_user(d.gaussians)
+            scene.append(g, v.conf[d.voxel], voxel_keys(v.coords)[d.voxel], d.child)
+            del feats, d, g, v
     return scene

@@ -60,13 +60,14 @@ from voxeltto.vfm.lora import disable_lora, enable_lora, get_adapters
 
 from .backend import Prediction, VoxelTTOBackend, say
 
-__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "SPILL_TILE", "plan_windows",
-           "predict_windows", "spill_tiling"]
+__all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "SPILL_MAX_VOXELS", "SPILL_TILE",
+           "plan_windows", "predict_windows", "spill_tiling"]
 
 DEFAULT_WINDOW = 32  # views per VFM pass when a run has more (reconstruct --window)
 DEFAULT_OVERLAP = 8  # views shared by consecutive windows (DA3-Streaming's choice)
 DEFAULT_MAX_VOXELS = 2_000_000  # the fused grid's U-Net runs in spatial tiles beyond this many voxels
 SPILL_TILE = 64  # with a spill folder: the on-disk grid's buckets (U-Net tiles), voxels per side
+SPILL_MAX_VOXELS = 150_000  # ... and the most voxels one U-Net run takes (denser buckets: sub-tiles)
 
 
 def spill_tiling(unet) -> tuple[int, int]:
@@ -383,7 +384,7 @@ class _WindowRun:
         say(self.progress, f"decoding {grid.num_voxels} voxels in {len(grid.buckets())} tiles from disk ...")
         u2h, H, W = self.u2h, self.H, self.W
         with torch.no_grad():
-            scene = decode_spilled(head, grid, self.spill / "scene",
+            scene = decode_spilled(head, grid, self.spill / "scene", max_voxels=SPILL_MAX_VOXELS,
                                    to_user=None if u2h is None else (lambda g: gaussians_to_user(g, u2h)))
         if u2h is None:
             cams = pose = Cameras(self.w2c, self.K, H, W)
