@@ -18,7 +18,9 @@ does (sort, float64 segment sums, min, count), keeps them in an in-memory buffer
 file per bucket. :meth:`SpilledGrid.finish` merges each bucket's parts in the order they were
 written, so every voxel's sums are those of the accumulator up to the float64 summation order
 (the same points, regrouped at the flushes; with ``buffer_voxels=0`` every add flushes and the
-sums are the accumulator's bit for bit). It then pushes, from each bucket, the voxels that lie in
+sums are the accumulator's bit for bit), keeps the bucket's voxels (float32, as
+:meth:`VoxelAccumulator.result` gives them: half the float64 sums) and pushes, from each bucket,
+the voxels that lie in
 the halo box of each of its 26 neighbours (``halo <= S``: no farther bucket can reach) into that
 neighbour's halo file.
 
@@ -65,6 +67,14 @@ def _save(path: Path, **arrays: Tensor) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **{k: v.cpu().numpy() for k, v in arrays.items()})
     os.replace(tmp, path)
+
+
+def _voxel_arrays(v: Voxels) -> dict[str, Tensor]:
+    out = {"coords": v.coords, "centers": v.centers, "colors": v.colors, "feats": v.feats, "conf": v.conf,
+           "weight_sum": v.weight_sum, "counts": v.counts}
+    if v.footprint is not None:
+        out["footprint"] = v.footprint
+    return out
 
 
 def _load(path: Path) -> dict[str, Tensor]:
@@ -150,13 +160,15 @@ class SpilledGrid:
             d = self.dir / _bucket_name(key)
             names = [d / f"part_{n:06d}.npz" for n in range(self.parts[key])]
             acc = self._state([_load(p) for p in names])
-            _save(d / "own.npz", **{f: getattr(acc, f) for f in _FIELDS})
+            v = acc.result()  # the bucket's voxels, float32: what decoding reads, half the float64 sums
+            del acc
+            _save(d / "own.npz", **_voxel_arrays(v))
             for p in names:
                 p.unlink()
-            total += acc.num_voxels
+            total += len(v)
             if halo == 0:
                 continue
-            c = decode_keys(acc.keys)
+            c = v.coords
             base = torch.tensor(key)
             for off in torch.cartesian_prod(*[torch.arange(-1, 2)] * 3):
                 nb = base + off
@@ -166,7 +178,7 @@ class SpilledGrid:
                 if bool(inside.any()):
                     target = self.dir / _bucket_name(tuple(int(x) for x in nb))
                     _save(target / f"halo_{_bucket_name(key)}.npz",
-                          **{f: getattr(acc, f)[inside] for f in _FIELDS})
+                          **{f: t[inside] for f, t in _voxel_arrays(v).items()})
         self.halo, self.num_voxels = int(halo), total
 
     def buckets(self) -> list[tuple[int, int, int]]:
@@ -175,14 +187,19 @@ class SpilledGrid:
     def bucket_voxels(self, key: tuple[int, int, int]) -> tuple[Voxels, Voxels]:
         """(own voxels, own plus halo sorted by voxel key) of one finished bucket."""
         d = self.dir / _bucket_name(key)
-        own = _load(d / "own.npz")
-        halos = [_load(p) for p in sorted(d.glob("halo_*.npz"))]
-        own_v = self._state([own]).result()
+        own = self._voxels(_load(d / "own.npz"))
+        halos = sorted(d.glob("halo_*.npz"))
         if not halos:
-            return own_v, own_v
-        cat = {f: torch.cat([own[f], *[h[f] for h in halos]]) for f in _FIELDS}
-        order = torch.argsort(cat["keys"])
-        return own_v, self._state([{f: cat[f][order] for f in _FIELDS}]).result()
+            return own, own
+        parts = [_voxel_arrays(own), *[_load(p) for p in halos]]
+        cat = {f: torch.cat([p[f] for p in parts]) for f in parts[0]}
+        del parts
+        order = torch.argsort(voxel_keys(cat["coords"]))
+        return own, self._voxels({f: t[order] for f, t in cat.items()})
+
+    def _voxels(self, a: dict[str, Tensor]) -> Voxels:
+        return Voxels(a["coords"], a["centers"], a["colors"], a["feats"], a["conf"], a["weight_sum"],
+                      a["counts"], self.voxel_size, a.get("footprint"))
 
 
 class SceneOnDisk:

@@ -66,9 +66,7 @@ __all__ = ["DEFAULT_MAX_VOXELS", "DEFAULT_OVERLAP", "DEFAULT_WINDOW", "SPILL_MAX
 DEFAULT_WINDOW = 32  # views per VFM pass when a run has more (reconstruct --window)
 DEFAULT_OVERLAP = 8  # views shared by consecutive windows (DA3-Streaming's choice)
 DEFAULT_MAX_VOXELS = 2_000_000  # the fused grid's U-Net runs in spatial tiles beyond this many voxels
-# with a spill folder: the on-disk grid's buckets (U-Net tiles), voxels per side; small, because a
-# bucket holds what every view sees of its cube, so its voxels grow with the views that see it
-SPILL_TILE = 16
+SPILL_TILE = 64  # with a spill folder: the on-disk grid's buckets (U-Net tiles), voxels per side
 SPILL_MAX_VOXELS = 150_000  # ... and the most voxels one U-Net run takes (denser buckets: sub-tiles)
 
 
