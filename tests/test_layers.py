@@ -262,7 +262,8 @@ def test_export_choices_come_from_the_registry():
 
 # EvalOptions fields set through the dataset / protocol configs, not flags; flags of eval alone
 NOT_FLAGS = {"dataset_kwargs", "surface"}
-EVAL_CLI_ONLY = {"help", "out", "ablation", "train_config", "train_override", "voxel_sizes", "combine"}
+EVAL_CLI_ONLY = {"help", "out", "ablation", "train_config", "train_override", "voxel_sizes", "combine",
+                 "paper_tables"}
 
 
 def test_eval_flags_match_eval_options():

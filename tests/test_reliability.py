@@ -36,7 +36,7 @@ H, W = 56, 84
 # ------------------------------------------------------------------------------------------------
 # helpers
 # ------------------------------------------------------------------------------------------------
-def fake_render_views(gaussians, cameras, mode="V", *, progress=False):
+def fake_render_views(gaussians, cameras, mode="V", *, progress=False, median_bisect=0):
     n, h, w = len(cameras), cameras.height, cameras.width
     return torch.full((n, 3, h, w), 0.5), torch.ones(n, h, w), torch.ones(n, h, w)
 
@@ -673,7 +673,7 @@ def mark(name):
     # marker (two children run at once: one may be read only after the other was killed)
     time.sleep(60 if name == KILL_PHASE else HOLD)
 
-def render(g, cams, mode="V", *, progress=False):
+def render(g, cams, mode="V", *, progress=False, median_bisect=0):
     mark("render")
     n, h, w = len(cams), cams.height, cams.width
     return torch.full((n, 3, h, w), 0.5), torch.ones(n, h, w), torch.ones(n, h, w)
