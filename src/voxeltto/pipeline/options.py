@@ -58,8 +58,9 @@ class ReconstructOptions(Config):
     out_of_core: bool = False
     """Windowed runs: keep the per-view depth and confidence, the fused voxel grid and the decoded
     scene on disk while they are made (a temporary folder in TMPDIR, removed at the end), so memory
-    holds one window and one grid tile instead of growing with the views (BENCHMARKS.md, long
-    sequences); the scene is then read back for the outputs. The Gaussians come out in tile order."""
+    holds a window and one grid bucket, not the whole grid (BENCHMARKS.md, long sequences: a
+    bucket's share still grows with the views that see it); the scene is then read back for the
+    outputs. The Gaussians come out in tile order."""
     route: Route = "default"
     """Posed route: ``default`` (the preset's TTO settings), ``paper`` (the paper's TTO and lift,
     ``voxeltto.tto.config.PAPER_CHOICES``; docs/paper_fidelity.md) or ``camera_enc`` (no TTO: the VFM
