@@ -361,18 +361,27 @@ class _WindowRun:
             raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
         with torch.no_grad():
             decoded = refine_decode_tiled(self.backend.model.head, voxels, max_voxels=max_voxels)
-        H, W = self.H, self.W
-        if self.u2h is None:  # unposed: the head frame is window 0's frame, the output frame
-            g, depth = decoded.gaussians, self.depth
-            cams = pose = Cameras(self.w2c, self.K, H, W)
-        else:
-            g = gaussians_to_user(decoded.gaussians, self.u2h)
-            inv = self.u2h.inverse()
-            cams = Cameras(inv.apply_w2c(self.w2c.to(inv.R.dtype)).float(), self.K, H, W)
-            depth, pose = self.depth / float(self.u2h.s), self.pose
+        g = decoded.gaussians if self.u2h is None else gaussians_to_user(decoded.gaussians, self.u2h)
+        cams, depth, pose = self._output_frame()
         pred = Prediction(g.detach(), cams, depth, self.conf, voxels=len(voxels), pose_cameras=pose,
                           gaussian_conf=voxels.conf[decoded.voxel].detach())
         return pred, len(voxels), max_voxels is not None and len(voxels) > max_voxels
+
+    def _output_frame(self) -> tuple[Cameras, Tensor | ViewStack, Cameras]:
+        """(cameras, depth, pose cameras) in the output frame: unposed, window 0's frame (the head's);
+        posed, the user's (depth over the head frame's scale; a stack's views one at a time)."""
+        if self.u2h is None:
+            cams = Cameras(self.w2c, self.K, self.H, self.W)
+            return cams, self.depth, cams
+        inv = self.u2h.inverse()
+        cams = Cameras(inv.apply_w2c(self.w2c.to(inv.R.dtype)).float(), self.K, self.H, self.W)
+        s = float(self.u2h.s)
+        if isinstance(self.depth, Tensor):
+            return cams, self.depth / s, self.pose
+        depth = self.depth.like("depth")
+        for i in range(len(depth)):
+            depth[i] = self.depth[i] / s
+        return cams, depth, self.pose
 
     def _decode_spilled(self, grid: SpilledGrid) -> tuple[Prediction, int, bool]:
         """:meth:`decode` with the grid, the scene and the per-view depth on disk: the prediction's
@@ -382,19 +391,11 @@ class _WindowRun:
         if grid.num_voxels == 0:
             raise InputError("no valid pixels to lift (all depths non-finite or non-positive)")
         say(self.progress, f"decoding {grid.num_voxels} voxels in {len(grid.buckets())} tiles from disk ...")
-        u2h, H, W = self.u2h, self.H, self.W
+        u2h = self.u2h
         with torch.no_grad():
             scene = decode_spilled(head, grid, self.spill / "scene", max_voxels=SPILL_MAX_VOXELS,
                                    to_user=None if u2h is None else (lambda g: gaussians_to_user(g, u2h)))
-        if u2h is None:
-            cams = pose = Cameras(self.w2c, self.K, H, W)
-            depth = self.depth
-        else:
-            inv = u2h.inverse()
-            cams = Cameras(inv.apply_w2c(self.w2c.to(inv.R.dtype)).float(), self.K, H, W)
-            depth, pose = self.depth.like("depth"), self.pose
-            for i in range(len(depth)):
-                depth[i] = self.depth[i] / float(u2h.s)
+        cams, depth, pose = self._output_frame()
         pred = Prediction(None, cams, depth, self.conf, voxels=grid.num_voxels, pose_cameras=pose,
                           scene=scene)
         return pred, grid.num_voxels, True
